@@ -1,0 +1,146 @@
+"""Appearance scenes: how the arena looks, never where anything is.
+
+The paper's claim is about scene transfer (Section IV-B): scenes that share a layout but differ in
+appearance. A `Scene` fixes the floor, wall and obstacle textures and the light; it never touches
+geometry, so one layout rendered under two scenes gives the same depth and different RGB (a test
+checks this). There are named training scenes, named held-out test scenes that no stage trains or
+tunes on, and procedural scenes generated from any integer appearance seed (`proc-<seed>`).
+
+Textures are made here with numpy and OpenCV (RGB uint8 images) and written to PNG files only
+because PyBullet's `loadTexture` reads files.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+TEXTURE_KINDS = ("solid", "checker", "stripes", "noise", "tiles", "blobs")
+
+
+@dataclass(frozen=True)
+class Texture:
+    """A procedural texture: a pattern of two RGB colours (0-255) repeated `repeats` times."""
+    kind: str
+    color_a: tuple[int, int, int]
+    color_b: tuple[int, int, int] = (0, 0, 0)
+    repeats: int = 4
+    seed: int = 0
+
+    def image(self, size: int = 128) -> np.ndarray:
+        """(size, size, 3) uint8 RGB."""
+        if self.kind not in TEXTURE_KINDS:
+            raise ValueError(f"texture kind {self.kind!r} is not one of {TEXTURE_KINDS}")
+        u, v = np.meshgrid(np.arange(size), np.arange(size), indexing="xy")
+        cell = size / max(self.repeats, 1)
+        rng = np.random.default_rng(self.seed)
+        if self.kind == "solid":
+            mix = np.zeros((size, size))
+        elif self.kind == "checker":
+            mix = ((u // cell + v // cell) % 2).astype(float)
+        elif self.kind == "stripes":
+            mix = ((u // (cell / 2)) % 2).astype(float)
+        elif self.kind == "tiles":  # square tiles with grout lines
+            mix = (((u % cell) < max(cell * 0.08, 1)) | ((v % cell) < max(cell * 0.08, 1))).astype(float)
+        elif self.kind == "noise":  # fine grain, like concrete or carpet
+            mix = cv2.GaussianBlur(rng.random((size, size)), (0, 0), 1.0)
+            mix = (mix - mix.min()) / (np.ptp(mix) + 1e-9)
+        else:  # blobs: large smooth patches, like camouflage or grass
+            mix = cv2.GaussianBlur(rng.random((size, size)), (0, 0), size / (2 * self.repeats))
+            mix = (mix > np.median(mix)).astype(float)
+            mix = cv2.GaussianBlur(mix, (0, 0), 1.5)
+        a, b = np.array(self.color_a, float), np.array(self.color_b, float)
+        img = a[None, None] * (1 - mix[..., None]) + b[None, None] * mix[..., None]
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The look of the arena: textures and light, passed to PyBullet's TinyRenderer."""
+    name: str
+    floor: Texture
+    wall: Texture
+    obstacles: tuple[Texture, ...]  # obstacle i gets obstacles[i % len(obstacles)]
+    light_direction: tuple[float, float, float] = (1.0, 1.0, 2.0)
+    light_color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient: float = 0.6
+    diffuse: float = 0.35
+    specular: float = 0.05
+
+
+TRAIN_SCENES = {
+    "lab": Scene(
+        "lab", floor=Texture("tiles", (200, 200, 195), (120, 120, 120), repeats=8),
+        wall=Texture("solid", (225, 225, 230)),
+        obstacles=(Texture("solid", (40, 90, 170)), Texture("stripes", (230, 140, 30), (40, 40, 40), 6)),
+        light_direction=(0.5, 0.3, 2.0)),
+    "warehouse": Scene(
+        "warehouse", floor=Texture("noise", (150, 140, 125), (95, 90, 80), seed=1),
+        wall=Texture("stripes", (170, 60, 40), (140, 140, 140), 10),
+        obstacles=(Texture("tiles", (160, 120, 70), (90, 60, 30), 3), Texture("solid", (70, 110, 60))),
+        light_direction=(-1.0, 0.5, 1.5), light_color=(1.0, 0.95, 0.85)),
+    "office": Scene(
+        "office", floor=Texture("noise", (70, 80, 110), (40, 45, 70), seed=2),
+        wall=Texture("tiles", (235, 230, 210), (190, 180, 160), 4),
+        obstacles=(Texture("solid", (200, 200, 200)), Texture("checker", (150, 30, 30), (230, 230, 230), 4)),
+        light_direction=(0.0, -1.0, 2.0), ambient=0.7, diffuse=0.25),
+    "garden": Scene(
+        "garden", floor=Texture("blobs", (70, 130, 50), (110, 160, 70), repeats=6, seed=3),
+        wall=Texture("noise", (130, 100, 70), (90, 70, 50), seed=4),
+        obstacles=(Texture("blobs", (110, 80, 50), (60, 40, 25), 3, seed=5), Texture("solid", (180, 170, 60))),
+        light_direction=(1.0, -0.5, 1.0), light_color=(1.0, 1.0, 0.9), ambient=0.5, diffuse=0.45),
+}
+
+# Held out: no stage trains or tunes on these. Their looks are deliberately unlike any training
+# scene (dark floors, saturated obstacle colours, low light from another side).
+TEST_SCENES = {
+    "night": Scene(
+        "night", floor=Texture("checker", (30, 30, 45), (60, 60, 80), repeats=10),
+        wall=Texture("solid", (50, 40, 70)),
+        obstacles=(Texture("stripes", (240, 220, 40), (20, 20, 20), 8), Texture("solid", (220, 60, 160))),
+        light_direction=(-0.5, -1.0, 0.8), light_color=(0.8, 0.8, 1.0), ambient=0.45, diffuse=0.5),
+    "desert": Scene(
+        "desert", floor=Texture("blobs", (210, 180, 120), (180, 140, 90), repeats=4, seed=6),
+        wall=Texture("checker", (90, 160, 200), (240, 240, 240), 6),
+        obstacles=(Texture("noise", (90, 60, 120), (150, 120, 180), seed=7), Texture("tiles", (30, 140, 130), (10, 60, 60), 4)),
+        light_direction=(-1.0, 1.0, 0.7), light_color=(1.0, 0.9, 0.75), ambient=0.55, diffuse=0.45),
+}
+
+SCENE_NAMES = tuple(TRAIN_SCENES) + tuple(TEST_SCENES)
+PROCEDURAL_PREFIX = "proc-"
+
+
+def procedural_scene(appearance_seed: int) -> Scene:
+    """A random look from an integer seed: random texture kinds, colours and light direction."""
+    rng = np.random.default_rng([appearance_seed, 7919])
+
+    def texture() -> Texture:
+        kind = str(rng.choice(TEXTURE_KINDS))
+        a, b = rng.integers(0, 256, 3), rng.integers(0, 256, 3)
+        return Texture(kind, tuple(int(x) for x in a), tuple(int(x) for x in b),
+                       repeats=int(rng.integers(2, 11)), seed=int(rng.integers(1 << 31)))
+
+    azimuth, elevation = rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 1.3)
+    light = (np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation), np.sin(elevation))
+    ambient = float(rng.uniform(0.4, 0.75))
+    return Scene(f"{PROCEDURAL_PREFIX}{appearance_seed}", floor=texture(), wall=texture(),
+                 obstacles=(texture(), texture(), texture()),
+                 light_direction=tuple(float(x) for x in light),
+                 light_color=tuple(float(x) for x in rng.uniform(0.75, 1.0, 3)),
+                 ambient=ambient, diffuse=float(min(0.95 - ambient, rng.uniform(0.2, 0.5))),
+                 specular=0.05)
+
+
+def get_scene(name: str) -> Scene:
+    """A scene by name: one of SCENE_NAMES, or 'proc-<integer seed>'."""
+    if name in TRAIN_SCENES:
+        return TRAIN_SCENES[name]
+    if name in TEST_SCENES:
+        return TEST_SCENES[name]
+    if isinstance(name, str) and name.startswith(PROCEDURAL_PREFIX):
+        seed = name[len(PROCEDURAL_PREFIX):]
+        if seed.lstrip("-").isdigit():
+            return procedural_scene(int(seed))
+    raise ValueError(f"unknown scene {name!r}; allowed: training scenes {list(TRAIN_SCENES)}, "
+                     f"held-out test scenes {list(TEST_SCENES)}, or '{PROCEDURAL_PREFIX}<integer seed>'")
