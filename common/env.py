@@ -22,8 +22,8 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from common.geometry import (ARENA_HALF, GOAL_MODES, GOAL_RADIUS, Layout, closest_obstacle_points, collision,
-                             make_layout, ray_cast, wrap_angle)
+from common.geometry import (ARENA_HALF, GOAL_MODES, GOAL_RADIUS, Layout, closest_obstacle_points,
+                             first_collision, make_layout, ray_cast, wrap_angle)
 from common.scenes import TRAIN_SCENES, get_scene
 from common.world import CameraModel, World, preview_image, top_down_map
 
@@ -198,15 +198,16 @@ class NavEnv(gym.Env):
         if action.shape != (3,) or not np.all(np.isfinite(action)):
             raise ValueError(f"action must be 3 finite numbers [vx, vy, omega], got {action}")
         action = np.clip(action, -1.0, 1.0)
-        hit = None
+        poses = [self.pose]  # the motion's substeps; the robot stops at the first that collides
         for _ in range(SUBSTEPS):
-            new_pose = step_pose(self.pose, action, 1.0 / (CONTROL_HZ * SUBSTEPS),
-                                 self.max_linear_speed, self.max_angular_speed)
-            self.distance_moved += float(np.linalg.norm(new_pose[:2] - self.pose[:2]))
-            self.pose = new_pose
-            hit = collision(self.pose[:2], self.layout, self.robot_radius)
-            if hit:
-                break
+            poses.append(step_pose(poses[-1], action, 1.0 / (CONTROL_HZ * SUBSTEPS),
+                                   self.max_linear_speed, self.max_angular_speed))
+        poses = np.array(poses[1:])  # (SUBSTEPS, 3)
+        first, hit = first_collision(poses[:, :2], self.layout, self.robot_radius)
+        poses = poses[:first + 1]
+        path = np.concatenate([self.pose[None, :2], poses[:, :2]])
+        self.distance_moved += float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+        self.pose = poses[-1]
         self.steps += 1
         goal_distance = float(np.linalg.norm(self.goal_position() - self.pose[:2]))
         success = hit is None and goal_distance <= GOAL_RADIUS

@@ -148,18 +148,26 @@ def wall_clearance(points) -> np.ndarray:
     return ARENA_HALF - np.abs(points).max(axis=1)
 
 
-def collision(xy, layout: Layout, robot_radius: float) -> str | None:
-    """'obstacle', 'boundary' or None for a disc robot of `robot_radius` centred at xy.
+def first_collision(points, layout: Layout, robot_radius: float) -> tuple[int, str | None]:
+    """The first of a sequence of disc centres (N, 2) that collides: (index, 'obstacle' or
+    'boundary'), or (N, None) if none does. One vectorized pass, for checking a motion's substeps.
 
     Exact for the disc against cylinders and rotated boxes (the footprints are the true shapes);
     touching (distance == radius) is not a collision. An obstacle hit wins over a boundary hit.
     """
-    xy = np.asarray(xy, dtype=np.float64).reshape(1, 2)
-    if obstacle_clearance(xy, layout)[0] < robot_radius:
-        return "obstacle"
-    if wall_clearance(xy)[0] < robot_radius:
-        return "boundary"
-    return None
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    hit_obstacle = obstacle_clearance(points, layout) < robot_radius
+    hit_boundary = wall_clearance(points) < robot_radius
+    hits = np.nonzero(hit_obstacle | hit_boundary)[0]
+    if len(hits) == 0:
+        return len(points), None
+    i = int(hits[0])
+    return i, "obstacle" if hit_obstacle[i] else "boundary"
+
+
+def collision(xy, layout: Layout, robot_radius: float) -> str | None:
+    """'obstacle', 'boundary' or None for a disc robot of `robot_radius` centred at xy."""
+    return first_collision(xy, layout, robot_radius)[1]
 
 
 def ray_cast(origin, angles, layout: Layout, max_range: float) -> np.ndarray:
