@@ -29,6 +29,14 @@ GOAL_RADIUS = 0.3  # m; success when the robot centre is this close to the goal 
 CYLINDER_RADIUS_RANGE = (0.10, 0.30)
 BOX_HALF_EXTENT_RANGE = (0.10, 0.35)
 OBSTACLE_HEIGHT_RANGE = (0.5, 1.0)
+# Disjoint ranges of layout seeds, one per use, so that no stage evaluates on layouts another trained on.
+LAYOUT_SEED_SPLITS = {
+    "expert_train": (0, 1_000_000),  # SAC training episodes
+    "expert_eval": (1_000_000, 1_100_000),  # the expert's held-out evaluation
+    "data_train": (2_000_000, 2_100_000),  # demonstrations, training split (training scenes)
+    "data_test": (3_000_000, 3_100_000),  # demonstrations, test split (held-out test scenes)
+    "eval_closed_loop": (4_000_000, 4_100_000),  # closed-loop evaluation of the policies
+}
 DENSITY_TOLERANCE = 0.0025  # a layout's footprint density is within this of its target, or below
 
 

@@ -1,0 +1,555 @@
+"""Stage 1: train the state-based SAC expert, evaluate it, and record the demonstration dataset.
+
+    python collect_expert.py --run-dir runs/cpu --preset cpu
+
+Three phases, each with its own progress bar and log prefix (paper III-B, III-F, IV-A):
+  [sac]     Soft Actor-Critic on the world's state vector, no rendering       -> expert.pt
+  [eval]    the expert (and the grid-planner reference) on held-out layouts   -> expert_eval.json
+  [record]  expert rollouts with the four cameras on: the training split in
+            the training scenes, the test split in the held-out test scenes   -> data/{train,test}/
+Reads:  runs/NAME/expert.pt if it exists (SAC training is then skipped unless --retrain).
+Writes: runs/NAME/config_collect_expert.json, expert.pt, expert_learning_curve.csv,
+        expert_eval.json, data/{train,test}/ (format: common/dataset.py and the README).
+Next:   python train_teacher.py --run-dir runs/NAME
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import itertools
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from common.cli import args_table, parse_args
+from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
+                            episode_dir, remove_stale_temporaries, write_episode)
+from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
+from common.expert import SACActor, StateEncoder, load_expert, make_expert, state_layout_signature
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
+from common.io import atomic_write_bytes, atomic_write_json
+from common.scenes import TEST_SCENES, TRAIN_SCENES
+from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
+
+
+@dataclass
+class Args:
+    run_dir: str = "runs/cpu"
+    """the run directory every stage reads and writes"""
+    preset: str = "cpu"
+    seed: int = 1
+    """seeds torch, the replay sampling and the noise; layouts come from fixed seed ranges"""
+    expert: str = "sac"
+    """'sac' (the paper's) or 'planner' (grid search + path following) for evaluation and recording"""
+    retrain: bool = False
+    """train SAC even if expert.pt exists (the old one is replaced only when training finishes)"""
+    phases: tuple[str, ...] = ("sac", "eval", "record")
+    """which phases to run"""
+    workers: int = 2
+    """parallel worker processes for evaluation and recording"""
+    torch_threads: int = 2
+    """torch intra-op threads for SAC updates (measured here: 2 threads, 7.5 ms per update at
+    hidden 128 and batch 256, against 9.8 ms with 1)"""
+    # --- SAC (CleanRL's sac_continuous_action, adapted) ---
+    total_env_steps: int = 300_000
+    """environment transitions to collect"""
+    time_budget_minutes: float = 14.0
+    """stop SAC training early when this much wall time has passed"""
+    num_envs: int = 8
+    """environments stepped together; each step adds num_envs transitions"""
+    learning_starts: int = 5_000
+    """uniform-random actions before learning starts"""
+    buffer_size: int = 300_000
+    batch_size: int = 256
+    hidden: int = 128
+    """width of the state encoder (two layers, paper III-F) and of the heads"""
+    gamma: float = 0.98
+    tau: float = 0.005
+    """target network soft-update rate"""
+    q_lr: float = 1e-3
+    policy_lr: float = 3e-4
+    updates_per_step: float = 0.5
+    """gradient updates per collected transition"""
+    policy_frequency: int = 2
+    """delayed actor updates, as CleanRL (twice every second critic update)"""
+    alpha: float = 0.2
+    """initial entropy coefficient"""
+    autotune: bool = True
+    """automatic entropy tuning towards target entropy -action_dim"""
+    max_episode_steps: int = 200
+    """time limit of training episodes (truncation, bootstrapped)"""
+    curriculum_start_density: float = 0.10
+    """training densities are drawn from [0.05, d]; d grows linearly to 0.20 over the curriculum"""
+    curriculum_fraction: float = 0.4
+    """fraction of training over which the density ceiling grows"""
+    moving_goal_fraction: float = 0.5
+    """fraction of training episodes with a circling goal"""
+    validation_episodes: int = 40
+    """held-out layouts (disjoint from the final evaluation) scored during training"""
+    validation_interval: int = 20_000
+    """environment steps between validations; the best-scoring actor is kept"""
+    # --- reward: the paper's terms plus the shaping the task needs ---
+    distance_reward_scale: float = 0.01
+    """alpha in the paper's -alpha*|d| (small: see README, crashing must never pay)"""
+    collision_penalty: float = 10.0
+    """the paper's -10 for an obstacle or boundary hit (the episode ends)"""
+    progress_reward: float = 10.0
+    """per metre of goal distance closed this step (potential-based shaping, Phi = -d)"""
+    heading_reward: float = 0.1
+    """scale of -(1 - cos(goal bearing)) / 2: face the goal, the student sees only camera 0"""
+    success_bonus: float = 10.0
+    """on reaching the goal (the episode ends)"""
+    # --- evaluation ---
+    eval_episodes: int = 200
+    """held-out layouts, half static and half circling goals, densities spread over [0.05, 0.20]"""
+    eval_max_steps: int = 300
+    """time limit in evaluation and recording (30 s at 10 Hz)"""
+    eval_planner: bool = True
+    """also evaluate the planner reference, to show what the task allows"""
+    # --- recording ---
+    image_width: int = 96
+    image_height: int = 48
+    train_tuples: int = 20_000
+    """at least this many (state, images, action) tuples in the training split"""
+    test_tuples: int = 4_000
+    """at least this many in the test split (held-out scenes and layouts)"""
+    dart_noise: float = 0.2
+    """std of Gaussian noise added to executed actions in the training split (DART); labels stay clean"""
+    shard: str = "0/1"
+    """'i/N': record only episodes i, i+N, i+2N, ... (and 1/N of the tuples), for N parallel jobs"""
+
+
+PRESETS = {
+    "smoke": dict(total_env_steps=1_200, num_envs=2, learning_starts=400, buffer_size=5_000, batch_size=32,
+                  hidden=32, validation_episodes=2, validation_interval=600, eval_episodes=4,
+                  eval_max_steps=40, max_episode_steps=40, image_width=32, image_height=16,
+                  train_tuples=60, test_tuples=30, workers=2, eval_planner=True),
+    "cpu": dict(),
+    "paper": dict(total_env_steps=5_000_000, hidden=256, time_budget_minutes=600.0, num_envs=16, buffer_size=1_000_000,
+                  updates_per_step=1.0, eval_episodes=400, image_width=360, image_height=180,
+                  train_tuples=50_000, test_tuples=10_000, workers=os.cpu_count() or 2, torch_threads=4),
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# SAC (CleanRL's layout: networks, a replay buffer, one flat loop)
+# ----------------------------------------------------------------------------------------------
+class SoftQNetwork(nn.Module):
+    """Q(s, a): the two-layer state encoder, then the action joins: (B, S), (B, 3) -> (B, 1)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: int):
+        super().__init__()
+        self.encoder = StateEncoder(state_dim, hidden)
+        self.head = nn.Sequential(nn.Linear(hidden + action_dim, hidden), nn.ReLU(), nn.Linear(hidden, 1))
+
+    def forward(self, state, action):
+        return self.head(torch.cat([self.encoder(state), action], dim=1))
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions in preallocated numpy arrays."""
+
+    def __init__(self, size: int, state_dim: int, action_dim: int, rng: np.random.Generator):
+        self.obs = np.zeros((size, state_dim), np.float32)
+        self.next_obs = np.zeros((size, state_dim), np.float32)
+        self.actions = np.zeros((size, action_dim), np.float32)
+        self.rewards = np.zeros((size, 1), np.float32)
+        self.dones = np.zeros((size, 1), np.float32)  # terminations only: truncations bootstrap
+        self.size, self.pos, self.full, self.rng = size, 0, False, rng
+
+    def add(self, obs, next_obs, actions, rewards, dones):
+        for i in range(len(obs)):
+            self.obs[self.pos], self.next_obs[self.pos], self.actions[self.pos] = obs[i], next_obs[i], actions[i]
+            self.rewards[self.pos], self.dones[self.pos] = rewards[i], dones[i]
+            self.pos = (self.pos + 1) % self.size
+            self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size: int):
+        idx = self.rng.integers(0, self.size if self.full else self.pos, batch_size)
+        return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones)]
+
+
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- tau * source + (1 - tau) * target, parameter by parameter."""
+    with torch.no_grad():
+        for t, s in zip(target.parameters(), source.parameters()):
+            t.mul_(1 - tau).add_(s, alpha=tau)
+
+
+def shaped_reward(env_reward: float, prev_distance: float, info: dict, args: Args) -> float:
+    """The environment's paper reward (-alpha*d, -10 per hit) plus the documented shaping."""
+    goal_local = info["goal_local"]
+    cos_bearing = goal_local[0] / max(float(np.linalg.norm(goal_local)), 1e-6)
+    reward = env_reward + args.progress_reward * (prev_distance - info["goal_distance"])
+    reward -= args.heading_reward * (1.0 - cos_bearing) / 2
+    if info["event"] == "success":
+        reward += args.success_bonus
+    return reward
+
+
+def curriculum_density(fraction_done: float, args: Args, rng) -> float:
+    ceiling = args.curriculum_start_density + (DENSITY_RANGE[1] - args.curriculum_start_density) * \
+        min(fraction_done / max(args.curriculum_fraction, 1e-9), 1.0)
+    return float(rng.uniform(DENSITY_RANGE[0], ceiling))
+
+
+# ----------------------------------------------------------------------------------------------
+# Episodes: evaluation and recording share one rollout
+# ----------------------------------------------------------------------------------------------
+def eval_episode_options(i: int, n: int, seed_base: int) -> dict:
+    """Episode i of n held-out evaluation episodes: alternate goal modes, densities spread evenly."""
+    density = DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * ((i // 2) + 0.5) / math.ceil(n / 2)
+    return {"layout_seed": seed_base + i, "goal_mode": ("static", "circle")[i % 2], "density": density}
+
+
+def record_episode_options(split: str, index: int) -> dict:
+    """Which layout, scene and goal a recorded episode uses: a pure function of (split, index)."""
+    scenes = tuple(TRAIN_SCENES) if split == "train" else tuple(TEST_SCENES)
+    golden = (index * 0.6180339887498949) % 1.0  # low-discrepancy spread of densities
+    return {"layout_seed": LAYOUT_SEED_SPLITS[f"data_{split}"][0] + index,
+            "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // len(scenes)) % 2],
+            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+
+
+def rollout(env: NavEnv, expert, options: dict, noise_std: float = 0.0, noise_seed: int = 0, record=False):
+    """Run one episode with the expert; returns (result dict, recorded arrays or None)."""
+    rng = np.random.default_rng(noise_seed)
+    obs, info = env.reset(seed=noise_seed, options=options)
+    expert.reset(env.layout)
+    frames = {k: [] for k in ("pose", "goal_local", "goal_world", "state", "action", "executed_action",
+                              "rgb", "depth_mm", "step", "success", "collision")} if record else None
+    while True:
+        state = obs["state"] if isinstance(obs, dict) else obs
+        action = expert.act(state, info["pose"], info["goal"])
+        executed = np.clip(action + noise_std * rng.standard_normal(3), -1, 1) if noise_std > 0 else action
+        if record:
+            frames["pose"].append(info["pose"]), frames["goal_local"].append(info["goal_local"])
+            frames["goal_world"].append(info["goal"]), frames["state"].append(state)
+            frames["action"].append(action), frames["executed_action"].append(executed)
+            frames["rgb"].append(obs["rgb"]), frames["depth_mm"].append(depth_to_mm(obs["depth"]))
+            frames["step"].append(info["step"])
+        obs, _, terminated, truncated, info = env.step(executed)
+        if record:
+            frames["success"].append(info["event"] == "success")
+            frames["collision"].append(info["event"] == "collision")
+        if terminated or truncated:
+            break
+    result = {"event": info["event"], "collision": info["collision"], "steps": info["step"],
+              "time_to_goal": info["step"] / CONTROL_HZ if info["event"] == "success" else None,
+              "distance_moved": info["distance_moved"], "goal_mode": env.layout.goal.mode,
+              "density": env.layout.density, "layout_seed": env.layout.seed, "scene": env.scene}
+    return result, ({k: np.array(v) for k, v in frames.items()} if record else None)
+
+
+_WORKER = {}
+
+
+def _worker_init(expert_kind: str, expert_path: str, env_kwargs: dict):
+    torch.set_num_threads(1)
+    _WORKER["expert"] = make_expert(expert_kind, expert_path)
+    camera = env_kwargs.pop("camera", None)
+    _WORKER["env"] = NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)
+
+
+def _eval_job(job):
+    options, noise_seed = job
+    return rollout(_WORKER["env"], _WORKER["expert"], options, noise_seed=noise_seed)[0]
+
+
+def _record_job(job):
+    split_dir, split, index, noise_std, noise_seed = job
+    result, arrays = rollout(_WORKER["env"], _WORKER["expert"], record_episode_options(split, index),
+                             noise_std, noise_seed, record=True)
+    info = {"index": index, "split": split, "length": result["steps"], "noise_std": noise_std,
+            "noise_seed": noise_seed, **result}
+    write_episode(split_dir, index, arrays, info)
+    return index, result["steps"]
+
+
+def summarize(results: list[dict]) -> dict:
+    def rates(rs):
+        n = len(rs)
+        if n == 0:
+            return {"episodes": 0}
+        times = [r["time_to_goal"] for r in rs if r["time_to_goal"] is not None]
+        return {"episodes": n,
+                "success_rate": sum(r["event"] == "success" for r in rs) / n,
+                "collision_rate": sum(r["event"] == "collision" for r in rs) / n,
+                "timeout_rate": sum(r["event"] == "timeout" for r in rs) / n,
+                "mean_time_to_goal_s": float(np.mean(times)) if times else None,
+                "mean_distance_moved_m": float(np.mean([r["distance_moved"] for r in rs]))}
+    bands = [(0.05, 0.10), (0.10, 0.15), (0.15, 0.2001)]
+    out = {"all": rates(results)}
+    for mode in ("static", "circle"):
+        out[f"goal_{mode}"] = rates([r for r in results if r["goal_mode"] == mode])
+    for lo, hi in bands:
+        out[f"density_{lo:.2f}-{min(hi, 0.2):.2f}"] = rates([r for r in results if lo <= r["density"] < hi])
+    return out
+
+
+def evaluate_expert(kind: str, expert_path, args: Args, n: int, seed_base: int, progress=True) -> list[dict]:
+    jobs = [(eval_episode_options(i, n, seed_base), args.seed * 100_003 + i) for i in range(n)]
+    env_kwargs = dict(obs_mode="state", max_steps=args.eval_max_steps)
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(args.workers, _worker_init, (kind, str(expert_path), env_kwargs)) as pool:
+        return list(tqdm(pool.imap(_eval_job, jobs), total=n, desc=f"[eval] {kind}", disable=not progress))
+
+
+# ----------------------------------------------------------------------------------------------
+def train_sac(args: Args, run_dir: Path) -> None:
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    envs = [NavEnv(obs_mode="state", max_steps=args.max_episode_steps,
+                   layout_seed_range=LAYOUT_SEED_SPLITS["expert_train"],
+                   distance_reward_scale=args.distance_reward_scale, collision_penalty=args.collision_penalty)
+            for _ in range(args.num_envs)]
+    actor = SACActor(STATE_DIM, 3, args.hidden)
+    qf1, qf2 = SoftQNetwork(STATE_DIM, 3, args.hidden), SoftQNetwork(STATE_DIM, 3, args.hidden)
+    qf1_target, qf2_target = SoftQNetwork(STATE_DIM, 3, args.hidden), SoftQNetwork(STATE_DIM, 3, args.hidden)
+    qf1_target.load_state_dict(qf1.state_dict()), qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    target_entropy = -3.0
+    log_alpha = torch.tensor(math.log(args.alpha), requires_grad=True)
+    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
+    alpha = args.alpha
+    rb = ReplayBuffer(args.buffer_size, STATE_DIM, 3, rng)
+    val_env = NavEnv(obs_mode="state", max_steps=args.eval_max_steps)
+
+    def reset_env(i, fraction_done):
+        mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
+        obs, info = envs[i].reset(seed=int(rng.integers(2 ** 31)), options={
+            "goal_mode": mode, "density": curriculum_density(fraction_done, args, rng)})
+        return obs, info["goal_distance"]
+
+    started = time.time()
+    obs, prev_distance = map(np.array, zip(*(reset_env(i, 0.0) for i in range(args.num_envs))))
+    outcomes, curve, best = [], [], (-1.0, None)
+    update_credit, num_updates = 0.0, 0
+    val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
+    bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
+    global_step = 0
+    while global_step < args.total_env_steps:
+        minutes = (time.time() - started) / 60
+        if minutes > args.time_budget_minutes:
+            print(f"[sac] time budget of {args.time_budget_minutes} min reached at {global_step} steps")
+            break
+        # ALGO LOGIC: put action logic here
+        if global_step < args.learning_starts:
+            actions = rng.uniform(-1, 1, (args.num_envs, 3)).astype(np.float32)
+        else:
+            with torch.no_grad():
+                actions = actor.get_action(torch.from_numpy(obs))[0].numpy()
+        next_obs, real_next_obs = np.empty_like(obs), np.empty_like(obs)
+        rewards, dones = np.zeros(args.num_envs), np.zeros(args.num_envs)
+        for i, env in enumerate(envs):
+            o, r, terminated, truncated, info = env.step(actions[i])
+            rewards[i] = shaped_reward(r, prev_distance[i], info, args)
+            dones[i], real_next_obs[i], next_obs[i], prev_distance[i] = terminated, o, o, info["goal_distance"]
+            if terminated or truncated:  # auto-reset; the buffer keeps the true final observation
+                outcomes.append(info["event"])
+                next_obs[i], prev_distance[i] = reset_env(i, global_step / args.total_env_steps)
+        rb.add(obs, real_next_obs, actions, rewards, dones)
+        obs = next_obs
+        global_step += args.num_envs
+        bar.update(args.num_envs)
+
+        # ALGO LOGIC: training.
+        if global_step >= args.learning_starts:
+            update_credit += args.updates_per_step * args.num_envs
+            while update_credit >= 1:
+                update_credit -= 1
+                num_updates += 1
+                b_obs, b_actions, b_next_obs, b_rewards, b_dones = rb.sample(args.batch_size)
+                with torch.no_grad():
+                    next_actions, next_log_pi, _ = actor.get_action(b_next_obs)
+                    min_q_next = torch.min(qf1_target(b_next_obs, next_actions),
+                                           qf2_target(b_next_obs, next_actions)) - alpha * next_log_pi
+                    next_q = b_rewards + (1 - b_dones) * args.gamma * min_q_next
+                qf_loss = F.mse_loss(qf1(b_obs, b_actions), next_q) + F.mse_loss(qf2(b_obs, b_actions), next_q)
+                q_optimizer.zero_grad()
+                qf_loss.backward()
+                q_optimizer.step()
+                if num_updates % args.policy_frequency == 0:  # TD3-style delayed update, compensated
+                    for _ in range(args.policy_frequency):
+                        pi, log_pi, _ = actor.get_action(b_obs)
+                        actor_loss = (alpha * log_pi - torch.min(qf1(b_obs, pi), qf2(b_obs, pi))).mean()
+                        actor_optimizer.zero_grad()
+                        actor_loss.backward()
+                        actor_optimizer.step()
+                        if args.autotune:
+                            alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
+                            alpha_optimizer.zero_grad()
+                            alpha_loss.backward()
+                            alpha_optimizer.step()
+                            alpha = log_alpha.exp().item()
+                soft_update(qf1_target, qf1, args.tau)
+                soft_update(qf2_target, qf2, args.tau)
+
+        if global_step % args.validation_interval < args.num_envs and global_step >= args.learning_starts:
+            results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
+                       for i in range(args.validation_episodes)]
+            val = summarize(results)
+            recent = outcomes[-200:]
+            row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": num_updates,
+                   "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
+                   "val_success_static": val["goal_static"]["success_rate"],
+                   "val_success_circle": val["goal_circle"]["success_rate"],
+                   "val_collision": val["all"]["collision_rate"], "alpha": round(alpha, 4)}
+            curve.append(row)
+            bar.write(f"[sac] {row}")
+            score = val["all"]["success_rate"]
+            if score >= best[0]:
+                best = (score, {k: v.clone() for k, v in actor.state_dict().items()}, row)
+    bar.close()
+    final_state = best[1] if best[1] is not None else actor.state_dict()
+    ckpt = {"actor": final_state, "model_args": {"state_dim": STATE_DIM, "action_dim": 3, "hidden": args.hidden},
+            "state_layout": state_layout_signature(), "args": dataclasses.asdict(args),
+            "action_limits": {"max_linear_speed": MAX_LINEAR_SPEED, "max_angular_speed": MAX_ANGULAR_SPEED,
+                              "control_hz": CONTROL_HZ},
+            "env_steps": global_step, "updates": num_updates, "train_minutes": (time.time() - started) / 60,
+            "selected": best[2] if best[1] is not None else "last", "learning_curve": curve}
+    buffer = io.BytesIO()
+    torch.save(ckpt, buffer)
+    atomic_write_bytes(run_dir / "expert.pt", buffer.getvalue())
+    if curve:
+        text = io.StringIO()
+        writer = csv.DictWriter(text, fieldnames=list(curve[0]))
+        writer.writeheader()
+        writer.writerows(curve)
+        atomic_write_bytes(run_dir / "expert_learning_curve.csv", text.getvalue().encode())
+    print(f"[sac] wrote {run_dir / 'expert.pt'} after {global_step} env steps, {num_updates} updates, "
+          f"{ckpt['train_minutes']:.1f} min; selected {ckpt['selected']}")
+
+
+class _ActorExpert:
+    """The actor being trained, used deterministically for validation."""
+
+    def __init__(self, actor):
+        self.actor = actor
+
+    def reset(self, layout):
+        pass
+
+    @torch.no_grad()
+    def act(self, state, pose=None, goal_xy=None):
+        return self.actor.get_action(torch.as_tensor(state)[None])[2][0].numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+def dataset_meta(args: Args, split: str, expert_kind: str) -> dict:
+    camera = CameraModel(args.image_width, args.image_height)
+    return {"schema_version": SCHEMA_VERSION, "split": split,
+            "image_width": args.image_width, "image_height": args.image_height, "num_cameras": NUM_CAMERAS,
+            "camera": {"hfov_deg": camera.hfov_deg, "mount_height_m": camera.mount_height, "near_m": camera.near,
+                       "max_depth_m": camera.max_depth, "yaw_offsets_deg": list(CAMERA_YAW_OFFSETS_DEG)},
+            "depth_units": "depth_mm.npy: uint16 millimetres along the optical axis, clipped to max_depth_m",
+            "action": {"normalized": True, "order": ["vx", "vy", "omega"], "max_linear_speed_mps": MAX_LINEAR_SPEED,
+                       "max_angular_speed_radps": MAX_ANGULAR_SPEED, "control_hz": CONTROL_HZ},
+            "state_layout": state_layout_signature(), "expert": expert_kind,
+            "scenes": list(TRAIN_SCENES) if split == "train" else list(TEST_SCENES),
+            "layout_seed_base": LAYOUT_SEED_SPLITS[f"data_{split}"][0],
+            "dart_noise": args.dart_noise if split == "train" else 0.0}
+
+
+def record(args: Args, run_dir: Path, expert_path: Path) -> None:
+    shard_index, shard_count = (int(v) for v in args.shard.split("/"))
+    if not 0 <= shard_index < shard_count:
+        raise ValueError(f"--shard {args.shard!r} must be 'i/N' with 0 <= i < N")
+    env_kwargs = dict(obs_mode="images", max_steps=args.eval_max_steps,
+                      camera={"width": args.image_width, "height": args.image_height})
+    ctx = mp.get_context("spawn")
+    for split, target in (("train", args.train_tuples), ("test", args.test_tuples)):
+        split_dir = run_dir / "data" / split
+        meta = dataset_meta(args, split, args.expert)
+        meta_path = split_dir / "meta.json"
+        if meta_path.is_file():
+            check_meta_compatible(json.loads(meta_path.read_text()), meta, meta_path)
+        split_dir.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(split_dir)
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
+        shard_target = math.ceil(target / shard_count)
+        noise = args.dart_noise if split == "train" else 0.0
+        existing = complete_episodes(split_dir)
+        indices = itertools.count(shard_index, shard_count)
+        jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i) for i in indices if i not in existing)
+        have, done_indices = 0, []
+        bar = tqdm(total=shard_target, desc=f"[record] {split} tuples")
+        # Walk the shard's episodes in index order; existing ones count, missing ones are recorded.
+        ordered = {}
+        with ctx.Pool(args.workers, _worker_init, (args.expert, str(expert_path), env_kwargs)) as pool:
+            results = pool.imap(_record_job, jobs)
+            for i in itertools.count(shard_index, shard_count):
+                if have >= shard_target:
+                    break
+                if i in existing:
+                            length = json.loads((existing[i] / "episode.json").read_text())["length"]
+                else:
+                    while i not in ordered:
+                        index, length_done = next(results)
+                        ordered[index] = length_done
+                    length = ordered[i]
+                have += length
+                done_indices.append(i)
+                bar.update(length)
+            pool.terminate()
+        bar.close()
+        # Episodes that finished after the target was reached are not part of this dataset: remove
+        # them so that the dataset is the same whether or not a run was interrupted.
+        last = done_indices[-1] if done_indices else -1
+        for i, folder in complete_episodes(split_dir).items():
+            if i % shard_count == shard_index and i > last:
+                shutil.rmtree(folder)
+        remove_stale_temporaries(split_dir)
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
+        print(f"[record] {split}: {have} tuples in {len(done_indices)} episodes (shard {args.shard}) -> {split_dir}")
+
+
+def _counts(split_dir) -> dict:
+    episodes = complete_episodes(split_dir)
+    return {"episodes": len(episodes),
+            "tuples": sum(json.loads((d / "episode.json").read_text())["length"] for d in episodes.values())}
+
+
+if __name__ == "__main__":
+    args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    run_dir = Path(args.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config_collect_expert.json", dataclasses.asdict(args))
+    print(args_table(args))
+    expert_path = run_dir / "expert.pt"
+    if "sac" in args.phases and args.expert == "sac":
+        if expert_path.is_file() and not args.retrain:
+            load_expert(expert_path)  # fails loudly on a checkpoint from another state layout
+            print(f"[sac] {expert_path} exists: skipping training (--retrain to train again)")
+        else:
+            train_sac(args, run_dir)
+    if "eval" in args.phases:
+        n, base = args.eval_episodes, LAYOUT_SEED_SPLITS["expert_eval"][0]
+        report = {"expert": args.expert, "episodes": n, "layout_seeds": [base, base + n],
+                  "max_steps": args.eval_max_steps}
+        kinds = [args.expert] + (["planner"] if args.eval_planner and args.expert != "planner" else [])
+        for kind in kinds:
+            report[kind] = summarize(evaluate_expert(kind, expert_path, args, n, base))
+            s = report[kind]
+            print(f"[eval] {kind}: success static {s['goal_static']['success_rate']:.3f}, "
+                  f"circle {s['goal_circle']['success_rate']:.3f}, collision {s['all']['collision_rate']:.3f}")
+        if expert_path.is_file() and args.expert == "sac":
+            ckpt = torch.load(expert_path, map_location="cpu", weights_only=True)
+            report["sac_training"] = {k: ckpt[k] for k in ("env_steps", "updates", "train_minutes", "selected")}
+        atomic_write_json(run_dir / "expert_eval.json", report)
+    if "record" in args.phases:
+        record(args, run_dir, expert_path)

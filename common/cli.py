@@ -1,0 +1,72 @@
+"""Presets, not config frameworks: each stage's `Args` dataclass plus named presets.
+
+`parse_args(Args, PRESETS)` reads `--preset NAME` first (default 'cpu'), takes that preset's
+values as defaults, then lets every field be overridden by a flag of the same name
+(`--total-steps 1000`; booleans as `--flag/--no-flag`). An unknown flag or preset is an error.
+Each field's help text is the string literal under it in the dataclass (as CleanRL writes them).
+"""
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import json
+import textwrap
+import typing
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def field_docs(args_cls) -> dict[str, str]:
+    """{field name: the string literal that follows its definition in the class body}."""
+    tree = ast.parse(textwrap.dedent(inspect.getsource(args_cls)))
+    body, docs = tree.body[0].body, {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    return docs
+
+
+def parse_args(args_cls, presets: dict[str, dict], argv=None, description: str = ""):
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--preset", default="cpu")
+    known, _ = pre.parse_known_args(argv)
+    if known.preset not in presets:
+        raise SystemExit(f"error: unknown preset {known.preset!r}; allowed: {sorted(presets)}")
+    defaults = presets[known.preset]
+    names = {f.name for f in dataclasses.fields(args_cls)}
+    unknown = set(defaults) - names
+    if unknown:
+        raise ValueError(f"preset {known.preset!r} sets unknown field(s) {sorted(unknown)}")
+    parser = argparse.ArgumentParser(description=description,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--preset", default="cpu", choices=sorted(presets),
+                        help="named set of defaults; any flag below overrides it")
+    hints, docs = typing.get_type_hints(args_cls), field_docs(args_cls)
+    for f in dataclasses.fields(args_cls):
+        if f.name == "preset":
+            continue
+        default = defaults.get(f.name, f.default)
+        kind = hints[f.name]
+        help_text = docs.get(f.name, "")
+        if kind is bool:
+            parser.add_argument(_flag(f.name), default=default, action=argparse.BooleanOptionalAction, help=help_text)
+        elif typing.get_origin(kind) in (tuple, list):
+            item = typing.get_args(kind)[0]
+            parser.add_argument(_flag(f.name), default=default, type=item, nargs="+", help=help_text)
+        else:
+            base = [a for a in typing.get_args(kind) if a is not type(None)]  # Optional[X] -> X
+            convert = base[0] if base else kind
+            parser.add_argument(_flag(f.name), default=default, type=convert, help=help_text)
+    namespace = parser.parse_args(argv)
+    values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(namespace).items() if k in names}
+    return args_cls(preset=namespace.preset, **{k: v for k, v in values.items() if k != "preset"})
+
+
+def args_table(args) -> str:
+    """The hyperparameters as a two-column markdown table, logged at the start of a stage."""
+    rows = "\n".join(f"|{k}|{json.dumps(v) if not isinstance(v, str) else v}|" for k, v in dataclasses.asdict(args).items())
+    return "|param|value|\n|-|-|\n" + rows

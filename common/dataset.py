@@ -1,0 +1,186 @@
+"""The demonstration dataset: format, atomic episode writer, and a memory-mapped reader.
+
+On disk (schema SCHEMA_VERSION), one folder per split, `runs/NAME/data/{train,test}/`:
+
+    meta.json                    schema version, image size, camera model, depth units and max
+                                 range, action scaling, state layout, scenes, expert, counts
+    episode_000042/              one episode, written whole or not at all
+        episode.json             index, scene, layout seed, goal mode, density, length, outcome
+        pose.npy                 (T, 3) float32   x, y, yaw in the world frame (m, rad)
+        goal_local.npy           (T, 2) float32   goal in the robot frame (m)
+        goal_world.npy           (T, 2) float32   goal in the world frame (m)
+        state.npy                (T, STATE_DIM) float32   the expert's state vector
+        action.npy               (T, 3) float32   the expert's clean normalized action (the label)
+        executed_action.npy      (T, 3) float32   what was executed (the label plus DART noise)
+        rgb.npy                  (T, 4, H, W, 3) uint8    cameras 0..3 (0 = front)
+        depth_mm.npy             (T, 4, H, W) uint16      metric depth in millimetres
+        step.npy                 (T,) int32
+        success.npy, collision.npy   (T,) bool   whether step t ended the episode so
+
+Step t holds the observation at pose t and the expert's action there; `success`/`collision`
+say how executing step t's action ended. Plain .npy arrays only (no pickle). An episode is
+written into a hidden temporary folder and renamed into place, so a crash leaves only whole
+episodes; readers skip hidden folders.
+
+`EpisodeDataset` opens the images memory-mapped, so a dataset far larger than RAM can be read:
+`front_rgb_window(i, T)` for the student's (T, H, W, 3) window ending at tuple i (padded at
+the episode start by repeating its first frame), `omni_depth(i)` for the teacher's (H, 4W)
+panorama in metres.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from common.io import atomic_write_json
+from common.world import to_omni
+
+SCHEMA_VERSION = 1
+DEPTH_SCALE = 1000.0  # depth_mm.npy stores round(metres * DEPTH_SCALE) as uint16
+EPISODE_ARRAYS = {  # name: (dtype, per-step shape given image size H, W)
+    "pose": ("float32", lambda h, w: (3,)),
+    "goal_local": ("float32", lambda h, w: (2,)),
+    "goal_world": ("float32", lambda h, w: (2,)),
+    "state": ("float32", None),  # (STATE_DIM,), checked against meta
+    "action": ("float32", lambda h, w: (3,)),
+    "executed_action": ("float32", lambda h, w: (3,)),
+    "rgb": ("uint8", lambda h, w: (4, h, w, 3)),
+    "depth_mm": ("uint16", lambda h, w: (4, h, w)),
+    "step": ("int32", lambda h, w: ()),
+    "success": ("bool", lambda h, w: ()),
+    "collision": ("bool", lambda h, w: ()),
+}
+# Fields of meta.json that must match for episodes to belong to one dataset.
+COMPATIBLE_FIELDS = ("schema_version", "split", "image_width", "image_height", "num_cameras", "camera",
+                     "depth_units", "action", "state_layout", "expert", "scenes")
+
+
+def episode_dir(split_dir, index: int) -> Path:
+    return Path(split_dir) / f"episode_{index:06d}"
+
+
+def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
+    return np.round(np.asarray(depth_m) * DEPTH_SCALE).astype(np.uint16)
+
+
+def write_episode(split_dir, index: int, arrays: dict, info: dict) -> Path:
+    """Write one episode atomically (temp folder, then rename); returns its folder."""
+    final = episode_dir(split_dir, index)
+    tmp = Path(split_dir) / f".tmp_{final.name}_{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        for name, (dtype, _) in EPISODE_ARRAYS.items():
+            np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype), allow_pickle=False)
+        atomic_write_json(tmp / "episode.json", info)
+        for f in tmp.iterdir():  # flush file data before the rename makes the episode visible
+            with open(f, "rb") as fh:
+                os.fsync(fh.fileno())
+        os.rename(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def complete_episodes(split_dir) -> dict[int, Path]:
+    """{index: folder} of every whole episode (hidden temporary folders are ignored)."""
+    split_dir = Path(split_dir)
+    if not split_dir.is_dir():
+        return {}
+    found = {}
+    for d in split_dir.iterdir():
+        if d.is_dir() and d.name.startswith("episode_") and (d / "episode.json").is_file():
+            found[int(d.name.split("_")[1])] = d
+    return dict(sorted(found.items()))
+
+
+def remove_stale_temporaries(split_dir) -> None:
+    for d in Path(split_dir).glob(".tmp_episode_*"):
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def check_meta_compatible(existing: dict, wanted: dict, path) -> None:
+    for key in COMPATIBLE_FIELDS:
+        if existing.get(key) != wanted.get(key):
+            raise ValueError(f"dataset {path} holds {key} = {existing.get(key)!r}, but this run would write "
+                             f"{key} = {wanted.get(key)!r}; use another --run-dir, or delete the dataset")
+
+
+def load_meta(split_dir) -> dict:
+    path = Path(split_dir) / "meta.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no dataset at {split_dir}: {path} is missing (run collect_expert.py first)")
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"dataset metadata {path} is not valid JSON: {exc}") from exc
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise ValueError(f"dataset {path} has schema_version {meta.get('schema_version')!r}; "
+                         f"this code reads schema_version {SCHEMA_VERSION}")
+    return meta
+
+
+class EpisodeDataset:
+    """Random access to the tuples of one split; images memory-mapped, labels in memory."""
+
+    def __init__(self, split_dir):
+        self.split_dir = Path(split_dir)
+        self.meta = load_meta(split_dir)
+        h, w = self.meta["image_height"], self.meta["image_width"]
+        state_dim = sum(n for _, n in self.meta["state_layout"])
+        self.episodes, labels = [], {k: [] for k in ("pose", "goal_local", "action", "state")}
+        for index, folder in complete_episodes(split_dir).items():
+            info = json.loads((folder / "episode.json").read_text())
+            length = info["length"]
+            arrays = {}
+            for name, (dtype, shape_fn) in EPISODE_ARRAYS.items():
+                path = folder / f"{name}.npy"
+                shape = (length, *(shape_fn(h, w) if shape_fn else (state_dim,)))
+                try:
+                    array = np.load(path, mmap_mode="r", allow_pickle=False)
+                except (OSError, ValueError, EOFError) as exc:
+                    raise ValueError(f"corrupt or truncated episode file {path}: {exc}") from exc
+                if array.shape != shape or array.dtype != np.dtype(dtype):
+                    raise ValueError(f"episode file {path} holds {array.dtype}{list(array.shape)}, "
+                                     f"expected {dtype}{list(shape)} (from {folder / 'episode.json'} and meta.json)")
+                arrays[name] = array
+            self.episodes.append({"index": index, "info": info, **arrays})
+            for k in labels:
+                labels[k].append(np.asarray(arrays[k]))
+        if not self.episodes:
+            raise ValueError(f"dataset {self.split_dir} has no complete episodes")
+        lengths = np.array([e["info"]["length"] for e in self.episodes])
+        self.starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])  # first tuple of each episode
+        self.episode_of = np.repeat(np.arange(len(lengths)), lengths)  # (N,) episode number per tuple
+        self.step_of = np.arange(lengths.sum()) - self.starts[self.episode_of]  # (N,) step in episode
+        for k, v in labels.items():
+            setattr(self, k, np.concatenate(v))  # (N, ...) float32, all tuples
+
+    def __len__(self) -> int:
+        return len(self.episode_of)
+
+    def _locate(self, i: int):
+        if not 0 <= i < len(self):
+            raise IndexError(f"tuple {i} out of range for {len(self)} tuples in {self.split_dir}")
+        return self.episodes[self.episode_of[i]], int(self.step_of[i])
+
+    def front_rgb_window(self, i: int, window: int) -> np.ndarray:
+        """(window, H, W, 3) uint8 front-camera frames ending at tuple i, oldest first."""
+        episode, step = self._locate(i)
+        steps = np.clip(np.arange(step - window + 1, step + 1), 0, None)
+        return np.asarray(episode["rgb"][steps, 0])
+
+    def views(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """All four views at tuple i: rgb (4, H, W, 3) uint8, depth (4, H, W) float32 metres."""
+        episode, step = self._locate(i)
+        return np.asarray(episode["rgb"][step]), episode["depth_mm"][step].astype(np.float32) / DEPTH_SCALE
+
+    def omni_depth(self, i: int) -> np.ndarray:
+        """(H, 4W) float32 metres: the four depth views side by side in camera order."""
+        episode, step = self._locate(i)
+        return to_omni(episode["depth_mm"][step]).astype(np.float32) / DEPTH_SCALE

@@ -1,0 +1,204 @@
+"""The experts every later stage asks for actions: the SAC actor on states, and a grid planner.
+
+Both map the world's state to a normalized action a = [vx, vy, omega] in [-1, 1]^3:
+- `SACActor` (paper III-F): the raw state is encoded by a two-layer MLP, then a tanh-squashed
+  Gaussian head; the expert's action is the deterministic tanh(mean). It is trained by
+  `collect_expert.py` and saved as a self-describing `expert.pt` (`load_expert`).
+- `PlannerExpert`: a geodesic distance field on the inflated obstacle grid (recomputed when the
+  goal moves) and a controller that drives towards the farthest path point in line of sight,
+  facing it, within the same action limits. A classical reference for what the task allows.
+Stages that label data (collection, DAgger, evaluation) get one through `make_expert`.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from common.env import MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
+from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+class StateEncoder(nn.Module):
+    """The paper's two-layer MLP over the raw state: (B, STATE_DIM) -> (B, hidden)."""
+
+    def __init__(self, state_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(state_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+
+    def forward(self, state):
+        return self.net(state)
+
+
+class SACActor(nn.Module):
+    """Tanh-squashed Gaussian policy: (B, STATE_DIM) -> action, log-prob, deterministic action."""
+
+    def __init__(self, state_dim: int = STATE_DIM, action_dim: int = 3, hidden: int = 256):
+        super().__init__()
+        self.encoder = StateEncoder(state_dim, hidden)
+        self.trunk = nn.Sequential(nn.Linear(hidden, hidden), nn.ReLU())
+        self.mean = nn.Linear(hidden, action_dim)
+        self.log_std = nn.Linear(hidden, action_dim)
+
+    def forward(self, state):
+        h = self.trunk(self.encoder(state))
+        log_std = torch.tanh(self.log_std(h))  # squash into [LOG_STD_MIN, LOG_STD_MAX], as CleanRL does
+        log_std = LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (log_std + 1)
+        return self.mean(h), log_std
+
+    def get_action(self, state):
+        """Sample with the reparameterization trick: (action (B, 3), log_prob (B, 1), tanh(mean) (B, 3))."""
+        mean, log_std = self(state)
+        std = log_std.exp()
+        normal = torch.distributions.Normal(mean, std)
+        pre_tanh = normal.rsample()
+        action = torch.tanh(pre_tanh)
+        # Change of variables for tanh: log pi(a) = log N(u) - sum log(1 - tanh(u)^2).
+        log_prob = normal.log_prob(pre_tanh) - torch.log(1 - action.pow(2) + 1e-6)
+        return action, log_prob.sum(1, keepdim=True), torch.tanh(mean)
+
+
+def state_layout_signature() -> list:
+    """What an expert checkpoint records of the state it was trained on, to refuse a mismatch."""
+    return [[name, size] for name, size in STATE_FIELDS]
+
+
+def load_expert(path) -> SACActor:
+    """Rebuild the SAC actor from a self-describing expert.pt (weights only, no code)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"expert checkpoint {path} does not exist (run collect_expert.py first)")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"expert checkpoint {path} is not a readable torch checkpoint: {exc}") from exc
+    if ckpt.get("state_layout") != state_layout_signature():
+        raise ValueError(f"expert checkpoint {path} was trained on state layout {ckpt.get('state_layout')}, "
+                         f"but this world's expert state is {state_layout_signature()}")
+    actor = SACActor(**ckpt["model_args"])
+    actor.load_state_dict(ckpt["actor"])
+    return actor.eval()
+
+
+class SACExpert:
+    """The trained SAC actor as a deterministic expert: state (STATE_DIM,) -> action (3,)."""
+    name = "sac"
+
+    def __init__(self, actor: SACActor):
+        self.actor = actor
+
+    def reset(self, layout: Layout) -> None:
+        pass
+
+    @torch.no_grad()
+    def act(self, state, pose=None, goal_xy=None) -> np.ndarray:
+        _, _, action = self.actor.get_action(torch.as_tensor(state, dtype=torch.float32)[None])
+        return action[0].numpy().astype(np.float32)
+
+
+class PlannerExpert:
+    """Grid planner + path follower. act(state, pose, goal_xy) -> action (3,).
+
+    Plans on occupancy grids inflated by the robot radius plus a safety margin (0.12, 0.05 or
+    0.01 m: the widest margin under which robot and goal are connected). The distance field
+    from the goal is a breadth-first wavefront with 8-connectivity, cached per goal cell (a
+    moving goal recomputes it when it enters a new cell). The robot drives at full speed towards
+    the farthest downhill point within `lookahead` that is in line of sight, turning to face it
+    and slowing while the heading error is large, and slows down only at the goal itself."""
+    name = "planner"
+    MARGINS = (0.12, 0.05, 0.01)  # m beyond the robot radius, widest first
+
+    def __init__(self, robot_radius: float = 0.15, lookahead: float = 0.8):
+        self.robot_radius, self.lookahead = robot_radius, lookahead
+
+    def reset(self, layout: Layout) -> None:
+        self.layout = layout
+        self.grids = [free_grid(layout, self.robot_radius + m) for m in self.MARGINS]
+        self.centers = grid_centers()
+        self._fields = {}
+
+    def _distance_field(self, grid_index: int, goal_cell):
+        """Cells-to-goal over free cells (inf where unreachable), by a vectorized wavefront."""
+        key = (grid_index, goal_cell)
+        if key not in self._fields:
+            free = self.grids[grid_index]
+            field = np.full(free.shape, np.inf)
+            frontier = np.zeros(free.shape, bool)
+            frontier[goal_cell] = True
+            field[goal_cell] = 0
+            distance = 0
+            while frontier.any():
+                distance += 1
+                grown = frontier.copy()  # 3x3 dilation, separable: rows, then columns
+                grown[1:] |= frontier[:-1]
+                grown[:-1] |= frontier[1:]
+                grown[:, 1:] |= grown[:, :-1].copy()
+                grown[:, :-1] |= grown[:, 1:].copy()
+                new = grown & free & np.isinf(field)
+                field[new] = distance
+                frontier = new
+            if len(self._fields) > 64:
+                self._fields.clear()
+            self._fields[key] = field
+        return self._fields[key]
+
+    def _line_of_sight(self, free, a, b) -> bool:
+        """The segment a -> b crosses only free cells (ignoring the cell the robot stands in)."""
+        n = max(int(np.linalg.norm(b - a) / (GRID_RESOLUTION / 2)), 1)
+        points = a + np.linspace(0, 1, n + 1)[:, None] * (b - a)
+        start = point_to_cell(a)
+        return all(free[c] for c in map(point_to_cell, points) if c != start)
+
+    def _cell_xy(self, cell) -> np.ndarray:
+        return np.array([self.centers[cell[0]], self.centers[cell[1]]])
+
+    def act(self, state=None, pose=None, goal_xy=None) -> np.ndarray:
+        pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
+        robot_cell, goal_cell = point_to_cell(pose[:2]), point_to_cell(goal_xy)
+        target = goal_xy
+        for i, free in enumerate(self.grids):
+            if not free[goal_cell]:
+                continue
+            field = self._distance_field(i, goal_cell)
+            if np.isfinite(field[robot_cell]):
+                break
+        else:  # the robot is squeezed off every grid: head for the nearest reachable cell
+            reachable = np.argwhere(np.isfinite(field))
+            robot_cell = tuple(reachable[np.argmin(np.abs(reachable - robot_cell).sum(1))])
+        if not self._line_of_sight(free, pose[:2], goal_xy):
+            cell = robot_cell
+            target = self._cell_xy(cell)
+            for step in range(int(2 * self.lookahead / GRID_RESOLUTION)):
+                best = min(((cell[0] + dx, cell[1] + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+                            if 0 <= cell[0] + dx < field.shape[0] and 0 <= cell[1] + dy < field.shape[1]),
+                           key=lambda c: field[c])
+                if field[best] >= field[cell]:
+                    break
+                cell = best
+                point = self._cell_xy(cell)
+                first = step == 0  # always take the first downhill cell, so the robot moves on
+                if not first and (np.linalg.norm(point - pose[:2]) > self.lookahead
+                                  or not self._line_of_sight(free, pose[:2], point)):
+                    break
+                target = point
+        local = to_robot_frame(pose, target - pose[:2])
+        heading_error = float(np.arctan2(local[1], local[0]))
+        near_goal = np.linalg.norm(goal_xy - pose[:2])
+        speed = min(near_goal / 0.4, 1.0) * max(np.cos(heading_error), 0.0) ** 2  # slow while turning
+        direction = local / max(float(np.linalg.norm(local)), 1e-9)
+        action = np.array([direction[0] * speed, direction[1] * speed,
+                           np.clip(heading_error * 2.5 / MAX_ANGULAR_SPEED, -1, 1)])
+        return np.clip(action, -1, 1).astype(np.float32)
+
+
+def make_expert(kind: str, expert_path=None):
+    """'sac' (needs expert_path) or 'planner'."""
+    if kind == "sac":
+        return SACExpert(load_expert(expert_path))
+    if kind == "planner":
+        return PlannerExpert()
+    raise ValueError(f"expert kind {kind!r} is not one of ('sac', 'planner')")

@@ -1,0 +1,170 @@
+"""collect_expert.py: SAC pieces against plain references, the CLI end to end, resume and determinism."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from collect_expert import ReplayBuffer, SoftQNetwork, shaped_reward, soft_update
+from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
+from common.expert import PlannerExpert, SACActor, load_expert
+from common.env import NavEnv
+from common.world import to_omni
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_stage(*argv, timeout=300):
+    return subprocess.run([sys.executable, str(ROOT / "collect_expert.py"), *argv], cwd=ROOT,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def test_squashed_gaussian_log_prob_matches_torch_transformed_distribution():
+    torch.manual_seed(0)
+    actor = SACActor(state_dim=7, action_dim=3, hidden=16)
+    state = torch.randn(64, 7)
+    torch.manual_seed(1)
+    action, log_prob, deterministic = actor.get_action(state)
+    mean, log_std = actor(state)
+    reference = torch.distributions.TransformedDistribution(
+        torch.distributions.Normal(mean, log_std.exp()), [torch.distributions.TanhTransform(cache_size=1)])
+    torch.manual_seed(1)
+    ref_action = reference.rsample()
+    np.testing.assert_allclose(action.detach(), ref_action.detach(), atol=1e-6)
+    expected = reference.log_prob(ref_action).sum(-1, keepdim=True)
+    # Ours adds 1e-6 inside log(1 - tanh^2) for stability; away from |a| = 1 that is negligible.
+    keep = (action.abs() < 0.999).all(1)
+    np.testing.assert_allclose(log_prob[keep].detach(), expected[keep].detach(), atol=2e-3)
+    np.testing.assert_allclose(deterministic.detach(), torch.tanh(mean).detach())
+    assert action.abs().max() < 1
+
+
+def test_soft_update_is_the_polyak_average():
+    torch.manual_seed(0)
+    source, target = SoftQNetwork(5, 3, 8), SoftQNetwork(5, 3, 8)
+    before = [p.clone() for p in target.parameters()]
+    soft_update(target, source, 0.1)
+    for b, s, t in zip(before, source.parameters(), target.parameters()):
+        torch.testing.assert_close(t, 0.1 * s + 0.9 * b)
+
+
+def test_replay_buffer_keeps_the_newest_transitions():
+    rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
+    for k in range(7):
+        rb.add(np.full((1, 2), k), np.full((1, 2), k + 1), np.zeros((1, 3)), np.array([k]), np.array([0]))
+    assert rb.full and sorted(rb.obs[:, 0]) == [2, 3, 4, 5, 6]
+    obs, _, next_obs, rewards, _ = rb.sample(50)
+    torch.testing.assert_close(next_obs[:, 0], obs[:, 0] + 1)
+    torch.testing.assert_close(rewards[:, 0], obs[:, 0])
+
+
+def test_reward_never_makes_crashing_attractive():
+    """Standing still forever (facing the goal) must be worth more than crashing at once: the
+    per-step terms are bounded so that their discounted sum stays above the -10 penalty."""
+    from collect_expert import Args
+    args = Args()
+    worst_standing_still = -args.distance_reward_scale * 4 * np.sqrt(2)  # farthest possible goal
+    assert worst_standing_still / (1 - args.gamma) > -args.collision_penalty
+    info = {"goal_local": np.array([1.0, 0.0]), "goal_distance": 1.0, "event": None}
+    assert shaped_reward(-0.01, 1.0, info, args) == pytest.approx(-0.01)  # facing, no progress
+    info_back = {"goal_local": np.array([-1.0, 0.0]), "goal_distance": 0.95, "event": None}
+    assert shaped_reward(0.0, 1.0, info_back, args) == pytest.approx(10 * 0.05 - args.heading_reward)
+
+
+def test_planner_reaches_goals():
+    env, planner = NavEnv(), PlannerExpert()
+    successes = 0
+    for i in range(8):
+        obs, info = env.reset(seed=i, options={"layout_seed": 1_000_000 + i, "goal_mode": ("static", "circle")[i % 2]})
+        planner.reset(env.layout)
+        while True:
+            obs, _, terminated, truncated, info = env.step(planner.act(obs, info["pose"], info["goal"]))
+            if terminated or truncated:
+                break
+        successes += info["event"] == "success"
+    assert successes >= 7
+
+
+def test_smoke_run_end_to_end(tmp_path):
+    run = tmp_path / "run"
+    out = run_stage("--preset", "smoke", "--run-dir", str(run))
+    assert out.returncode == 0, out.stderr[-3000:]
+    actor = load_expert(run / "expert.pt")
+    assert isinstance(actor, SACActor)
+    report = json.loads((run / "expert_eval.json").read_text())
+    for kind in ("sac", "planner"):
+        s = report[kind]
+        assert s["all"]["episodes"] == 4
+        assert s["all"]["success_rate"] + s["all"]["collision_rate"] + s["all"]["timeout_rate"] == pytest.approx(1)
+        assert {"goal_static", "goal_circle", "density_0.05-0.10"} <= set(s)
+    for split, minimum in (("train", 60), ("test", 30)):
+        data = EpisodeDataset(run / "data" / split)
+        assert len(data) >= minimum and data.meta["counts"]["tuples"] == len(data)
+        assert data.meta["image_width"] == 32 and data.meta["expert"] == "sac"
+        rgb, depth = data.views(len(data) - 1)
+        assert rgb.shape == (4, 16, 32, 3) and depth.shape == (4, 16, 32)
+        np.testing.assert_array_equal(data.omni_depth(len(data) - 1), to_omni(depth))
+    # Training is skipped the second time; a mismatched image size is refused, nothing touched.
+    before = (run / "expert.pt").stat().st_mtime_ns
+    out = run_stage("--preset", "smoke", "--run-dir", str(run), "--phases", "sac", "record", "--image-width", "40")
+    assert out.returncode != 0 and "image_width" in out.stderr and "meta.json" in out.stderr
+    assert (run / "expert.pt").stat().st_mtime_ns == before
+
+
+def _episode_arrays(split_dir):
+    return {i: {n: np.load(d / f"{n}.npy") for n in EPISODE_ARRAYS} for i, d in complete_episodes(split_dir).items()}
+
+
+def test_interrupted_collection_resumes_to_the_same_dataset(tmp_path):
+    """Kill a recording mid-way (SIGKILL), run it again: every episode once, none lost, and the
+    result is identical, array for array, to an uninterrupted run with the same seed."""
+    common = ["--preset", "smoke", "--expert", "planner", "--phases", "record", "--train-tuples", "400",
+              "--test-tuples", "20", "--workers", "2", "--eval-max-steps", "60"]
+    interrupted = tmp_path / "interrupted"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "collect_expert.py"), *common, "--run-dir", str(interrupted)],
+                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while len(complete_episodes(interrupted / "data" / "train")) < 3 and time.time() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the stage and its workers, mid-episode
+    proc.wait()
+    partial = complete_episodes(interrupted / "data" / "train")
+    assert 3 <= len(partial)
+    out = run_stage(*common, "--run-dir", str(interrupted))
+    assert out.returncode == 0, out.stderr[-3000:]
+    fresh = tmp_path / "fresh"
+    assert run_stage(*common, "--run-dir", str(fresh)).returncode == 0
+    for split in ("train", "test"):
+        a, b = _episode_arrays(interrupted / "data" / split), _episode_arrays(fresh / "data" / split)
+        assert sorted(a) == sorted(b) == list(range(len(a)))  # contiguous, each index once
+        for i in a:
+            for name in EPISODE_ARRAYS:
+                np.testing.assert_array_equal(a[i][name], b[i][name], err_msg=f"{split} episode {i} {name}")
+        assert not list((interrupted / "data" / split).glob(".tmp_*"))
+    assert sum(len(v["action"]) for v in _episode_arrays(fresh / "data" / "train").values()) >= 400
+
+
+def test_bad_inputs_are_named(tmp_path):
+    run = tmp_path / "run"
+    out = run_stage("--preset", "smoke", "--expert", "planner", "--phases", "record", "--run-dir", str(run))
+    assert out.returncode == 0, out.stderr[-3000:]
+    episode = sorted(complete_episodes(run / "data" / "train").values())[0]
+    rgb = episode / "rgb.npy"
+    rgb.write_bytes(rgb.read_bytes()[:200])  # truncate
+    with pytest.raises(ValueError, match="rgb.npy"):
+        EpisodeDataset(run / "data" / "train")
+    with pytest.raises(FileNotFoundError, match="meta.json"):
+        EpisodeDataset(run / "data" / "nothing")
+    ckpt = {"actor": SACActor(10, 3, 8).state_dict(), "model_args": {"state_dim": 10, "action_dim": 3, "hidden": 8},
+            "state_layout": [["goal_local", 2], ["range_scan", 8]]}
+    torch.save(ckpt, tmp_path / "old_expert.pt")
+    with pytest.raises(ValueError, match="state layout"):
+        load_expert(tmp_path / "old_expert.pt")
+    out = run_stage("--preset", "smoke", "--run-dir", str(run), "--shard", "3/2", "--phases", "record", "--expert", "planner")
+    assert out.returncode != 0 and "3/2" in out.stderr
