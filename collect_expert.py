@@ -37,8 +37,9 @@ from common.cli import args_table, parse_args
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
                             episode_dir, remove_stale_temporaries, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
-from common.expert import SACActor, StateEncoder, load_expert, make_expert, state_layout_signature
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
+from common.expert import (PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
+                           state_layout_signature)
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json
 from common.scenes import TEST_SCENES, TRAIN_SCENES
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
@@ -63,14 +64,25 @@ class Args:
     """torch intra-op threads for SAC updates (measured here: 2 threads, 7.5 ms per update at
     hidden 128 and batch 256, against 9.8 ms with 1)"""
     # --- SAC (CleanRL's sac_continuous_action, adapted) ---
-    total_env_steps: int = 300_000
+    total_env_steps: int = 160_000
     """environment transitions to collect"""
     time_budget_minutes: float = 14.0
     """stop SAC training early when this much wall time has passed"""
     num_envs: int = 8
     """environments stepped together; each step adds num_envs transitions"""
-    learning_starts: int = 5_000
-    """uniform-random actions before learning starts"""
+    learning_starts: int = 10_000
+    """transitions collected by the prefill policy before learning starts"""
+    prefill: str = "planner"
+    """who acts before learning starts: 'planner' (the grid planner, with prefill_noise added:
+    seeds the buffer with transitions that reach goals) or 'random' (uniform actions, CleanRL's)"""
+    prefill_noise: float = 0.3
+    """std of Gaussian noise on the planner's prefill actions, for diverse transitions"""
+    bc_weight: float = 1.0
+    """weight of a Q-filtered behaviour-cloning term towards the planner's clean prefill actions in
+    the actor loss (Nair et al. 2018: only where Q(s, a_planner) > Q(s, pi(s))), decaying linearly
+    to 0 over bc_fraction of training; 0 gives plain SAC"""
+    bc_fraction: float = 0.5
+    """fraction of training over which the behaviour-cloning weight decays to 0"""
     buffer_size: int = 300_000
     batch_size: int = 256
     hidden: int = 128
@@ -92,7 +104,7 @@ class Args:
     """time limit of training episodes (truncation, bootstrapped)"""
     curriculum_start_density: float = 0.10
     """training densities are drawn from [0.05, d]; d grows linearly to 0.20 over the curriculum"""
-    curriculum_fraction: float = 0.4
+    curriculum_fraction: float = 0.3
     """fraction of training over which the density ceiling grows"""
     moving_goal_fraction: float = 0.5
     """fraction of training episodes with a circling goal"""
@@ -106,9 +118,16 @@ class Args:
     collision_penalty: float = 10.0
     """the paper's -10 for an obstacle or boundary hit (the episode ends)"""
     progress_reward: float = 10.0
-    """per metre of goal distance closed this step (potential-based shaping, Phi = -d)"""
+    """per metre of goal distance closed this step (potential-based shaping, Phi = -distance)"""
+    progress_distance: str = "geodesic"
+    """'geodesic' (around obstacles on the inflated grid, as Habitat's PointNav reward; no local
+    minima behind obstacles; Euclidean where the grid has no answer) or 'euclidean'"""
     heading_reward: float = 0.1
     """scale of -(1 - cos(goal bearing)) / 2: face the goal, the student sees only camera 0"""
+    proximity_penalty: float = 0.1
+    """scale of -max(0, 1 - clearance / proximity_margin): a dense warning before contact"""
+    proximity_margin: float = 0.3
+    """m between the robot's edge and the nearest obstacle or wall below which the penalty applies"""
     success_bonus: float = 10.0
     """on reaching the goal (the episode ends)"""
     # --- evaluation ---
@@ -181,6 +200,27 @@ class ReplayBuffer:
         return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones)]
 
 
+class DemoSet:
+    """The planner's (state, clean action) pairs from the prefill, sampled uniformly."""
+
+    def __init__(self, obs, actions, rng):
+        self.obs, self.actions, self.rng = torch.from_numpy(obs), torch.from_numpy(actions.astype(np.float32)), rng
+
+    def sample(self, batch_size: int):
+        idx = torch.from_numpy(self.rng.integers(0, len(self.obs), batch_size))
+        return self.obs[idx], self.actions[idx]
+
+
+def q_filtered_bc_loss(actor, qf1, qf2, demo_obs, demo_actions):
+    """Behaviour cloning towards demonstrated actions only where the critics rate them higher
+    than the actor's own deterministic action (the Q filter of Nair et al. 2018)."""
+    _, _, own = actor.get_action(demo_obs)
+    with torch.no_grad():
+        better = (torch.min(qf1(demo_obs, demo_actions), qf2(demo_obs, demo_actions))
+                  > torch.min(qf1(demo_obs, own), qf2(demo_obs, own))).float()
+    return (better * (own - demo_actions).pow(2).sum(1, keepdim=True)).mean()
+
+
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """target <- tau * source + (1 - tau) * target, parameter by parameter."""
     with torch.no_grad():
@@ -188,12 +228,15 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
             t.mul_(1 - tau).add_(s, alpha=tau)
 
 
-def shaped_reward(env_reward: float, prev_distance: float, info: dict, args: Args) -> float:
-    """The environment's paper reward (-alpha*d, -10 per hit) plus the documented shaping."""
+def shaped_reward(env_reward: float, progress: float, info: dict, clearance: float, args: Args) -> float:
+    """The environment's paper reward (-alpha*d, -10 per hit) plus the documented shaping;
+    progress is the goal distance (m) closed this step, clearance the distance (m) from the
+    robot's edge to the nearest obstacle or wall."""
     goal_local = info["goal_local"]
     cos_bearing = goal_local[0] / max(float(np.linalg.norm(goal_local)), 1e-6)
-    reward = env_reward + args.progress_reward * (prev_distance - info["goal_distance"])
+    reward = env_reward + args.progress_reward * progress
     reward -= args.heading_reward * (1.0 - cos_bearing) / 2
+    reward -= args.proximity_penalty * max(0.0, 1.0 - clearance / args.proximity_margin)
     if info["event"] == "success":
         reward += args.success_bonus
     return reward
@@ -329,16 +372,39 @@ def train_sac(args: Args, run_dir: Path) -> None:
     rb = ReplayBuffer(args.buffer_size, STATE_DIM, 3, rng)
     val_env = NavEnv(obs_mode="state", max_steps=args.eval_max_steps)
 
-    def reset_env(i, fraction_done):
+    planners = [PlannerExpert() for _ in envs]
+    demo_obs, demo_actions = [], []  # the planner's clean actions at the prefill states, for BC
+
+    def reset_env(i, fraction_done, prefilling=True):
         mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
         obs, info = envs[i].reset(seed=int(rng.integers(2 ** 31)), options={
             "goal_mode": mode, "density": curriculum_density(fraction_done, args, rng)})
-        return obs, info["goal_distance"]
+        if args.progress_distance == "geodesic" or (prefilling and args.prefill == "planner"):
+            planners[i].reset(envs[i].layout)
+        return obs, goal_distance(i, info)
+
+    def goal_distance(i, info):
+        """(euclidean, geodesic) distance to the goal, for the progress reward."""
+        geodesic = planners[i].geodesic_distance(info["pose"][:2], info["goal"]) \
+            if args.progress_distance == "geodesic" else float("inf")
+        return np.array([info["goal_distance"], geodesic])
+
+    def save(best, status):
+        ckpt = {"actor": best[1], "model_args": {"state_dim": STATE_DIM, "action_dim": 3, "hidden": args.hidden},
+                "state_layout": state_layout_signature(), "args": dataclasses.asdict(args),
+                "action_limits": {"max_linear_speed": MAX_LINEAR_SPEED, "max_angular_speed": MAX_ANGULAR_SPEED,
+                                  "control_hz": CONTROL_HZ}, "status": status,
+                "env_steps": global_step, "updates": num_updates, "train_minutes": (time.time() - started) / 60,
+                "selected": best[2], "learning_curve": curve}
+        buffer = io.BytesIO()
+        torch.save(ckpt, buffer)
+        atomic_write_bytes(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), buffer.getvalue())
+        return ckpt
 
     started = time.time()
     obs, prev_distance = map(np.array, zip(*(reset_env(i, 0.0) for i in range(args.num_envs))))
     outcomes, curve, best = [], [], (-1.0, None)
-    update_credit, num_updates = 0.0, 0
+    update_credit, num_updates, demo = 0.0, 0, None
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
     bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
     global_step = 0
@@ -348,7 +414,11 @@ def train_sac(args: Args, run_dir: Path) -> None:
             print(f"[sac] time budget of {args.time_budget_minutes} min reached at {global_step} steps")
             break
         # ALGO LOGIC: put action logic here
-        if global_step < args.learning_starts:
+        if global_step < args.learning_starts and args.prefill == "planner":
+            clean = np.stack([planners[i].act(None, env.pose, env.goal_position()) for i, env in enumerate(envs)])
+            demo_obs.append(obs.copy()), demo_actions.append(clean)
+            actions = np.clip(clean + args.prefill_noise * rng.standard_normal(clean.shape), -1, 1).astype(np.float32)
+        elif global_step < args.learning_starts:
             actions = rng.uniform(-1, 1, (args.num_envs, 3)).astype(np.float32)
         else:
             with torch.no_grad():
@@ -357,17 +427,25 @@ def train_sac(args: Args, run_dir: Path) -> None:
         rewards, dones = np.zeros(args.num_envs), np.zeros(args.num_envs)
         for i, env in enumerate(envs):
             o, r, terminated, truncated, info = env.step(actions[i])
-            rewards[i] = shaped_reward(r, prev_distance[i], info, args)
-            dones[i], real_next_obs[i], next_obs[i], prev_distance[i] = terminated, o, o, info["goal_distance"]
+            clearance = min(obstacle_clearance(env.pose[None, :2], env.layout)[0],
+                            wall_clearance(env.pose[None, :2])[0]) - env.robot_radius
+            distance = goal_distance(i, info)
+            use = 1 if np.isfinite(distance[1]) and np.isfinite(prev_distance[i, 1]) else 0
+            rewards[i] = shaped_reward(r, prev_distance[i, use] - distance[use], info, clearance, args)
+            dones[i], real_next_obs[i], next_obs[i], prev_distance[i] = terminated, o, o, distance
             if terminated or truncated:  # auto-reset; the buffer keeps the true final observation
                 outcomes.append(info["event"])
-                next_obs[i], prev_distance[i] = reset_env(i, global_step / args.total_env_steps)
+                next_obs[i], prev_distance[i] = reset_env(i, global_step / args.total_env_steps,
+                                                          global_step + args.num_envs < args.learning_starts)
         rb.add(obs, real_next_obs, actions, rewards, dones)
         obs = next_obs
         global_step += args.num_envs
         bar.update(args.num_envs)
 
         # ALGO LOGIC: training.
+        if global_step >= args.learning_starts and demo is None:
+            demo = DemoSet(np.concatenate(demo_obs) if demo_obs else np.zeros((0, STATE_DIM), np.float32),
+                           np.concatenate(demo_actions) if demo_actions else np.zeros((0, 3), np.float32), rng)
         if global_step >= args.learning_starts:
             update_credit += args.updates_per_step * args.num_envs
             while update_credit >= 1:
@@ -384,9 +462,13 @@ def train_sac(args: Args, run_dir: Path) -> None:
                 qf_loss.backward()
                 q_optimizer.step()
                 if num_updates % args.policy_frequency == 0:  # TD3-style delayed update, compensated
+                    bc_weight = args.bc_weight * max(0.0, 1 - global_step / (args.bc_fraction * args.total_env_steps))
                     for _ in range(args.policy_frequency):
                         pi, log_pi, _ = actor.get_action(b_obs)
                         actor_loss = (alpha * log_pi - torch.min(qf1(b_obs, pi), qf2(b_obs, pi))).mean()
+                        if bc_weight > 0 and len(demo_obs):
+                            actor_loss = actor_loss + bc_weight * q_filtered_bc_loss(
+                                actor, qf1, qf2, *demo.sample(args.batch_size))
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
                         actor_optimizer.step()
@@ -414,25 +496,20 @@ def train_sac(args: Args, run_dir: Path) -> None:
             score = val["all"]["success_rate"]
             if score >= best[0]:
                 best = (score, {k: v.clone() for k, v in actor.state_dict().items()}, row)
+                save(best, "training")  # atomically, so an interrupted run keeps its best actor
     bar.close()
-    final_state = best[1] if best[1] is not None else actor.state_dict()
-    ckpt = {"actor": final_state, "model_args": {"state_dim": STATE_DIM, "action_dim": 3, "hidden": args.hidden},
-            "state_layout": state_layout_signature(), "args": dataclasses.asdict(args),
-            "action_limits": {"max_linear_speed": MAX_LINEAR_SPEED, "max_angular_speed": MAX_ANGULAR_SPEED,
-                              "control_hz": CONTROL_HZ},
-            "env_steps": global_step, "updates": num_updates, "train_minutes": (time.time() - started) / 60,
-            "selected": best[2] if best[1] is not None else "last", "learning_curve": curve}
-    buffer = io.BytesIO()
-    torch.save(ckpt, buffer)
-    atomic_write_bytes(run_dir / "expert.pt", buffer.getvalue())
+    if best[1] is None:  # never validated (a tiny run): keep the last actor
+        best = (None, actor.state_dict(), "last")
+    save(best, "finished")
     if curve:
         text = io.StringIO()
         writer = csv.DictWriter(text, fieldnames=list(curve[0]))
         writer.writeheader()
         writer.writerows(curve)
         atomic_write_bytes(run_dir / "expert_learning_curve.csv", text.getvalue().encode())
+    (run_dir / "expert_training.pt").unlink(missing_ok=True)
     print(f"[sac] wrote {run_dir / 'expert.pt'} after {global_step} env steps, {num_updates} updates, "
-          f"{ckpt['train_minutes']:.1f} min; selected {ckpt['selected']}")
+          f"{(time.time() - started) / 60:.1f} min; selected {best[2]}")
 
 
 class _ActorExpert:
@@ -488,20 +565,18 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i) for i in indices if i not in existing)
         have, done_indices = 0, []
         bar = tqdm(total=shard_target, desc=f"[record] {split} tuples")
-        # Walk the shard's episodes in index order; existing ones count, missing ones are recorded.
-        ordered = {}
+        # Walk the shard's episodes in index order: existing ones count, missing ones are recorded
+        # (imap returns them in the order of `jobs`, which is the missing ones in index order).
         with ctx.Pool(args.workers, _worker_init, (args.expert, str(expert_path), env_kwargs)) as pool:
             results = pool.imap(_record_job, jobs)
             for i in itertools.count(shard_index, shard_count):
                 if have >= shard_target:
                     break
                 if i in existing:
-                            length = json.loads((existing[i] / "episode.json").read_text())["length"]
+                    length = json.loads((existing[i] / "episode.json").read_text())["length"]
                 else:
-                    while i not in ordered:
-                        index, length_done = next(results)
-                        ordered[index] = length_done
-                    length = ordered[i]
+                    index, length = next(results)
+                    assert index == i, (index, i)
                 have += length
                 done_indices.append(i)
                 bar.update(length)

@@ -105,8 +105,9 @@ class PlannerExpert:
 
     Plans on occupancy grids inflated by the robot radius plus a safety margin (0.12, 0.05 or
     0.01 m: the widest margin under which robot and goal are connected). The distance field
-    from the goal is a breadth-first wavefront with 8-connectivity, cached per goal cell (a
-    moving goal recomputes it when it enters a new cell). The robot drives at full speed towards
+    from the goal is a breadth-first wavefront alternating 4- and 8-neighbour steps (the
+    octagonal metric, within ~8% of Euclidean), cached per goal cell (a moving goal recomputes
+    it when it enters a new cell). The robot drives at full speed towards
     the farthest downhill point within `lookahead` that is in line of sight, turning to face it
     and slowing while the heading error is large, and slows down only at the goal itself."""
     name = "planner"
@@ -133,11 +134,16 @@ class PlannerExpert:
             distance = 0
             while frontier.any():
                 distance += 1
-                grown = frontier.copy()  # 3x3 dilation, separable: rows, then columns
+                grown = frontier.copy()  # 4-neighbour (cross) dilation
                 grown[1:] |= frontier[:-1]
                 grown[:-1] |= frontier[1:]
-                grown[:, 1:] |= grown[:, :-1].copy()
-                grown[:, :-1] |= grown[:, 1:].copy()
+                grown[:, 1:] |= frontier[:, :-1]
+                grown[:, :-1] |= frontier[:, 1:]
+                if distance % 2 == 0:  # alternating with 8-neighbour (square) steps gives the
+                    grown[1:, 1:] |= frontier[:-1, :-1]  # octagonal metric, within ~8% of Euclidean
+                    grown[:-1, :-1] |= frontier[1:, 1:]
+                    grown[1:, :-1] |= frontier[:-1, 1:]
+                    grown[:-1, 1:] |= frontier[1:, :-1]
                 new = grown & free & np.isinf(field)
                 field[new] = distance
                 frontier = new
@@ -145,6 +151,22 @@ class PlannerExpert:
                 self._fields.clear()
             self._fields[key] = field
         return self._fields[key]
+
+    def geodesic_distance(self, xy, goal_xy, grid_index: int = 1) -> float:
+        """Metres from xy to the goal around obstacles, on grid MARGINS[grid_index] (inf where
+        the robot's or the goal's cell is blocked or they are not connected)."""
+        goal_cell = point_to_cell(goal_xy)
+        if not self.grids[grid_index][goal_cell]:
+            return float("inf")
+        field = self._distance_field(grid_index, goal_cell)
+        # Continuous in xy: min over the 5x5 nearby cells c of field(c) + |xy - centre(c)|, so a
+        # move inside a cell changes the distance smoothly instead of in 5 cm jumps.
+        ix, iy = point_to_cell(xy)
+        lo_x, lo_y = max(ix - 2, 0), max(iy - 2, 0)
+        window = field[lo_x:ix + 3, lo_y:iy + 3] * GRID_RESOLUTION
+        cx, cy = self.centers[lo_x:ix + 3], self.centers[lo_y:iy + 3]
+        offsets = np.hypot(cx[:, None] - xy[0], cy[None, :] - xy[1])
+        return float(np.min(window + offsets))
 
     def _line_of_sight(self, free, a, b) -> bool:
         """The segment a -> b crosses only free cells (ignoring the cell the robot stands in)."""

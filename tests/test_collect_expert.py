@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from collect_expert import ReplayBuffer, SoftQNetwork, shaped_reward, soft_update
+from collect_expert import ReplayBuffer, SoftQNetwork, q_filtered_bc_loss, shaped_reward, soft_update
 from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
 from common.env import NavEnv
@@ -54,6 +54,19 @@ def test_soft_update_is_the_polyak_average():
         torch.testing.assert_close(t, 0.1 * s + 0.9 * b)
 
 
+def test_q_filtered_bc_counts_only_demonstrations_the_critics_prefer():
+    torch.manual_seed(0)
+    actor, qf1, qf2 = SACActor(5, 3, 8), SoftQNetwork(5, 3, 8), SoftQNetwork(5, 3, 8)
+    obs, demo = torch.randn(32, 5), torch.rand(32, 3) * 2 - 1
+    own = torch.tanh(actor(obs)[0])
+    q_demo = torch.min(qf1(obs, demo), qf2(obs, demo))
+    q_own = torch.min(qf1(obs, own), qf2(obs, own))
+    mask = (q_demo > q_own).float()
+    assert 0 < mask.sum() < 32  # the filter keeps some and drops some here
+    expected = (mask[:, 0] * ((own - demo) ** 2).sum(1)).mean()
+    torch.testing.assert_close(q_filtered_bc_loss(actor, qf1, qf2, obs, demo), expected)
+
+
 def test_replay_buffer_keeps_the_newest_transitions():
     rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
     for k in range(7):
@@ -69,12 +82,14 @@ def test_reward_never_makes_crashing_attractive():
     per-step terms are bounded so that their discounted sum stays above the -10 penalty."""
     from collect_expert import Args
     args = Args()
-    worst_standing_still = -args.distance_reward_scale * 4 * np.sqrt(2)  # farthest possible goal
+    worst_standing_still = -args.distance_reward_scale * 4 * np.sqrt(2) - args.proximity_penalty
     assert worst_standing_still / (1 - args.gamma) > -args.collision_penalty
     info = {"goal_local": np.array([1.0, 0.0]), "goal_distance": 1.0, "event": None}
-    assert shaped_reward(-0.01, 1.0, info, args) == pytest.approx(-0.01)  # facing, no progress
+    assert shaped_reward(-0.01, 0.0, info, 1.0, args) == pytest.approx(-0.01)  # facing, no progress, clear
     info_back = {"goal_local": np.array([-1.0, 0.0]), "goal_distance": 0.95, "event": None}
-    assert shaped_reward(0.0, 1.0, info_back, args) == pytest.approx(10 * 0.05 - args.heading_reward)
+    assert shaped_reward(0.0, 0.05, info_back, 1.0, args) == pytest.approx(args.progress_reward * 0.05 - args.heading_reward)
+    near = shaped_reward(0.0, 0.0, info, 0.15, args)  # half the proximity margin
+    assert near == pytest.approx(-0.5 * args.proximity_penalty)
 
 
 def test_planner_reaches_goals():
