@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from common.cli import args_table, parse_args
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
-                            episode_dir, remove_stale_temporaries, write_episode)
+                            remove_stale_temporaries, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
 from common.expert import (PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
                            state_layout_signature)
@@ -77,12 +77,6 @@ class Args:
     seeds the buffer with transitions that reach goals) or 'random' (uniform actions, CleanRL's)"""
     prefill_noise: float = 0.3
     """std of Gaussian noise on the planner's prefill actions, for diverse transitions"""
-    bc_weight: float = 1.0
-    """weight of a Q-filtered behaviour-cloning term towards the planner's clean prefill actions in
-    the actor loss (Nair et al. 2018: only where Q(s, a_planner) > Q(s, pi(s))), decaying linearly
-    to 0 over bc_fraction of training; 0 gives plain SAC"""
-    bc_fraction: float = 0.5
-    """fraction of training over which the behaviour-cloning weight decays to 0"""
     buffer_size: int = 300_000
     batch_size: int = 256
     hidden: int = 128
@@ -90,7 +84,7 @@ class Args:
     gamma: float = 0.98
     tau: float = 0.005
     """target network soft-update rate"""
-    q_lr: float = 1e-3
+    q_lr: float = 3e-4
     policy_lr: float = 3e-4
     updates_per_step: float = 0.5
     """gradient updates per collected transition"""
@@ -108,7 +102,7 @@ class Args:
     """fraction of training over which the density ceiling grows"""
     moving_goal_fraction: float = 0.5
     """fraction of training episodes with a circling goal"""
-    validation_episodes: int = 40
+    validation_episodes: int = 60
     """held-out layouts (disjoint from the final evaluation) scored during training"""
     validation_interval: int = 20_000
     """environment steps between validations; the best-scoring actor is kept"""
@@ -198,27 +192,6 @@ class ReplayBuffer:
     def sample(self, batch_size: int):
         idx = self.rng.integers(0, self.size if self.full else self.pos, batch_size)
         return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones)]
-
-
-class DemoSet:
-    """The planner's (state, clean action) pairs from the prefill, sampled uniformly."""
-
-    def __init__(self, obs, actions, rng):
-        self.obs, self.actions, self.rng = torch.from_numpy(obs), torch.from_numpy(actions.astype(np.float32)), rng
-
-    def sample(self, batch_size: int):
-        idx = torch.from_numpy(self.rng.integers(0, len(self.obs), batch_size))
-        return self.obs[idx], self.actions[idx]
-
-
-def q_filtered_bc_loss(actor, qf1, qf2, demo_obs, demo_actions):
-    """Behaviour cloning towards demonstrated actions only where the critics rate them higher
-    than the actor's own deterministic action (the Q filter of Nair et al. 2018)."""
-    _, _, own = actor.get_action(demo_obs)
-    with torch.no_grad():
-        better = (torch.min(qf1(demo_obs, demo_actions), qf2(demo_obs, demo_actions))
-                  > torch.min(qf1(demo_obs, own), qf2(demo_obs, own))).float()
-    return (better * (own - demo_actions).pow(2).sum(1, keepdim=True)).mean()
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -373,7 +346,6 @@ def train_sac(args: Args, run_dir: Path) -> None:
     val_env = NavEnv(obs_mode="state", max_steps=args.eval_max_steps)
 
     planners = [PlannerExpert() for _ in envs]
-    demo_obs, demo_actions = [], []  # the planner's clean actions at the prefill states, for BC
 
     def reset_env(i, fraction_done, prefilling=True):
         mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
@@ -404,7 +376,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
     started = time.time()
     obs, prev_distance = map(np.array, zip(*(reset_env(i, 0.0) for i in range(args.num_envs))))
     outcomes, curve, best = [], [], (-1.0, None)
-    update_credit, num_updates, demo = 0.0, 0, None
+    update_credit, num_updates = 0.0, 0
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
     bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
     global_step = 0
@@ -416,7 +388,6 @@ def train_sac(args: Args, run_dir: Path) -> None:
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts and args.prefill == "planner":
             clean = np.stack([planners[i].act(None, env.pose, env.goal_position()) for i, env in enumerate(envs)])
-            demo_obs.append(obs.copy()), demo_actions.append(clean)
             actions = np.clip(clean + args.prefill_noise * rng.standard_normal(clean.shape), -1, 1).astype(np.float32)
         elif global_step < args.learning_starts:
             actions = rng.uniform(-1, 1, (args.num_envs, 3)).astype(np.float32)
@@ -443,9 +414,6 @@ def train_sac(args: Args, run_dir: Path) -> None:
         bar.update(args.num_envs)
 
         # ALGO LOGIC: training.
-        if global_step >= args.learning_starts and demo is None:
-            demo = DemoSet(np.concatenate(demo_obs) if demo_obs else np.zeros((0, STATE_DIM), np.float32),
-                           np.concatenate(demo_actions) if demo_actions else np.zeros((0, 3), np.float32), rng)
         if global_step >= args.learning_starts:
             update_credit += args.updates_per_step * args.num_envs
             while update_credit >= 1:
@@ -462,13 +430,9 @@ def train_sac(args: Args, run_dir: Path) -> None:
                 qf_loss.backward()
                 q_optimizer.step()
                 if num_updates % args.policy_frequency == 0:  # TD3-style delayed update, compensated
-                    bc_weight = args.bc_weight * max(0.0, 1 - global_step / (args.bc_fraction * args.total_env_steps))
                     for _ in range(args.policy_frequency):
                         pi, log_pi, _ = actor.get_action(b_obs)
                         actor_loss = (alpha * log_pi - torch.min(qf1(b_obs, pi), qf2(b_obs, pi))).mean()
-                        if bc_weight > 0 and len(demo_obs):
-                            actor_loss = actor_loss + bc_weight * q_filtered_bc_loss(
-                                actor, qf1, qf2, *demo.sample(args.batch_size))
                         actor_optimizer.zero_grad()
                         actor_loss.backward()
                         actor_optimizer.step()

@@ -14,7 +14,6 @@ Prints one JSON line:
 """
 import argparse
 import json
-import math
 import os
 import shutil
 import subprocess

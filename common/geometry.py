@@ -305,7 +305,9 @@ def make_layout(seed: int, density: float | None = None, goal_mode: str = "stati
     density: footprint density in DENSITY_RANGE, or None to draw it uniformly from that range.
     goal_mode: 'static', or 'circle' (the paper's pursuit task: the goal moves along a circle of
         radius drawn from circle_radius_range, at an angular speed drawn from circle_speed_range
-        in rad/s, direction random). For a circle the whole goal path is kept clear of obstacles.
+        in rad/s, direction random). For a circle the whole goal path is kept clear of obstacles
+        by robot_radius + 0.05 m (a static goal by robot_radius + 0.2 m).
+    The start is at least min_start_goal_distance from the goal's position at t = 0.
     A draw whose start cannot reach the goal on the grid inflated by solvability_clearance is
     redrawn (from the same random stream, so the result stays a function of the seed).
     """
@@ -318,7 +320,8 @@ def make_layout(seed: int, density: float | None = None, goal_mode: str = "stati
         raise ValueError(f"robot_radius {robot_radius} m is outside [0.05, 0.4] m")
     rng = np.random.default_rng(seed)
     start_clearance = robot_radius + 0.25  # room to turn and leave at the start
-    goal_clearance = robot_radius + 0.20  # the robot centre can reach the goal point itself
+    goal_clearance = robot_radius + 0.20  # the robot centre can reach a static goal point itself
+    path_clearance = robot_radius + 0.05  # a circling goal's whole path stays reachable
     margin = robot_radius + 0.15  # start and goal keep off the walls by this much
     for _ in range(max_redraws):
         target = float(rng.uniform(*DENSITY_RANGE)) if density is None else float(density)
@@ -336,12 +339,12 @@ def make_layout(seed: int, density: float | None = None, goal_mode: str = "stati
         start = np.array([*start_xy, rng.uniform(-np.pi, np.pi)])
         goal_path = np.array([goal.position(t) for t in np.linspace(0, 2 * np.pi / max(abs(goal.angular_speed), 1e-6), 64)]) \
             if goal.mode == "circle" else goal.position(0.0)[None]
-        if np.linalg.norm(goal_path - start_xy, axis=1).min() < min_start_goal_distance:
+        if np.linalg.norm(goal.position(0.0) - start_xy) < min_start_goal_distance:
             continue
         # --- obstacles: non-overlapping (by bounding circles), fully inside the arena ---
         cylinders, boxes, placed = [], [], []  # placed: (x, y, bounding radius)
         area_left = target * ARENA_AREA
-        for _attempt in range(3000):
+        for _attempt in range(5000):
             if area_left <= 0:
                 break
             is_cylinder = rng.random() < 0.5
@@ -368,7 +371,8 @@ def make_layout(seed: int, density: float | None = None, goal_mode: str = "stati
             height = rng.uniform(*OBSTACLE_HEIGHT_RANGE)
             if np.linalg.norm(xy - start_xy) < bound + start_clearance:
                 continue
-            if np.linalg.norm(goal_path - xy, axis=1).min() < bound + goal_clearance:
+            clearance = goal_clearance if goal.mode == "static" else path_clearance
+            if np.linalg.norm(goal_path - xy, axis=1).min() < bound + clearance:
                 continue
             if any(np.hypot(*(xy - p[:2])) < bound + p[2] for p in placed):
                 continue

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from collect_expert import ReplayBuffer, SoftQNetwork, q_filtered_bc_loss, shaped_reward, soft_update
+from collect_expert import ReplayBuffer, SoftQNetwork, shaped_reward, soft_update
 from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
 from common.env import NavEnv
@@ -52,19 +52,6 @@ def test_soft_update_is_the_polyak_average():
     soft_update(target, source, 0.1)
     for b, s, t in zip(before, source.parameters(), target.parameters()):
         torch.testing.assert_close(t, 0.1 * s + 0.9 * b)
-
-
-def test_q_filtered_bc_counts_only_demonstrations_the_critics_prefer():
-    torch.manual_seed(0)
-    actor, qf1, qf2 = SACActor(5, 3, 8), SoftQNetwork(5, 3, 8), SoftQNetwork(5, 3, 8)
-    obs, demo = torch.randn(32, 5), torch.rand(32, 3) * 2 - 1
-    own = torch.tanh(actor(obs)[0])
-    q_demo = torch.min(qf1(obs, demo), qf2(obs, demo))
-    q_own = torch.min(qf1(obs, own), qf2(obs, own))
-    mask = (q_demo > q_own).float()
-    assert 0 < mask.sum() < 32  # the filter keeps some and drops some here
-    expected = (mask[:, 0] * ((own - demo) ** 2).sum(1)).mean()
-    torch.testing.assert_close(q_filtered_bc_loss(actor, qf1, qf2, obs, demo), expected)
 
 
 def test_replay_buffer_keeps_the_newest_transitions():
