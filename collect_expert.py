@@ -61,8 +61,8 @@ class Args:
     workers: int = 2
     """parallel worker processes for evaluation and recording"""
     torch_threads: int = 2
-    """torch intra-op threads for SAC updates (measured here: 2 threads, 7.5 ms per update at
-    hidden 128 and batch 256, against 9.8 ms with 1)"""
+    """torch intra-op threads for SAC updates (measured here: 2 threads take about 25% less time
+    per update than 1 at width 128, batch 256)"""
     # --- SAC (CleanRL's sac_continuous_action, adapted) ---
     total_env_steps: int = 160_000
     """environment transitions to collect"""

@@ -117,7 +117,7 @@ def main():
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--threads", type=int, default=defaults.torch_threads)
     parser.add_argument("--workers", type=int, default=defaults.workers)
-    parser.add_argument("--record-tuples", type=int, default=1500)
+    parser.add_argument("--record-tuples", type=int, default=4000)
     parser.add_argument("--seconds", type=float, default=10.0)
     args = parser.parse_args()
     env_rate, update_rate = sac_rates(args.hidden, args.batch_size, args.threads, args.seconds)
