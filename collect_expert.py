@@ -275,7 +275,8 @@ _WORKER = {}
 def _worker_init(expert_kind: str, expert_path: str, env_kwargs: dict):
     torch.set_num_threads(1)
     _WORKER["expert"] = make_expert(expert_kind, expert_path)
-    camera = env_kwargs.pop("camera", None)
+    env_kwargs = dict(env_kwargs)
+    camera = env_kwargs.pop("camera", None)  # passed as a dict: plain data crosses the process boundary
     _WORKER["env"] = NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)
 
 
