@@ -1,0 +1,169 @@
+"""Stage 2: train the omni-view depth teacher by imitating the expert's actions (paper III-C, Eq. 2).
+
+    python train_teacher.py --run-dir runs/cpu --preset cpu
+
+Reads:  runs/NAME/data/{train,test}/ (written by collect_expert.py).
+Writes: runs/NAME/config_train_teacher.json, teacher.pt (self-describing: model_args, the full
+        args, the dataset fields it depends on), teacher_last.pt (each epoch, for --resume),
+        teacher_metrics.json (action error on the train and held-out test splits).
+Next:   python train_student.py --run-dir runs/NAME
+
+Action error (AE), the project's one definition: the mean squared error between the policy's and
+the expert's normalized actions, averaged over the three components and all samples of a split.
+"""
+from __future__ import annotations
+
+import dataclasses
+import io
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from common.cli import args_table, parse_args
+from common.dataset import EpisodeDataset
+from common.io import atomic_write_bytes, atomic_write_json
+from common.teacher import TeacherPolicy, preprocess_goal, preprocess_omni_depth
+
+
+@dataclass
+class Args:
+    run_dir: str = "runs/cpu"
+    """the run directory: reads data/, writes teacher.pt"""
+    preset: str = "cpu"
+    seed: int = 1
+    encoder: str = "small_cnn"
+    """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's)"""
+    pretrained: str = ""
+    """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
+    z_dim: int = 1024
+    """dimension of the teacher embedding z1 (the paper: 1024, matching the student's z2)"""
+    goal_dim: int = 64
+    hidden: int = 256
+    """width of the action MLP"""
+    epochs: int = 5
+    batch_size: int = 64
+    lr_encoder: float = 1e-3
+    """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets, a from-scratch
+    small CNN needs a larger one"""
+    lr_head: float = 1e-3
+    """learning rate of the goal MLP, projection and action MLP (the paper: 1e-4)"""
+    max_train_samples: int = 0
+    """use at most this many training tuples (0: all)"""
+    torch_threads: int = 2
+    resume: bool = False
+    """continue from teacher_last.pt"""
+
+
+PRESETS = {
+    "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48),
+    "cpu": dict(),
+    "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4),
+}
+DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
+
+
+def batches(data: EpisodeDataset, indices: np.ndarray, batch_size: int, max_depth: float):
+    """Yield (omni depth (B, 1, H, 4W), goal (B, 2), expert action (B, 3)) tensors."""
+    for start in range(0, len(indices), batch_size):
+        idx = indices[start:start + batch_size]
+        depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
+        yield (preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[idx]),
+               torch.from_numpy(data.action[idx]))
+
+
+@torch.no_grad()
+def action_error(model, data: EpisodeDataset, batch_size: int, max_depth: float) -> float:
+    """The project's AE: mean squared error of normalized actions over a whole split."""
+    model.eval()
+    total, count = 0.0, 0
+    for depth, goal, action in batches(data, np.arange(len(data)), batch_size, max_depth):
+        total += F.mse_loss(model(depth, goal)[0], action, reduction="sum").item()
+        count += action.numel()
+    model.train()
+    return total / count
+
+
+def save_checkpoint(path: Path, model, optimizer, args: Args, dataset_fields: dict, epoch: int, metrics: dict):
+    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
+            "model_args": {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden},
+            "args": dataclasses.asdict(args), "dataset": dataset_fields, "epoch": epoch, "metrics": metrics}
+    buffer = io.BytesIO()
+    torch.save(ckpt, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_teacher(path) -> TeacherPolicy:
+    """Rebuild the teacher from a self-describing teacher.pt (weights only, no code)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    model = TeacherPolicy(**ckpt["model_args"])
+    model.load_state_dict(ckpt["model"])
+    return model.eval()
+
+
+if __name__ == "__main__":
+    args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    run_dir = Path(args.run_dir)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    rng = np.random.default_rng(args.seed)
+    train, test = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
+    dataset_fields = {k: train.meta[k] for k in DATASET_FIELDS}
+    max_depth = train.meta["camera"]["max_depth_m"]
+    atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))
+    print(args_table(args))
+
+    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None)
+    # Two learning rates (paper IV-A): one for the encoder, one for everything after it.
+    head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    optimizer = torch.optim.Adam([{"params": model.encoder.parameters(), "lr": args.lr_encoder},
+                                  {"params": head, "lr": args.lr_head}])
+    start_epoch, history = 0, []
+    last_path = run_dir / "teacher_last.pt"
+    if args.resume:
+        if not last_path.is_file():
+            raise FileNotFoundError(f"--resume: {last_path} does not exist")
+        ckpt = torch.load(last_path, map_location="cpu", weights_only=True)
+        for key in DATASET_FIELDS:
+            if ckpt["dataset"][key] != dataset_fields[key]:
+                raise ValueError(f"--resume: {last_path} was trained on {key} = {ckpt['dataset'][key]!r}, "
+                                 f"but {run_dir / 'data' / 'train' / 'meta.json'} has {key} = {dataset_fields[key]!r}")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        start_epoch, history = ckpt["epoch"] + 1, ckpt["metrics"]["history"]
+        print(f"[teacher] resumed from {last_path} after epoch {ckpt['epoch']}")
+
+    n_train = min(len(train), args.max_train_samples) if args.max_train_samples else len(train)
+    started = time.time()
+    for epoch in range(start_epoch, args.epochs):
+        order = rng.permutation(len(train))[:n_train]
+        losses, t0 = [], time.time()
+        bar = tqdm(batches(train, order, args.batch_size, max_depth), total=-(-n_train // args.batch_size),
+                   desc=f"[teacher] epoch {epoch}")
+        for step, (depth, goal, action) in enumerate(bar):
+            loss = F.mse_loss(model(depth, goal)[0], action)  # Eq. 2 on normalized actions
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"[teacher] loss is {loss.item()} at epoch {epoch}, step {step}; "
+                                   f"no checkpoint was written for this epoch (lower --lr-encoder/--lr-head)")
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+        row = {"epoch": epoch, "train_loss": float(np.mean(losses)), "samples_per_s": n_train / (time.time() - t0),
+               "ae_test": action_error(model, test, 256, max_depth)}
+        history.append(row)
+        print(f"[teacher] {row}")
+        save_checkpoint(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
+
+    metrics = {"ae_train": action_error(model, train, 256, max_depth), "ae_test": action_error(model, test, 256, max_depth),
+               "train_tuples": len(train), "test_tuples": len(test), "epochs": args.epochs,
+               "train_minutes_this_run": (time.time() - started) / 60, "history": history,
+               "parameters": sum(p.numel() for p in model.parameters())}
+    save_checkpoint(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
+    atomic_write_json(run_dir / "teacher_metrics.json", metrics)
+    print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")
