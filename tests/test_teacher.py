@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from common.encoders import ENCODERS, load_pretrained, make_encoder, resnet18, resnet50
+from common.encoders import ENCODERS, make_encoder, resnet18, resnet50
 from common.teacher import TeacherPolicy, join_quads, preprocess_goal, preprocess_omni_depth, split_quads
 from common.world import split_omni
 from train_teacher import load_teacher
