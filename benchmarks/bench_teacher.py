@@ -5,8 +5,9 @@
 Prints one JSON line. For each encoder: samples/s of the full training step of train_teacher.py
 (reading omni depth windows from a memory-mapped dataset on disk, preprocessing, teacher forward,
 loss, backward, Adam step) and of the bare encoder forward + backward on the same preprocessed
-batch (four quads per sample), timed alternately in the same run; the figure is the full step's
-overhead over the bare encoder (input pipeline, goal MLP, projection, action MLP, optimizer).
+batch (four quads per sample), timed alternately in the same run. Two figures: the input pipeline's time (reading and
+preprocessing) over the bare encoder's, and the whole step's overhead over the bare encoder
+(the pipeline plus the goal MLP, projection, action MLP and the Adam step).
 The dataset is synthetic (random depth, cpu-preset image size) so the benchmark needs no run.
 """
 import argparse
@@ -65,26 +66,36 @@ def main():
             torch.manual_seed(0)
             model = TeacherPolicy(name)
             optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-            full, bare = [], []
+            full, bare, loading = [], [], []
             for _ in range(args.rounds + 1):  # the first round warms up
                 order = rng.permutation(len(data))[:args.steps * args.batch_size]
-                t0 = time.perf_counter()
+                t0, load_s = time.perf_counter(), 0.0
                 kept = []
-                for depth, goal, action in batches(data, order, args.batch_size, max_depth):
+                pipeline = batches(data, order, args.batch_size, max_depth)
+                while True:
+                    t_load = time.perf_counter()
+                    batch = next(pipeline, None)
+                    load_s += time.perf_counter() - t_load
+                    if batch is None:
+                        break
+                    depth, goal, action = batch
                     loss = F.mse_loss(model(depth, goal)[0], action)
                     optimizer.zero_grad()
                     loss.backward()
                     optimizer.step()
                     kept.append(depth)
                 full.append(len(order) / (time.perf_counter() - t0))
+                loading.append(load_s)
                 t0 = time.perf_counter()
                 for depth in kept:
                     model.encoder(split_quads(depth)).sum().backward()
-                bare.append(len(order) / (time.perf_counter() - t0))
-            full, bare = np.median(full[1:]), np.median(bare[1:])
+                bare.append(time.perf_counter() - t0)
+            samples = args.steps * args.batch_size
+            full, bare_s, load_s = np.median(full[1:]), np.median(bare[1:]), np.median(loading[1:])
             out[name] = {"full_step_samples_per_s": round(float(full), 1),
-                         "bare_encoder_samples_per_s": round(float(bare), 1),
-                         "overhead_over_bare": round(float(bare / full - 1), 3)}
+                         "bare_encoder_samples_per_s": round(float(samples / bare_s), 1),
+                         "full_over_bare_overhead": round(float(samples / bare_s / full - 1), 3),
+                         "input_pipeline_overhead": round(float(load_s / bare_s), 3)}
     print(json.dumps(out))
 
 
