@@ -97,14 +97,6 @@ def save_checkpoint(path: Path, model, optimizer, args: Args, dataset_fields: di
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def load_teacher(path) -> TeacherPolicy:
-    """Rebuild the teacher from a self-describing teacher.pt (weights only, no code)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = TeacherPolicy(**ckpt["model_args"])
-    model.load_state_dict(ckpt["model"])
-    return model.eval()
-
-
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     run_dir = Path(args.run_dir)

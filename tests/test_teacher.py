@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from common.encoders import ENCODERS, make_encoder, resnet18, resnet50
-from common.teacher import TeacherPolicy, join_quads, preprocess_goal, preprocess_omni_depth, split_quads
+from common.teacher import (TeacherPolicy, join_quads, load_teacher, preprocess_goal, preprocess_omni_depth,
+                            split_quads)
 from common.world import split_omni
-from train_teacher import load_teacher
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -138,3 +138,6 @@ def test_bad_inputs_are_named(run_dir, tmp_path):
     out = train(run_dir, "--resume", "--epochs", "3")
     assert out.returncode != 0 and "image_width" in out.stderr and "999" in out.stderr
     assert (run_dir / "teacher.pt").read_bytes() == before  # nothing overwritten
+    (tmp_path / "broken.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="broken.pt"):
+        load_teacher(tmp_path / "broken.pt")
