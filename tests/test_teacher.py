@@ -79,6 +79,23 @@ def test_preprocessing_scales_depth_and_goal():
     np.testing.assert_allclose(preprocess_goal([2.0, -4.0]).numpy(), [[0.5, -1.0]])
 
 
+def test_checkpoint_round_trip_reproduces_outputs_exactly(tmp_path):
+    from train_teacher import Args, save_checkpoint
+    torch.manual_seed(0)
+    args = Args(z_dim=48, goal_dim=8, hidden=16)
+    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden)
+    optimizer = torch.optim.Adam(model.parameters())
+    model(torch.rand(4, 1, 16, 64), torch.randn(4, 2))  # a training-mode pass moves the BN statistics
+    model.eval()
+    save_checkpoint(tmp_path / "teacher.pt", model, optimizer, args, {"image_width": 16}, 0, {})
+    loaded = load_teacher(tmp_path / "teacher.pt")
+    depth, goal = torch.rand(3, 1, 16, 64), torch.randn(3, 2)
+    with torch.no_grad():
+        (a1, z1), (a2, z2) = model(depth, goal), loaded(depth, goal)
+    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
+    torch.testing.assert_close(z1, z2, rtol=0, atol=0)
+
+
 def test_teacher_overfits_a_tiny_batch():
     torch.manual_seed(0)
     model = TeacherPolicy("small_cnn", z_dim=32, goal_dim=8, hidden=32)
@@ -114,12 +131,8 @@ def test_cli_trains_resumes_and_round_trips(run_dir):
     metrics = json.loads((run_dir / "teacher_metrics.json").read_text())
     assert metrics["ae_train"] >= 0 and metrics["ae_test"] >= 0 and len(metrics["history"]) == 2
     teacher = load_teacher(run_dir / "teacher.pt")
-    reloaded = load_teacher(run_dir / "teacher.pt")
-    depth, goal = torch.rand(3, 1, 16, 128), torch.randn(3, 2)
-    a1, z1 = teacher(depth, goal)
-    a2, z2 = reloaded(depth, goal)
-    torch.testing.assert_close(a1, a2, rtol=0, atol=0)
-    assert z1.shape == (3, 64)
+    action, z = teacher(torch.rand(3, 1, 16, 128), torch.randn(3, 2))
+    assert action.shape == (3, 3) and z.shape == (3, 64)
     out = train(run_dir, "--resume", "--epochs", "3")  # one more epoch after the two done
     assert out.returncode == 0, out.stderr[-2000:]
     history = json.loads((run_dir / "teacher_metrics.json").read_text())["history"]
