@@ -33,6 +33,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
                             remove_stale_temporaries, write_episode)
@@ -369,10 +370,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
                                   "control_hz": CONTROL_HZ}, "status": status,
                 "env_steps": global_step, "updates": num_updates, "train_minutes": (time.time() - started) / 60,
                 "selected": best[2], "learning_curve": curve}
-        buffer = io.BytesIO()
-        torch.save(ckpt, buffer)
-        atomic_write_bytes(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), buffer.getvalue())
-        return ckpt
+        save_checkpoint(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), ckpt)
 
     started = time.time()
     obs, prev_distance = map(np.array, zip(*(reset_env(i, 0.0) for i in range(args.num_envs))))
@@ -588,7 +586,7 @@ if __name__ == "__main__":
             print(f"[eval] {kind}: success static {s['goal_static']['success_rate']:.3f}, "
                   f"circle {s['goal_circle']['success_rate']:.3f}, collision {s['all']['collision_rate']:.3f}")
         if expert_path.is_file() and args.expert == "sac":
-            ckpt = torch.load(expert_path, map_location="cpu", weights_only=True)
+            ckpt = load_checkpoint(expert_path, "expert", "collect_expert.py")
             report["sac_training"] = {k: ckpt[k] for k in ("env_steps", "updates", "train_minutes", "selected")}
         atomic_write_json(run_dir / "expert_eval.json", report)
     if "record" in args.phases:

@@ -14,7 +14,6 @@ the expert's normalized actions, averaged over the three components and all samp
 from __future__ import annotations
 
 import dataclasses
-import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,9 +23,10 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset
-from common.io import atomic_write_bytes, atomic_write_json
+from common.io import atomic_write_json
 from common.teacher import TeacherPolicy, preprocess_goal, preprocess_omni_depth
 
 
@@ -88,13 +88,11 @@ def action_error(model, data: EpisodeDataset, batch_size: int, max_depth: float)
     return total / count
 
 
-def save_checkpoint(path: Path, model, optimizer, args: Args, dataset_fields: dict, epoch: int, metrics: dict):
-    ckpt = {"model": model.state_dict(), "optimizer": optimizer.state_dict(),
-            "model_args": {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden},
-            "args": dataclasses.asdict(args), "dataset": dataset_fields, "epoch": epoch, "metrics": metrics}
-    buffer = io.BytesIO()
-    torch.save(ckpt, buffer)
-    atomic_write_bytes(path, buffer.getvalue())
+def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict, epoch: int, metrics: dict):
+    save_checkpoint(path, {
+        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model_args": {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden},
+        "args": dataclasses.asdict(args), "dataset": dataset_fields, "epoch": epoch, "metrics": metrics})
 
 
 if __name__ == "__main__":
@@ -117,9 +115,7 @@ if __name__ == "__main__":
     start_epoch, history = 0, []
     last_path = run_dir / "teacher_last.pt"
     if args.resume:
-        if not last_path.is_file():
-            raise FileNotFoundError(f"--resume: {last_path} does not exist")
-        ckpt = torch.load(last_path, map_location="cpu", weights_only=True)
+        ckpt = load_checkpoint(last_path, "teacher", "train_teacher.py")
         for key in DATASET_FIELDS:
             if ckpt["dataset"][key] != dataset_fields[key]:
                 raise ValueError(f"--resume: {last_path} was trained on {key} = {ckpt['dataset'][key]!r}, "
@@ -150,12 +146,12 @@ if __name__ == "__main__":
                "ae_test": action_error(model, test, 256, max_depth)}
         history.append(row)
         print(f"[teacher] {row}")
-        save_checkpoint(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
+        save_teacher(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
 
     metrics = {"ae_train": action_error(model, train, 256, max_depth), "ae_test": action_error(model, test, 256, max_depth),
                "train_tuples": len(train), "test_tuples": len(test), "epochs": args.epochs,
                "train_minutes_this_run": (time.time() - started) / 60, "history": history,
                "parameters": sum(p.numel() for p in model.parameters())}
-    save_checkpoint(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
+    save_teacher(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
     atomic_write_json(run_dir / "teacher_metrics.json", metrics)
     print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")

@@ -11,12 +11,11 @@ Stages that label data (collection, DAgger, evaluation) get one through `make_ex
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 import torch.nn as nn
 
+from common.checkpoint import load_checkpoint
 from common.env import MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
 from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell
 
@@ -69,13 +68,7 @@ def state_layout_signature() -> list:
 
 def load_expert(path) -> SACActor:
     """Rebuild the SAC actor from a self-describing expert.pt (weights only, no code)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"expert checkpoint {path} does not exist (run collect_expert.py first)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"expert checkpoint {path} is not a readable torch checkpoint: {exc}") from exc
+    ckpt = load_checkpoint(path, "expert", "collect_expert.py")
     if ckpt.get("state_layout") != state_layout_signature():
         raise ValueError(f"expert checkpoint {path} was trained on state layout {ckpt.get('state_layout')}, "
                          f"but this world's expert state is {state_layout_signature()}")

@@ -11,12 +11,11 @@ the robot frame is divided by 4 m (the arena size). Actions are the normalized o
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import torch
 import torch.nn as nn
 
+from common.checkpoint import load_checkpoint
 from common.encoders import make_encoder
 from common.world import NUM_CAMERAS
 
@@ -85,13 +84,7 @@ class TeacherPolicy(nn.Module):
 
 def load_teacher(path) -> TeacherPolicy:
     """Rebuild the teacher from a self-describing teacher.pt (weights only, no code), in eval mode."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"teacher checkpoint {path} does not exist (run train_teacher.py first)")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"teacher checkpoint {path} is not a readable torch checkpoint: {exc}") from exc
+    ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
     model = TeacherPolicy(**ckpt["model_args"])
     model.load_state_dict(ckpt["model"])
     return model.eval()

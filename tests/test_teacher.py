@@ -80,14 +80,14 @@ def test_preprocessing_scales_depth_and_goal():
 
 
 def test_checkpoint_round_trip_reproduces_outputs_exactly(tmp_path):
-    from train_teacher import Args, save_checkpoint
+    from train_teacher import Args, save_teacher
     torch.manual_seed(0)
     args = Args(z_dim=48, goal_dim=8, hidden=16)
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden)
     optimizer = torch.optim.Adam(model.parameters())
     model(torch.rand(4, 1, 16, 64), torch.randn(4, 2))  # a training-mode pass moves the BN statistics
     model.eval()
-    save_checkpoint(tmp_path / "teacher.pt", model, optimizer, args, {"image_width": 16}, 0, {})
+    save_teacher(tmp_path / "teacher.pt", model, optimizer, args, {"image_width": 16}, 0, {})
     loaded = load_teacher(tmp_path / "teacher.pt")
     depth, goal = torch.rand(3, 1, 16, 64), torch.randn(3, 2)
     with torch.no_grad():
