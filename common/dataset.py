@@ -63,6 +63,16 @@ def episode_dir(split_dir, index: int) -> Path:
     return Path(split_dir) / f"episode_{index:06d}"
 
 
+def window_indices(episode_start: np.ndarray, index, window: int) -> np.ndarray:
+    """(B,) tuple indices -> (B, window) indices of the window ending at each, oldest first.
+
+    `episode_start` (N,) is the first tuple of each tuple's episode; steps before it repeat the
+    episode's first tuple, so a window never crosses an episode boundary."""
+    index = np.atleast_1d(np.asarray(index, dtype=np.int64))
+    offsets = np.arange(-window + 1, 1)  # (window,)
+    return np.maximum(index[:, None] + offsets, np.asarray(episode_start)[index][:, None])
+
+
 def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(depth_m) * DEPTH_SCALE).astype(np.uint16)
 
@@ -158,6 +168,7 @@ class EpisodeDataset:
         self.starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])  # first tuple of each episode
         self.episode_of = np.repeat(np.arange(len(lengths)), lengths)  # (N,) episode number per tuple
         self.step_of = np.arange(lengths.sum()) - self.starts[self.episode_of]  # (N,) step in episode
+        self.tuple_episode_start = self.starts[self.episode_of]  # (N,) first tuple of each tuple's episode
         for k, v in labels.items():
             setattr(self, k, np.concatenate(v))  # (N, ...) float32, all tuples
 
@@ -172,7 +183,7 @@ class EpisodeDataset:
     def front_rgb_window(self, i: int, window: int) -> np.ndarray:
         """(window, H, W, 3) uint8 front-camera frames ending at tuple i, oldest first."""
         episode, step = self._locate(i)
-        steps = np.clip(np.arange(step - window + 1, step + 1), 0, None)
+        steps = window_indices(self.tuple_episode_start, i, window)[0] - (i - step)  # (window,) steps
         return np.asarray(episode["rgb"][steps, 0])
 
     def views(self, i: int) -> tuple[np.ndarray, np.ndarray]:

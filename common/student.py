@@ -1,0 +1,146 @@
+"""The student (paper Fig. 2, Section III-D), the baselines built from the same parts, and the
+closed-loop runner that drives any of them as on a robot.
+
+One network covers every row of the paper's Tables II and III: the input `modality` is RGB or
+depth, the `view` is the front camera alone or all four cameras side by side (the omni layout
+of the teacher), and every variant has the same goal MLP, LSTM and window length T:
+
+    frames (B, T, C, H, V*W) --(B*T, C, H, V*W)--> split into V views (B*T*V, C, H, W)
+      --shared encoder--> (B*T*V, D) --> (B, T, V*D) ++ goal MLP (B, T, G)
+      --LSTM over T--> last output z2 (B, z_dim) --action MLP--> action (B, 3) in [-1, 1]
+
+C = 3 (RGB) or 1 (depth), V = 1 (single) or 4 (omni). The encoder works frame by frame, so a
+robot only needs one encoder pass per control step: `encode_frames` is the per-frame part,
+`head` the LSTM and MLPs over the cached embeddings of the last T frames (see `WindowPolicy`
+and the streaming export).
+
+Preprocessing, one copy used by training, evaluation, DAgger and export: RGB uint8 is scaled to
+[0, 1] and normalized with the ImageNet mean and std (what ImageNet-initialized ResNets expect;
+harmless for a from-scratch encoder); depth in metres is divided by the camera's max depth, as
+for the teacher; goals in the robot frame are divided by 4 m (`preprocess_goal`).
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from common.checkpoint import load_checkpoint
+from common.encoders import make_encoder
+from common.teacher import action_mlp, goal_mlp, join_quads, preprocess_goal, split_quads
+from common.world import NUM_CAMERAS
+
+MODALITIES = ("rgb", "depth")
+VIEWS = ("single", "omni")
+IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406])
+IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225])
+
+
+def num_views(view: str) -> int:
+    if view not in VIEWS:
+        raise ValueError(f"view {view!r} is not one of {VIEWS}")
+    return 1 if view == "single" else NUM_CAMERAS
+
+
+def select_views(views: np.ndarray, modality: str, view: str) -> np.ndarray:
+    """The cameras a student sees, camera order kept: rgb (..., 4, H, W, 3) -> (..., V, H, W, 3),
+    depth (..., 4, H, W) -> (..., V, H, W); 'single' is camera 0, the front one."""
+    if view == "omni":
+        return views
+    camera_axis = views.ndim - (4 if modality == "rgb" else 3)
+    return np.take(views, [0], axis=camera_axis)
+
+
+def preprocess_frames(frames, modality: str, max_depth: float) -> torch.Tensor:
+    """rgb (B, T, V, H, W, 3) uint8, or depth (B, T, V, H, W) metres -> (B, T, C, H, V*W) float32.
+
+    The V views are laid side by side in camera order, as `to_omni` does for one panorama."""
+    x = torch.as_tensor(np.asarray(frames))
+    if modality == "rgb":
+        if x.dtype != torch.uint8 or x.dim() != 6 or x.shape[-1] != 3:
+            raise ValueError(f"rgb frames must be uint8 (B, T, V, H, W, 3), got {x.dtype} {list(x.shape)}")
+        x = (x.float() / 255.0 - IMAGENET_MEAN) / IMAGENET_STD  # (B, T, V, H, W, 3)
+        x = x.permute(0, 1, 5, 3, 2, 4)  # (B, T, 3, H, V, W)
+    elif modality == "depth":
+        if x.dim() != 5:
+            raise ValueError(f"depth frames must be (B, T, V, H, W) metres, got {list(x.shape)}")
+        x = (x.float().clamp(0, max_depth) / max_depth)[:, :, None]  # (B, T, 1, V, H, W)
+        x = x.permute(0, 1, 2, 4, 3, 5)  # (B, T, 1, H, V, W)
+    else:
+        raise ValueError(f"modality {modality!r} is not one of {MODALITIES}")
+    b, t, c, h, v, w = x.shape
+    return x.reshape(b, t, c, h, v * w).contiguous()  # (B, T, C, H, V*W)
+
+
+class StudentPolicy(nn.Module):
+    def __init__(self, modality: str = "rgb", view: str = "single", encoder: str = "small_cnn", z_dim: int = 1024,
+                 goal_dim: int = 64, hidden: int = 256, window: int = 5, pretrained: str | None = None):
+        super().__init__()
+        if modality not in MODALITIES:
+            raise ValueError(f"modality {modality!r} is not one of {MODALITIES}")
+        self.modality, self.view, self.window = modality, view, int(window)
+        self.views = num_views(view)
+        self.encoder = make_encoder(encoder, in_channels=3 if modality == "rgb" else 1, pretrained=pretrained)
+        self.goal_mlp = goal_mlp(goal_dim)
+        self.lstm = nn.LSTM(self.views * self.encoder.out_dim + goal_dim, z_dim, batch_first=True)
+        self.action_mlp = action_mlp(z_dim, hidden)
+
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, V*W) single frames -> (N, V*D) embeddings, views in camera order."""
+        n = frames.shape[0]
+        views = split_quads(frames) if self.views == NUM_CAMERAS else frames  # (N*V, C, H, W)
+        return self.encoder(views).reshape(n, -1)  # (N, V*D)
+
+    def head(self, frame_embeddings: torch.Tensor, goals: torch.Tensor):
+        """(B, T, V*D), (B, T, 2) preprocessed goals -> action (B, 3), z2 (B, z_dim)."""
+        fused = torch.cat([frame_embeddings, self.goal_mlp(goals)], dim=-1)  # (B, T, V*D + G)
+        outputs, _ = self.lstm(fused)  # (B, T, z_dim)
+        z_student = outputs[:, -1]  # the last step's output is z2
+        return self.action_mlp(z_student), z_student
+
+    def forward(self, frames: torch.Tensor, goals: torch.Tensor):
+        """(B, T, C, H, V*W), (B, T, 2) -> action (B, 3), z2 (B, z_dim)."""
+        b, t = frames.shape[:2]
+        embeddings = self.encode_frames(frames.reshape(b * t, *frames.shape[2:]))  # (B*T, V*D)
+        return self.head(embeddings.reshape(b, t, -1), goals)
+
+
+def student_model_args(model: StudentPolicy) -> dict:
+    return {"modality": model.modality, "view": model.view, "window": model.window}
+
+
+def load_student(path) -> tuple[StudentPolicy, dict]:
+    """Rebuild a student from its self-describing checkpoint (weights only), in eval mode.
+    Returns (model, checkpoint) so callers can check the dataset fields it was trained on."""
+    ckpt = load_checkpoint(path, "student", "train_student.py")
+    model = StudentPolicy(**ckpt["model_args"])
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
+
+
+class WindowPolicy:
+    """Drives a student as on a robot: one encoder pass per control step on the newest frame, the
+    embeddings and goals of the last T steps cached, padded at the episode start by repeating the
+    first step (as the dataset's windows are). In eval mode this equals running the whole window.
+
+        policy.reset(); action = policy.act(rgb (4, H, W, 3) uint8, depth (4, H, W) m, goal_local (2,) m)
+    """
+
+    def __init__(self, model: StudentPolicy, max_depth: float):
+        self.model, self.max_depth = model.eval(), max_depth
+        self.reset()
+
+    def reset(self) -> None:
+        self.embeddings, self.goals = [], []
+
+    @torch.no_grad()
+    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+        m = self.model
+        views = select_views(rgb if m.modality == "rgb" else depth, m.modality, m.view)  # (V, H, W[, 3])
+        frame = preprocess_frames(views[None, None], m.modality, self.max_depth)[:, 0]  # (1, C, H, V*W)
+        embedding, goal = m.encode_frames(frame), preprocess_goal(goal_local)  # (1, V*D), (1, 2)
+        if not self.embeddings:
+            self.embeddings, self.goals = [embedding] * m.window, [goal] * m.window
+        self.embeddings, self.goals = self.embeddings[1:] + [embedding], self.goals[1:] + [goal]
+        action, _ = m.head(torch.stack(self.embeddings, 1), torch.stack(self.goals, 1))  # (1, 3)
+        return action[0].numpy().astype(np.float32)

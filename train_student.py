@@ -1,0 +1,507 @@
+"""Stage 3: train the student (or a baseline) by imitation plus contrastive embedding distillation
+from the omni-view depth teacher, then DAgger (paper III-D, III-E, IV-A; Eq. 3-6).
+
+    python train_student.py --run-dir runs/cpu --preset cpu                       # ours: RGB, front camera, InfoNCE
+    python train_student.py --run-dir runs/cpu --kd none                          # RGB single, imitation only
+    python train_student.py --run-dir runs/cpu --kd none --view omni              # RGB omni
+    python train_student.py --run-dir runs/cpu --kd none --modality depth         # depth single
+
+Reads:  runs/NAME/data/{train,test}/ (collect_expert.py), teacher.pt (train_teacher.py; only
+        with --kd infonce), expert.pt (the DAgger labeller, when the data's expert is SAC).
+Writes: runs/NAME/<name>.pt (self-describing: model_args, args, dataset fields, teacher),
+        <name>_last.pt (after each epoch and DAgger round, for --resume), <name>_metrics.json
+        (AE train/test, final lambda1, DAgger statistics), <name>_log.csv (per step: lambda1 and
+        the losses), config_<name>.json, dagger/<name>/round_K/ (the DAgger rollouts, in the
+        dataset format of common/dataset.py, labelled with the expert's actions).
+Next:   python evaluate.py --run-dir runs/NAME
+
+The loss (Eq. 3): L = lambda0 * L_act + lambda1 * L_con, with L_act the mean squared error of the
+normalized actions (Eq. 4) and L_con the InfoNCE loss (Eq. 5) between the teacher's z1 and the
+student's z2: cosine similarity / tau over the batch, the positive for sample i is (z1_i, z2_i),
+and batch samples from the same layout within --negative-radius metres of sample i's position are
+left out of its negatives (they are views of the same place, not "spatially distant states").
+lambda1 decays linearly from --lambda-con-start (0.9) at the first optimizer step to
+--lambda-con-end (0.1) at the last, over the offline phase and all DAgger rounds together.
+
+With --kd infonce and --modality depth or --view omni, the student's z2 is aligned with the teacher's
+z1 all the same (a depth or omni student distilled from the omni depth teacher): allowed, but not a
+row of the paper's tables.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import multiprocessing as mp
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from common.checkpoint import load_checkpoint, save_checkpoint
+from common.cli import args_table, parse_args
+from common.dataset import (DEPTH_SCALE, EpisodeDataset, complete_episodes, depth_to_mm, window_indices,
+                            write_episode)
+from common.env import NavEnv
+from common.expert import make_expert
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
+from common.io import atomic_write_json
+from common.scenes import TRAIN_SCENES
+from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
+from common.world import CameraModel
+
+
+@dataclass
+class Args:
+    run_dir: str = "runs/cpu"
+    """the run directory: reads data/ and teacher.pt, writes <name>.pt"""
+    preset: str = "cpu"
+    seed: int = 1
+    name: str = ""
+    """output name (<name>.pt, <name>_metrics.json); empty: '<modality>_<view>_<kd>', e.g. rgb_single_infonce"""
+    modality: str = "rgb"
+    """input images: rgb or depth"""
+    view: str = "single"
+    """single (the front camera) or omni (all four cameras side by side)"""
+    kd: str = "infonce"
+    """infonce (ours: contrastive embedding distillation from the teacher) or none (imitation only)"""
+    encoder: str = "small_cnn"
+    """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's)"""
+    pretrained: str = ""
+    """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
+    z_dim: int = 1024
+    """dimension of the LSTM output z2; must equal the teacher's z1 with --kd infonce"""
+    goal_dim: int = 64
+    hidden: int = 256
+    """width of the action MLP"""
+    window: int = 5
+    """T, the frames per window (the paper: 5, for every policy)"""
+    epochs: int = 2
+    """passes over the offline demonstrations before DAgger"""
+    batch_size: int = 32
+    lr_encoder: float = 1e-3
+    """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets"""
+    lr_head: float = 1e-3
+    """learning rate of the goal MLP, LSTM and action MLP (the paper: 1e-4)"""
+    tau: float = 0.1
+    """InfoNCE temperature (Eq. 5)"""
+    lambda_act: float = 1.0
+    """lambda0, the weight of the action loss (Eq. 3)"""
+    lambda_con_start: float = 0.9
+    """lambda1 at the first optimizer step"""
+    lambda_con_end: float = 0.1
+    """lambda1 at the last optimizer step (linear in between)"""
+    negative_radius: float = 0.3
+    """m: batch samples of the same layout closer than this to sample i are not its negatives"""
+    dagger_rounds: int = 2
+    """DAgger rounds after the offline phase (0: none)"""
+    dagger_episodes: int = 16
+    """student-driven episodes per round, in the training scenes, on fresh training layouts"""
+    dagger_steps: int = 300
+    """optimizer steps on the aggregated data after each round"""
+    dagger_beta: float = 0.5
+    """round k executes the expert's action with probability beta * beta_decay**k, else the student's"""
+    dagger_beta_decay: float = 0.5
+    dagger_max_steps: int = 300
+    """time limit of a DAgger episode (control steps)"""
+    dagger_max_tuples: int = 20_000
+    """at most this many DAgger tuples in memory (the oldest rounds are dropped; the disk keeps all)"""
+    max_train_samples: int = 0
+    """use at most this many offline training tuples (0: all)"""
+    workers: int = 2
+    """DAgger rollout processes"""
+    torch_threads: int = 2
+    resume: bool = False
+    """continue from <name>_last.pt"""
+
+
+PRESETS = {
+    "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
+                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
+    "cpu": dict(),
+    "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
+                  dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8),
+}
+DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
+TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
+
+
+# ----------------------------------------------------------------------------------------------
+# Data: each split as arrays in memory, the student's views only, windows as index arrays.
+# ----------------------------------------------------------------------------------------------
+def load_tuples(data: EpisodeDataset, modality: str, view: str) -> dict:
+    """The tuples of a split as arrays: frames (N, V, H, W, 3) uint8 or (N, V, H, W) uint16 mm,
+    goal (N, 2), action (N, 3), pose (N, 3), layout (N,) layout seed, episode_start (N,)."""
+    source = "rgb" if modality == "rgb" else "depth_mm"
+    frames = np.concatenate([select_views(np.asarray(e[source]), modality, view) for e in data.episodes])
+    layout = np.concatenate([np.full(e["info"]["length"], e["info"]["layout_seed"]) for e in data.episodes])
+    return {"frames": frames, "goal": data.goal_local, "action": data.action, "pose": data.pose,
+            "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64), "z_teacher": None}
+
+
+def concat_tuples(parts: list[dict]) -> dict:
+    offsets = np.cumsum([0] + [len(p["action"]) for p in parts[:-1]])
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "goal", "action", "pose", "layout")}
+    out["episode_start"] = np.concatenate([p["episode_start"] + o for p, o in zip(parts, offsets)])
+    out["z_teacher"] = None if any(p["z_teacher"] is None for p in parts) else np.concatenate([p["z_teacher"] for p in parts])
+    return out
+
+
+@torch.no_grad()
+def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """z1 for every tuple of a split: the frozen teacher on the omni depth at that tuple -> (N, z_dim)."""
+    out = []
+    for start in range(0, len(data), batch_size):
+        idx = range(start, min(start + batch_size, len(data)))
+        depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
+        out.append(teacher.embed(preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[list(idx)])).numpy())
+    return np.concatenate(out)
+
+
+def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float):
+    """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None."""
+    windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
+    frames = tuples["frames"][windows]  # (B, T, V, H, W[, 3])
+    if modality == "depth":
+        frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
+    goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
+    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx])
+    return preprocess_frames(frames, modality, max_depth), goals, torch.from_numpy(tuples["action"][idx]), z
+
+
+# ----------------------------------------------------------------------------------------------
+# ALGO LOGIC: the loss (Eq. 3-6) and the lambda1 schedule.
+# ----------------------------------------------------------------------------------------------
+def near_pairs(pose: torch.Tensor, layout: torch.Tensor, radius: float) -> torch.Tensor:
+    """(B, B) bool: True where j != i, j is in i's layout, and within `radius` m of i's position."""
+    distance = torch.cdist(pose[:, :2].double(), pose[:, :2].double())  # (B, B)
+    near = (distance < radius) & (layout[:, None] == layout[None, :])
+    return near & ~torch.eye(len(pose), dtype=torch.bool)
+
+
+def info_nce(z_teacher: torch.Tensor, z_student: torch.Tensor, tau: float, exclude: torch.Tensor | None = None):
+    """Eq. 5: -mean_i log( exp(sim(z1_i, z2_i)/tau) / sum_j exp(sim(z1_i, z2_j)/tau) ), sim = cosine;
+    pairs (i, j) with exclude[i, j] are dropped from i's denominator (never the positive j = i)."""
+    logits = F.normalize(z_teacher, dim=1) @ F.normalize(z_student, dim=1).T / tau  # (B, B)
+    if exclude is not None:
+        logits = logits.masked_fill(exclude, float("-inf"))
+    return F.cross_entropy(logits, torch.arange(len(logits)))
+
+
+def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> float:
+    """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1."""
+    return start + (end - start) * step / max(total_steps - 1, 1)
+
+
+@torch.no_grad()
+def action_error(model, tuples: dict, window: int, max_depth: float, batch_size: int = 128) -> float:
+    """The project's AE: mean squared error of normalized actions over a whole split."""
+    model.eval()
+    total = 0.0
+    for start in range(0, len(tuples["action"]), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(tuples["action"])))
+        frames, goals, action, _ = make_batch(tuples, idx, window, model.modality, max_depth)
+        total += F.mse_loss(model(frames, goals)[0], action, reduction="sum").item()
+    model.train()
+    return total / tuples["action"].size
+
+
+# ----------------------------------------------------------------------------------------------
+# DAgger: the student drives (mixed with the expert), the expert labels every visited state.
+# ----------------------------------------------------------------------------------------------
+DAGGER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 50_000  # training layouts the recording never uses
+
+
+def dagger_episode_options(round_index: int, index: int) -> dict:
+    golden = (index * 0.6180339887498949) % 1.0
+    return {"layout_seed": DAGGER_SEED_BASE + 1_000 * round_index + index,
+            "scene": tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)], "goal_mode": ("static", "circle")[(index // 4) % 2],
+            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+
+
+def dagger_rollout(env: NavEnv, expert, policy: WindowPolicy, options: dict, beta: float, seed: int):
+    """One mixed-policy episode: each step executes the expert's action with probability beta, else
+    the student's. Returns (arrays in the dataset's format, with `action` = the expert's label at
+    every visited state and `executed_action` = what was driven, result dict)."""
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed, options=options)
+    expert.reset(env.layout)
+    policy.reset()
+    frames = {k: [] for k in ("pose", "goal_local", "goal_world", "state", "action", "executed_action", "rgb",
+                              "depth_mm", "step", "success", "collision")}
+    student_steps = 0
+    while True:
+        label = expert.act(obs["state"], info["pose"], info["goal"])
+        student_action = policy.act(obs["rgb"], obs["depth"], obs["goal"])
+        from_expert = rng.random() < beta
+        executed = label if from_expert else student_action
+        student_steps += not from_expert
+        for key, value in (("pose", info["pose"]), ("goal_local", obs["goal"]), ("goal_world", info["goal"]),
+                           ("state", obs["state"]), ("action", label), ("executed_action", executed),
+                           ("rgb", obs["rgb"]), ("depth_mm", depth_to_mm(obs["depth"])), ("step", info["step"])):
+            frames[key].append(value)
+        obs, _, terminated, truncated, info = env.step(executed)
+        frames["success"].append(info["event"] == "success")
+        frames["collision"].append(info["event"] == "collision")
+        if terminated or truncated:
+            break
+    result = {"event": info["event"], "steps": info["step"], "student_steps": student_steps,
+              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene}
+    return {k: np.array(v) for k, v in frames.items()}, result
+
+
+_WORKER = {}
+
+
+def _dagger_init(checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int):
+    torch.set_num_threads(1)
+    _WORKER["policy"] = WindowPolicy(load_student(checkpoint)[0], camera["max_depth"])  # this round's student
+    _WORKER["expert"] = make_expert(expert_kind, expert_path)
+    _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
+
+
+def _dagger_job(job):
+    round_dir, round_index, index, beta, seed = job
+    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"],
+                                    dagger_episode_options(round_index, index), beta, seed)
+    write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
+                                             "beta": beta, "noise_seed": seed, **result})
+    return result
+
+
+def collect_dagger_round(args: Args, run_dir: Path, checkpoint: Path, round_dir: Path, round_index: int,
+                         train_meta: dict, camera: dict) -> list[dict]:
+    shutil.rmtree(round_dir, ignore_errors=True)  # a round is redone whole if it was interrupted
+    round_dir.mkdir(parents=True)
+    beta = args.dagger_beta * args.dagger_beta_decay ** round_index
+    atomic_write_json(round_dir / "meta.json", {**train_meta, "split": "dagger", "dagger_round": round_index,
+                                                "beta": beta, "dart_noise": 0.0})
+    jobs = [(str(round_dir), round_index, i, beta, args.seed * 1_000_003 + 1_000 * round_index + i)
+            for i in range(args.dagger_episodes)]
+    expert_path = str(run_dir / "expert.pt")
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(args.workers, _dagger_init, (str(checkpoint), train_meta["expert"], expert_path, camera, args.dagger_max_steps)) as pool:
+        results = list(tqdm(pool.imap(_dagger_job, jobs), total=len(jobs), desc=f"[dagger] round {round_index} (beta {beta:.2f})"))
+    return results
+
+
+def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: float) -> dict | None:
+    """The newest rounds' tuples, at most args.dagger_max_tuples (the oldest episodes are dropped)."""
+    parts, count = [], 0
+    for round_dir in reversed(round_dirs):
+        if count >= args.dagger_max_tuples:
+            break
+        data = EpisodeDataset(round_dir)
+        part = load_tuples(data, args.modality, args.view)
+        part["z_teacher"] = teacher_embeddings(teacher, data, max_depth) if teacher is not None else None
+        parts.insert(0, part)
+        count += len(data)
+    if not parts:
+        return None
+    tuples = concat_tuples(parts)
+    excess = len(tuples["action"]) - args.dagger_max_tuples
+    if excess > 0:  # cut at the first episode start at or after `excess`
+        starts = np.unique(tuples["episode_start"])
+        cut = int(starts[starts >= excess][0]) if (starts >= excess).any() else len(tuples["action"])
+        tuples = {k: (None if v is None else v[cut:]) for k, v in tuples.items()}
+        tuples["episode_start"] = tuples["episode_start"] - cut
+    return tuples
+
+
+# ----------------------------------------------------------------------------------------------
+def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict, teacher_info, progress: dict,
+                 metrics: dict):
+    save_checkpoint(path, {
+        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model_args": {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
+                       "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window},
+        "args": dataclasses.asdict(args), "dataset": dataset_fields, "teacher": teacher_info,
+        "progress": progress, "metrics": metrics})
+
+
+def check_args(args: Args) -> None:
+    for name, value, allowed in (("modality", args.modality, ("rgb", "depth")), ("view", args.view, ("single", "omni")),
+                                 ("kd", args.kd, ("infonce", "none"))):
+        if value not in allowed:
+            raise SystemExit(f"error: --{name} {value!r} is not one of {allowed}")
+    if args.window < 1 or args.batch_size < 2:
+        raise SystemExit(f"error: --window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
+
+
+def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path: Path):
+    """The frozen teacher, after checking it was trained on images like these and has z1 = z2's size."""
+    ckpt = load_checkpoint(path, "teacher", "train_teacher.py (needed by --kd infonce; or pass --kd none)")
+    for key in TEACHER_FIELDS:
+        if ckpt["dataset"].get(key) != dataset_fields[key]:
+            raise ValueError(f"teacher {path} was trained on {key} = {ckpt['dataset'].get(key)!r}, but the "
+                             f"student's data {meta_path} has {key} = {dataset_fields[key]!r}")
+    if ckpt["model_args"]["z_dim"] != args.z_dim:
+        raise ValueError(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
+                         f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
+    teacher = load_teacher(path)
+    for p in teacher.parameters():
+        p.requires_grad_(False)  # frozen while the student trains
+    return teacher, {"path": str(path), "model_args": ckpt["model_args"], "metrics": {
+        k: ckpt["metrics"].get(k) for k in ("ae_train", "ae_test")}}
+
+
+if __name__ == "__main__":
+    args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    check_args(args)
+    name = args.name or f"{args.modality}_{args.view}_{args.kd}"
+    run_dir = Path(args.run_dir)
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.torch_threads)
+    train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
+    dataset_fields = {k: train_data.meta[k] for k in DATASET_FIELDS}
+    camera_meta = train_data.meta["camera"]
+    max_depth = camera_meta["max_depth_m"]
+    camera = {"width": train_data.meta["image_width"], "height": train_data.meta["image_height"],
+              "hfov_deg": camera_meta["hfov_deg"], "mount_height": camera_meta["mount_height_m"],
+              "near": camera_meta["near_m"], "max_depth": max_depth}
+    teacher, teacher_info = None, None
+    if args.kd == "infonce":
+        teacher, teacher_info = load_checked_teacher(run_dir / "teacher.pt", args, dataset_fields,
+                                                     run_dir / "data" / "train" / "meta.json")
+        if args.modality != "rgb" or args.view != "single":
+            print(f"[student] note: --kd infonce with {args.modality}/{args.view}: the {args.modality} {args.view}-view "
+                  f"student's z2 is aligned with the omni depth teacher's z1 (not a row of the paper's tables)")
+    atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))
+    print(args_table(args))
+
+    # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
+    train = load_tuples(train_data, args.modality, args.view)
+    test = load_tuples(test_data, args.modality, args.view)
+    if teacher is not None:
+        t0 = time.time()
+        train["z_teacher"] = teacher_embeddings(teacher, train_data, max_depth)
+        print(f"[student] cached teacher z1 for {len(train_data)} tuples in {time.time() - t0:.0f} s")
+    n_offline = min(len(train_data), args.max_train_samples) if args.max_train_samples else len(train_data)
+    steps_per_epoch = n_offline // args.batch_size + (n_offline % args.batch_size >= 2)  # a last batch of 1 is skipped
+    total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * args.dagger_steps
+
+    model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
+                          args.pretrained or None)
+    # Two learning rates (paper IV-A): one for the encoder, one for the goal MLP, LSTM and action MLP.
+    head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
+    optimizer = torch.optim.Adam([{"params": model.encoder.parameters(), "lr": args.lr_encoder},
+                                  {"params": head, "lr": args.lr_head}])
+    last_path, log_path = run_dir / f"{name}_last.pt", run_dir / f"{name}_log.csv"
+    dagger_root = run_dir / "dagger" / name
+    progress = {"epochs_done": 0, "rounds_done": 0, "step": 0}
+    history, dagger_stats = [], []
+    if args.resume:
+        ckpt = load_checkpoint(last_path, "student", "train_student.py")
+        for key in DATASET_FIELDS:
+            if ckpt["dataset"][key] != dataset_fields[key]:
+                raise ValueError(f"--resume: {last_path} was trained on {key} = {ckpt['dataset'][key]!r}, but "
+                                 f"{run_dir / 'data' / 'train' / 'meta.json'} has {key} = {dataset_fields[key]!r}")
+        saved_model_args = ckpt["model_args"]
+        if saved_model_args["modality"] != args.modality or saved_model_args["view"] != args.view:
+            raise ValueError(f"--resume: {last_path} is a {saved_model_args['modality']}/{saved_model_args['view']} "
+                             f"student, but this run asks for {args.modality}/{args.view}")
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        progress, history, dagger_stats = ckpt["progress"], ckpt["metrics"]["history"], ckpt["metrics"]["dagger"]
+        print(f"[student] resumed from {last_path}: {progress}")
+    elif log_path.exists():
+        log_path.unlink()  # a fresh run starts a fresh log
+
+    log_file = open(log_path, "a", newline="")
+    log = csv.writer(log_file)
+    if progress["step"] == 0:
+        log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con"])
+
+    def train_steps(tuples: dict, order: np.ndarray, phase: str) -> float:
+        """ALGO LOGIC: one optimizer step per batch of `order` (Eq. 3); returns the mean loss."""
+        losses = []
+        bar = tqdm(range(0, len(order), args.batch_size), desc=f"[student] {phase}")
+        for start in bar:
+            idx = order[start:start + args.batch_size]
+            if len(idx) < 2:
+                continue  # a contrastive batch needs negatives
+            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth)
+            action_pred, z_student = model(frames, goals)
+            loss_act = F.mse_loss(action_pred, action)  # Eq. 4 on normalized actions
+            lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)
+            loss_con = torch.zeros(())
+            if args.kd == "infonce":
+                exclude = near_pairs(torch.from_numpy(tuples["pose"][idx]), torch.from_numpy(tuples["layout"][idx]),
+                                     args.negative_radius)
+                loss_con = info_nce(z_teacher, z_student, args.tau, exclude)  # Eq. 5
+            loss = args.lambda_act * loss_act + (lambda_con * loss_con if args.kd == "infonce" else 0.0)
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"[student] loss is {loss.item()} at step {progress['step']} ({phase}); the last "
+                                   f"checkpoint {last_path} is intact (lower --lr-encoder/--lr-head)")
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            log.writerow([progress["step"], phase, f"{lambda_con:.6f}" if args.kd == "infonce" else "",
+                          f"{loss.item():.6f}", f"{loss_act.item():.6f}", f"{loss_con.item():.6f}"])
+            progress["step"] += 1
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", act=f"{loss_act.item():.4f}", lambda1=f"{lambda_con:.2f}")
+        log_file.flush()
+        return float(np.mean(losses)) if losses else float("nan")
+
+    def checkpoint(path: Path, metrics: dict | None = None):
+        save_student(path, model, optimizer, args, dataset_fields, teacher_info, progress,
+                     {"history": history, "dagger": dagger_stats, **(metrics or {})})
+
+    started = time.time()
+    for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
+        order = np.random.default_rng([args.seed, epoch]).permutation(len(train_data))[:n_offline]
+        t0 = time.time()
+        loss = train_steps(train, order, f"epoch {epoch}")
+        history.append({"phase": f"epoch {epoch}", "step": progress["step"], "train_loss": loss,
+                        "samples_per_s": len(order) / (time.time() - t0),
+                        "ae_test": action_error(model, test, args.window, max_depth)})
+        print(f"[student] {history[-1]}")
+        progress["epochs_done"] = epoch + 1
+        checkpoint(last_path)
+
+    round_dirs = [dagger_root / f"round_{k}" for k in range(progress["rounds_done"])]
+    if progress["rounds_done"] < args.dagger_rounds:
+        checkpoint(last_path)  # the student that drives the next round
+    for k in range(progress["rounds_done"], args.dagger_rounds):  # DAgger (paper IV-A)
+        round_dir = dagger_root / f"round_{k}"
+        results = collect_dagger_round(args, run_dir, last_path, round_dir, k, train_data.meta, camera)
+        round_dirs.append(round_dir)
+        dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
+        aggregated = concat_tuples([train, dagger])
+        order = np.random.default_rng([args.seed, 1_000 + k]).integers(0, len(aggregated["action"]),
+                                                                       args.dagger_steps * args.batch_size)
+        loss = train_steps(aggregated, order, f"dagger round {k}")
+        events = [r["event"] for r in results]
+        dagger_stats.append({"round": k, "beta": args.dagger_beta * args.dagger_beta_decay ** k,
+                             "episodes": len(results), "tuples_added": int(sum(r["steps"] for r in results)),
+                             "student_step_fraction": sum(r["student_steps"] for r in results) / max(sum(r["steps"] for r in results), 1),
+                             "success_rate": events.count("success") / len(events),
+                             "collision_rate": events.count("collision") / len(events),
+                             "dagger_tuples_in_memory": len(dagger["action"])})
+        history.append({"phase": f"dagger round {k}", "step": progress["step"], "train_loss": loss,
+                        "ae_test": action_error(model, test, args.window, max_depth)})
+        print(f"[student] {dagger_stats[-1]} {history[-1]}")
+        progress["rounds_done"] = k + 1
+        checkpoint(last_path)
+    log_file.close()
+
+    final_lambda = lambda_con_at(progress["step"] - 1, total_steps, args.lambda_con_start, args.lambda_con_end)
+    metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd,
+               "ae_train": action_error(model, train, args.window, max_depth),
+               "ae_test": action_error(model, test, args.window, max_depth),
+               "final_lambda_con": final_lambda if args.kd == "infonce" else None,
+               "total_steps": progress["step"], "train_tuples": len(train_data), "test_tuples": len(test_data),
+               "train_minutes_this_run": (time.time() - started) / 60, "history": history, "dagger": dagger_stats,
+               "parameters": sum(p.numel() for p in model.parameters()),
+               "encoder_parameters": sum(p.numel() for p in model.encoder.parameters())}
+    checkpoint(run_dir / f"{name}.pt", metrics)
+    atomic_write_json(run_dir / f"{name}_metrics.json", metrics)
+    print(f"[student] {name}: AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f}"
+          + (f", final lambda1 {final_lambda:.3f}" if args.kd == "infonce" else "") + f" -> {run_dir / (name + '.pt')}")
