@@ -1,0 +1,213 @@
+"""The student, its loss (InfoNCE with pose-masked negatives), the lambda1 schedule, DAgger, and
+train_student.py through its CLI on the smoke preset."""
+import csv
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from common.dataset import EpisodeDataset, window_indices
+from common.env import NavEnv, expert_state, step_pose
+from common.expert import PlannerExpert
+from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
+from common.world import CameraModel
+from train_student import dagger_episode_options, dagger_rollout, info_nce, lambda_con_at, near_pairs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_info_nce_equals_cross_entropy_over_cosine_logits():
+    torch.manual_seed(0)
+    z1, z2 = torch.randn(6, 16), torch.randn(6, 16)
+    logits = torch.stack([torch.stack([F.cosine_similarity(z1[i], z2[j], dim=0) for j in range(6)])
+                          for i in range(6)]) / 0.1  # (6, 6), written out pair by pair
+    expected = F.cross_entropy(logits, torch.arange(6))
+    torch.testing.assert_close(info_nce(z1, z2, 0.1), expected)
+    # With a mask: each row's cross entropy over the kept columns only, one row at a time.
+    exclude = torch.zeros(6, 6, dtype=torch.bool)
+    exclude[0, 1] = exclude[0, 2] = exclude[3, 5] = exclude[5, 3] = True
+    rows = []
+    for i in range(6):
+        keep = [j for j in range(6) if not exclude[i, j]]
+        rows.append(F.cross_entropy(logits[i, keep][None], torch.tensor([keep.index(i)])))
+    torch.testing.assert_close(info_nce(z1, z2, 0.1, exclude), torch.stack(rows).mean())
+    # Aligned embeddings with distinct directions give a lower loss than shuffled ones.
+    assert info_nce(z1, z1 * 3.0, 0.1) < info_nce(z1, z1.roll(1, 0), 0.1)
+
+
+def test_near_pairs_excludes_exactly_the_near_same_layout_pairs():
+    rng = np.random.default_rng(0)
+    pose = rng.uniform(-2, 2, (40, 3))
+    pose[1, :2] = pose[0, :2] + [0.2, 0.0]  # certainly near sample 0
+    layout = rng.integers(0, 3, 40)
+    layout[1] = layout[0]
+    mask = near_pairs(torch.from_numpy(pose), torch.from_numpy(layout), 0.5).numpy()
+    for i in range(40):
+        for j in range(40):
+            near = i != j and layout[i] == layout[j] and math.hypot(*(pose[i, :2] - pose[j, :2])) < 0.5
+            assert mask[i, j] == near, (i, j)
+    assert mask[0, 1] and mask[1, 0] and not mask.diagonal().any()
+
+
+def test_lambda1_is_linear_from_0_9_to_0_1():
+    values = [lambda_con_at(s, 11, 0.9, 0.1) for s in range(11)]
+    np.testing.assert_allclose(values, np.linspace(0.9, 0.1, 11))
+    assert lambda_con_at(0, 1, 0.9, 0.1) == 0.9
+
+
+def test_windows_never_cross_episode_boundaries():
+    starts = np.repeat([0, 3, 10], [3, 7, 2])  # episodes of 3, 7 and 2 tuples
+    w = window_indices(starts, np.arange(12), 5)
+    assert w.shape == (12, 5)
+    for i in range(12):
+        expected = [max(k, starts[i]) for k in range(i - 4, i + 1)]
+        assert list(w[i]) == expected and all(starts[k] == starts[i] for k in w[i])
+
+
+def test_preprocessing_lays_views_side_by_side_in_camera_order():
+    rgb = np.random.default_rng(0).integers(0, 256, (2, 3, 4, 5, 7, 3), dtype=np.uint8)  # (B, T, V, H, W, 3)
+    x = preprocess_frames(rgb, "rgb", 6.0)
+    assert x.shape == (2, 3, 3, 5, 28)
+    mean, std = np.array([0.485, 0.456, 0.406]), np.array([0.229, 0.224, 0.225])
+    for view in range(4):
+        expected = (rgb[1, 2, view].astype(np.float64) / 255 - mean) / std  # (H, W, 3)
+        np.testing.assert_allclose(x[1, 2, :, :, 7 * view:7 * (view + 1)].numpy(), expected.transpose(2, 0, 1), atol=1e-5)
+    depth = np.array([[[[[0.0, 3.0, 9.0]]]]], np.float32)  # (1, 1, 1, 1, 3) metres
+    np.testing.assert_allclose(preprocess_frames(depth, "depth", 6.0).numpy().ravel(), [0, 0.5, 1])
+
+
+@pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
+def test_window_policy_equals_the_window_forward(modality, view):
+    """The closed-loop runner (one encoder pass per step, cached embeddings) gives the actions of
+    the whole-window forward on the same frames, including the padded start."""
+    torch.manual_seed(0)
+    model = StudentPolicy(modality, view, z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    rng = np.random.default_rng(1)
+    rgb = rng.integers(0, 256, (6, 4, 16, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.1, 6, (6, 4, 16, 32)).astype(np.float32)
+    goals = rng.normal(size=(6, 2)).astype(np.float32)
+    policy = WindowPolicy(model, 6.0)
+    frames = rgb if modality == "rgb" else depth
+    if view == "single":
+        frames = frames[:, :1]
+    for t in range(6):
+        action = policy.act(rgb[t], depth[t], goals[t])
+        w = window_indices(np.zeros(6, np.int64), [t], 3)[0]
+        with torch.no_grad():
+            expected, _ = model(preprocess_frames(frames[w][None], modality, 6.0), torch.from_numpy(goals[w] / 4.0)[None])
+        np.testing.assert_allclose(action, expected[0].numpy(), atol=1e-5)
+
+
+def test_student_overfits_a_tiny_batch():
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=32, window=3)
+    frames = preprocess_frames(np.random.default_rng(0).integers(0, 256, (8, 3, 1, 16, 32, 3), dtype=np.uint8), "rgb", 6.0)
+    goals, action = torch.randn(8, 3, 2), torch.rand(8, 3) * 1.6 - 0.8
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+    first = None
+    for _ in range(150):
+        loss = F.mse_loss(model(frames, goals)[0], action)
+        first = first if first is not None else loss.item()
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert loss.item() < first / 10
+
+
+def test_dagger_labels_are_the_experts_actions_at_the_visited_states():
+    torch.manual_seed(0)
+    camera = CameraModel(32, 16)
+    env = NavEnv(obs_mode="images", camera=camera, max_steps=25)
+    policy = WindowPolicy(StudentPolicy("rgb", "single", z_dim=16, goal_dim=8, hidden=16, window=3), camera.max_depth)
+    arrays, result = dagger_rollout(env, PlannerExpert(), policy, dagger_episode_options(0, 1), beta=0.3, seed=7)
+    env.close()
+    assert result["steps"] == len(arrays["action"]) and 0 < result["student_steps"] < result["steps"]
+    reference = PlannerExpert()  # a fresh expert, asked again at every recorded pose
+    layout = env.layout
+    reference.reset(layout)
+    for t in range(result["steps"]):
+        pose, goal = arrays["pose"][t], arrays["goal_world"][t]
+        state = expert_state(pose, goal, layout.goal.velocity(t / 10.0), layout)
+        np.testing.assert_allclose(arrays["state"][t], state, atol=1e-6)
+        np.testing.assert_allclose(arrays["action"][t], reference.act(state, pose, goal), atol=1e-6)
+        if t + 1 < result["steps"]:  # the visited states follow the executed (mixed) actions (stored as float32)
+            np.testing.assert_allclose(arrays["pose"][t + 1], step_pose(pose, arrays["executed_action"][t], 0.1), atol=1e-4)
+    student_driven = np.any(np.abs(arrays["executed_action"] - arrays["action"]) > 1e-6, axis=1)
+    assert student_driven.sum() == result["student_steps"]
+
+
+# ------------------------------------------------------------------------------------------------
+# The CLI on the smoke preset.
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run = tmp_path_factory.mktemp("student") / "run"
+    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]), ("train_teacher.py", [])):
+        out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
+                             cwd=ROOT, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr[-2000:]
+    return run
+
+
+def train(run, *extra):
+    return subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run),
+                           *extra], cwd=ROOT, capture_output=True, text=True)
+
+
+@pytest.mark.parametrize("modality", ["rgb", "depth"])
+@pytest.mark.parametrize("view", ["single", "omni"])
+@pytest.mark.parametrize("kd", ["infonce", "none"])
+def test_cli_trains_every_row(run_dir, modality, view, kd):
+    name = f"{modality}_{view}_{kd}"
+    dagger = [] if (modality, view) == ("rgb", "single") else ["--dagger-rounds", "0"]  # DAgger once per kd
+    out = train(run_dir, "--modality", modality, "--view", view, "--kd", kd, *dagger)
+    assert out.returncode == 0, out.stderr[-2000:]
+    metrics = json.loads((run_dir / f"{name}_metrics.json").read_text())
+    assert metrics["ae_train"] >= 0 and metrics["ae_test"] >= 0
+    model, ckpt = load_student(run_dir / f"{name}.pt")
+    assert (model.modality, model.view, model.window) == (modality, view, 5)
+    assert ckpt["dataset"]["image_width"] == 32 and (ckpt["teacher"] is None) == (kd == "none")
+    with open(run_dir / f"{name}_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == list(range(metrics["total_steps"]))
+    if kd == "infonce":
+        assert float(rows[0]["lambda_con"]) == pytest.approx(0.9) and float(rows[-1]["lambda_con"]) == pytest.approx(0.1)
+        assert metrics["final_lambda_con"] == pytest.approx(0.1)
+    if not dagger:
+        assert metrics["dagger"][0]["episodes"] == 2 and metrics["dagger"][0]["tuples_added"] > 0
+        data = EpisodeDataset(run_dir / "dagger" / name / "round_0")  # the rollouts, in the dataset format
+        assert len(data) == metrics["dagger"][0]["tuples_added"]
+
+
+def test_cli_resume_continues_the_schedule(run_dir):
+    out = train(run_dir, "--name", "resumed", "--dagger-rounds", "0", "--epochs", "1")
+    assert out.returncode == 0, out.stderr[-2000:]
+    out = train(run_dir, "--name", "resumed", "--dagger-rounds", "1", "--epochs", "1", "--resume")
+    assert out.returncode == 0, out.stderr[-2000:]
+    metrics = json.loads((run_dir / "resumed_metrics.json").read_text())
+    assert [h["phase"] for h in metrics["history"]] == ["epoch 0", "dagger round 0"]
+    with open(run_dir / "resumed_log.csv") as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == list(range(metrics["total_steps"]))
+
+
+def test_bad_teachers_are_named(run_dir, tmp_path):
+    out = train(run_dir, "--z-dim", "32", "--dagger-rounds", "0")
+    assert out.returncode != 0 and "z1 of dimension 64" in out.stderr and "--z-dim is 32" in out.stderr
+    empty = tmp_path / "no_teacher"
+    (empty / "data").mkdir(parents=True)
+    for split in ("train", "test"):
+        (empty / "data" / split).symlink_to(run_dir / "data" / split)
+    out = train(empty, "--dagger-rounds", "0")
+    assert out.returncode != 0 and "teacher.pt does not exist" in out.stderr and "--kd none" in out.stderr
+    ckpt = torch.load(run_dir / "teacher.pt", weights_only=True)
+    ckpt["dataset"]["image_width"] = 999
+    torch.save(ckpt, empty / "teacher.pt")
+    out = train(empty, "--dagger-rounds", "0")
+    assert out.returncode != 0 and "image_width = 999" in out.stderr and "image_width = 32" in out.stderr
+    assert train(empty, "--kd", "none", "--dagger-rounds", "0").returncode == 0  # no teacher needed without KD
