@@ -203,6 +203,7 @@ def episode_options(scene: str, index: int) -> dict:
 def run_episode(env: NavEnv, driver, options: dict) -> dict:
     obs, info = env.reset(seed=0, options=options)
     driver.reset(env.layout)
+    start, goal_start = info["pose"].copy(), info["goal"].copy()  # what this policy was given (pairing)
     poses, policy_ms = [info["pose"][:2].copy()], []
     while True:
         t0 = time.perf_counter()
@@ -214,7 +215,8 @@ def run_episode(env: NavEnv, driver, options: dict) -> dict:
             break
     return {"event": info["event"], "collision": info["collision"], "steps": info["step"],
             "time_to_goal": info["step"] / 10.0 if info["event"] == "success" else None,
-            "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses)}
+            "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses),
+            "start": start, "goal_start": goal_start}
 
 
 _WORKER = {}
@@ -400,7 +402,7 @@ def plot_trajectories(episodes: list[tuple[str, dict, dict]], path: Path) -> Non
         for name, (xy, event) in paths.items():
             ax.plot(xy[:, 0], xy[:, 1], lw=2, label=f"{name} ({event})")
         ax.set(xlim=(-ARENA_HALF, ARENA_HALF), ylim=(-ARENA_HALF, ARENA_HALF), aspect="equal", title=title)
-        ax.legend(fontsize=7, loc="lower left")
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.08), ncol=2)
     save_figure(fig, path)
 
 
@@ -617,11 +619,13 @@ if __name__ == "__main__":
                                       "paper": PAPER_ROWS.get((p["modality"], p["view"], p["kd"]))} for n, p in described.items()]}}
     buffer = io.StringIO()
     writer = csv.writer(buffer)
-    writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "event", "steps", "distance_moved", "time_to_goal"])
+    writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "start_x", "start_y", "start_yaw",
+                     "goal_x", "goal_y", "event", "steps", "distance_moved", "time_to_goal"])
     for (name, scene, i), r in sorted(episodes.items()):
         o = episode_options(scene, i)
-        writer.writerow([name, scene, i, o["layout_seed"], o["goal_mode"], r["event"], r["steps"],
-                         f"{r['distance_moved']:.3f}", r["time_to_goal"]])
+        writer.writerow([name, scene, i, o["layout_seed"], o["goal_mode"], *(f"{v:.6f}" for v in r["start"]),
+                         *(f"{v:.6f}" for v in r["goal_start"]), r["event"], r["steps"], f"{r['distance_moved']:.3f}",
+                         r["time_to_goal"]])
     atomic_write_bytes(eval_dir / "episodes.csv", buffer.getvalue().encode())
     atomic_write_json(eval_dir / "results.json", results)
     report = write_report(results, eval_dir / "REPORT.md")
