@@ -1,0 +1,72 @@
+"""Exported policies driven through ONNX Runtime, as a robot would run them (export_onnx.py writes
+the files; evaluate.py --backend onnx and the export's closed-loop check drive them).
+
+The student runs in its streaming form: per control step one pass of `<name>_encoder[_fp16].onnx`
+on the newest preprocessed frame (1, C, H, V*W) -> (1, V*D), then `<name>_head[_fp16].onnx` on the
+cached embeddings and goals of the last T steps (1, T, V*D), (1, T, 2) -> action (1, 3), z2. The
+teacher is one model, `teacher[_fp16].onnx`: omni depth (1, 1, H, 4W), goal (1, 2) -> action, z1.
+Inputs and outputs are float32 in every precision; preprocessing is `common.student` /
+`common.teacher`'s, in numpy/torch on the robot side.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from common.student import preprocess_frames, select_views
+from common.teacher import preprocess_goal, preprocess_omni_depth
+from common.world import to_omni
+
+
+def ort_session(path, threads: int = 1, providers=None):
+    import onnxruntime as ort
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ONNX model {path} does not exist (run export_onnx.py first)")
+    options = ort.SessionOptions()
+    options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
+
+
+def suffix(precision: str) -> str:
+    if precision not in ("fp32", "fp16"):
+        raise ValueError(f"precision {precision!r} is not one of ('fp32', 'fp16')")
+    return "" if precision == "fp32" else "_fp16"
+
+
+class OnnxStudentPolicy:
+    """Same interface as common.student.WindowPolicy: reset(); act(rgb, depth, goal_local) -> (3,)."""
+
+    def __init__(self, export_dir, name: str, modality: str, view: str, window: int, max_depth: float,
+                 precision: str = "fp32", threads: int = 1):
+        export_dir = Path(export_dir)
+        self.encoder = ort_session(export_dir / f"{name}_encoder{suffix(precision)}.onnx", threads)
+        self.head = ort_session(export_dir / f"{name}_head{suffix(precision)}.onnx", threads)
+        self.modality, self.view, self.window, self.max_depth = modality, view, window, max_depth
+        self.reset()
+
+    def reset(self) -> None:
+        self.embeddings, self.goals = [], []
+
+    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+        views = select_views(rgb if self.modality == "rgb" else depth, self.modality, self.view)
+        frame = preprocess_frames(views[None, None], self.modality, self.max_depth)[:, 0].numpy()  # (1, C, H, V*W)
+        embedding = self.encoder.run(None, {"frame": frame})[0]  # (1, V*D)
+        goal = preprocess_goal(goal_local).numpy()  # (1, 2)
+        if not self.embeddings:
+            self.embeddings, self.goals = [embedding] * self.window, [goal] * self.window
+        self.embeddings, self.goals = self.embeddings[1:] + [embedding], self.goals[1:] + [goal]
+        action = self.head.run(None, {"frame_embeddings": np.stack(self.embeddings, 1), "goals": np.stack(self.goals, 1)})[0]
+        return action[0].astype(np.float32)
+
+
+class OnnxTeacherPolicy:
+    def __init__(self, export_dir, max_depth: float, precision: str = "fp32", threads: int = 1):
+        self.session = ort_session(Path(export_dir) / f"teacher{suffix(precision)}.onnx", threads)
+        self.max_depth = max_depth
+
+    def act(self, depth: np.ndarray, goal_local) -> np.ndarray:
+        omni = preprocess_omni_depth(to_omni(depth), self.max_depth).numpy()  # (1, 1, H, 4W)
+        action = self.session.run(None, {"omni_depth": omni, "goal": preprocess_goal(goal_local).numpy()})[0]
+        return action[0].astype(np.float32)

@@ -1,0 +1,360 @@
+"""Stage 5: export the student (and, with flags, the teacher and baselines) to ONNX in FP32 and FP16,
+check parity against torch on real samples, and time them as the paper does (mean and p99; Table III).
+
+    python export_onnx.py --run-dir runs/cpu                    # ours (rgb_single_infonce)
+    python export_onnx.py --run-dir runs/cpu --all              # every student and the teacher
+
+Reads:  runs/NAME/<name>.pt, teacher.pt, data/test/ (real samples for the parity check).
+Writes: runs/NAME/export/<name>_window[_fp16].onnx   the whole policy: frames (1, T, C, H, V*W),
+                                                     goals (1, T, 2) -> action (1, 3), z (1, z_dim)
+        export/<name>_encoder[_fp16].onnx  the streaming form's per-step part: frame (1, C, H, V*W) -> (1, V*D)
+        export/<name>_head[_fp16].onnx     its LSTM + MLPs: frame_embeddings (1, T, V*D), goals (1, T, 2)
+        export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goal (1, 2) -> action, z1
+        export/latency.json, export/REPORT.md (parity and latency tables)
+Next:   python evaluate.py --run-dir runs/NAME --backend onnx   (the closed loop through ONNX Runtime)
+
+FP16 in the TensorRT manner: the weights and all compute in half precision (a half copy of the
+model, exported), with Cast nodes at the edges so inputs and outputs stay float32 and the robot-side
+code is unchanged. Inputs are preprocessed (common.student.preprocess_frames, preprocess_goal).
+On this project's CPUs FP16 is slower than FP32 (no half-precision arithmetic units): the FP16
+files are for GPUs, where the TensorRT execution provider builds an FP16 engine from them if
+onnxruntime-gpu with TensorRT is installed. Every file is written to a temporary name, checked
+by onnx.checker and against torch, and only then renamed into place: a failed export leaves no
+.onnx behind.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib.util
+import os
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from common.cli import args_table, parse_args
+from common.dataset import EpisodeDataset, window_indices
+from common.io import atomic_write_bytes, atomic_write_json
+from common.onnx_policy import ort_session
+from common.student import load_student, preprocess_frames, select_views
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
+
+MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17
+
+
+@dataclass
+class Args:
+    run_dir: str = "runs/cpu"
+    """the run directory: reads <name>.pt, writes export/"""
+    preset: str = "cpu"
+    policies: tuple[str, ...] = ("rgb_single_infonce",)
+    """students to export by name (<name>.pt) and/or 'teacher'"""
+    all: bool = False
+    """export every student in the run directory and the teacher"""
+    opset: int = 18
+    """ONNX opset (>= 17)"""
+    parity_samples: int = 64
+    """real test-split samples compared between ONNX Runtime and torch"""
+    fp32_tolerance: float = 1e-4
+    """max |action_onnx - action_torch| for FP32 (normalized actions in [-1, 1])"""
+    fp16_tolerance: float = 1e-2
+    """the same for FP16: half precision has a 2^-11 ~ 5e-4 relative step, and errors add up over the
+    encoder, LSTM and MLP; 1e-2 is 0.5% of the action range"""
+    latency_runs: int = 1000
+    """timed runs per model and backend, batch 1, after the warm-up"""
+    warmup_runs: int = 50
+    threads: int = 2
+    """intra-op threads for torch and ONNX Runtime (recorded)"""
+
+
+PRESETS = {"smoke": dict(parity_samples=8, latency_runs=30, warmup_runs=5), "cpu": dict(), "paper": dict()}
+
+
+class FrameEncoder(nn.Module):
+    """The streaming form's per-step part: one preprocessed frame -> its embedding."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, frame):  # (1, C, H, V*W) -> (1, V*D)
+        return self.student.encode_frames(frame)
+
+
+class WindowHead(nn.Module):
+    """The streaming form's head: the LSTM and MLPs over the cached embeddings of the last T frames."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, frame_embeddings, goals):  # (1, T, V*D), (1, T, 2) -> (1, 3), (1, z)
+        return self.student.head(frame_embeddings, goals)
+
+
+class HalfPrecision(nn.Module):
+    """A half-precision copy of `module` with float32 inputs and outputs (Casts at the edges)."""
+
+    def __init__(self, module):
+        super().__init__()
+        self.inner = copy.deepcopy(module).half()
+
+    def forward(self, *inputs):
+        outputs = self.inner(*(x.half() for x in inputs))
+        return outputs.float() if torch.is_tensor(outputs) else tuple(out.float() for out in outputs)
+
+
+def export(module: nn.Module, inputs: tuple, input_names, output_names, path: Path, opset: int) -> Path:
+    """torch.onnx.export (the dynamo exporter) into a temporary file next to `path`, then
+    onnx.checker; returns the temporary file (renamed into place once parity holds)."""
+    import onnx
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        program = torch.onnx.export(module.eval(), inputs, dynamo=True, opset_version=opset, input_names=input_names,
+                                    output_names=output_names, verbose=False)
+        program.save(str(tmp), external_data=False)
+        onnx.checker.check_model(str(tmp), full_check=True)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return tmp
+
+
+def timing(fn, runs: int, warmup: int) -> dict:
+    for _ in range(warmup):
+        fn()
+    times = np.empty(runs)
+    for i in range(runs):
+        t0 = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - t0
+    ms = 1000 * times
+    return {"mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+            "runs": runs}
+
+
+def gpu_providers() -> list[str]:
+    import onnxruntime as ort
+    return [p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider") if p in ort.get_available_providers()]
+
+
+def student_samples(data: EpisodeDataset, model, count: int, max_depth: float):
+    """Real windows from the test split: frames (N, T, C, H, V*W), goals (N, T, 2)."""
+    picks = np.linspace(0, len(data) - 1, count).round().astype(int)
+    windows = window_indices(data.tuple_episode_start, picks, model.window)  # (N, T)
+    frames, goals = [], []
+    for w in windows:
+        rgb, depth = zip(*(data.views(int(k)) for k in w))
+        views = select_views(np.stack(rgb) if model.modality == "rgb" else np.stack(depth), model.modality, model.view)
+        frames.append(preprocess_frames(views[None], model.modality, max_depth)[0])
+        goals.append(preprocess_goal(data.goal_local[w]))
+    return torch.stack(frames), torch.stack(goals)
+
+
+def check_parity(label: str, onnx_out: np.ndarray, torch_out: np.ndarray, bound: float) -> dict:
+    diff = np.abs(onnx_out - torch_out)  # (N, 3)
+    worst = np.unravel_index(int(diff.argmax()), diff.shape)
+    row = {"max_abs_diff": float(diff.max()), "mean_abs_diff": float(diff.mean()), "bound": bound,
+           "worst_sample": int(worst[0]), "worst_component": ["vx", "vy", "omega"][worst[1]]}
+    print(f"[export] parity {label}: max |onnx - torch| = {row['max_abs_diff']:.2e} (sample {row['worst_sample']}, "
+          f"{row['worst_component']}; bound {bound:g})")
+    if not row["max_abs_diff"] <= bound:
+        raise RuntimeError(f"[export] parity failure for {label}: max |action_onnx - action_torch| = "
+                           f"{row['max_abs_diff']:.3e} > {bound:g} at sample {row['worst_sample']}; nothing was written")
+    return row
+
+
+def run_all(session, feeds: list[dict]) -> np.ndarray:
+    return np.concatenate([session.run(["action"], f)[0] for f in feeds])
+
+
+def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float,
+                   latency_rows: list) -> dict:
+    model, ckpt = load_student(path)
+    frames, goals = student_samples(test, model, args.parity_samples, max_depth)  # (N, T, C, H, VW), (N, T, 2)
+    n, t = frames.shape[:2]
+    with torch.no_grad():
+        torch_action = model(frames, goals)[0].numpy()
+        embeddings = model.encode_frames(frames.reshape(n * t, *frames.shape[2:])).reshape(n, t, -1)  # (N, T, V*D)
+    window_in, frame_in = (frames[:1], goals[:1]), (frames[:1, 0],)
+    head_in = (embeddings[:1], goals[:1])
+    forms = {  # form: (module, example inputs, input names)
+        "window": (model, window_in, ["frames", "goals"]),
+        "encoder": (FrameEncoder(model), frame_in, ["frame"]),
+        "head": (WindowHead(model), head_in, ["frame_embeddings", "goals"]),
+    }
+    tmp, parity = {}, {}
+    try:
+        for form, (module, inputs, names) in forms.items():
+            outputs = ["embedding"] if form == "encoder" else ["action", "z"]
+            for precision in ("fp32", "fp16"):
+                final = out_dir / f"{name}_{form}{'' if precision == 'fp32' else '_fp16'}.onnx"
+                tmp[final] = export(module if precision == "fp32" else HalfPrecision(module), inputs, names, outputs,
+                                    final, args.opset)
+        sessions = {f.name: ort_session(p, args.threads) for f, p in tmp.items()}
+        for precision, sfx, bound in (("fp32", "", args.fp32_tolerance), ("fp16", "_fp16", args.fp16_tolerance)):
+            window = sessions[f"{name}_window{sfx}.onnx"]
+            encoder, head = sessions[f"{name}_encoder{sfx}.onnx"], sessions[f"{name}_head{sfx}.onnx"]
+            window_action = run_all(window, [{"frames": frames[i:i + 1].numpy(), "goals": goals[i:i + 1].numpy()}
+                                             for i in range(n)])
+            parity[f"window_{precision}"] = check_parity(f"{name} window {precision}", window_action, torch_action, bound)
+            streamed = []  # the streaming form: T encoder passes, then the head on the cached embeddings
+            for i in range(n):
+                cached = np.stack([encoder.run(None, {"frame": frames[i, k:k + 1].numpy()})[0][0] for k in range(t)])[None]
+                streamed.append(head.run(["action"], {"frame_embeddings": cached, "goals": goals[i:i + 1].numpy()})[0])
+            streamed = np.concatenate(streamed)
+            parity[f"streaming_{precision}"] = check_parity(f"{name} streaming {precision}", streamed, torch_action, bound)
+            parity[f"streaming_vs_window_{precision}"] = float(np.abs(streamed - window_action).max())
+    except BaseException:
+        for p in tmp.values():
+            p.unlink(missing_ok=True)
+        raise
+    for final, p in tmp.items():
+        os.replace(p, final)
+
+    # Latency, batch 1: the window model, one streaming control step, and the encoder alone.
+    f_window = {"frames": frames[:1].numpy(), "goals": goals[:1].numpy()}
+    f_frame = {"frame": frames[:1, -1].numpy()}
+    f_head = {"frame_embeddings": embeddings[:1].numpy(), "goals": goals[:1].numpy()}
+    torch.set_num_threads(args.threads)
+    with torch.no_grad():
+        torch_forms = {"window": lambda: model(*window_in),
+                       "streaming step": lambda: model.head(torch.cat([embeddings[:1, 1:], model.encode_frames(frame_in[0])[:, None]], 1), goals[:1]),
+                       "encoder": lambda: model.encode_frames(frame_in[0])}
+        for form, fn in torch_forms.items():
+            latency_rows.append({"policy": name, "form": form, "backend": "torch eager", "precision": "fp32",
+                                 **timing(fn, args.latency_runs, args.warmup_runs)})
+    for provider in ["CPUExecutionProvider"] + gpu_providers():
+        for precision, sfx in (("fp32", ""), ("fp16", "_fp16")):
+            options = None
+            if provider == "TensorrtExecutionProvider":  # TensorRT builds its engine, in FP16 for the FP16 file
+                options = [(provider, {"trt_fp16_enable": precision == "fp16"})]
+            mk = lambda f: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", args.threads, options or [provider])  # noqa: E731
+            window, encoder, head = mk("window"), mk("encoder"), mk("head")
+            forms_ort = {"window": lambda: window.run(None, f_window),
+                         "streaming step": lambda: (encoder.run(None, f_frame), head.run(None, f_head)),
+                         "encoder": lambda: encoder.run(None, f_frame)}
+            for form, fn in forms_ort.items():
+                latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
+                                     "precision": precision, **timing(fn, args.latency_runs, args.warmup_runs)})
+    return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
+            "files": sorted(p.name for p in tmp)}
+
+
+def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float, latency_rows: list) -> dict:
+    teacher = load_teacher(path)
+    picks = np.linspace(0, len(test) - 1, args.parity_samples).round().astype(int)
+    depth = preprocess_omni_depth(np.stack([test.omni_depth(int(i)) for i in picks]), max_depth)  # (N, 1, H, 4W)
+    goal = preprocess_goal(test.goal_local[picks])  # (N, 2)
+    with torch.no_grad():
+        torch_action = teacher(depth, goal)[0].numpy()
+    tmp, parity = {}, {}
+    try:
+        for precision, bound in (("fp32", args.fp32_tolerance), ("fp16", args.fp16_tolerance)):
+            final = out_dir / f"teacher{'' if precision == 'fp32' else '_fp16'}.onnx"
+            tmp[final] = export(teacher if precision == "fp32" else HalfPrecision(teacher), (depth[:1], goal[:1]),
+                                ["omni_depth", "goal"], ["action", "z"], final, args.opset)
+            session = ort_session(tmp[final], args.threads)
+            onnx_action = run_all(session, [{"omni_depth": depth[i:i + 1].numpy(), "goal": goal[i:i + 1].numpy()}
+                                            for i in range(len(picks))])
+            parity[precision] = check_parity(f"teacher {precision}", onnx_action, torch_action, bound)
+    except BaseException:
+        for p in tmp.values():
+            p.unlink(missing_ok=True)
+        raise
+    for final, p in tmp.items():
+        os.replace(p, final)
+    feeds = {"omni_depth": depth[:1].numpy(), "goal": goal[:1].numpy()}
+    with torch.no_grad():
+        latency_rows.append({"policy": "teacher", "form": "window", "backend": "torch eager", "precision": "fp32",
+                             **timing(lambda: teacher(depth[:1], goal[:1]), args.latency_runs, args.warmup_runs)})
+    for provider in ["CPUExecutionProvider"] + gpu_providers():
+        for precision, sfx in (("fp32", ""), ("fp16", "_fp16")):
+            session = ort_session(out_dir / f"teacher{sfx}.onnx", args.threads, [provider])
+            latency_rows.append({"policy": "teacher", "form": "window", "backend": f"onnxruntime {provider}",
+                                 "precision": precision, **timing(lambda: session.run(None, feeds), args.latency_runs,
+                                                                  args.warmup_runs)})
+    return {"checkpoint": str(path), "parity": parity, "files": sorted(p.name for p in tmp)}
+
+
+def tensorrt_note() -> str:
+    if importlib.util.find_spec("tensorrt") is None or not torch.cuda.is_available():
+        return "TensorRT: not available here (no tensorrt package or no CUDA GPU): no engine built, CPU timings only."
+    if "TensorrtExecutionProvider" not in gpu_providers():
+        return ("TensorRT: the tensorrt package and a GPU are present, but onnxruntime has no TensorRT execution "
+                "provider (install onnxruntime-gpu): no engine built.")
+    return "TensorRT: FP16 engines built and timed through onnxruntime's TensorRT execution provider."
+
+
+def write_report(results: dict, path: Path) -> str:
+    lines = ["# ONNX export", "", f"Command: `{results['command']}`; {results['threads']} threads on {results['cpu']}; "
+             f"onnxruntime {results['onnxruntime']}; opset {results['opset']}.", "", results["tensorrt"], "",
+             "## Parity against torch on real test-split samples (max |action difference|, normalized actions)", "",
+             "| policy | check | max abs diff | bound | worst sample |", "|-|-|-|-|-|"]
+    for name, r in results["policies"].items():
+        for check, p in r["parity"].items():
+            if isinstance(p, dict):
+                lines.append(f"| {name} | {check} | {p['max_abs_diff']:.2e} | {p['bound']:g} | {p['worst_sample']} |")
+            else:
+                lines.append(f"| {name} | {check} (ONNX streaming vs ONNX window) | {p:.2e} | - | - |")
+    lines += ["", f"## Latency, batch 1, {results['latency_runs']} runs after {results['warmup_runs']} warm-up: "
+              "mean (p99) and p50, ms", "",
+              "| policy | form | backend | precision | mean (p99) | p50 |", "|-|-|-|-|-|-|"]
+    for r in results["latency"]:
+        lines.append(f"| {r['policy']} | {r['form']} | {r['backend']} | {r['precision']} | "
+                     f"{r['mean_ms']:.2f} ({r['p99_ms']:.2f}) | {r['p50_ms']:.2f} |")
+    lines += ["", "The paper's encoder times (Jetson, TensorRT FP16) are 16.85 (26.61) ms for Ours-Rnet18 and "
+              "16.51 (26.64) ms for the RGB ResNet-18; 'streaming step' is what a robot pays per control step here."]
+    text = "\n".join(lines) + "\n"
+    atomic_write_bytes(path, text.encode())
+    return text
+
+
+if __name__ == "__main__":
+    import sys
+
+    import onnx
+    import onnxruntime as ort
+    args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    if not MIN_OPSET <= args.opset <= onnx.defs.onnx_opset_version():
+        raise SystemExit(f"error: --opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
+                         f"{onnx.defs.onnx_opset_version()} (the newest this onnx {onnx.__version__} knows)")
+    run_dir = Path(args.run_dir)
+    out_dir = run_dir / "export"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(args.threads)
+    test = EpisodeDataset(run_dir / "data" / "test")
+    max_depth = test.meta["camera"]["max_depth_m"]
+    names = list(args.policies)
+    if args.all:
+        names = [p.stem for p in sorted(run_dir.glob("*.pt")) if p.stem not in ("expert", "teacher", "expert_training")
+                 and not p.stem.endswith("_last")] + ["teacher"]
+    print(args_table(args))
+    latency_rows, exported = [], {}
+    for name in names:
+        path = run_dir / f"{name}.pt"
+        if not path.is_file():
+            raise SystemExit(f"error: {path} does not exist (train it with train_student.py, or pick --policies "
+                             f"from {sorted(p.stem for p in run_dir.glob('*.pt') if not p.stem.endswith('_last'))})")
+        print(f"[export] {name}")
+        exported[name] = (export_teacher(path, args, test, out_dir, max_depth, latency_rows) if name == "teacher" else
+                          export_student(name, path, args, test, out_dir, max_depth, latency_rows))
+    cpu = platform.processor() or platform.machine()
+    if Path("/proc/cpuinfo").is_file():
+        models = [line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")]
+        cpu = models[0] if models else cpu
+    results = {"command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args), "threads": args.threads,
+               "cpu": cpu, "onnxruntime": ort.__version__, "onnx": onnx.__version__, "torch": torch.__version__,
+               "opset": args.opset, "providers": ["CPUExecutionProvider"] + gpu_providers(), "tensorrt": tensorrt_note(),
+               "latency_runs": args.latency_runs, "warmup_runs": args.warmup_runs, "policies": exported,
+               "latency": latency_rows}
+    atomic_write_json(out_dir / "latency.json", results)
+    report = write_report(results, out_dir / "REPORT.md")
+    print(report)
+    print(f"[export] {out_dir / 'REPORT.md'}")
