@@ -44,6 +44,7 @@ from common.env import NavEnv, to_robot_frame
 from common.expert import make_expert
 from common.geometry import ARENA_HALF, DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_layout
 from common.io import atomic_write_bytes, atomic_write_json
+from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
 from common.scenes import TEST_SCENES, TRAIN_SCENES
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
@@ -73,6 +74,11 @@ class Args:
     workers: int = 2
     """rollout processes"""
     torch_threads: int = 2
+    backend: str = "torch"
+    """torch, or onnx: the students and the teacher run through ONNX Runtime from export/ (written by
+    export_onnx.py; results go to eval_onnx/ instead of eval/)"""
+    onnx_precision: str = "fp32"
+    """with --backend onnx: fp32 or fp16 files"""
 
 
 PRESETS = {
@@ -125,6 +131,8 @@ class TeacherDriver:
 
     @torch.no_grad()
     def act(self, obs, info):
+        if isinstance(self.teacher, OnnxTeacherPolicy):
+            return self.teacher.act(obs["depth"], obs["goal"])
         omni = preprocess_omni_depth(to_omni(obs["depth"]), self.max_depth)  # (1, 1, H, 4W)
         return self.teacher(omni, preprocess_goal(obs["goal"]))[0][0].numpy()
 
@@ -132,8 +140,8 @@ class TeacherDriver:
 class StudentDriver:
     obs_mode = "images"
 
-    def __init__(self, model: StudentPolicy, max_depth: float):
-        self.policy = WindowPolicy(model, max_depth)
+    def __init__(self, policy):  # a WindowPolicy (torch) or an OnnxStudentPolicy
+        self.policy = policy
 
     def reset(self, layout):
         self.policy.reset()
@@ -157,12 +165,18 @@ def policy_files(run_dir: Path, names) -> dict[str, Path]:
     return {n: found[n] for n in names}
 
 
-def load_driver(name: str, path: Path, expert_kind: str, max_depth: float):
+def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backend: str = "torch",
+                precision: str = "fp32"):
     if name == "expert":
         return ExpertDriver(make_expert(expert_kind, path))
+    export_dir = path.parent / "export"
     if name == "teacher":
-        return TeacherDriver(load_teacher(path), max_depth)
-    return StudentDriver(load_student(path)[0], max_depth)
+        teacher = load_teacher(path) if backend == "torch" else OnnxTeacherPolicy(export_dir, max_depth, precision)
+        return TeacherDriver(teacher, max_depth)
+    model = load_student(path)[0]
+    if backend == "torch":
+        return StudentDriver(WindowPolicy(model, max_depth))
+    return StudentDriver(OnnxStudentPolicy(export_dir, name, model.modality, model.view, model.window, max_depth, precision))
 
 
 def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dict, meta_path: Path) -> dict:
@@ -222,9 +236,10 @@ def run_episode(env: NavEnv, driver, options: dict) -> dict:
 _WORKER = {}
 
 
-def _worker_init(files: dict, expert_kind: str, camera: dict, max_steps: int):
+def _worker_init(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str, precision: str):
     torch.set_num_threads(1)
     _WORKER.update(files=files, expert_kind=expert_kind, max_depth=camera["max_depth"], drivers={},
+                   backend=backend, precision=precision,
                    envs={mode: NavEnv(obs_mode=mode, camera=CameraModel(**camera), max_steps=max_steps,
                                       scenes=tuple(TRAIN_SCENES) + tuple(TEST_SCENES))
                          for mode in ("state", "images")})
@@ -233,7 +248,8 @@ def _worker_init(files: dict, expert_kind: str, camera: dict, max_steps: int):
 def _episode_job(job):
     name, scene, index = job
     if name not in _WORKER["drivers"]:
-        _WORKER["drivers"][name] = load_driver(name, Path(_WORKER["files"][name]), _WORKER["expert_kind"], _WORKER["max_depth"])
+        _WORKER["drivers"][name] = load_driver(name, Path(_WORKER["files"][name]), _WORKER["expert_kind"],
+                                               _WORKER["max_depth"], _WORKER["backend"], _WORKER["precision"])
     driver = _WORKER["drivers"][name]
     return job, run_episode(_WORKER["envs"][driver.obs_mode], driver, episode_options(scene, index))
 
@@ -536,7 +552,11 @@ def write_report(results: dict, path: Path) -> str:
 if __name__ == "__main__":
     import sys
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
-    run_dir, eval_dir = Path(args.run_dir), Path(args.run_dir) / "eval"
+    if args.backend not in ("torch", "onnx") or args.onnx_precision not in ("fp32", "fp16"):
+        raise SystemExit(f"error: --backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
+                         f"expected torch|onnx and fp32|fp16")
+    run_dir = Path(args.run_dir)
+    eval_dir = run_dir / ("eval" if args.backend == "torch" else "eval_onnx")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.torch_threads)
     meta_path = run_dir / "data" / "train" / "meta.json"
@@ -548,6 +568,15 @@ if __name__ == "__main__":
               "mount_height": cam["mount_height_m"], "near": cam["near_m"], "max_depth": cam["max_depth_m"]}
     files = policy_files(run_dir, args.policies)
     described = {n: describe_policy(n, p, meta["expert"], dataset_fields, meta_path) for n, p in files.items()}
+    if args.backend == "onnx":
+        sfx = "" if args.onnx_precision == "fp32" else "_fp16"
+        for name in files:
+            needed = [f"teacher{sfx}.onnx"] if name == "teacher" else [] if name == "expert" else \
+                [f"{name}_encoder{sfx}.onnx", f"{name}_head{sfx}.onnx"]
+            missing = [f for f in needed if not (run_dir / "export" / f).is_file()]
+            if missing:
+                raise SystemExit(f"error: --backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
+                                 f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
     print(args_table(args))
     scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES),
               "appearance": [f"proc-{s}" for s in args.test_appearance_seeds]}
@@ -558,7 +587,7 @@ if __name__ == "__main__":
     episodes = {}
     ctx = mp.get_context("spawn")
     with ctx.Pool(args.workers, _worker_init, ({n: str(p) for n, p in files.items()}, meta["expert"], camera,
-                                               args.max_steps)) as pool:
+                                               args.max_steps, args.backend, args.onnx_precision)) as pool:
         for job, result in tqdm(pool.imap_unordered(_episode_job, jobs), total=len(jobs), desc="[eval] episodes"):
             episodes[job] = result
 
@@ -593,7 +622,7 @@ if __name__ == "__main__":
     # Embeddings at the same poses under every scene.
     models = {n: (load_teacher(p) if n == "teacher" else load_student(p)[0]) for n, p in files.items() if n != "expert"}
     similarity = {}
-    if models and args.similarity_trajectories > 0:
+    if models and args.similarity_trajectories > 0 and args.backend == "torch":  # analyses of the torch models
         trajectories = expert_trajectories(meta["expert"], files.get("expert", run_dir / "expert.pt"),
                                            args.similarity_trajectories, args.similarity_steps, args.max_steps)
         embeddings = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
@@ -603,7 +632,7 @@ if __name__ == "__main__":
         figures["Embedding similarity across scenes"] = "embedding_similarity.png"
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"}
-    if rgb_students and args.attention_samples > 0:
+    if rgb_students and args.attention_samples > 0 and args.backend == "torch":
         attention_figure(rgb_students, test_data, args.attention_samples, camera["max_depth"], eval_dir / "attention.png")
         figures["Grad-CAM attention on held-out test frames (RGB single-view students)"] = "attention.png"
 

@@ -1,0 +1,113 @@
+"""export_onnx.py: the files pass onnx.checker, FP32/FP16 parity against torch (recomputed here),
+the streaming form equals the window model, the ONNX closed loop takes torch's actions, and a failed
+export leaves no .onnx behind."""
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from common.dataset import EpisodeDataset
+from common.env import NavEnv
+from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy, ort_session
+from common.student import WindowPolicy, load_student
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
+from common.world import CameraModel, to_omni
+from export_onnx import student_samples
+
+ROOT = Path(__file__).resolve().parents[1]
+NAME = "rgb_single_infonce"
+
+
+def run(script, run_dir, *extra):
+    return subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run_dir), *extra],
+                          cwd=ROOT, capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("export") / "run"
+    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]), ("train_teacher.py", []),
+                          ("train_student.py", ["--dagger-rounds", "0"]), ("export_onnx.py", ["--policies", NAME, "teacher"])):
+        out = run(script, run_dir, *extra)
+        assert out.returncode == 0, out.stderr[-3000:]
+    return run_dir
+
+
+def test_files_pass_the_checker_with_named_inputs(run_dir):
+    expected = {f"{NAME}_{form}{p}.onnx": names for form, names in
+                (("window", ["frames", "goals"]), ("encoder", ["frame"]), ("head", ["frame_embeddings", "goals"]))
+                for p in ("", "_fp16")}
+    expected.update({f"teacher{p}.onnx": ["omni_depth", "goal"] for p in ("", "_fp16")})
+    for file, inputs in expected.items():
+        model = onnx.load(run_dir / "export" / file)
+        onnx.checker.check_model(model, full_check=True)
+        assert [i.name for i in model.graph.input] == inputs
+        assert max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx")) >= 17
+        float_io = {i.type.tensor_type.elem_type for i in list(model.graph.input) + list(model.graph.output)}
+        assert float_io == {onnx.TensorProto.FLOAT}  # FP16 files keep float32 inputs and outputs
+    assert not list((run_dir / "export").glob(".*tmp"))
+
+
+def test_parity_against_torch_on_real_samples(run_dir):
+    model, _ = load_student(run_dir / f"{NAME}.pt")
+    test = EpisodeDataset(run_dir / "data" / "test")
+    frames, goals = student_samples(test, model, 12, 6.0)
+    with torch.no_grad():
+        reference = model(frames, goals)[0].numpy()
+    for file, bound in ((f"{NAME}_window.onnx", 1e-4), (f"{NAME}_window_fp16.onnx", 1e-2)):
+        session = ort_session(run_dir / "export" / file)
+        actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
+                                                           "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
+        assert np.abs(actions - reference).max() <= bound, file
+    teacher = load_teacher(run_dir / "teacher.pt")
+    for precision, bound in (("fp32", 1e-4), ("fp16", 1e-2)):
+        onnx_teacher = OnnxTeacherPolicy(run_dir / "export", 6.0, precision)
+        for i in (0, len(test) // 2, len(test) - 1):
+            _, depth = test.views(i)
+            with torch.no_grad():
+                expected = teacher(preprocess_omni_depth(to_omni(depth), 6.0), preprocess_goal(test.goal_local[i]))[0][0]
+            assert np.abs(onnx_teacher.act(depth, test.goal_local[i]) - expected.numpy()).max() <= bound
+    report = json.loads((run_dir / "export" / "latency.json").read_text())
+    parity = report["policies"][NAME]["parity"]
+    assert parity["window_fp32"]["max_abs_diff"] <= 1e-4 and parity["window_fp16"]["max_abs_diff"] <= 1e-2
+    assert parity["streaming_vs_window_fp32"] <= 1e-5  # the streaming form equals the window model
+    rows = {(r["policy"], r["form"], r["backend"], r["precision"]) for r in report["latency"]}
+    for form in ("window", "streaming step", "encoder"):
+        for backend, precision in (("torch eager", "fp32"), ("onnxruntime CPUExecutionProvider", "fp32"),
+                                   ("onnxruntime CPUExecutionProvider", "fp16")):
+            assert (NAME, form, backend, precision) in rows
+    assert all(r["runs"] == 30 and r["p99_ms"] >= r["p50_ms"] > 0 for r in report["latency"])
+    assert "## Latency" in (run_dir / "export" / "REPORT.md").read_text()
+
+
+def test_onnx_closed_loop_takes_the_torch_actions(run_dir):
+    model, _ = load_student(run_dir / f"{NAME}.pt")
+    torch_policy = WindowPolicy(model, 6.0)
+    onnx_policy = OnnxStudentPolicy(run_dir / "export", NAME, "rgb", "single", model.window, 6.0)
+    env = NavEnv(obs_mode="images", camera=CameraModel(32, 16), max_steps=20)
+    obs, info = env.reset(seed=0, options={"layout_seed": 4_000_123, "scene": "night", "goal_mode": "circle"})
+    for _ in range(20):
+        action = torch_policy.act(obs["rgb"], obs["depth"], obs["goal"])
+        assert np.abs(onnx_policy.act(obs["rgb"], obs["depth"], obs["goal"]) - action).max() <= 1e-4
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+
+
+def test_failed_exports_leave_nothing_behind(run_dir):
+    shutil.copy(run_dir / f"{NAME}.pt", run_dir / "other.pt")
+    out = run("export_onnx.py", run_dir, "--policies", "other", "--fp32-tolerance", "-1")  # a bound nothing meets
+    assert out.returncode != 0 and "parity failure for other window fp32" in out.stderr
+    assert not list((run_dir / "export").glob("other*")) and not list((run_dir / "export").glob(".*tmp"))
+    out = run("export_onnx.py", run_dir, "--policies", "other", "--opset", "11")
+    assert out.returncode != 0 and "--opset 11 is unsupported" in out.stderr
+    out = run("export_onnx.py", run_dir, "--policies", "nobody")
+    assert out.returncode != 0 and "nobody.pt does not exist" in out.stderr
+    (run_dir / "other.pt").unlink()
