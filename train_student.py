@@ -103,7 +103,7 @@ class Args:
     """DAgger rounds after the offline phase (0: none)"""
     dagger_episodes: int = 16
     """student-driven episodes per round, in the training scenes, on fresh training layouts"""
-    dagger_steps: int = 300
+    dagger_steps: int = 200
     """optimizer steps on the aggregated data after each round"""
     dagger_beta: float = 0.5
     """round k executes the expert's action with probability beta * beta_decay**k, else the student's"""
@@ -124,7 +124,7 @@ class Args:
 PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
-    "cpu": dict(),
+    "cpu": dict(z_dim=256),  # the LSTM at z = 1024 costs more than the encoder on a CPU; the paper preset keeps 1024
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8),
 }
