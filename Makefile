@@ -4,7 +4,10 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: test bench preview clean
+SEEDS ?= 1
+EXPERT ?= planner
+
+.PHONY: test reproduce smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -13,6 +16,14 @@ $(VENV)/.installed: requirements.txt
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# The main command: the whole pipeline on the cpu preset in runs/cpu (about half an hour on 2 cores).
+reproduce: $(VENV)/.installed
+	$(PY) reproduce.py --preset cpu --run-dir runs/cpu --seeds $(SEEDS) --expert $(EXPERT)
+
+# The same chain on the smoke preset, in a couple of minutes.
+smoke: $(VENV)/.installed
+	$(PY) reproduce.py --preset smoke --run-dir runs/smoke --seeds $(SEEDS) --expert $(EXPERT)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_world.py

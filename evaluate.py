@@ -583,6 +583,7 @@ if __name__ == "__main__":
     all_scenes = scenes["train"] + scenes["test"] + scenes["appearance"]
 
     # Closed loop: every policy on every (scene, episode), in parallel workers.
+    t0 = time.time()
     jobs = [(name, scene, i) for name in files for scene in all_scenes for i in range(args.episodes_per_scene)]
     episodes = {}
     ctx = mp.get_context("spawn")
@@ -590,6 +591,7 @@ if __name__ == "__main__":
                                                args.max_steps, args.backend, args.onnx_precision)) as pool:
         for job, result in tqdm(pool.imap_unordered(_episode_job, jobs), total=len(jobs), desc="[eval] episodes"):
             episodes[job] = result
+    print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s")
 
     for name, p in described.items():
         mine = {scene: [episodes[(name, scene, i)] for i in range(args.episodes_per_scene)] for scene in all_scenes}
@@ -620,6 +622,7 @@ if __name__ == "__main__":
     figures["Trajectories (held-out scene)"] = "trajectories.png"
 
     # Embeddings at the same poses under every scene.
+    t0 = time.time()
     models = {n: (load_teacher(p) if n == "teacher" else load_student(p)[0]) for n, p in files.items() if n != "expert"}
     similarity = {}
     if models and args.similarity_trajectories > 0 and args.backend == "torch":  # analyses of the torch models
@@ -627,8 +630,11 @@ if __name__ == "__main__":
                                            args.similarity_trajectories, args.similarity_steps, args.max_steps)
         embeddings = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
         similarity = {n: similarity_summary(e, all_scenes) for n, e in embeddings.items()}
+        print(f"[eval] embeddings of {len(models)} policies at the same poses in {len(all_scenes)} scenes: "
+              f"{time.time() - t0:.0f} s")
         plot_similarity(similarity, eval_dir / "embedding_similarity.png")
         plot_tsne(embeddings, all_scenes, args.seed, eval_dir / "tsne.png")
+        print(f"[eval] similarity and t-SNE figures: {time.time() - t0:.0f} s")
         figures["Embedding similarity across scenes"] = "embedding_similarity.png"
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"}

@@ -1,0 +1,201 @@
+"""The whole pipeline in one command (`make reproduce`): collect -> teacher -> students (ours and the
+baselines) -> evaluate -> export, in one run directory, skipping the stages that are already done.
+
+    python reproduce.py --preset cpu                       # runs/cpu, seed 1 (make reproduce)
+    python reproduce.py --preset smoke --run-dir runs/smoke   # the same chain in a couple of minutes (make smoke)
+    python reproduce.py --preset cpu --seeds 1 2 3         # the training stages over three seeds
+
+A stage is skipped when its outputs exist and the config it recorded equals the one it would run
+with now (same preset, same flags); otherwise it runs again (and later stages with it). The data
+and the expert are shared by all seeds; seed 1 trains in the run directory itself, seed s > 1 in
+run_dir/seed_s/ (which links to the shared data). Each stage's wall time and peak memory (GNU time's
+maximum resident set size of the largest process) are written to run_dir/reproduce.json and
+appended to eval/REPORT.md; with several seeds, run_dir/SEEDS.md holds mean +- std across them.
+
+The expert: the reproduction uses the grid planner (`--expert planner`, 98-100% success on held-out
+layouts) rather than SAC, whose cpu-budget training reaches about 80% (README); SAC, the paper's
+expert, is one flag away (`--expert sac`, or `make reproduce EXPERT=sac`).
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import collect_expert
+import evaluate
+import export_onnx
+import train_student
+import train_teacher
+from common.io import atomic_write_bytes, atomic_write_json
+
+ROOT = Path(__file__).resolve().parent
+# Ours and the baselines the paper compares against (Tables II and III), each one flag apart.
+STUDENTS = {
+    "rgb_single_infonce": [],  # ours
+    "rgb_single_none": ["--kd", "none"],
+    "rgb_omni_none": ["--kd", "none", "--view", "omni"],
+    "depth_single_none": ["--kd", "none", "--modality", "depth"],
+}
+
+
+def expected_config(module, argv: list[str]) -> dict:
+    """The config a stage would record for these flags (its Args after its presets), JSON-normalized."""
+    args = module.parse_args(module.Args, module.PRESETS, argv)
+    return json.loads(json.dumps(dataclasses.asdict(args)))
+
+
+def recorded(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
+    """Run one stage under GNU time (wall time, peak RSS); its output goes to the terminal and a log."""
+    log_dir.mkdir(parents=True, exist_ok=True)
+    time_file = log_dir / f"{label}.time"
+    command = [sys.executable, *argv]
+    if Path("/usr/bin/time").is_file():
+        command = ["/usr/bin/time", "-v", "-o", str(time_file)] + command
+    print(f"\n[reproduce] {label}: {' '.join(argv)}", flush=True)
+    t0 = time.time()
+    with open(log_dir / f"{label}.log", "w") as log:
+        process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        for line in process.stdout:
+            sys.stdout.write(line)
+            log.write(line)
+        rc = process.wait()
+    wall = time.time() - t0
+    peak = None
+    if time_file.is_file():
+        match = re.search(r"Maximum resident set size \(kbytes\): (\d+)", time_file.read_text())
+        peak = int(match.group(1)) / 1024 if match else None
+    if rc != 0:
+        raise SystemExit(f"[reproduce] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
+    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak)}
+
+
+def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
+    if seed == 1:
+        return run_dir
+    seed_dir = run_dir / f"seed_{seed}"
+    seed_dir.mkdir(parents=True, exist_ok=True)
+    for shared in ("data", "expert.pt"):
+        link = seed_dir / shared
+        if (run_dir / shared).exists() and not link.exists():
+            link.symlink_to(Path("..") / shared)
+    return seed_dir
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    parser.add_argument("--run-dir", default=None, help="default: runs/<preset>")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1])
+    parser.add_argument("--expert", default="planner", choices=["planner", "sac"])
+    opts = parser.parse_args(argv)
+    run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    common = ["--preset", opts.preset]
+    stages, started = [], time.time()
+
+    def stage(label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
+        """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
+        argv = common + ["--run-dir", str(stage_dir)] + flags
+        want = expected_config(module, argv)
+        if all(p.exists() for p in outputs) and recorded(config_path) == want and complete() and \
+                min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
+            print(f"[reproduce] {label}: done already ({config_path} matches), skipped")
+            stages.append({"stage": label, "skipped": True})
+            return
+        stages.append(run_stage(label, [script] + argv, run_dir / "logs"))
+
+    # Stage 1 (shared by all seeds): the expert, its evaluation, the recorded dataset.
+    collect_flags = ["--expert", opts.expert] + (["--phases", "eval", "record"] if opts.expert == "planner" else [])
+    metas = [run_dir / "data" / split / "meta.json" for split in ("train", "test")]
+    collect_args = collect_expert.parse_args(collect_expert.Args, collect_expert.PRESETS, common + collect_flags)
+
+    def recorded_enough():  # meta.json is written when recording starts; its counts when it ends
+        counts = [(recorded(m) or {}).get("counts", {}).get("tuples", 0) for m in metas]
+        return counts[0] >= collect_args.train_tuples and counts[1] >= collect_args.test_tuples
+
+    stage("collect_expert", "collect_expert.py", collect_expert, collect_flags, [run_dir / "expert_eval.json", *metas],
+          run_dir / "config_collect_expert.json", run_dir, complete=recorded_enough)
+    seed_dirs = []
+    for seed in opts.seeds:
+        seed_dir = ensure_seed_dir(run_dir, seed)
+        seed_dirs.append(seed_dir)
+        seed_flags = ["--seed", str(seed)]
+        stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags,
+              [seed_dir / "teacher.pt"], seed_dir / "config_train_teacher.json", seed_dir, inputs=metas)
+        for name, flags in STUDENTS.items():
+            stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags,
+                  [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json", seed_dir,
+                  inputs=metas + ([seed_dir / "teacher.pt"] if "--kd" not in flags else []))
+        # Evaluation and export: rerun whenever a checkpoint is newer than their results.
+        newest = max(p.stat().st_mtime for p in seed_dir.glob("*.pt"))
+        results = seed_dir / "eval" / "results.json"
+        if results.is_file() and results.stat().st_mtime > newest and \
+                (recorded(results) or {}).get("config") == expected_config(evaluate, common + ["--run-dir", str(seed_dir), "--seed", str(seed)]):
+            print("[reproduce] evaluate: results are newer than every checkpoint, skipped")
+            stages.append({"stage": f"evaluate_seed{seed}", "skipped": True})
+        else:
+            stages.append(run_stage(f"evaluate_seed{seed}", ["evaluate.py"] + common + ["--run-dir", str(seed_dir),
+                                                                                         "--seed", str(seed)], run_dir / "logs"))
+        latency = seed_dir / "export" / "latency.json"
+        if latency.is_file() and latency.stat().st_mtime > newest:
+            stages.append({"stage": f"export_onnx_seed{seed}", "skipped": True})
+        else:
+            stages.append(run_stage(f"export_onnx_seed{seed}", ["export_onnx.py"] + common + ["--run-dir", str(seed_dir),
+                                                                                            "--policies", "rgb_single_infonce", "teacher"],
+                                    run_dir / "logs"))
+
+    total = time.time() - started
+    cost = {"preset": opts.preset, "seeds": opts.seeds, "expert": opts.expert, "total_wall_s": round(total, 1),
+            "stages": stages, "command": "python reproduce.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    atomic_write_json(run_dir / "reproduce.json", cost)
+    report_path = run_dir / "eval" / "REPORT.md"
+    report = report_path.read_text()
+    report = report.split("\n## What the reproduction took")[0].rstrip("\n")
+    rows = "\n".join(f"| {s['stage']} | {'skipped (done)' if s['skipped'] else s['wall_s']} | "
+                     f"{'-' if s['skipped'] or s['peak_rss_mb'] is None else s['peak_rss_mb']} |" for s in stages)
+    report += (f"\n\n## What the reproduction took\n\n`{cost['command']}`: {total / 60:.1f} min in this invocation.\n\n"
+               f"| stage | wall s | peak RSS MB |\n|-|-|-|\n{rows}\n")
+    atomic_write_bytes(report_path, report.encode())
+    if len(seed_dirs) > 1:
+        seeds_summary(seed_dirs, run_dir / "SEEDS.md")
+    table = report[report.index("## Table III"):]
+    print("\n" + table[:table.index("\n\n", table.index("|-|"))])
+    print(f"\n[reproduce] done in {total / 60:.1f} min; the report: {report_path}")
+
+
+def seeds_summary(seed_dirs: list[Path], path: Path) -> None:
+    """Mean +- std across seeds of each policy's AE and held-out success and moving distance."""
+    results = [json.loads((d / "eval" / "results.json").read_text()) for d in seed_dirs]
+    lines = [f"# Across {len(results)} seeds ({', '.join(d.name for d in seed_dirs)})", "",
+             "| policy | AE test | SR train scenes % | SR test scenes % | MD test (m) |", "|-|-|-|-|-|"]
+    for name in results[0]["policies"]:
+        def stat(get):
+            values = np.array([get(r["policies"][name]) for r in results], dtype=float)
+            return f"{values.mean():.3f} ± {values.std(ddof=1):.3f}" if len(values) > 1 else f"{values[0]:.3f}"
+        lines.append(f"| {name} | {stat(lambda p: p['ae_test'])} | "
+                     f"{stat(lambda p: 100 * p['closed_loop']['train_scenes']['success_rate'])} | "
+                     f"{stat(lambda p: 100 * p['closed_loop']['test_scenes']['success_rate'])} | "
+                     f"{stat(lambda p: p['closed_loop']['test_scenes']['moving_distance_mean'])} |")
+    atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    main()
