@@ -33,6 +33,7 @@ import csv
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
+from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dataset import (DEPTH_SCALE, EpisodeDataset, complete_episodes, depth_to_mm, window_indices,
                             write_episode)
 from common.env import NavEnv
@@ -117,6 +119,8 @@ class Args:
     workers: int = 2
     """DAgger rollout processes"""
     torch_threads: int = 2
+    device: str = "cpu"
+    """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
     resume: bool = False
     """continue from <name>_last.pt"""
 
@@ -126,7 +130,8 @@ PRESETS = {
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
     "cpu": dict(z_dim=256),  # the LSTM at z = 1024 costs more than the encoder on a CPU; the paper preset keeps 1024
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
-                  dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8),
+                  dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
+                  device="auto"),
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
@@ -156,23 +161,24 @@ def concat_tuples(parts: list[dict]) -> dict:
 @torch.no_grad()
 def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_size: int = 256) -> np.ndarray:
     """z1 for every tuple of a split: the frozen teacher on the omni depth at that tuple -> (N, z_dim)."""
-    out = []
+    out, device = [], next(teacher.parameters()).device
     for start in range(0, len(data), batch_size):
         idx = range(start, min(start + batch_size, len(data)))
-        depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
-        out.append(teacher.embed(preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[list(idx)])).numpy())
+        depth = preprocess_omni_depth(np.stack([data.omni_depth(i) for i in idx]), max_depth)  # (B, 1, H, 4W)
+        out.append(teacher.embed(depth.to(device), preprocess_goal(data.goal_local[list(idx)]).to(device)).cpu().numpy())
     return np.concatenate(out)
 
 
-def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float):
+def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu"):
     """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None."""
     windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
     frames = tuples["frames"][windows]  # (B, T, V, H, W[, 3])
     if modality == "depth":
         frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
     goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
-    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx])
-    return preprocess_frames(frames, modality, max_depth), goals, torch.from_numpy(tuples["action"][idx]), z
+    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx]).to(device)
+    return (preprocess_frames(frames, modality, max_depth).to(device), goals.to(device),
+            torch.from_numpy(tuples["action"][idx]).to(device), z)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -191,7 +197,7 @@ def info_nce(z_teacher: torch.Tensor, z_student: torch.Tensor, tau: float, exclu
     logits = F.normalize(z_teacher, dim=1) @ F.normalize(z_student, dim=1).T / tau  # (B, B)
     if exclude is not None:
         logits = logits.masked_fill(exclude, float("-inf"))
-    return F.cross_entropy(logits, torch.arange(len(logits)))
+    return F.cross_entropy(logits, torch.arange(len(logits), device=logits.device))
 
 
 def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> float:
@@ -203,10 +209,10 @@ def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> floa
 def action_error(model, tuples: dict, window: int, max_depth: float, batch_size: int = 128) -> float:
     """The project's AE: mean squared error of normalized actions over a whole split."""
     model.eval()
-    total = 0.0
+    total, device = 0.0, next(model.parameters()).device
     for start in range(0, len(tuples["action"]), batch_size):
         idx = np.arange(start, min(start + batch_size, len(tuples["action"])))
-        frames, goals, action, _ = make_batch(tuples, idx, window, model.modality, max_depth)
+        frames, goals, action, _ = make_batch(tuples, idx, window, model.modality, max_depth, device)
         total += F.mse_loss(model(frames, goals)[0], action, reduction="sum").item()
     model.train()
     return total / tuples["action"].size
@@ -318,7 +324,7 @@ def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: f
 def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict, teacher_info, progress: dict,
                  metrics: dict):
     save_checkpoint(path, {
-        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model": {k: v.cpu() for k, v in unwrap(model).state_dict().items()}, "optimizer": optimizer.state_dict(),
         "model_args": {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
                        "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window},
         "args": dataclasses.asdict(args), "dataset": dataset_fields, "teacher": teacher_info,
@@ -356,7 +362,8 @@ if __name__ == "__main__":
     check_args(args)
     name = args.name or f"{args.modality}_{args.view}_{args.kd}"
     run_dir = Path(args.run_dir)
-    torch.manual_seed(args.seed)
+    dist = init(args.device)
+    torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
     train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train_data.meta[k] for k in DATASET_FIELDS}
@@ -369,11 +376,13 @@ if __name__ == "__main__":
     if args.kd == "infonce":
         teacher, teacher_info = load_checked_teacher(run_dir / "teacher.pt", args, dataset_fields,
                                                      run_dir / "data" / "train" / "meta.json")
-        if args.modality != "rgb" or args.view != "single":
+        teacher = teacher.to(dist.device)
+        if dist.is_main and (args.modality != "rgb" or args.view != "single"):
             print(f"[student] note: --kd infonce with {args.modality}/{args.view}: the {args.modality} {args.view}-view "
                   f"student's z2 is aligned with the omni depth teacher's z1 (not a row of the paper's tables)")
-    atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))
-    print(args_table(args))
+    if dist.is_main:
+        atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))
+        print(args_table(args))
 
     # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
     train = load_tuples(train_data, args.modality, args.view)
@@ -383,7 +392,8 @@ if __name__ == "__main__":
         train["z_teacher"] = teacher_embeddings(teacher, train_data, max_depth)
         print(f"[student] cached teacher z1 for {len(train_data)} tuples in {time.time() - t0:.0f} s")
     n_offline = min(len(train_data), args.max_train_samples) if args.max_train_samples else len(train_data)
-    steps_per_epoch = n_offline // args.batch_size + (n_offline % args.batch_size >= 2)  # a last batch of 1 is skipped
+    n_shard = n_offline // dist.world_size  # tuples per process and epoch
+    steps_per_epoch = n_shard // args.batch_size + (n_shard % args.batch_size >= 2)  # a last batch of 1 is skipped
     total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * args.dagger_steps
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
@@ -410,10 +420,12 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         progress, history, dagger_stats = ckpt["progress"], ckpt["metrics"]["history"], ckpt["metrics"]["dagger"]
         print(f"[student] resumed from {last_path}: {progress}")
-    elif log_path.exists():
+    elif log_path.exists() and dist.is_main:
         log_path.unlink()  # a fresh run starts a fresh log
+    model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
+    optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 
-    log_file = open(log_path, "a", newline="")
+    log_file = open(log_path if dist.is_main else os.devnull, "a", newline="")
     log = csv.writer(log_file)
     if progress["step"] == 0:
         log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con"])
@@ -421,19 +433,19 @@ if __name__ == "__main__":
     def train_steps(tuples: dict, order: np.ndarray, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per batch of `order` (Eq. 3); returns the mean loss."""
         losses = []
-        bar = tqdm(range(0, len(order), args.batch_size), desc=f"[student] {phase}")
+        bar = tqdm(range(0, len(order), args.batch_size), desc=f"[student] {phase}", disable=not dist.is_main)
         for start in bar:
             idx = order[start:start + args.batch_size]
             if len(idx) < 2:
                 continue  # a contrastive batch needs negatives
-            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth)
+            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth, dist.device)
             action_pred, z_student = model(frames, goals)
             loss_act = F.mse_loss(action_pred, action)  # Eq. 4 on normalized actions
             lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)
-            loss_con = torch.zeros(())
+            loss_con = torch.zeros((), device=dist.device)
             if args.kd == "infonce":
                 exclude = near_pairs(torch.from_numpy(tuples["pose"][idx]), torch.from_numpy(tuples["layout"][idx]),
-                                     args.negative_radius)
+                                     args.negative_radius).to(dist.device)
                 loss_con = info_nce(z_teacher, z_student, args.tau, exclude)  # Eq. 5
             loss = args.lambda_act * loss_act + (lambda_con * loss_con if args.kd == "infonce" else 0.0)
             if not torch.isfinite(loss):
@@ -451,33 +463,43 @@ if __name__ == "__main__":
         return float(np.mean(losses)) if losses else float("nan")
 
     def checkpoint(path: Path, metrics: dict | None = None):
+        if not dist.is_main:
+            return
         save_student(path, model, optimizer, args, dataset_fields, teacher_info, progress,
                      {"history": history, "dagger": dagger_stats, **(metrics or {})})
 
     started = time.time()
     for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
-        order = np.random.default_rng([args.seed, epoch]).permutation(len(train_data))[:n_offline]
+        order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train_data))[:n_offline], dist)
         t0 = time.time()
         loss = train_steps(train, order, f"epoch {epoch}")
         history.append({"phase": f"epoch {epoch}", "step": progress["step"], "train_loss": loss,
-                        "samples_per_s": len(order) / (time.time() - t0),
-                        "ae_test": action_error(model, test, args.window, max_depth)})
-        print(f"[student] {history[-1]}")
+                        "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
+                        "ae_test": action_error(unwrap(model), test, args.window, max_depth) if dist.is_main else None})
+        if dist.is_main:
+            print(f"[student] {history[-1]}")
         progress["epochs_done"] = epoch + 1
         checkpoint(last_path)
+        barrier(dist)
 
     round_dirs = [dagger_root / f"round_{k}" for k in range(progress["rounds_done"])]
     if progress["rounds_done"] < args.dagger_rounds:
         checkpoint(last_path)  # the student that drives the next round
+        barrier(dist)
     for k in range(progress["rounds_done"], args.dagger_rounds):  # DAgger (paper IV-A)
         round_dir = dagger_root / f"round_{k}"
-        results = collect_dagger_round(args, run_dir, last_path, round_dir, k, train_data.meta, camera)
+        if dist.is_main:  # rank 0 drives; every process then trains on the aggregated data
+            results = collect_dagger_round(args, run_dir, last_path, round_dir, k, train_data.meta, camera)
+        barrier(dist)
         round_dirs.append(round_dir)
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
         aggregated = concat_tuples([train, dagger])
         order = np.random.default_rng([args.seed, 1_000 + k]).integers(0, len(aggregated["action"]),
-                                                                       args.dagger_steps * args.batch_size)
-        loss = train_steps(aggregated, order, f"dagger round {k}")
+                                                                       args.dagger_steps * args.batch_size * dist.world_size)
+        loss = train_steps(aggregated, shard(order, dist), f"dagger round {k}")
+        progress["rounds_done"] = k + 1
+        if not dist.is_main:
+            continue
         events = [r["event"] for r in results]
         dagger_stats.append({"round": k, "beta": args.dagger_beta * args.dagger_beta_decay ** k,
                              "episodes": len(results), "tuples_added": int(sum(r["steps"] for r in results)),
@@ -486,11 +508,15 @@ if __name__ == "__main__":
                              "collision_rate": events.count("collision") / len(events),
                              "dagger_tuples_in_memory": len(dagger["action"])})
         history.append({"phase": f"dagger round {k}", "step": progress["step"], "train_loss": loss,
-                        "ae_test": action_error(model, test, args.window, max_depth)})
+                        "ae_test": action_error(unwrap(model), test, args.window, max_depth)})
         print(f"[student] {dagger_stats[-1]} {history[-1]}")
-        progress["rounds_done"] = k + 1
         checkpoint(last_path)
     log_file.close()
+    barrier(dist)
+    if not dist.is_main:
+        finish(dist)
+        raise SystemExit(0)
+    model = unwrap(model)
 
     final_lambda = lambda_con_at(progress["step"] - 1, total_steps, args.lambda_con_start, args.lambda_con_end)
     metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd,
@@ -499,9 +525,11 @@ if __name__ == "__main__":
                "final_lambda_con": final_lambda if args.kd == "infonce" else None,
                "total_steps": progress["step"], "train_tuples": len(train_data), "test_tuples": len(test_data),
                "train_minutes_this_run": (time.time() - started) / 60, "history": history, "dagger": dagger_stats,
-               "parameters": sum(p.numel() for p in model.parameters()),
+               "parameters": sum(p.numel() for p in model.parameters()), "world_size": dist.world_size,
+               "device": str(dist.device),
                "encoder_parameters": sum(p.numel() for p in model.encoder.parameters())}
     checkpoint(run_dir / f"{name}.pt", metrics)
     atomic_write_json(run_dir / f"{name}_metrics.json", metrics)
     print(f"[student] {name}: AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f}"
           + (f", final lambda1 {final_lambda:.3f}" if args.kd == "infonce" else "") + f" -> {run_dir / (name + '.pt')}")
+    finish(dist)

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset
+from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.io import atomic_write_json
 from common.teacher import TeacherPolicy, preprocess_goal, preprocess_omni_depth
 
@@ -55,6 +56,8 @@ class Args:
     max_train_samples: int = 0
     """use at most this many training tuples (0: all)"""
     torch_threads: int = 2
+    device: str = "cpu"
+    """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
     resume: bool = False
     """continue from teacher_last.pt"""
 
@@ -62,18 +65,18 @@ class Args:
 PRESETS = {
     "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48),
     "cpu": dict(z_dim=256),  # matches the cpu student, whose LSTM at z = 1024 costs more than its encoder; paper: 1024
-    "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4),
+    "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto"),
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 
 
-def batches(data: EpisodeDataset, indices: np.ndarray, batch_size: int, max_depth: float):
+def batches(data: EpisodeDataset, indices: np.ndarray, batch_size: int, max_depth: float, device="cpu"):
     """Yield (omni depth (B, 1, H, 4W), goal (B, 2), expert action (B, 3)) tensors."""
     for start in range(0, len(indices), batch_size):
         idx = indices[start:start + batch_size]
         depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
-        yield (preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[idx]),
-               torch.from_numpy(data.action[idx]))
+        yield (preprocess_omni_depth(depth, max_depth).to(device), preprocess_goal(data.goal_local[idx]).to(device),
+               torch.from_numpy(data.action[idx]).to(device))
 
 
 @torch.no_grad()
@@ -81,7 +84,8 @@ def action_error(model, data: EpisodeDataset, batch_size: int, max_depth: float)
     """The project's AE: mean squared error of normalized actions over a whole split."""
     model.eval()
     total, count = 0.0, 0
-    for depth, goal, action in batches(data, np.arange(len(data)), batch_size, max_depth):
+    device = next(model.parameters()).device
+    for depth, goal, action in batches(data, np.arange(len(data)), batch_size, max_depth, device):
         total += F.mse_loss(model(depth, goal)[0], action, reduction="sum").item()
         count += action.numel()
     model.train()
@@ -89,8 +93,9 @@ def action_error(model, data: EpisodeDataset, batch_size: int, max_depth: float)
 
 
 def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict, epoch: int, metrics: dict):
+    state = {k: v.cpu() for k, v in unwrap(model).state_dict().items()}
     save_checkpoint(path, {
-        "model": model.state_dict(), "optimizer": optimizer.state_dict(),
+        "model": state, "optimizer": optimizer.state_dict(),
         "model_args": {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden},
         "args": dataclasses.asdict(args), "dataset": dataset_fields, "epoch": epoch, "metrics": metrics})
 
@@ -98,14 +103,15 @@ def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict,
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     run_dir = Path(args.run_dir)
-    torch.manual_seed(args.seed)
+    dist = init(args.device)
+    torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
-    rng = np.random.default_rng(args.seed)
     train, test = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train.meta[k] for k in DATASET_FIELDS}
     max_depth = train.meta["camera"]["max_depth_m"]
-    atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))
-    print(args_table(args))
+    if dist.is_main:
+        atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))
+        print(args_table(args))
 
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None)
     # Two learning rates (paper IV-A): one for the encoder, one for everything after it.
@@ -124,14 +130,16 @@ if __name__ == "__main__":
         optimizer.load_state_dict(ckpt["optimizer"])
         start_epoch, history = ckpt["epoch"] + 1, ckpt["metrics"]["history"]
         print(f"[teacher] resumed from {last_path} after epoch {ckpt['epoch']}")
+    model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
+    optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 
     n_train = min(len(train), args.max_train_samples) if args.max_train_samples else len(train)
     started = time.time()
     for epoch in range(start_epoch, args.epochs):
-        order = rng.permutation(len(train))[:n_train]
+        order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train))[:n_train], dist)
         losses, t0 = [], time.time()
-        bar = tqdm(batches(train, order, args.batch_size, max_depth), total=-(-n_train // args.batch_size),
-                   desc=f"[teacher] epoch {epoch}")
+        bar = tqdm(batches(train, order, args.batch_size, max_depth, dist.device), total=-(-len(order) // args.batch_size),
+                   desc=f"[teacher] epoch {epoch}", disable=not dist.is_main)
         for step, (depth, goal, action) in enumerate(bar):
             loss = F.mse_loss(model(depth, goal)[0], action)  # Eq. 2 on normalized actions
             if not torch.isfinite(loss):
@@ -142,16 +150,25 @@ if __name__ == "__main__":
             optimizer.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
-        row = {"epoch": epoch, "train_loss": float(np.mean(losses)), "samples_per_s": n_train / (time.time() - t0),
-               "ae_test": action_error(model, test, 256, max_depth)}
-        history.append(row)
-        print(f"[teacher] {row}")
-        save_teacher(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
+        if dist.is_main:
+            row = {"epoch": epoch, "train_loss": float(np.mean(losses)),
+                   "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
+                   "ae_test": action_error(unwrap(model), test, 256, max_depth)}
+            history.append(row)
+            print(f"[teacher] {row}")
+            save_teacher(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
+        barrier(dist)
 
+    if not dist.is_main:
+        finish(dist)
+        raise SystemExit(0)
+    model = unwrap(model)
     metrics = {"ae_train": action_error(model, train, 256, max_depth), "ae_test": action_error(model, test, 256, max_depth),
                "train_tuples": len(train), "test_tuples": len(test), "epochs": args.epochs,
                "train_minutes_this_run": (time.time() - started) / 60, "history": history,
-               "parameters": sum(p.numel() for p in model.parameters())}
+               "parameters": sum(p.numel() for p in model.parameters()), "world_size": dist.world_size,
+               "device": str(dist.device)}
     save_teacher(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
     atomic_write_json(run_dir / "teacher_metrics.json", metrics)
     print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")
+    finish(dist)

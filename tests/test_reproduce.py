@@ -1,0 +1,78 @@
+"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages, and
+the DistributedDataParallel path: two gloo processes under torchrun write the same kind of
+checkpoint as one process."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from reproduce import STUDENTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def reproduce(run_dir, *extra):
+    return subprocess.run([sys.executable, str(ROOT / "reproduce.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+                           *extra], cwd=ROOT, capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("reproduce") / "run"
+    out = reproduce(run_dir)
+    assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
+    return run_dir, out.stdout
+
+
+def test_smoke_chain_writes_every_artifact(smoke_run):
+    run_dir, stdout = smoke_run
+    for path in ["expert_eval.json", "data/train/meta.json", "data/test/meta.json", "teacher.pt", "teacher_metrics.json",
+                 "eval/results.json", "eval/REPORT.md", "eval/episodes.csv", "export/latency.json", "export/REPORT.md",
+                 "export/rgb_single_infonce_window.onnx", "export/rgb_single_infonce_encoder_fp16.onnx",
+                 "export/teacher.onnx", "reproduce.json"] + [f"{n}.pt" for n in STUDENTS]:
+        assert (run_dir / path).is_file(), path
+    results = json.loads((run_dir / "eval" / "results.json").read_text())
+    every = {"expert", "teacher", *STUDENTS}
+    assert set(results["policies"]) == every
+    for table in ("table2", "table3"):
+        assert {row["name"] for row in results["tables"][table]} == every
+    assert set(results["paired"]) == every - {"rgb_single_infonce"}
+    cost = json.loads((run_dir / "reproduce.json").read_text())
+    ran = [s for s in cost["stages"] if not s["skipped"]]
+    assert len(ran) == 2 + len(STUDENTS) + 2 and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
+    assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
+    assert "## Table III" in stdout and "REPORT.md" in stdout
+
+
+def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
+    run_dir, _ = smoke_run
+    out = reproduce(run_dir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    stages = json.loads((run_dir / "reproduce.json").read_text())["stages"]
+    assert all(s["skipped"] for s in stages), stages
+    config = run_dir / "config_rgb_single_none.json"  # a changed config: that student and what follows rerun
+    recorded = json.loads(config.read_text())
+    config.write_text(json.dumps({**recorded, "epochs": 99}))
+    out = reproduce(run_dir)
+    assert out.returncode == 0, out.stderr[-3000:]
+    ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
+    assert ran == ["rgb_single_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
+
+
+@pytest.mark.parametrize("script,extra,name", [("train_teacher.py", [], "teacher"),
+                                               ("train_student.py", ["--name", "ddp_student"], "ddp_student")])
+def test_torchrun_two_gloo_processes_give_the_same_kind_of_checkpoint(smoke_run, script, extra, name):
+    run_dir, _ = smoke_run
+    single = torch.load(run_dir / ("teacher.pt" if name == "teacher" else "rgb_single_infonce.pt"), weights_only=True)
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          str(ROOT / script), "--preset", "smoke", "--run-dir", str(run_dir), "--torch-threads", "1",
+                          *extra], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    ddp = torch.load(run_dir / f"{name}.pt", weights_only=True)
+    assert ddp["metrics"]["world_size"] == 2 and single["metrics"]["world_size"] == 1
+    assert ddp["model_args"] == single["model_args"] and set(ddp) == set(single)
+    assert {k: v.shape for k, v in ddp["model"].items()} == {k: v.shape for k, v in single["model"].items()}
+    assert not any(k.startswith("module.") for k in ddp["model"])  # saved unwrapped, loadable by one process
