@@ -40,18 +40,19 @@ def main():
     parser.add_argument("--steps", type=int, default=10, help="batches per timing round")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--z-dim", type=int, default=256, help="LSTM size (the cpu preset: 256; the paper: 1024)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     collect, student = CollectArgs(), StudentArgs()
     h, w, batch, window = collect.image_height, collect.image_width, student.batch_size, student.window
     out = {"benchmark": "student", "view_size": f"{w}x{h}", "batch_size": batch, "window": window,
-           "encoder": student.encoder, "torch_threads": args.threads}
+           "encoder": student.encoder, "z_dim": args.z_dim, "torch_threads": args.threads}
     for view in args.views:
         torch.manual_seed(0)
-        tuples = synthetic_tuples(2_000, 1 if view == "single" else 4, h, w, student.z_dim)
-        model = StudentPolicy("rgb", view, student.encoder, student.z_dim, student.goal_dim, student.hidden, window)
+        tuples = synthetic_tuples(2_000, 1 if view == "single" else 4, h, w, args.z_dim)
+        model = StudentPolicy("rgb", view, student.encoder, args.z_dim, student.goal_dim, student.hidden, window)
         optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
-        bare = StudentPolicy("rgb", view, student.encoder, student.z_dim, student.goal_dim, student.hidden, window)
+        bare = StudentPolicy("rgb", view, student.encoder, args.z_dim, student.goal_dim, student.hidden, window)
         bare_optimizer = torch.optim.Adam(bare.encoder.parameters(), lr=1e-4)
         rng = np.random.default_rng(1)
 
