@@ -101,6 +101,9 @@ class Args:
     """lambda1 at the last optimizer step (linear in between)"""
     negative_radius: float = 0.3
     """m: batch samples of the same layout closer than this to sample i are not its negatives"""
+    augment: str = "none"
+    """none (the paper's recipe) or color: random brightness, contrast, saturation and per-channel gains
+    per training window (the same for its T frames), RGB only; not in the paper (see README: Results)"""
     dagger_rounds: int = 2
     """DAgger rounds after the offline phase (0: none)"""
     dagger_episodes: int = 16
@@ -169,10 +172,29 @@ def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_si
     return np.concatenate(out)
 
 
-def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu"):
+def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Photometric jitter of RGB windows (B, T, V, H, W, 3) uint8, one draw per window so the T
+    frames stay consistent: brightness x[0.5, 1.5], contrast and saturation blends in [0.5, 1.5],
+    per-channel gains x[0.8, 1.2] (the ranges of common ColorJitter settings, fixed a priori)."""
+    b = len(frames)
+    x = frames.astype(np.float32) / 255.0
+    shape = (b, 1, 1, 1, 1, 1)
+    x = x * rng.uniform(0.5, 1.5, shape)  # brightness
+    mean = x.mean(axis=(1, 2, 3, 4, 5), keepdims=True)
+    x = mean + (x - mean) * rng.uniform(0.5, 1.5, shape)  # contrast
+    grey = x.mean(axis=-1, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.5, 1.5, shape)  # saturation
+    x = x * rng.uniform(0.8, 1.2, (b, 1, 1, 1, 1, 3))  # colour balance
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu",
+               augment_rng: np.random.Generator | None = None):
     """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None."""
     windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
     frames = tuples["frames"][windows]  # (B, T, V, H, W[, 3])
+    if augment_rng is not None and modality == "rgb":
+        frames = augment_color(frames, augment_rng)
     if modality == "depth":
         frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
     goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
@@ -333,7 +355,7 @@ def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict,
 
 def check_args(args: Args) -> None:
     for name, value, allowed in (("modality", args.modality, ("rgb", "depth")), ("view", args.view, ("single", "omni")),
-                                 ("kd", args.kd, ("infonce", "none"))):
+                                 ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color"))):
         if value not in allowed:
             raise SystemExit(f"error: --{name} {value!r} is not one of {allowed}")
     if args.window < 1 or args.batch_size < 2:
@@ -433,12 +455,14 @@ if __name__ == "__main__":
     def train_steps(tuples: dict, order: np.ndarray, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per batch of `order` (Eq. 3); returns the mean loss."""
         losses = []
+        augment_rng = np.random.default_rng([args.seed, dist.rank, progress["step"]]) if args.augment == "color" else None
         bar = tqdm(range(0, len(order), args.batch_size), desc=f"[student] {phase}", disable=not dist.is_main)
         for start in bar:
             idx = order[start:start + args.batch_size]
             if len(idx) < 2:
                 continue  # a contrastive batch needs negatives
-            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth, dist.device)
+            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth, dist.device,
+                                                          augment_rng)
             action_pred, z_student = model(frames, goals)
             loss_act = F.mse_loss(action_pred, action)  # Eq. 4 on normalized actions
             lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)

@@ -22,7 +22,7 @@ def reproduce(run_dir, *extra):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("reproduce") / "run"
-    out = reproduce(run_dir)
+    out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
     return run_dir, out.stdout
 
@@ -42,14 +42,18 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     assert set(results["paired"]) == every - {"rgb_single_infonce"}
     cost = json.loads((run_dir / "reproduce.json").read_text())
     ran = [s for s in cost["stages"] if not s["skipped"]]
-    assert len(ran) == 2 + len(STUDENTS) + 2 and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
+    per_seed = 1 + len(STUDENTS) + 2  # teacher, students, evaluate, export
+    assert len(ran) == 1 + 2 * per_seed and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
+    assert (run_dir / "seed_2" / "eval" / "results.json").is_file() and (run_dir / "seed_2" / "data").is_symlink()
+    seeds = (run_dir / "SEEDS.md").read_text()  # mean +- std over the two seeds, one row per policy
+    assert all(f"| {name} |" in seeds for name in every) and "±" in seeds
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
 
 def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     run_dir, _ = smoke_run
-    out = reproduce(run_dir)
+    out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     stages = json.loads((run_dir / "reproduce.json").read_text())["stages"]
     assert all(s["skipped"] for s in stages), stages
