@@ -71,6 +71,8 @@ class Args:
     """poses per trajectory used there"""
     attention_samples: int = 4
     """held-out test frames shown with Grad-CAM maps"""
+    alignment_samples: int = 256
+    """tuples of each split on which the students' z2 is compared with the teacher's z1"""
     workers: int = 2
     """rollout processes"""
     torch_threads: int = 2
@@ -83,7 +85,7 @@ class Args:
 
 PRESETS = {
     "smoke": dict(episodes_per_scene=1, max_steps=30, similarity_trajectories=1, similarity_steps=12,
-                  attention_samples=2, workers=2),
+                  attention_samples=2, alignment_samples=16, workers=2),
     "cpu": dict(),
     "paper": dict(episodes_per_scene=20, test_appearance_seeds=(1, 2, 3, 4), similarity_trajectories=8),
 }
@@ -449,6 +451,30 @@ def plot_tsne(embeddings: dict, scenes: list[str], seed: int, path: Path) -> Non
     save_figure(fig, path)
 
 
+@torch.no_grad()
+def alignment_with_teacher(students: dict, teacher, data: EpisodeDataset, count: int, max_depth: float) -> dict:
+    """{student: mean cos(z1, z2) and InfoNCE top-1 within groups of 32} on `count` tuples of a split:
+    does the student's embedding land on the teacher's, and does it still where it never trained?"""
+    picks = np.linspace(0, len(data) - 1, count).round().astype(int)
+    depth = np.stack([data.omni_depth(int(i)) for i in picks])
+    z1 = teacher.embed(preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[picks]))  # (N, z)
+    out = {}
+    for name, model in students.items():
+        if model.lstm.hidden_size != z1.shape[1]:
+            continue
+        windows = window_indices(data.tuple_episode_start, picks, model.window)  # (N, T)
+        views = [select_views(np.stack([data.views(int(k))[0 if model.modality == "rgb" else 1] for k in w]),
+                              model.modality, model.view) for w in windows]
+        frames = preprocess_frames(np.stack(views), model.modality, max_depth)
+        goals = preprocess_goal(data.goal_local[windows].reshape(-1, 2)).reshape(len(picks), model.window, 2)
+        z2 = model(frames, goals)[1]
+        cos = torch.nn.functional.cosine_similarity(z1, z2).mean().item()
+        hits = [(torch.nn.functional.normalize(z1[g:g + 32], dim=1) @ torch.nn.functional.normalize(z2[g:g + 32], dim=1).T)
+                .argmax(1).eq(torch.arange(len(z1[g:g + 32]))).float().mean().item() for g in range(0, len(picks), 32)]
+        out[name] = {"cosine": cos, "top1_in_32": float(np.mean(hits))}
+    return out
+
+
 def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth: float, path: Path) -> list[str]:
     """Rows: RGB, depth, then one Grad-CAM row per RGB single-view student; columns: test frames."""
     picks = np.linspace(0, len(data) - 1, count).round().astype(int)
@@ -541,6 +567,15 @@ def write_report(results: dict, path: Path) -> str:
         for name, s in results["embedding_similarity"].items():
             lines.append(f"| {name} | {s['mean_across_scenes']:.3f} | {fmt(s['mean_train_vs_test'])} | "
                          f"{s['different_pose_same_scene']:.3f} |")
+    if results["alignment_with_teacher"]:
+        lines += ["", "## Student embedding z2 against the teacher's z1 (same tuples)", "",
+                  "Mean cosine similarity, and how often z2 picks its own z1 among 32 (InfoNCE's top-1; chance 3%), on "
+                  "the training split and the held-out test split (new layouts and scenes). Only students with "
+                  "z = the teacher's; imitation-only students are shown for reference (nothing aligns them).", "",
+                  "| student | cos train | cos test | top-1 train | top-1 test |", "|-|-|-|-|-|"]
+        for name, a in results["alignment_with_teacher"].items():
+            lines.append(f"| {name} | {a['train']['cosine']:.3f} | {a['test']['cosine']:.3f} | "
+                         f"{100 * a['train']['top1_in_32']:.0f}% | {100 * a['test']['top1_in_32']:.0f}% |")
     lines += ["", "## Figures", ""]
     for title, file in results["figures"].items():
         lines += [f"### {title}", "", f"![{title}]({file})", ""]
@@ -637,6 +672,13 @@ if __name__ == "__main__":
         print(f"[eval] similarity and t-SNE figures: {time.time() - t0:.0f} s")
         figures["Embedding similarity across scenes"] = "embedding_similarity.png"
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
+    alignment = {}
+    if "teacher" in models and args.backend == "torch":  # z2 against z1 on the train and held-out test splits
+        students = {n: m for n, m in models.items() if n != "teacher"}
+        for split, data in (("train", train_data), ("test", test_data)):
+            for n, a in alignment_with_teacher(students, models["teacher"], data, args.alignment_samples,
+                                               camera["max_depth"]).items():
+                alignment.setdefault(n, {})[split] = a
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"}
     if rgb_students and args.attention_samples > 0 and args.backend == "torch":
         attention_figure(rgb_students, test_data, args.attention_samples, camera["max_depth"], eval_dir / "attention.png")
@@ -645,7 +687,7 @@ if __name__ == "__main__":
     results = {"run_dir": str(run_dir), "command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args),
                "camera": camera, "expert": meta["expert"], "episodes_per_scene": args.episodes_per_scene,
                "scenes": {**scenes, "all": all_scenes}, "policies": described, "paired": paired,
-               "embedding_similarity": similarity, "figures": figures,
+               "embedding_similarity": similarity, "alignment_with_teacher": alignment, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
                                       "paper": PAPER_ROWS.get((p["modality"], p["view"], p["kd"]))} for n, p in described.items()],
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],

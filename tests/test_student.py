@@ -17,7 +17,7 @@ from common.env import NavEnv, expert_state, step_pose
 from common.expert import PlannerExpert
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
 from common.world import CameraModel
-from train_student import dagger_episode_options, dagger_rollout, info_nce, lambda_con_at, near_pairs
+from train_student import augment_color, dagger_episode_options, dagger_rollout, info_nce, lambda_con_at, near_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -68,6 +68,20 @@ def test_windows_never_cross_episode_boundaries():
     for i in range(12):
         expected = [max(k, starts[i]) for k in range(i - 4, i + 1)]
         assert list(w[i]) == expected and all(starts[k] == starts[i] for k in w[i])
+
+
+def test_color_augmentation_is_one_draw_per_window():
+    rng = np.random.default_rng(0)
+    frame = rng.integers(0, 256, (1, 1, 1, 8, 16, 3), dtype=np.uint8)
+    windows = np.tile(frame, (6, 5, 1, 1, 1, 1))  # (B=6, T=5, V, H, W, 3), all frames alike
+    out = augment_color(windows, np.random.default_rng(1))
+    assert out.shape == windows.shape and out.dtype == np.uint8
+    for b in range(6):  # the T frames of a window get the same jitter, so they stay alike
+        assert all(np.array_equal(out[b, 0], out[b, t]) for t in range(5))
+    assert len({out[b].tobytes() for b in range(6)}) == 6 and not np.array_equal(out[0], windows[0])
+    grey = np.full((2, 1, 1, 4, 4, 3), 128, np.uint8)  # a grey image stays a uniform image
+    g = augment_color(grey, np.random.default_rng(2))
+    assert all(len(np.unique(g[b, ..., c])) == 1 for b in range(2) for c in range(3))
 
 
 def test_preprocessing_lays_views_side_by_side_in_camera_order():
