@@ -136,9 +136,9 @@ class Args:
     image_width: int = 64
     """pixels per view; 64 x 32 keeps the cpu pipeline within minutes (the paper: 360 x 180)"""
     image_height: int = 32
-    train_tuples: int = 12_000
+    train_tuples: int = 24_000
     """at least this many (state, images, action) tuples in the training split"""
-    test_tuples: int = 3_000
+    test_tuples: int = 4_000
     """at least this many in the test split (held-out scenes and layouts)"""
     dart_noise: float = 0.2
     """std of Gaussian noise added to executed actions in the training split (DART); labels stay clean"""

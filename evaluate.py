@@ -199,9 +199,12 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
         return {"kind": "teacher", "method": f"teacher ({margs['encoder']}, no LSTM)", "modality": "depth", "view": "omni",
                 "kd": "-", "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
                 "parameters": params, "encoder_parameters": enc_params}
-    kd = ckpt["args"]["kd"]
-    method = "ours" if (margs["modality"], margs["view"], kd) == ("rgb", "single", "infonce") else name
+    kd, augment = ckpt["args"]["kd"], ckpt["args"].get("augment", "none")
+    method = name
+    if (margs["modality"], margs["view"], kd) == ("rgb", "single", "infonce"):
+        method = "ours" if augment == "none" else f"ours + {augment} augmentation"
     return {"kind": "student", "method": method, "modality": margs["modality"], "view": margs["view"], "kd": kd,
+            "augment": augment,
             "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
             "parameters": params, "encoder_parameters": enc_params}
 
@@ -509,6 +512,11 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
 # ----------------------------------------------------------------------------------------------
 # The report
 # ----------------------------------------------------------------------------------------------
+def paper_row(p: dict) -> dict:
+    """The paper's corresponding row, for policies trained with the paper's recipe (no augmentation)."""
+    return PAPER_ROWS.get((p["modality"], p["view"], p["kd"]), {}) if p.get("augment", "none") == "none" else {}
+
+
 def fmt(x, digits=3):
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -532,7 +540,7 @@ def write_report(results: dict, path: Path) -> str:
              "## Table II: action error", "",
              "| method | modality | view | KD | AE train | AE test | paper AE train | paper AE test |", "|-|-|-|-|-|-|-|-|"]
     for name, p in pol.items():
-        paper = PAPER_ROWS.get((p["modality"], p["view"], p["kd"]), {})
+        paper = paper_row(p)
         lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
                      f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
     lines += ["", "## Table III: navigation", "",
@@ -541,7 +549,7 @@ def write_report(results: dict, path: Path) -> str:
               "|-|-|-|-|-|-|-|-|-|-|-|-|"]
     for name, p in pol.items():
         tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
-        paper = PAPER_ROWS.get((p["modality"], p["view"], p["kd"]), {})
+        paper = paper_row(p)
         params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
         lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
                      f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
@@ -689,11 +697,11 @@ if __name__ == "__main__":
                "scenes": {**scenes, "all": all_scenes}, "policies": described, "paired": paired,
                "embedding_similarity": similarity, "alignment_with_teacher": alignment, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
-                                      "paper": PAPER_ROWS.get((p["modality"], p["view"], p["kd"]))} for n, p in described.items()],
+                                      "paper": paper_row(p) or None} for n, p in described.items()],
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],
                                       "train_scenes": p["closed_loop"]["train_scenes"], "test_scenes": p["closed_loop"]["test_scenes"],
                                       "parameters": p["parameters"],
-                                      "paper": PAPER_ROWS.get((p["modality"], p["view"], p["kd"]))} for n, p in described.items()]}}
+                                      "paper": paper_row(p) or None} for n, p in described.items()]}}
     buffer = io.StringIO()
     writer = csv.writer(buffer)
     writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "start_x", "start_y", "start_yaw",

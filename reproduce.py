@@ -44,6 +44,9 @@ STUDENTS = {
     "rgb_single_none": ["--kd", "none"],
     "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "depth_single_none": ["--kd", "none", "--modality", "depth"],
+    # The ablation README: Results explains: both RGB single-view students again with colour jitter.
+    "rgb_single_infonce_aug": ["--augment", "color"],
+    "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
 }
 
 

@@ -84,8 +84,9 @@ class Args:
     """width of the action MLP"""
     window: int = 5
     """T, the frames per window (the paper: 5, for every policy)"""
-    epochs: int = 2
-    """passes over the offline demonstrations before DAgger"""
+    epochs: int = 1
+    """passes over the offline demonstrations before DAgger (the cpu preset: one pass over more
+    layouts generalizes better than two over fewer, for the same compute)"""
     batch_size: int = 32
     lr_encoder: float = 1e-3
     """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets"""

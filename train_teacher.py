@@ -64,7 +64,7 @@ class Args:
 
 PRESETS = {
     "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48),
-    "cpu": dict(z_dim=256),  # matches the cpu student, whose LSTM at z = 1024 costs more than its encoder; paper: 1024
+    "cpu": dict(z_dim=256, epochs=3),  # matches the cpu student, whose LSTM at z = 1024 costs more than its encoder; paper: 1024
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto"),
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
