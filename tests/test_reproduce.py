@@ -1,4 +1,5 @@
-"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages, and
+"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages, seed
+directories and their summary, and
 the DistributedDataParallel path: two gloo processes under torchrun write the same kind of
 checkpoint as one process."""
 import json
@@ -9,7 +10,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from reproduce import STUDENTS
+import numpy as np
+
+from reproduce import STUDENTS, ensure_seed_dir, seeds_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,7 +25,7 @@ def reproduce(run_dir, *extra):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("reproduce") / "run"
-    out = reproduce(run_dir, "--seeds", "1", "2")
+    out = reproduce(run_dir)
     assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
     return run_dir, out.stdout
 
@@ -42,18 +45,14 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     assert set(results["paired"]) == every - {"rgb_single_infonce"}
     cost = json.loads((run_dir / "reproduce.json").read_text())
     ran = [s for s in cost["stages"] if not s["skipped"]]
-    per_seed = 1 + len(STUDENTS) + 2  # teacher, students, evaluate, export
-    assert len(ran) == 1 + 2 * per_seed and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
-    assert (run_dir / "seed_2" / "eval" / "results.json").is_file() and (run_dir / "seed_2" / "data").is_symlink()
-    seeds = (run_dir / "SEEDS.md").read_text()  # mean +- std over the two seeds, one row per policy
-    assert all(f"| {name} |" in seeds for name in every) and "±" in seeds
+    assert len(ran) == 2 + len(STUDENTS) + 2 and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
 
 def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     run_dir, _ = smoke_run
-    out = reproduce(run_dir, "--seeds", "1", "2")
+    out = reproduce(run_dir)
     assert out.returncode == 0, out.stderr[-3000:]
     stages = json.loads((run_dir / "reproduce.json").read_text())["stages"]
     assert all(s["skipped"] for s in stages), stages
@@ -64,6 +63,27 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
     assert ran == ["rgb_single_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
+
+
+def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_path):
+    (tmp_path / "data").mkdir()
+    (tmp_path / "expert.pt").write_bytes(b"x")
+    assert ensure_seed_dir(tmp_path, 1) == tmp_path
+    seed_dir = ensure_seed_dir(tmp_path, 3)
+    assert seed_dir == tmp_path / "seed_3" and (seed_dir / "data").resolve() == (tmp_path / "data").resolve()
+    dirs = []
+    for k, (ae, sr) in enumerate([(0.1, 0.5), (0.3, 0.7)]):
+        d = tmp_path / f"s{k}"
+        (d / "eval").mkdir(parents=True)
+        summary = {"success_rate": sr, "moving_distance_mean": 2.0 + k}
+        (d / "eval" / "results.json").write_text(json.dumps({"policies": {"ours": {
+            "ae_test": ae, "closed_loop": {"train_scenes": summary, "test_scenes": summary}}}}))
+        dirs.append(d)
+    seeds_summary(dirs, tmp_path / "SEEDS.md")
+    row = [line for line in (tmp_path / "SEEDS.md").read_text().splitlines() if line.startswith("| ours |")][0]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == f"{np.mean([0.1, 0.3]):.3f} ± {np.std([0.1, 0.3], ddof=1):.3f}"
+    assert cells[3] == f"{np.mean([50, 70]):.3f} ± {np.std([50, 70], ddof=1):.3f}"
 
 
 @pytest.mark.parametrize("script,extra,name", [("train_teacher.py", [], "teacher"),
