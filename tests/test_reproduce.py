@@ -1,7 +1,6 @@
-"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages, seed
-directories and their summary, and
-the DistributedDataParallel path: two gloo processes under torchrun write the same kind of
-checkpoint as one process."""
+"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages,
+seed directories and their summary, and the DistributedDataParallel path: two gloo processes
+under torchrun write the same kind of checkpoint as one process."""
 import json
 import subprocess
 import sys
