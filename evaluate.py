@@ -25,7 +25,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import math
 import multiprocessing as mp
 import time
@@ -39,7 +38,7 @@ from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint
 from common.cli import args_table, parse_args
-from common.dataset import DEPTH_SCALE, EpisodeDataset, window_indices
+from common.dataset import EpisodeDataset, camera_from_meta, window_indices
 from common.env import NavEnv, to_robot_frame
 from common.expert import make_expert
 from common.geometry import ARENA_HALF, DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_layout
@@ -606,9 +605,7 @@ if __name__ == "__main__":
     train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     meta = train_data.meta
     dataset_fields = {k: meta[k] for k in CHECKED_FIELDS}
-    cam = meta["camera"]
-    camera = {"width": meta["image_width"], "height": meta["image_height"], "hfov_deg": cam["hfov_deg"],
-              "mount_height": cam["mount_height_m"], "near": cam["near_m"], "max_depth": cam["max_depth_m"]}
+    camera = camera_from_meta(meta)
     files = policy_files(run_dir, args.policies)
     described = {n: describe_policy(n, p, meta["expert"], dataset_fields, meta_path) for n, p in files.items()}
     if args.backend == "onnx":

@@ -24,6 +24,7 @@ by onnx.checker and against torch, and only then renamed into place: a failed ex
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import importlib.util
@@ -125,6 +126,20 @@ def export(module: nn.Module, inputs: tuple, input_names, output_names, path: Pa
     return tmp
 
 
+@contextlib.contextmanager
+def staged(files: dict):
+    """{final path: temporary file}, filled inside the block: on success every temporary file is
+    renamed into place, on any failure all of them are removed (no half-written .onnx is left)."""
+    try:
+        yield files
+    except BaseException:
+        for tmp in files.values():
+            tmp.unlink(missing_ok=True)
+        raise
+    for final, tmp in files.items():
+        os.replace(tmp, final)
+
+
 def timing(fn, runs: int, warmup: int) -> dict:
     for _ in range(warmup):
         fn()
@@ -188,8 +203,8 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
         "encoder": (FrameEncoder(model), frame_in, ["frame"]),
         "head": (WindowHead(model), head_in, ["frame_embeddings", "goals"]),
     }
-    tmp, parity = {}, {}
-    try:
+    parity = {}
+    with staged({}) as tmp:
         for form, (module, inputs, names) in forms.items():
             outputs = ["embedding"] if form == "encoder" else ["action", "z"]
             for precision in ("fp32", "fp16"):
@@ -210,12 +225,6 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             streamed = np.concatenate(streamed)
             parity[f"streaming_{precision}"] = check_parity(f"{name} streaming {precision}", streamed, torch_action, bound)
             parity[f"streaming_vs_window_{precision}"] = float(np.abs(streamed - window_action).max())
-    except BaseException:
-        for p in tmp.values():
-            p.unlink(missing_ok=True)
-        raise
-    for final, p in tmp.items():
-        os.replace(p, final)
 
     # Latency, batch 1: the window model, one streaming control step, and the encoder alone.
     f_window = {"frames": frames[:1].numpy(), "goals": goals[:1].numpy()}
@@ -253,8 +262,8 @@ def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, 
     goal = preprocess_goal(test.goal_local[picks])  # (N, 2)
     with torch.no_grad():
         torch_action = teacher(depth, goal)[0].numpy()
-    tmp, parity = {}, {}
-    try:
+    parity = {}
+    with staged({}) as tmp:
         for precision, bound in (("fp32", args.fp32_tolerance), ("fp16", args.fp16_tolerance)):
             final = out_dir / f"teacher{'' if precision == 'fp32' else '_fp16'}.onnx"
             tmp[final] = export(teacher if precision == "fp32" else HalfPrecision(teacher), (depth[:1], goal[:1]),
@@ -263,12 +272,6 @@ def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, 
             onnx_action = run_all(session, [{"omni_depth": depth[i:i + 1].numpy(), "goal": goal[i:i + 1].numpy()}
                                             for i in range(len(picks))])
             parity[precision] = check_parity(f"teacher {precision}", onnx_action, torch_action, bound)
-    except BaseException:
-        for p in tmp.values():
-            p.unlink(missing_ok=True)
-        raise
-    for final, p in tmp.items():
-        os.replace(p, final)
     feeds = {"omni_depth": depth[:1].numpy(), "goal": goal[:1].numpy()}
     with torch.no_grad():
         latency_rows.append({"policy": "teacher", "form": "window", "backend": "torch eager", "precision": "fp32",

@@ -32,7 +32,6 @@ import numpy as np
 
 import collect_expert
 import evaluate
-import export_onnx
 import train_student
 import train_teacher
 from common.io import atomic_write_bytes, atomic_write_json

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import multiprocessing as mp
 import os
 import shutil
@@ -47,8 +46,7 @@ from tqdm import tqdm
 from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
-from common.dataset import (DEPTH_SCALE, EpisodeDataset, complete_episodes, depth_to_mm, window_indices,
-                            write_episode)
+from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_to_mm, window_indices, write_episode
 from common.env import NavEnv
 from common.expert import make_expert
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
@@ -390,11 +388,8 @@ if __name__ == "__main__":
     torch.set_num_threads(args.torch_threads)
     train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train_data.meta[k] for k in DATASET_FIELDS}
-    camera_meta = train_data.meta["camera"]
-    max_depth = camera_meta["max_depth_m"]
-    camera = {"width": train_data.meta["image_width"], "height": train_data.meta["image_height"],
-              "hfov_deg": camera_meta["hfov_deg"], "mount_height": camera_meta["mount_height_m"],
-              "near": camera_meta["near_m"], "max_depth": max_depth}
+    camera = camera_from_meta(train_data.meta)
+    max_depth = camera["max_depth"]
     teacher, teacher_info = None, None
     if args.kd == "infonce":
         teacher, teacher_info = load_checked_teacher(run_dir / "teacher.pt", args, dataset_fields,

@@ -121,6 +121,13 @@ def check_meta_compatible(existing: dict, wanted: dict, path) -> None:
                              f"{key} = {wanted.get(key)!r}; use another --run-dir, or delete the dataset")
 
 
+def camera_from_meta(meta: dict) -> dict:
+    """The CameraModel keyword arguments a split was recorded with (plain data, for worker processes)."""
+    cam = meta["camera"]
+    return {"width": meta["image_width"], "height": meta["image_height"], "hfov_deg": cam["hfov_deg"],
+            "mount_height": cam["mount_height_m"], "near": cam["near_m"], "max_depth": cam["max_depth_m"]}
+
+
 def load_meta(split_dir) -> dict:
     path = Path(split_dir) / "meta.json"
     if not path.is_file():

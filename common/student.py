@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
 from common.encoders import make_encoder
-from common.teacher import action_mlp, goal_mlp, join_quads, preprocess_goal, split_quads
+from common.teacher import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS
 
 MODALITIES = ("rgb", "depth")
