@@ -561,6 +561,14 @@ def write_report(results: dict, path: Path) -> str:
         for name, c in results["paired"].items():
             lines.append(f"| {name} | {c['episodes']} | {c['both']} | {c['only_ours']} | {c['only_baseline']} | "
                          f"{100 * c['success_difference']:+.0f} pts | {c['sign_test_p']:.3f} |")
+    if results["paired_with_without_kd"]:
+        lines += ["", "## With and without distillation, trained alike, on the same episodes", "",
+                  "| comparison | scenes | episodes | only with KD | only without | SR difference | sign test p |",
+                  "|-|-|-|-|-|-|-|"]
+        for label, groups in results["paired_with_without_kd"].items():
+            for g, c in groups.items():
+                lines.append(f"| {label} | {g} | {c['episodes']} | {c['only_ours']} | {c['only_baseline']} | "
+                             f"{100 * c['success_difference']:+.1f} pts | {c['sign_test_p']:.4f} |")
     lines += ["", "## By scene (SR %)", "", "| method | " + " | ".join(results["scenes"]["all"]) + " |",
               "|-|" + "-|" * len(results["scenes"]["all"])]
     for name, p in pol.items():
@@ -649,6 +657,18 @@ if __name__ == "__main__":
             if name != ours[0]:
                 paired[name] = paired_comparison([episodes[(ours[0], s, i)] for s, i in test_eps],
                                                  [episodes[(name, s, i)] for s, i in test_eps])
+    # Each distilled RGB single-view student against the imitation-only one trained the same way
+    # (same augmentation), in the training scenes and in the held-out ones.
+    matched = {}
+    for name, p in described.items():
+        if (p["kind"], p["modality"], p["view"], p["kd"]) != ("student", "rgb", "single", "infonce"):
+            continue
+        for base, q in described.items():
+            if (q["kind"], q["modality"], q["view"], q["kd"], q.get("augment")) == ("student", "rgb", "single", "none", p["augment"]):
+                matched[f"{name} vs {base}"] = {
+                    g: paired_comparison([episodes[(name, s, i)] for s in scenes[g] for i in range(args.episodes_per_scene)],
+                                         [episodes[(base, s, i)] for s in scenes[g] for i in range(args.episodes_per_scene)])
+                    for g in ("train", "test")}
     eval_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
 
@@ -692,6 +712,7 @@ if __name__ == "__main__":
     results = {"run_dir": str(run_dir), "command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args),
                "camera": camera, "expert": meta["expert"], "episodes_per_scene": args.episodes_per_scene,
                "scenes": {**scenes, "all": all_scenes}, "policies": described, "paired": paired,
+               "paired_with_without_kd": matched,
                "embedding_similarity": similarity, "alignment_with_teacher": alignment, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
                                       "paper": paper_row(p) or None} for n, p in described.items()],

@@ -132,9 +132,12 @@ def test_cli_writes_the_report_with_every_table_and_figure(run_dir):
     assert {r["name"] for r in results["tables"]["table2"]} == names == {r["name"] for r in results["tables"]["table3"]}
     assert results["policies"]["rgb_single_infonce"]["method"] == "ours"
     assert set(results["paired"]) == names - {"rgb_single_infonce"}
+    matched = results["paired_with_without_kd"]["rgb_single_infonce vs rgb_single_none"]
+    assert set(matched) == {"train", "test"} and matched["train"]["episodes"] == 4 and matched["test"]["episodes"] == 2
     assert set(results["embedding_similarity"]) == names - {"expert"}
     report = (eval_dir / "REPORT.md").read_text()
-    for heading in ("## Table II", "## Table III", "## Ours against each baseline", "## By scene",
+    for heading in ("## Table II", "## Table III", "## Ours against each baseline", "## With and without distillation",
+                    "## By scene",
                     "## Embedding similarity"):
         assert heading in report
     for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png"):
