@@ -36,7 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.checkpoint import load_checkpoint
+from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset, camera_from_meta, window_indices
 from common.env import NavEnv, to_robot_frame
@@ -45,7 +45,7 @@ from common.geometry import ARENA_HALF, DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_
 from common.io import atomic_write_bytes, atomic_write_json
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
 from common.scenes import TEST_SCENES, TRAIN_SCENES
-from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
+from common.student import StudentPolicy, WindowPolicy, dataset_windows, load_student, preprocess_frames, select_views
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
 from common.world import CameraModel, World, to_omni
 
@@ -186,10 +186,7 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
         return {"kind": "expert", "method": f"expert ({expert_kind})", "modality": "state", "view": "-", "kd": "-",
                 "encoder": "-", "ae_train": 0.0, "ae_test": 0.0, "parameters": None}
     ckpt = load_checkpoint(path, name, "train_teacher.py" if name == "teacher" else "train_student.py")
-    for key in CHECKED_FIELDS:
-        if ckpt["dataset"].get(key) != dataset_fields[key]:
-            raise ValueError(f"{path} was trained on {key} = {ckpt['dataset'].get(key)!r}, but the world "
-                             f"evaluated here ({meta_path}) has {key} = {dataset_fields[key]!r}")
+    check_trained_on(ckpt["dataset"], dataset_fields, CHECKED_FIELDS, str(path), f"the world evaluated here ({meta_path})")
     margs, metrics = ckpt["model_args"], ckpt["metrics"]
     params = sum(v.numel() for k, v in ckpt["model"].items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
     enc_params = sum(v.numel() for k, v in ckpt["model"].items()
@@ -464,12 +461,7 @@ def alignment_with_teacher(students: dict, teacher, data: EpisodeDataset, count:
     for name, model in students.items():
         if model.lstm.hidden_size != z1.shape[1]:
             continue
-        windows = window_indices(data.tuple_episode_start, picks, model.window)  # (N, T)
-        views = [select_views(np.stack([data.views(int(k))[0 if model.modality == "rgb" else 1] for k in w]),
-                              model.modality, model.view) for w in windows]
-        frames = preprocess_frames(np.stack(views), model.modality, max_depth)
-        goals = preprocess_goal(data.goal_local[windows].reshape(-1, 2)).reshape(len(picks), model.window, 2)
-        z2 = model(frames, goals)[1]
+        z2 = model(*dataset_windows(data, picks, model.modality, model.view, model.window, max_depth))[1]
         cos = torch.nn.functional.cosine_similarity(z1, z2).mean().item()
         hits = [(torch.nn.functional.normalize(z1[g:g + 32], dim=1) @ torch.nn.functional.normalize(z2[g:g + 32], dim=1).T)
                 .argmax(1).eq(torch.arange(len(z1[g:g + 32]))).float().mean().item() for g in range(0, len(picks), 32)]
@@ -489,11 +481,7 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
     for name, model in students.items():
         rows[f"Grad-CAM {name}"] = []
         for i in picks:
-            w = window_indices(data.tuple_episode_start, [int(i)], model.window)[0]
-            rgb_window = np.stack([data.views(int(k))[0][:1] for k in w])  # (T, 1, H, W, 3)
-            frames = preprocess_frames(rgb_window[None], "rgb", max_depth)
-            goals = preprocess_goal(data.goal_local[w])[None]  # (1, T, 2)
-            cam = grad_cam(model, frames, goals)
+            cam = grad_cam(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
             heat = cv2.applyColorMap((255 * cam).astype(np.uint8), cv2.COLORMAP_JET)
             base = cv2.cvtColor(data.views(int(i))[0][0], cv2.COLOR_RGB2BGR)
             rows[f"Grad-CAM {name}"].append(cv2.addWeighted(base, 0.5, heat, 0.5, 0))

@@ -39,10 +39,10 @@ import torch
 import torch.nn as nn
 
 from common.cli import args_table, parse_args
-from common.dataset import EpisodeDataset, window_indices
+from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json
 from common.onnx_policy import ort_session
-from common.student import load_student, preprocess_frames, select_views
+from common.student import dataset_windows, load_student
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
 
 MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17
@@ -159,16 +159,9 @@ def gpu_providers() -> list[str]:
 
 
 def student_samples(data: EpisodeDataset, model, count: int, max_depth: float):
-    """Real windows from the test split: frames (N, T, C, H, V*W), goals (N, T, 2)."""
+    """`count` real windows spread over a split: frames (N, T, C, H, V*W), goals (N, T, 2)."""
     picks = np.linspace(0, len(data) - 1, count).round().astype(int)
-    windows = window_indices(data.tuple_episode_start, picks, model.window)  # (N, T)
-    frames, goals = [], []
-    for w in windows:
-        rgb, depth = zip(*(data.views(int(k)) for k in w))
-        views = select_views(np.stack(rgb) if model.modality == "rgb" else np.stack(depth), model.modality, model.view)
-        frames.append(preprocess_frames(views[None], model.modality, max_depth)[0])
-        goals.append(preprocess_goal(data.goal_local[w]))
-    return torch.stack(frames), torch.stack(goals)
+    return dataset_windows(data, picks, model.modality, model.view, model.window, max_depth)
 
 
 def check_parity(label: str, onnx_out: np.ndarray, torch_out: np.ndarray, bound: float) -> dict:

@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_to_mm, window_indices, write_episode
@@ -364,10 +364,7 @@ def check_args(args: Args) -> None:
 def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path: Path):
     """The frozen teacher, after checking it was trained on images like these and has z1 = z2's size."""
     ckpt = load_checkpoint(path, "teacher", "train_teacher.py (needed by --kd infonce; or pass --kd none)")
-    for key in TEACHER_FIELDS:
-        if ckpt["dataset"].get(key) != dataset_fields[key]:
-            raise ValueError(f"teacher {path} was trained on {key} = {ckpt['dataset'].get(key)!r}, but the "
-                             f"student's data {meta_path} has {key} = {dataset_fields[key]!r}")
+    check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
     if ckpt["model_args"]["z_dim"] != args.z_dim:
         raise ValueError(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
                          f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
@@ -426,10 +423,8 @@ if __name__ == "__main__":
     history, dagger_stats = [], []
     if args.resume:
         ckpt = load_checkpoint(last_path, "student", "train_student.py")
-        for key in DATASET_FIELDS:
-            if ckpt["dataset"][key] != dataset_fields[key]:
-                raise ValueError(f"--resume: {last_path} was trained on {key} = {ckpt['dataset'][key]!r}, but "
-                                 f"{run_dir / 'data' / 'train' / 'meta.json'} has {key} = {dataset_fields[key]!r}")
+        check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
+                         str(run_dir / "data" / "train" / "meta.json"))
         saved_model_args = ckpt["model_args"]
         if saved_model_args["modality"] != args.modality or saved_model_args["view"] != args.view:
             raise ValueError(f"--resume: {last_path} is a {saved_model_args['modality']}/{saved_model_args['view']} "

@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from common.checkpoint import load_checkpoint, save_checkpoint
+from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
@@ -122,10 +122,8 @@ if __name__ == "__main__":
     last_path = run_dir / "teacher_last.pt"
     if args.resume:
         ckpt = load_checkpoint(last_path, "teacher", "train_teacher.py")
-        for key in DATASET_FIELDS:
-            if ckpt["dataset"][key] != dataset_fields[key]:
-                raise ValueError(f"--resume: {last_path} was trained on {key} = {ckpt['dataset'][key]!r}, "
-                                 f"but {run_dir / 'data' / 'train' / 'meta.json'} has {key} = {dataset_fields[key]!r}")
+        check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
+                         str(run_dir / "data" / "train" / "meta.json"))
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         start_epoch, history = ckpt["epoch"] + 1, ckpt["metrics"]["history"]

@@ -16,6 +16,14 @@ def save_checkpoint(path, ckpt: dict) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+def check_trained_on(recorded: dict, wanted: dict, keys, checkpoint_label: str, data_label: str) -> None:
+    """Refuse a checkpoint whose recorded dataset fields differ from the data at hand, naming both values."""
+    for key in keys:
+        if recorded.get(key) != wanted[key]:
+            raise ValueError(f"{checkpoint_label} was trained on {key} = {recorded.get(key)!r}, but {data_label} "
+                             f"has {key} = {wanted[key]!r}")
+
+
 def load_checkpoint(path, what: str, producer: str) -> dict:
     """torch.load(weights_only=True) with errors that name the file: `what` is e.g. 'teacher',
     `producer` the stage script that writes it."""

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.student import preprocess_frames, select_views
+from common.student import StreamingWindow
 from common.teacher import preprocess_goal, preprocess_omni_depth
 from common.world import to_omni
 
@@ -35,30 +35,22 @@ def suffix(precision: str) -> str:
     return "" if precision == "fp32" else "_fp16"
 
 
-class OnnxStudentPolicy:
-    """Same interface as common.student.WindowPolicy: reset(); act(rgb, depth, goal_local) -> (3,)."""
+class OnnxStudentPolicy(StreamingWindow):
+    """The exported streaming student, same interface as common.student.WindowPolicy:
+    reset(); act(rgb, depth, goal_local) -> (3,)."""
 
     def __init__(self, export_dir, name: str, modality: str, view: str, window: int, max_depth: float,
                  precision: str = "fp32", threads: int = 1):
         export_dir = Path(export_dir)
-        self.encoder = ort_session(export_dir / f"{name}_encoder{suffix(precision)}.onnx", threads)
-        self.head = ort_session(export_dir / f"{name}_head{suffix(precision)}.onnx", threads)
-        self.modality, self.view, self.window, self.max_depth = modality, view, window, max_depth
-        self.reset()
+        self.encoder_session = ort_session(export_dir / f"{name}_encoder{suffix(precision)}.onnx", threads)
+        self.head_session = ort_session(export_dir / f"{name}_head{suffix(precision)}.onnx", threads)
+        super().__init__(modality, view, window, max_depth)
 
-    def reset(self) -> None:
-        self.embeddings, self.goals = [], []
+    def encode(self, frame: np.ndarray) -> np.ndarray:
+        return self.encoder_session.run(None, {"frame": frame})[0]  # (1, V*D)
 
-    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
-        views = select_views(rgb if self.modality == "rgb" else depth, self.modality, self.view)
-        frame = preprocess_frames(views[None, None], self.modality, self.max_depth)[:, 0].numpy()  # (1, C, H, V*W)
-        embedding = self.encoder.run(None, {"frame": frame})[0]  # (1, V*D)
-        goal = preprocess_goal(goal_local).numpy()  # (1, 2)
-        if not self.embeddings:
-            self.embeddings, self.goals = [embedding] * self.window, [goal] * self.window
-        self.embeddings, self.goals = self.embeddings[1:] + [embedding], self.goals[1:] + [goal]
-        action = self.head.run(None, {"frame_embeddings": np.stack(self.embeddings, 1), "goals": np.stack(self.goals, 1)})[0]
-        return action[0].astype(np.float32)
+    def head(self, frame_embeddings: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return self.head_session.run(["action"], {"frame_embeddings": frame_embeddings, "goals": goals})[0]
 
 
 class OnnxTeacherPolicy:

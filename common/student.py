@@ -26,6 +26,7 @@ import torch
 import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
+from common.dataset import window_indices
 from common.encoders import make_encoder
 from common.teacher import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS
@@ -105,10 +106,6 @@ class StudentPolicy(nn.Module):
         return self.head(embeddings.reshape(b, t, -1), goals)
 
 
-def student_model_args(model: StudentPolicy) -> dict:
-    return {"modality": model.modality, "view": model.view, "window": model.window}
-
-
 def load_student(path) -> tuple[StudentPolicy, dict]:
     """Rebuild a student from its self-describing checkpoint (weights only), in eval mode.
     Returns (model, checkpoint) so callers can check the dataset fields it was trained on."""
@@ -118,29 +115,57 @@ def load_student(path) -> tuple[StudentPolicy, dict]:
     return model.eval(), ckpt
 
 
-class WindowPolicy:
+def dataset_windows(data, picks, modality: str, view: str, window: int, max_depth: float):
+    """Preprocessed windows ending at tuples `picks` of an EpisodeDataset, as the student sees them:
+    frames (N, T, C, H, V*W), goals (N, T, 2); windows never cross an episode's start."""
+    windows = window_indices(data.tuple_episode_start, picks, window)  # (N, T)
+    frames = []
+    for w in windows:
+        views = np.stack([data.views(int(k))[0 if modality == "rgb" else 1] for k in w])  # (T, 4, H, W[, 3])
+        frames.append(preprocess_frames(select_views(views, modality, view)[None], modality, max_depth)[0])
+    goals = preprocess_goal(data.goal_local[windows].reshape(-1, 2)).reshape(len(windows), window, 2)
+    return torch.stack(frames), goals
+
+
+class StreamingWindow:
     """Drives a student as on a robot: one encoder pass per control step on the newest frame, the
     embeddings and goals of the last T steps cached, padded at the episode start by repeating the
     first step (as the dataset's windows are). In eval mode this equals running the whole window.
+    Subclasses supply `encode` (1, C, H, V*W) -> (1, V*D) and `head` (1, T, V*D), (1, T, 2) -> (1, 3),
+    as float32 numpy arrays.
 
         policy.reset(); action = policy.act(rgb (4, H, W, 3) uint8, depth (4, H, W) m, goal_local (2,) m)
     """
 
-    def __init__(self, model: StudentPolicy, max_depth: float):
-        self.model, self.max_depth = model.eval(), max_depth
+    def __init__(self, modality: str, view: str, window: int, max_depth: float):
+        self.modality, self.view, self.window, self.max_depth = modality, view, window, max_depth
         self.reset()
 
     def reset(self) -> None:
         self.embeddings, self.goals = [], []
 
-    @torch.no_grad()
     def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
-        m = self.model
-        views = select_views(rgb if m.modality == "rgb" else depth, m.modality, m.view)  # (V, H, W[, 3])
-        frame = preprocess_frames(views[None, None], m.modality, self.max_depth)[:, 0]  # (1, C, H, V*W)
-        embedding, goal = m.encode_frames(frame), preprocess_goal(goal_local)  # (1, V*D), (1, 2)
+        views = select_views(rgb if self.modality == "rgb" else depth, self.modality, self.view)  # (V, H, W[, 3])
+        frame = preprocess_frames(views[None, None], self.modality, self.max_depth)[:, 0].numpy()  # (1, C, H, V*W)
+        embedding, goal = self.encode(frame), preprocess_goal(goal_local).numpy()  # (1, V*D), (1, 2)
         if not self.embeddings:
-            self.embeddings, self.goals = [embedding] * m.window, [goal] * m.window
+            self.embeddings, self.goals = [embedding] * self.window, [goal] * self.window
         self.embeddings, self.goals = self.embeddings[1:] + [embedding], self.goals[1:] + [goal]
-        action, _ = m.head(torch.stack(self.embeddings, 1), torch.stack(self.goals, 1))  # (1, 3)
-        return action[0].numpy().astype(np.float32)
+        action = self.head(np.stack(self.embeddings, 1), np.stack(self.goals, 1))  # (1, 3)
+        return action[0].astype(np.float32)
+
+
+class WindowPolicy(StreamingWindow):
+    """The torch student in its streaming form (see StreamingWindow)."""
+
+    def __init__(self, model: StudentPolicy, max_depth: float):
+        self.model = model.eval()
+        super().__init__(model.modality, model.view, model.window, max_depth)
+
+    @torch.no_grad()
+    def encode(self, frame: np.ndarray) -> np.ndarray:
+        return self.model.encode_frames(torch.from_numpy(frame)).numpy()
+
+    @torch.no_grad()
+    def head(self, frame_embeddings: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return self.model.head(torch.from_numpy(frame_embeddings), torch.from_numpy(goals))[0].numpy()
