@@ -42,7 +42,7 @@ from common.expert import (PlannerExpert, SACActor, StateEncoder, load_expert, m
                            state_layout_signature)
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json
-from common.scenes import TEST_SCENES, TRAIN_SCENES
+from common.scenes import TEST_SCENES, TRAIN_SCENES, check_training_scene
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
 
 
@@ -234,7 +234,9 @@ def eval_episode_options(i: int, n: int, seed_base: int) -> dict:
 
 def record_episode_options(split: str, index: int) -> dict:
     """Which layout, scene and goal a recorded episode uses: a pure function of (split, index)."""
-    scenes = tuple(TRAIN_SCENES) if split == "train" else tuple(TEST_SCENES)
+    # The train split is rendered only in appearances a training stage may use; the test split (AE
+    # on held-out scenes, never trained on) in the named held-out scenes.
+    scenes = tuple(check_training_scene(s) for s in TRAIN_SCENES) if split == "train" else tuple(TEST_SCENES)
     golden = (index * 0.6180339887498949) % 1.0  # low-discrepancy spread of densities
     return {"layout_seed": LAYOUT_SEED_SPLITS[f"data_{split}"][0] + index,
             "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // len(scenes)) % 2],

@@ -34,19 +34,31 @@ import collect_expert
 import evaluate
 import train_student
 import train_teacher
-from common.io import atomic_write_bytes, atomic_write_json
+from common.io import atomic_write_bytes, atomic_write_json, provenance
 
 ROOT = Path(__file__).resolve().parent
-# Ours and the baselines the paper compares against (Tables II and III), each one flag apart.
-STUDENTS = {
+# The key comparison (README: Results): ours against the RGB single-view student trained alike
+# without distillation. Both are trained on every seed; evaluate.py pools them over seeds.
+KEY_STUDENTS = {
     "rgb_single_infonce": [],  # ours
     "rgb_single_none": ["--kd", "none"],
+}
+# The paper's other rows and the controls, one flag apart each; trained on the first seed only
+# (the 60-minute budget), which the tables say.
+OTHER_STUDENTS = {
     "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "depth_single_none": ["--kd", "none", "--modality", "depth"],
-    # The ablation README: Results explains: both RGB single-view students again with colour jitter.
+    "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
+    "blind_none": ["--kd", "none", "--encoder", "none"],  # control: the goal history only, no image
+    "rgb_single_frozen_none": ["--kd", "none", "--freeze-encoder"],  # control: the encoder frozen at its initialization
+}
+# Opt-in (--ablations): both RGB single-view students again with colour jitter (README: Results).
+ABLATION_STUDENTS = {
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
 }
+STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
+STAGES = ("collect", "train", "evaluate", "export")
 
 
 def expected_config(module, argv: list[str]) -> dict:
@@ -84,7 +96,8 @@ def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
         peak = int(match.group(1)) / 1024 if match else None
     if rc != 0:
         raise SystemExit(f"[reproduce] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
-    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak)}
+    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak),
+            "commit": provenance()["commit"]}
 
 
 def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
@@ -100,16 +113,32 @@ def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
-    parser.add_argument("--run-dir", default=None, help="default: runs/<preset>")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1])
-    parser.add_argument("--expert", default="planner", choices=["planner", "sac"])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="every stage's preset")
+    parser.add_argument("--run-dir", default=None, help="the run directory (default: runs/<preset>)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1],
+                        help="training seeds: the key pair (ours, RGB single imitation-only) and the teacher are "
+                             "trained on each; the other rows on the first")
+    parser.add_argument("--expert", default="planner", choices=["planner", "sac"], help="the demonstrations' expert")
+    parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
+    parser.add_argument("--ablations", action="store_true", help="also train and evaluate the colour-jitter pair")
     opts = parser.parse_args(argv)
+    if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
+        parser.error(f"--seeds {opts.seeds}: distinct positive integers")
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
     run_dir.mkdir(parents=True, exist_ok=True)
     common = ["--preset", opts.preset]
     stages, started = [], time.time()
+    # A skipped stage keeps what it cost when it ran (from the previous reproduce.json), so that
+    # reproduce.json always holds the whole pipeline's cost, however many invocations it took.
+    earlier = {s["stage"]: s for s in (recorded(run_dir / "reproduce.json") or {}).get("stages", [])
+               if not s.get("skipped") or "wall_s" in s}
+
+    def skip(label, why):
+        print(f"[reproduce] {label}: {why}, skipped")
+        kept = {k: v for k, v in earlier.get(label, {}).items() if k in ("wall_s", "peak_rss_mb", "commit")}
+        stages.append({"stage": label, "skipped": True, **kept})
 
     def stage(label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
         """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
@@ -117,9 +146,7 @@ def main(argv=None):
         want = expected_config(module, argv)
         if all(p.exists() for p in outputs) and recorded(config_path) == want and complete() and \
                 min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
-            print(f"[reproduce] {label}: done already ({config_path} matches), skipped")
-            stages.append({"stage": label, "skipped": True})
-            return
+            return skip(label, f"done already ({config_path} matches)")
         stages.append(run_stage(label, [script] + argv, run_dir / "logs"))
 
     # Stage 1 (shared by all seeds): the expert, its evaluation, the recorded dataset.
@@ -133,49 +160,73 @@ def main(argv=None):
 
     stage("collect_expert", "collect_expert.py", collect_expert, collect_flags, [run_dir / "expert_eval.json", *metas],
           run_dir / "config_collect_expert.json", run_dir, complete=recorded_enough)
-    seed_dirs = []
-    for seed in opts.seeds:
-        seed_dir = ensure_seed_dir(run_dir, seed)
-        seed_dirs.append(seed_dir)
+
+    # Stages 2-3 on every seed: the teacher and the key pair; the other rows on the first seed.
+    seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}
+    first = opts.seeds[0]
+    for seed, seed_dir in seed_dirs.items() if opts.until != "collect" else ():
         seed_flags = ["--seed", str(seed)]
         stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags,
               [seed_dir / "teacher.pt"], seed_dir / "config_train_teacher.json", seed_dir, inputs=metas)
-        for name, flags in STUDENTS.items():
+        students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == first else {}),
+                    **(ABLATION_STUDENTS if seed == first and opts.ablations else {})}
+        for name, flags in students.items():
             stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags,
                   [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json", seed_dir,
                   inputs=metas + ([seed_dir / "teacher.pt"] if "--kd" not in flags else []))
-        # Evaluation and export: rerun whenever a checkpoint is newer than their results.
-        newest = max(p.stat().st_mtime for p in seed_dir.glob("*.pt"))
+
+    # Stage 4: the other seeds' key pair first, then the first seed's every policy, pooling the
+    # key pair's episodes over all seeds (evaluate.py --pool-seed-dirs). Reruns whenever a
+    # checkpoint (or a pooled seed's episodes) is newer than the results, or the config differs.
+    def evaluate_seed(seed, seed_dir, flags, inputs):
+        argv = common + ["--run-dir", str(seed_dir), "--seed", str(seed)] + flags
         results = seed_dir / "eval" / "results.json"
+        newest = max(p.stat().st_mtime for p in inputs)
         if results.is_file() and results.stat().st_mtime > newest and \
-                (recorded(results) or {}).get("config") == expected_config(evaluate, common + ["--run-dir", str(seed_dir), "--seed", str(seed)]):
-            print("[reproduce] evaluate: results are newer than every checkpoint, skipped")
-            stages.append({"stage": f"evaluate_seed{seed}", "skipped": True})
-        else:
-            stages.append(run_stage(f"evaluate_seed{seed}", ["evaluate.py"] + common + ["--run-dir", str(seed_dir),
-                                                                                         "--seed", str(seed)], run_dir / "logs"))
+                (recorded(results) or {}).get("config") == expected_config(evaluate, argv):
+            return skip(f"evaluate_seed{seed}", "results are newer than every input")
+        stages.append(run_stage(f"evaluate_seed{seed}", ["evaluate.py"] + argv, run_dir / "logs"))
+
+    if opts.until in ("evaluate", "export"):
+        others = [s for s in opts.seeds if s != first]
+        for seed in others:
+            evaluate_seed(seed, seed_dirs[seed], ["--policies", *KEY_STUDENTS],
+                          [seed_dirs[seed] / f"{n}.pt" for n in KEY_STUDENTS])
+        pooled = [str(seed_dirs[s]) for s in others]
+        evaluate_seed(first, seed_dirs[first], ["--pool-seed-dirs", *pooled] if pooled else [],
+                      list(seed_dirs[first].glob("*.pt")) + [seed_dirs[s] / "eval" / "episodes.csv" for s in others])
+    # Stage 5: export ours and the teacher of the first seed.
+    if opts.until == "export":
+        seed_dir = seed_dirs[first]
         latency = seed_dir / "export" / "latency.json"
-        if latency.is_file() and latency.stat().st_mtime > newest:
-            stages.append({"stage": f"export_onnx_seed{seed}", "skipped": True})
+        if latency.is_file() and latency.stat().st_mtime > max(p.stat().st_mtime for p in seed_dir.glob("*.pt")):
+            skip(f"export_onnx_seed{first}", "latency.json is newer than every checkpoint")
         else:
-            stages.append(run_stage(f"export_onnx_seed{seed}", ["export_onnx.py"] + common + ["--run-dir", str(seed_dir),
-                                                                                            "--policies", "rgb_single_infonce", "teacher"],
-                                    run_dir / "logs"))
+            stages.append(run_stage(f"export_onnx_seed{first}", ["export_onnx.py"] + common + [
+                "--run-dir", str(seed_dir), "--policies", "rgb_single_infonce", "teacher"], run_dir / "logs"))
 
     total = time.time() - started
-    cost = {"preset": opts.preset, "seeds": opts.seeds, "expert": opts.expert, "total_wall_s": round(total, 1),
-            "stages": stages, "command": "python reproduce.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    cost = {"preset": opts.preset, "seeds": opts.seeds, "expert": opts.expert, "until": opts.until,
+            "wall_s_this_invocation": round(total, 1),
+            "pipeline_wall_s": round(sum(s.get("wall_s", 0.0) for s in stages), 1),
+            "stages_without_measurement": [s["stage"] for s in stages if "wall_s" not in s],
+            "stages": stages, **provenance(),
+            "command": "python reproduce.py " + " ".join(argv if argv is not None else sys.argv[1:])}
     atomic_write_json(run_dir / "reproduce.json", cost)
-    report_path = run_dir / "eval" / "REPORT.md"
+    report_path = seed_dirs[first] / "eval" / "REPORT.md"
+    if opts.until not in ("evaluate", "export") or not report_path.is_file():
+        print(f"\n[reproduce] done in {total / 60:.1f} min (until {opts.until}); {run_dir / 'reproduce.json'}")
+        return
     report = report_path.read_text()
     report = report.split("\n## What the reproduction took")[0].rstrip("\n")
-    rows = "\n".join(f"| {s['stage']} | {'skipped (done)' if s['skipped'] else s['wall_s']} | "
-                     f"{'-' if s['skipped'] or s['peak_rss_mb'] is None else s['peak_rss_mb']} |" for s in stages)
-    report += (f"\n\n## What the reproduction took\n\n`{cost['command']}`: {total / 60:.1f} min in this invocation.\n\n"
+    rows = "\n".join(f"| {s['stage']} | {s.get('wall_s', '-')}{' (earlier run)' if s['skipped'] else ''} | "
+                     f"{s.get('peak_rss_mb') or '-'} |" for s in stages)
+    report += (f"\n\n## What the reproduction took\n\n`{cost['command']}`: {total / 60:.1f} min in this invocation; "
+               f"{cost['pipeline_wall_s'] / 60:.1f} min for the whole pipeline (every stage's own measurement).\n\n"
                f"| stage | wall s | peak RSS MB |\n|-|-|-|\n{rows}\n")
     atomic_write_bytes(report_path, report.encode())
     if len(seed_dirs) > 1:
-        seeds_summary(seed_dirs, run_dir / "SEEDS.md")
+        seeds_summary(list(seed_dirs.values()), run_dir / "SEEDS.md")
     table = report[report.index("## Table III"):]
     print("\n" + table[:table.index("\n\n", table.index("|-|"))])
     print(f"\n[reproduce] done in {total / 60:.1f} min; the report: {report_path}")

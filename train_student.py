@@ -51,7 +51,7 @@ from common.env import NavEnv
 from common.expert import make_expert
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
 from common.io import atomic_write_json
-from common.scenes import TRAIN_SCENES
+from common.scenes import TRAIN_SCENES, check_training_scene
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
 from common.world import CameraModel
@@ -72,7 +72,11 @@ class Args:
     kd: str = "infonce"
     """infonce (ours: contrastive embedding distillation from the teacher) or none (imitation only)"""
     encoder: str = "small_cnn"
-    """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's)"""
+    """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's), or none: no image at all (the blind
+    control, a student that sees only its goal history; with --kd none)"""
+    freeze_encoder: bool = False
+    """keep the encoder at its initialization (random, or --pretrained weights) and train only the goal MLP,
+    LSTM and action MLP (the paper's 'Finetuned: no' RGB rows use frozen ImageNet encoders)"""
     pretrained: str = ""
     """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
     z_dim: int = 1024
@@ -248,7 +252,7 @@ DAGGER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 50_000  # training layo
 def dagger_episode_options(round_index: int, index: int) -> dict:
     golden = (index * 0.6180339887498949) % 1.0
     return {"layout_seed": DAGGER_SEED_BASE + 1_000 * round_index + index,
-            "scene": tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)], "goal_mode": ("static", "circle")[(index // 4) % 2],
+            "scene": check_training_scene(tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)]), "goal_mode": ("static", "circle")[(index // 4) % 2],
             "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
 
 
@@ -357,6 +361,9 @@ def check_args(args: Args) -> None:
                                  ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color"))):
         if value not in allowed:
             raise SystemExit(f"error: --{name} {value!r} is not one of {allowed}")
+    if args.encoder == "none" and (args.freeze_encoder or args.pretrained):
+        raise SystemExit("error: --encoder none (the blind control) has no encoder to freeze or initialize; "
+                         "drop --freeze-encoder / --pretrained")
     if args.window < 1 or args.batch_size < 2:
         raise SystemExit(f"error: --window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
 
@@ -413,10 +420,13 @@ if __name__ == "__main__":
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
                           args.pretrained or None)
+    if args.freeze_encoder:
+        model.freeze_encoder()
     # Two learning rates (paper IV-A): one for the encoder, one for the goal MLP, LSTM and action MLP.
     head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
-    optimizer = torch.optim.Adam([{"params": model.encoder.parameters(), "lr": args.lr_encoder},
-                                  {"params": head, "lr": args.lr_head}])
+    trained_encoder = [p for p in model.encoder.parameters() if p.requires_grad]  # none: frozen, or no encoder
+    optimizer = torch.optim.Adam(([{"params": trained_encoder, "lr": args.lr_encoder}] if trained_encoder else [])
+                                 + [{"params": head, "lr": args.lr_head}])
     last_path, log_path = run_dir / f"{name}_last.pt", run_dir / f"{name}_log.csv"
     dagger_root = run_dir / "dagger" / name
     progress = {"epochs_done": 0, "rounds_done": 0, "step": 0}

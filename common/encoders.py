@@ -5,6 +5,7 @@
 - `resnet18`, `resnet50`: the paper's encoders, written so that their `state_dict` keys equal
   torchvision's (`conv1`, `bn1`, `layer1.0.conv1`, ..., `fc`), so a torchvision ImageNet `.pth`
   file loads with `load_pretrained`; D = 512 / 2048 (global average pool, `fc` removed).
+- `none`: no image at all, D = 0 (the blind control: a student that sees only its goal history).
   torchvision itself is not a dependency and nothing is downloaded.
 
 A 1-channel (depth) encoder started from RGB weights gets its first convolution's weights summed
@@ -17,7 +18,7 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
-ENCODERS = ("small_cnn", "resnet18", "resnet50")
+ENCODERS = ("small_cnn", "resnet18", "resnet50", "none")
 
 
 class SmallCNN(nn.Module):
@@ -34,6 +35,14 @@ class SmallCNN(nn.Module):
 
     def forward(self, x):  # (B, C, H, W) -> (B, out_dim)
         return self.fc(self.features(x))
+
+
+class NoImage(nn.Module):
+    """The blind control's 'encoder': ignores the image, (B, C, H, W) -> (B, 0)."""
+    out_dim = 0
+
+    def forward(self, x):
+        return x.new_zeros(x.shape[0], 0)
 
 
 def _conv3x3(cin, cout, stride=1):
@@ -138,6 +147,10 @@ def make_encoder(name: str, in_channels: int, pretrained=None) -> nn.Module:
         if pretrained:
             raise ValueError("--pretrained applies to resnet18/resnet50, not small_cnn")
         return SmallCNN(in_channels)
+    if name == "none":
+        if pretrained:
+            raise ValueError("--pretrained does not apply to --encoder none (no image encoder)")
+        return NoImage()
     if name in ("resnet18", "resnet50"):
         model = (resnet18 if name == "resnet18" else resnet50)(in_channels)
         if pretrained:

@@ -10,7 +10,8 @@ velocity is (vx, vy) * max_linear_speed (m/s, per axis) and omega * max_angular_
 Observation, by `obs_mode`:
 - 'state': the expert's state vector, float32 (STATE_DIM,), laid out as STATE_FIELDS.
 - 'images': a dict with 'state' as above, 'goal' (2,) float32 (the goal in the robot frame, m),
-  'rgb' (4, H, W, 3) uint8 and 'depth' (4, H, W) float32 m from the world's four cameras.
+  'rgb' (4, H, W, 3) uint8 and 'depth' (4, H, W) float32 m from the world's four cameras (only
+  those in `cameras` are rendered, the others are zero: a front-camera policy needs camera 0 alone).
 
 `info` every step: 'event' (None while running, then 'success', 'collision' or 'timeout'),
 'collision' (None, 'obstacle' or 'boundary'), 'distance_moved' (m, path length so far),
@@ -106,7 +107,7 @@ class NavEnv(gym.Env):
                  layout_seed_range=(0, 2 ** 31 - 1), max_steps: int = 300, robot_radius: float = 0.15,
                  distance_reward_scale: float = 0.1, collision_penalty: float = 10.0,
                  max_linear_speed: float = MAX_LINEAR_SPEED, max_angular_speed: float = MAX_ANGULAR_SPEED,
-                 render_mode: str | None = None):
+                 render_mode: str | None = None, cameras=(0, 1, 2, 3)):
         if obs_mode not in ("state", "images"):
             raise ValueError(f"obs_mode {obs_mode!r} is not one of ('state', 'images')")
         if render_mode not in (None, "rgb_array"):
@@ -119,6 +120,7 @@ class NavEnv(gym.Env):
         if max_steps <= 0:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
         self.obs_mode, self.render_mode = obs_mode, render_mode
+        self.cameras = tuple(cameras)  # rendered in 'images' mode; the others' rgb and depth stay zero
         self.camera = camera or CameraModel()
         self.scenes, self.goal_modes = tuple(scenes), tuple(goal_modes)
         self.density, self.layout_seed_range = density, tuple(layout_seed_range)
@@ -156,7 +158,7 @@ class NavEnv(gym.Env):
         state = expert_state(self.pose, goal_xy, self.layout.goal.velocity(self.time), self.layout)
         if self.obs_mode == "state":
             return state
-        rgb, depth = self._world.render(self.pose)
+        rgb, depth = self._world.render(self.pose, self.cameras)
         goal_local = to_robot_frame(self.pose, goal_xy - self.pose[:2]).astype(np.float32)
         return {"state": state, "goal": goal_local, "rgb": rgb, "depth": depth}
 

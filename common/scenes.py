@@ -109,6 +109,11 @@ TEST_SCENES = {
 
 SCENE_NAMES = tuple(TRAIN_SCENES) + tuple(TEST_SCENES)
 PROCEDURAL_PREFIX = "proc-"
+# Reserved appearance-seed ranges for procedural scenes, [start, stop). Training stages may draw
+# only from the training range and must refuse the evaluation range; evaluation draws its held-out
+# appearances from the evaluation range and refuses the training range. Seeds >= 1_000_000 are the
+# user's own (neither rule applies to them).
+APPEARANCE_SEED_RANGES = {"train": (0, 500_000), "eval": (500_000, 1_000_000)}
 
 
 def procedural_scene(appearance_seed: int) -> Scene:
@@ -144,3 +149,40 @@ def get_scene(name: str) -> Scene:
             return procedural_scene(int(seed))
     raise ValueError(f"unknown scene {name!r}; allowed: training scenes {list(TRAIN_SCENES)}, "
                      f"held-out test scenes {list(TEST_SCENES)}, or '{PROCEDURAL_PREFIX}<integer seed>'")
+
+
+def appearance_seed(name: str) -> int | None:
+    """The appearance seed of 'proc-<seed>', or None for a named scene."""
+    if name.startswith(PROCEDURAL_PREFIX) and name[len(PROCEDURAL_PREFIX):].lstrip("-").isdigit():
+        return int(name[len(PROCEDURAL_PREFIX):])
+    return None
+
+
+def appearance_range(seed: int) -> str | None:
+    """'train' or 'eval' when a procedural appearance seed lies in a reserved range, else None."""
+    return next((k for k, (lo, hi) in APPEARANCE_SEED_RANGES.items() if lo <= seed < hi), None)
+
+
+def check_training_scene(name: str) -> str:
+    """A scene a training stage may render: a named training scene or 'proc-<seed>' outside the
+    evaluation range. Raises ValueError naming the value and the rule otherwise."""
+    get_scene(name)
+    seed = appearance_seed(name)
+    if name in TEST_SCENES or (seed is not None and appearance_range(seed) == "eval"):
+        lo, hi = APPEARANCE_SEED_RANGES["eval"]
+        raise ValueError(f"scene {name!r} is held out for evaluation (the named test scenes {list(TEST_SCENES)} and "
+                         f"proc-<seed> for seeds in [{lo}, {hi})); training stages may not render it")
+    return name
+
+
+def held_out_appearances(count: int, extra_seeds=()) -> list[str]:
+    """The evaluation's procedural held-out appearances: the first `count` seeds of the evaluation
+    range, then the user's own `extra_seeds` (which must not lie in the training range)."""
+    for seed in extra_seeds:
+        if appearance_range(seed) == "train":
+            lo, hi = APPEARANCE_SEED_RANGES["train"]
+            raise ValueError(f"appearance seed {seed} lies in the reserved training range [{lo}, {hi}); held-out "
+                             f"appearances must come from [{hi}, 1000000) (the evaluation range) or be >= 1000000")
+    start = APPEARANCE_SEED_RANGES["eval"][0]
+    seeds = list(range(start, start + count)) + [s for s in extra_seeds if not start <= s < start + count]
+    return [f"{PROCEDURAL_PREFIX}{s}" for s in seeds]

@@ -86,6 +86,26 @@ class StudentPolicy(nn.Module):
         self.lstm = nn.LSTM(self.views * self.encoder.out_dim + goal_dim, z_dim, batch_first=True)
         self.action_mlp = action_mlp(z_dim, hidden)
 
+    def freeze_encoder(self) -> None:
+        """Keep the encoder as it is now (its initialization, or --pretrained weights): no gradients,
+        and its BatchNorm statistics fixed (eval mode even while the rest trains)."""
+        for p in self.encoder.parameters():
+            p.requires_grad_(False)
+        self.encoder_frozen = True
+        self.encoder.eval()
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if getattr(self, "encoder_frozen", False):
+            self.encoder.eval()
+        return self
+
+    def cameras(self) -> tuple[int, ...]:
+        """The cameras this student looks at (what the world must render for it)."""
+        if self.encoder.out_dim == 0:
+            return ()
+        return (0,) if self.views == 1 else tuple(range(NUM_CAMERAS))
+
     def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
         """(N, C, H, V*W) single frames -> (N, V*D) embeddings, views in camera order."""
         n = frames.shape[0]

@@ -192,15 +192,20 @@ class World:
         target = [x + math.cos(heading), y + math.sin(heading), self.camera.mount_height]
         return p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self.client)
 
-    def render(self, pose) -> tuple[np.ndarray, np.ndarray]:
-        """All four cameras at pose (x, y, yaw): rgb (4, H, W, 3) uint8, depth (4, H, W) float32 m."""
+    def render(self, pose, cameras=tuple(range(NUM_CAMERAS))) -> tuple[np.ndarray, np.ndarray]:
+        """The cameras at pose (x, y, yaw): rgb (4, H, W, 3) uint8, depth (4, H, W) float32 m.
+
+        Only the cameras listed in `cameras` are rendered (a front-camera policy needs camera 0
+        alone, a quarter of the cost); the others are left zero, so shapes never change."""
         if self.scene is None:
             raise RuntimeError("World.render called before World.load(layout, scene)")
         check_in_arena(pose, "robot pose")
         cam, scene = self.camera, self.scene
-        rgb = np.empty((NUM_CAMERAS, cam.height, cam.width, 3), np.uint8)
-        depth = np.empty((NUM_CAMERAS, cam.height, cam.width), np.float32)
-        for k in range(NUM_CAMERAS):
+        if any(k not in range(NUM_CAMERAS) for k in cameras):
+            raise ValueError(f"cameras {tuple(cameras)}: each must be in 0..{NUM_CAMERAS - 1}")
+        rgb = np.zeros((NUM_CAMERAS, cam.height, cam.width, 3), np.uint8)
+        depth = np.zeros((NUM_CAMERAS, cam.height, cam.width), np.float32)
+        for k in cameras:
             _, _, rgba, depth_buffer, _ = p.getCameraImage(
                 cam.width, cam.height, self.view_matrix(pose, k), self._projection,
                 renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, shadow=0,
