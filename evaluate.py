@@ -1,31 +1,48 @@
-"""Stage 4: evaluate every policy of a run in closed loop, paired, in the training and the held-out
-scenes; analyse the embeddings across appearances; write results.json and REPORT.md (paper IV-B, IV-C).
+"""Stage 4: evaluate every policy of a run in closed loop, paired, in the training scenes (new
+layouts) and in held-out appearances; the distillation effect pooled over seeds with layouts as
+the unit; the embeddings across appearances; results.json and REPORT.md (paper IV-B, IV-C).
 
     python evaluate.py --run-dir runs/cpu --preset cpu [--policies expert teacher rgb_single_infonce]
+    python evaluate.py --run-dir runs/cpu --pool-seed-dirs runs/cpu/seed_2 runs/cpu/seed_3   # what make reproduce runs
 
 Reads:  runs/NAME/data/train/meta.json (the camera and the expert), expert.pt, teacher.pt and every
-        student checkpoint <name>.pt written by train_student.py (or those named by --policies).
-Writes: runs/NAME/eval/results.json (every number), eval/REPORT.md (tables laid out as the paper's
-        Tables II and III, the paper's numbers beside ours, the figures), eval/episodes.csv (one
-        row per episode and policy), eval/*.png (trajectories, embedding similarity, t-SNE, attention).
+        student checkpoint <name>.pt written by train_student.py (or those named by --policies);
+        with --pool-seed-dirs, those directories' eval/episodes.csv (the same episodes, other seeds).
+Writes: runs/NAME/eval/results.json (every number, `distillation_effect` among them, and the git
+        commit), eval/REPORT.md (tables laid out as the paper's Tables II and III, the paper's rows
+        beside ours where one corresponds), eval/episodes.csv (one row per episode and policy),
+        eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention).
 Next:   python export_onnx.py --run-dir runs/NAME
 
-Closed loop, paired: episode i has the same layout, start, goal and goal motion for every policy
-and in every scene (only the appearance changes between scenes), alternating static and circling
-goals, with densities spread over the training range; the layouts come from the evaluation seed
-range, disjoint from every layout used in training. Each policy drives as it would on a robot: the
-expert from its state, the teacher from the omni depth, a student from its own window of the last
-T frames (one encoder pass per step, `common.student.WindowPolicy`), actions clipped to [-1, 1]
-and scaled by the world's limits in the environment. Success: within 0.3 m of the goal without a
-collision. Moving distance (MD): the path length driven until the episode ended (at the first
-collision, at success, or at the time limit). Intervals are Wilson 95% score intervals.
+The protocol. Appearances: the four training scenes, and the held-out ones: the two named test
+scenes plus `held_out_appearances` procedural scenes from the reserved evaluation appearance-seed
+range (common/scenes.py; no training stage may draw from it) plus the user's own
+`--test-appearance-seeds`. Layouts: every (scene, episode) has a layout of its own, from the
+evaluation layout-seed range (disjoint from every layout used in training), so N episodes are N
+layouts; every policy, and every seed's policies, drive exactly the same episodes (pairing).
+Static and circling goals alternate, densities spread over the training range. Each policy drives
+as on a robot: the expert from its state, the teacher from the omni depth, a student from its own
+window of the last T frames (one encoder pass per step); the world renders only the cameras the
+policy uses. Success: within 0.3 m of the goal without a collision. MD: the path length driven
+until the episode ended. SR intervals are Wilson 95% intervals over layouts.
+
+The distillation effect (`distillation_effect` in results.json): ours (RGB single view + InfoNCE)
+minus the RGB single-view student trained alike without distillation, in success-rate points,
+over every (seed, layout) pair; 95% interval from the pigeonhole bootstrap over seeds and layouts,
+p from a paired permutation test at the layout level (common/stats.py), and the smallest effect
+the design could detect. Separately for the held-out appearances and the training scenes.
+
+Embeddings: the cross-scene similarity and t-SNE use a few expert trajectories on shared layouts
+rendered under every scene (the paper's IV-B); cross-appearance retrieval asks whether a pose's
+nearest embedding in another scene is the same pose; the z2-vs-z1 alignment is measured in random
+groups of 32 tuples from 32 distinct episodes in three splits: recorded training tuples, new
+layouts in the training appearances, new layouts in held-out appearances.
 """
 from __future__ import annotations
 
 import csv
 import dataclasses
 import io
-import math
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -37,17 +54,19 @@ import torch
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint
-from common.cli import args_table, parse_args
+from common.cli import args_table, parse_args, user_error
 from common.dataset import EpisodeDataset, camera_from_meta, window_indices
 from common.env import NavEnv, to_robot_frame
 from common.expert import make_expert
-from common.geometry import ARENA_HALF, DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_layout
-from common.io import atomic_write_bytes, atomic_write_json
+from common.figures import plot_effect, plot_similarity, plot_trajectories, plot_tsne
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_layout
+from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
-from common.scenes import TEST_SCENES, TRAIN_SCENES
+from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, held_out_appearances
+from common.stats import paired_effect, sign_test, wilson_interval
 from common.student import StudentPolicy, WindowPolicy, dataset_windows, load_student, preprocess_frames, select_views
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
-from common.world import CameraModel, World, to_omni
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth, split_quads
+from common.world import NUM_CAMERAS, CameraModel, World, to_omni
 
 
 @dataclass
@@ -56,25 +75,36 @@ class Args:
     """the run directory: reads the checkpoints, writes eval/"""
     preset: str = "cpu"
     seed: int = 1
+    """the training seed of this run directory's policies (recorded; seeds the t-SNE)"""
     policies: tuple[str, ...] = ()
     """policies to evaluate: 'expert', 'teacher' and student names (<name>.pt); empty: all in the run"""
-    episodes_per_scene: int = 20
-    """closed-loop episodes per scene (the paper: 20), the same layouts in every scene"""
+    episodes_per_scene: int = 30
+    """closed-loop episodes per scene, each on a layout of its own (the paper: 20 per scene)"""
+    held_out_appearances: int = 6
+    """procedural held-out appearances from the reserved evaluation range, beside the named test scenes"""
     test_appearance_seeds: tuple[int, ...] = ()
-    """also evaluate in procedural scenes 'proc-<seed>' (held-out appearances)"""
+    """more held-out appearances 'proc-<seed>' of your own (not in the reserved training range)"""
+    pool_seed_dirs: tuple[str, ...] = ()
+    """other seeds' run directories (evaluated with this protocol) whose episodes of ours and the
+    imitation-only RGB single student are pooled with this run's for the distillation effect"""
     max_steps: int = 300
     """time limit of an episode (control steps, 30 s)"""
     similarity_trajectories: int = 4
-    """expert trajectories rendered under every scene for the embedding similarity and t-SNE"""
+    """expert trajectories on shared layouts rendered under every scene (similarity, t-SNE, retrieval)"""
     similarity_steps: int = 60
     """poses per trajectory used there"""
     attention_samples: int = 4
     """held-out test frames shown with Grad-CAM maps"""
-    alignment_samples: int = 256
-    """tuples of each split on which the students' z2 is compared with the teacher's z1"""
+    alignment_episodes: int = 32
+    """distinct episodes per alignment group (z2 vs z1): each group holds one tuple of each"""
+    alignment_groups: int = 8
+    """random groups per alignment split"""
+    bootstrap_draws: int = 4000
+    """pigeonhole-bootstrap draws for the effect's interval"""
     workers: int = 2
     """rollout processes"""
     torch_threads: int = 2
+    """torch threads of the main process (the embedding analyses)"""
     backend: str = "torch"
     """torch, or onnx: the students and the teacher run through ONNX Runtime from export/ (written by
     export_onnx.py; results go to eval_onnx/ instead of eval/)"""
@@ -83,33 +113,44 @@ class Args:
 
 
 PRESETS = {
-    "smoke": dict(episodes_per_scene=1, max_steps=30, similarity_trajectories=1, similarity_steps=12,
-                  attention_samples=2, alignment_samples=16, workers=2),
+    "smoke": dict(episodes_per_scene=2, held_out_appearances=1, max_steps=30, similarity_trajectories=2,
+                  similarity_steps=12, attention_samples=2, alignment_episodes=2, alignment_groups=2,
+                  bootstrap_draws=500, workers=2),
     "cpu": dict(),
-    "paper": dict(episodes_per_scene=20, test_appearance_seeds=(1, 2, 3, 4), similarity_trajectories=8),
+    "paper": dict(similarity_trajectories=8),
 }
 EVAL_SEED_BASE = LAYOUT_SEED_SPLITS["eval_closed_loop"][0]
+EPISODES_PER_SCENE_MAX = 1000  # scene k's layouts are EVAL_SEED_BASE + 1000 k + i
+SHARED_LAYOUT_BASE = EVAL_SEED_BASE + 90_000  # the embedding analyses' shared layouts (scene-independent)
 CHECKED_FIELDS = ("image_width", "image_height", "num_cameras", "camera")
-# The paper's ResNet-18 rows (Tables II and III) that correspond to ours by modality, view and KD.
+# The paper's ResNet-18 rows (Tables II and III) that correspond to ours by modality, view, KD and
+# whether the encoder is trained ("finetuned"). The paper's RGB baselines are frozen ImageNet
+# encoders: only a frozen student started from --pretrained ImageNet weights corresponds to them.
 PAPER_ROWS = {
-    ("rgb", "single", "none"): {"method": "Resnet18 RGB single", "ae_train": 0.0051, "ae_test": 0.0734, "nav_ae": 0.0739,
-                                "sr": 31.0, "md": "4.08 ± 0.34", "time": "16.51 (26.64)"},
-    ("rgb", "omni", "none"): {"method": "Resnet18 RGB omni", "ae_train": 0.0038, "ae_test": 0.0226, "nav_ae": 0.0479,
-                              "sr": 40.0, "md": "5.19 ± 0.42", "time": "21.36 (29.54)"},
-    ("depth", "single", "none"): {"method": "Resnet18 depth single", "ae_train": 0.0020, "ae_test": 0.0050,
-                                  "nav_ae": 0.0050, "sr": 69.0, "md": "8.28 ± 0.33", "time": "10.15 (17.62)"},
-    ("depth", "omni", "none"): {"method": "Resnet18 depth omni", "ae_train": 0.0012, "ae_test": 0.0037,
-                                "nav_ae": 0.0037, "sr": 74.0, "md": "8.94 ± 0.31", "time": "12.20 (19.90)"},
-    ("rgb", "single", "infonce"): {"method": "Ours-Rnet18", "ae_train": 0.0030, "ae_test": 0.0070, "nav_ae": 0.0070,
-                                   "sr": 67.0, "md": "8.08 ± 0.21", "time": "16.85 (26.61)"},
+    ("rgb", "single", "none", "frozen-imagenet"): {
+        "method": "Resnet18 RGB single (frozen)", "ae_train": 0.0051, "ae_test": 0.0734, "nav_ae": 0.0739,
+        "sr": 31.0, "md": "4.08 ± 0.34", "time": "16.51 (26.64)"},
+    ("rgb", "omni", "none", "frozen-imagenet"): {
+        "method": "Resnet18 RGB omni (frozen)", "ae_train": 0.0038, "ae_test": 0.0226, "nav_ae": 0.0479,
+        "sr": 40.0, "md": "5.19 ± 0.42", "time": "21.36 (29.54)"},
+    ("depth", "single", "none", "trained"): {
+        "method": "Resnet18 depth single", "ae_train": 0.0020, "ae_test": 0.0050, "nav_ae": 0.0050, "sr": 69.0,
+        "md": "8.28 ± 0.33", "time": "10.15 (17.62)"},
+    ("depth", "omni", "none", "trained"): {
+        "method": "Resnet18 depth omni", "ae_train": 0.0012, "ae_test": 0.0037, "nav_ae": 0.0037, "sr": 74.0,
+        "md": "8.94 ± 0.31", "time": "12.20 (19.90)"},
+    ("rgb", "single", "infonce", "trained"): {
+        "method": "Ours-Rnet18", "ae_train": 0.0030, "ae_test": 0.0070, "nav_ae": 0.0070, "sr": 67.0,
+        "md": "8.08 ± 0.21", "time": "16.85 (26.61)"},
 }
+KEY_PAIR = ("ours", "RGB single, imitation only")  # the methods of the distillation effect
 
 
 # ----------------------------------------------------------------------------------------------
 # The policies as drivers: reset(layout), act(obs, info) -> action (3,) in [-1, 1]
 # ----------------------------------------------------------------------------------------------
 class ExpertDriver:
-    obs_mode = "state"
+    obs_mode, cameras = "state", ()
 
     def __init__(self, expert):
         self.expert = expert
@@ -122,7 +163,7 @@ class ExpertDriver:
 
 
 class TeacherDriver:
-    obs_mode = "images"
+    obs_mode, cameras = "images", tuple(range(NUM_CAMERAS))
 
     def __init__(self, teacher, max_depth: float):
         self.teacher, self.max_depth = teacher, max_depth
@@ -141,8 +182,8 @@ class TeacherDriver:
 class StudentDriver:
     obs_mode = "images"
 
-    def __init__(self, policy):  # a WindowPolicy (torch) or an OnnxStudentPolicy
-        self.policy = policy
+    def __init__(self, policy, cameras: tuple[int, ...]):  # a WindowPolicy (torch) or an OnnxStudentPolicy
+        self.policy, self.cameras = policy, cameras  # only these cameras are rendered for it
 
     def reset(self, layout):
         self.policy.reset()
@@ -176,15 +217,32 @@ def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backe
         return TeacherDriver(teacher, max_depth)
     model = load_student(path)[0]
     if backend == "torch":
-        return StudentDriver(WindowPolicy(model, max_depth))
-    return StudentDriver(OnnxStudentPolicy(export_dir, name, model.modality, model.view, model.window, max_depth, precision))
+        return StudentDriver(WindowPolicy(model, max_depth), model.cameras())
+    return StudentDriver(OnnxStudentPolicy(export_dir, name, model.modality, model.view, model.window, max_depth, precision),
+                         model.cameras())
+
+
+def student_method(modality: str, view: str, kd: str, encoder: str, encoder_training: str, augment: str) -> str:
+    """The row label of a student: what it sees, how it was trained."""
+    if encoder == "none":
+        return "blind (goal history only)"
+    what = f"{modality.upper() if modality == 'rgb' else modality} {view}"
+    if (modality, view, kd, encoder_training) == ("rgb", "single", "infonce", "trained"):
+        label = "ours"
+    elif kd == "infonce":
+        label = f"{what}, InfoNCE to the teacher"
+    else:
+        label = f"{what}, imitation only"
+    if encoder_training != "trained":
+        label += ", encoder frozen at " + ("ImageNet weights" if encoder_training == "frozen-imagenet" else "random init")
+    return label if augment == "none" else f"{label}, {augment} jitter"
 
 
 def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dict, meta_path: Path) -> dict:
     """What a policy is (for the tables), after checking it was trained on this world's images."""
     if name == "expert":
-        return {"kind": "expert", "method": f"expert ({expert_kind})", "modality": "state", "view": "-", "kd": "-",
-                "encoder": "-", "ae_train": 0.0, "ae_test": 0.0, "parameters": None}
+        return {"kind": "expert", "method": f"expert ({expert_kind}, state)", "modality": "state", "view": "-", "kd": "-",
+                "encoder": "-", "ae_train": 0.0, "ae_test": 0.0, "parameters": None, "paper_row": None}
     ckpt = load_checkpoint(path, name, "train_teacher.py" if name == "teacher" else "train_student.py")
     check_trained_on(ckpt["dataset"], dataset_fields, CHECKED_FIELDS, str(path), f"the world evaluated here ({meta_path})")
     margs, metrics = ckpt["model_args"], ckpt["metrics"]
@@ -192,26 +250,40 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
     enc_params = sum(v.numel() for k, v in ckpt["model"].items()
                      if k.startswith("encoder.") and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
     if name == "teacher":
-        return {"kind": "teacher", "method": f"teacher ({margs['encoder']}, no LSTM)", "modality": "depth", "view": "omni",
-                "kd": "-", "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
-                "parameters": params, "encoder_parameters": enc_params}
-    kd, augment = ckpt["args"]["kd"], ckpt["args"].get("augment", "none")
-    method = name
-    if (margs["modality"], margs["view"], kd) == ("rgb", "single", "infonce"):
-        method = "ours" if augment == "none" else f"ours + {augment} augmentation"
-    return {"kind": "student", "method": method, "modality": margs["modality"], "view": margs["view"], "kd": kd,
-            "augment": augment,
+        return {"kind": "teacher", "method": f"omni-depth teacher ({margs['encoder']}, no LSTM)", "modality": "depth",
+                "view": "omni", "kd": "-", "encoder": margs["encoder"], "ae_train": metrics["ae_train"],
+                "ae_test": metrics["ae_test"], "parameters": params, "encoder_parameters": enc_params, "paper_row": None}
+    a = ckpt["args"]
+    kd, augment = a["kd"], a.get("augment", "none")
+    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if a.get("pretrained") else "frozen-random"
+    row = PAPER_ROWS.get((margs["modality"], margs["view"], kd, encoder_training)) if augment == "none" and \
+        margs["encoder"] != "none" else None
+    return {"kind": "student", "method": student_method(margs["modality"], margs["view"], kd, margs["encoder"],
+                                                        encoder_training, augment),
+            "modality": margs["modality"] if margs["encoder"] != "none" else "-", "view": margs["view"]
+            if margs["encoder"] != "none" else "-", "kd": kd, "augment": augment, "encoder_training": encoder_training,
             "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
-            "parameters": params, "encoder_parameters": enc_params}
+            "parameters": params, "encoder_parameters": enc_params, "paper_row": row}
 
 
 # ----------------------------------------------------------------------------------------------
 # Closed-loop rollouts in worker processes
 # ----------------------------------------------------------------------------------------------
-def episode_options(scene: str, index: int) -> dict:
-    """Episode `index`: the same layout, start and goal in every scene; only `scene` varies."""
+def episode_options(scene_index: int, scene: str, index: int) -> dict:
+    """Episode `index` of the scene at position `scene_index` of the run's scene list: a layout of its
+    own (scenes do not share layouts), the same for every policy and every seed."""
+    if not 0 <= index < EPISODES_PER_SCENE_MAX:
+        raise ValueError(f"episode index {index} outside [0, {EPISODES_PER_SCENE_MAX})")
+    k = EPISODES_PER_SCENE_MAX * scene_index + index
+    golden = (k * 0.6180339887498949) % 1.0  # densities spread evenly over the training range
+    return {"layout_seed": EVAL_SEED_BASE + k, "scene": scene, "goal_mode": ("static", "circle")[index % 2],
+            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+
+
+def shared_layout_options(index: int) -> dict:
+    """The embedding analyses' layout `index`: one layout rendered under every scene."""
     golden = (index * 0.6180339887498949) % 1.0
-    return {"layout_seed": EVAL_SEED_BASE + index, "scene": scene, "goal_mode": ("static", "circle")[index % 2],
+    return {"layout_seed": SHARED_LAYOUT_BASE + index, "scene": "lab", "goal_mode": ("static", "circle")[index % 2],
             "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
 
 
@@ -239,35 +311,26 @@ _WORKER = {}
 
 def _worker_init(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str, precision: str):
     torch.set_num_threads(1)
-    _WORKER.update(files=files, expert_kind=expert_kind, max_depth=camera["max_depth"], drivers={},
-                   backend=backend, precision=precision,
-                   envs={mode: NavEnv(obs_mode=mode, camera=CameraModel(**camera), max_steps=max_steps,
-                                      scenes=tuple(TRAIN_SCENES) + tuple(TEST_SCENES))
-                         for mode in ("state", "images")})
+    _WORKER.update(files=files, expert_kind=expert_kind, camera=camera, max_steps=max_steps, drivers={}, envs={},
+                   backend=backend, precision=precision)
 
 
 def _episode_job(job):
-    name, scene, index = job
+    name, scene_index, scene, index = job
     if name not in _WORKER["drivers"]:
         _WORKER["drivers"][name] = load_driver(name, Path(_WORKER["files"][name]), _WORKER["expert_kind"],
-                                               _WORKER["max_depth"], _WORKER["backend"], _WORKER["precision"])
+                                               _WORKER["camera"]["max_depth"], _WORKER["backend"], _WORKER["precision"])
     driver = _WORKER["drivers"][name]
-    return job, run_episode(_WORKER["envs"][driver.obs_mode], driver, episode_options(scene, index))
+    key = (driver.obs_mode, driver.cameras)  # one environment per rendering need, reused across episodes
+    if key not in _WORKER["envs"]:
+        _WORKER["envs"][key] = NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**_WORKER["camera"]),
+                                      max_steps=_WORKER["max_steps"], cameras=driver.cameras)
+    return job, run_episode(_WORKER["envs"][key], driver, episode_options(scene_index, scene, index))
 
 
 # ----------------------------------------------------------------------------------------------
-# Metrics
+# Metrics (the statistics themselves are in common/stats.py)
 # ----------------------------------------------------------------------------------------------
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """The Wilson score interval for a binomial proportion (95% for the default z)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
 def summarize(results: list[dict]) -> dict:
     n = len(results)
     events = [r["event"] for r in results]
@@ -285,25 +348,66 @@ def summarize(results: list[dict]) -> dict:
             "policy_ms_p99": float(np.percentile(policy_ms, 99)) if len(policy_ms) else None}
 
 
-def paired_comparison(ours: list[dict], baseline: list[dict]) -> dict:
-    """Success on the same episodes: discordant pairs and the exact two-sided sign test."""
+def paired_comparison(ours: list[dict], baseline: list[dict], draws: int = 4000) -> dict:
+    """Success on the same episodes (one seed, one layout each): the discordant pairs, the exact sign
+    test, and the effect with its layout-bootstrap interval and permutation p (common/stats.py)."""
     a = np.array([r["event"] == "success" for r in ours])
     b = np.array([r["event"] == "success" for r in baseline])
     only_ours, only_base = int((a & ~b).sum()), int((~a & b).sum())
-    k, m = min(only_ours, only_base), only_ours + only_base
-    p = min(1.0, 2 * sum(math.comb(m, i) for i in range(k + 1)) / 2 ** m) if m else 1.0
-    return {"episodes": len(a), "both": int((a & b).sum()), "only_ours": only_ours, "only_baseline": only_base,
-            "neither": int((~a & ~b).sum()), "success_difference": float(a.mean() - b.mean()), "sign_test_p": p}
+    out = {"episodes": len(a), "both": int((a & b).sum()), "only_ours": only_ours, "only_baseline": only_base,
+           "neither": int((~a & ~b).sum()), "success_difference": float(a.mean() - b.mean()),
+           "sign_test_p": sign_test(only_ours, only_base)}
+    if len(a) >= 2:
+        out["effect"] = paired_effect((a.astype(float) - b.astype(float))[None], draws)
+    return out
+
+
+def success_matrix(episodes: dict, name: str, keys: list[tuple]) -> np.ndarray:
+    """(L,) 1.0 where policy `name` succeeded on episode (scene_index, scene, i) of `keys`."""
+    return np.array([episodes[(name, *k)]["event"] == "success" for k in keys], dtype=np.float64)
+
+
+def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -> list[np.ndarray]:
+    """For each other seed's run directory: (2, L) success of policies `names` on the episodes `keys`
+    (scene_index, scene, i), read from its eval/episodes.csv; the episodes must be the same layouts."""
+    out = []
+    for seed_dir in seed_dirs:
+        path = Path(seed_dir) / "eval" / "episodes.csv"
+        if not path.is_file():
+            user_error(f"--pool-seed-dirs {seed_dir}: {path} missing (run evaluate.py --run-dir {seed_dir} "
+                             f"--policies {' '.join(names)} first)")
+        rows = {}
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                rows[(r["policy"], r["scene"], int(r["episode"]))] = r
+        found = sorted({p for p, _, _ in rows})
+        for name in names:
+            if not any(p == name for p, _, _ in rows):
+                user_error(f"--pool-seed-dirs {seed_dir}: policy {name!r} missing from {path} (it has "
+                                 f"{found}); every seed must evaluate the same key pair")
+        matrix = []
+        for name in names:
+            row = []
+            for scene_index, scene, i in keys:
+                r = rows.get((name, scene, i))
+                layout = episode_options(scene_index, scene, i)["layout_seed"]
+                if r is None or int(r["layout_seed"]) != layout:
+                    user_error(f"--pool-seed-dirs {seed_dir}: {path} has no episode {i} of {name} in "
+                                     f"{scene} on layout {layout}; evaluate every seed with the same protocol and flags")
+                row.append(r["event"] == "success")
+            matrix.append(row)
+        out.append(np.array(matrix, dtype=np.float64))
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
 # Embeddings across appearances (paper IV-B), t-SNE, Grad-CAM
 # ----------------------------------------------------------------------------------------------
-def expert_trajectories(expert_kind, expert_path, count: int, steps: int, max_steps: int) -> list[dict]:
+def expert_trajectories(expert_kind, expert_path, options: list[dict], steps: int, max_steps: int) -> list[dict]:
+    """The expert's poses and goals along the first `steps` steps of each episode in `options`."""
     env, driver, out = NavEnv(obs_mode="state", max_steps=max_steps), ExpertDriver(make_expert(expert_kind, expert_path)), []
-    for index in range(count):
-        options = episode_options("lab", index)
-        obs, info = env.reset(seed=0, options=options)
+    for opts in options:
+        obs, info = env.reset(seed=0, options=opts)
         driver.reset(env.layout)
         poses, goals = [], []
         while len(poses) < steps:
@@ -311,38 +415,50 @@ def expert_trajectories(expert_kind, expert_path, count: int, steps: int, max_st
             obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
             if terminated or truncated:
                 break
-        out.append({"options": options, "pose": np.array(poses), "goal_world": np.array(goals)})
+        out.append({"options": opts, "pose": np.array(poses), "goal_world": np.array(goals)})
     return out
 
 
 @torch.no_grad()
-def scene_embeddings(policies: dict, trajectories: list[dict], scenes: list[str], camera: CameraModel) -> dict:
-    """{policy: (S, P, z) embeddings} at the same P poses rendered under each of S scenes: z1 for
-    the teacher, z2 (the LSTM output over the trajectory's own window) for a student."""
-    out = {name: [] for name in policies}
+def trajectory_embeddings(policies: dict, trajectories: list[dict], scenes: list[str], world: World) -> dict:
+    """Render trajectory t under scenes[t] and embed every pose: {policy: [(P_t, z), ...]} for z (z1
+    of the teacher, z2 of a student over the trajectory's own window) and {policy + '/image':
+    [(P_t, D), ...]} for the image encoder's features of the pose's own frame (views concatenated)."""
+    max_depth = world.camera.max_depth
+    out = {}
+    for traj, scene in zip(trajectories, scenes):
+        world.load(make_layout(traj["options"]["layout_seed"], traj["options"]["density"],
+                               traj["options"]["goal_mode"]), scene)
+        rgb, depth = zip(*(world.render(p) for p in traj["pose"]))
+        rgb, depth = np.stack(rgb), np.stack(depth)  # (P, 4, H, W, 3), (P, 4, H, W)
+        goal = np.stack([to_robot_frame(p, g - p[:2]) for p, g in zip(traj["pose"], traj["goal_world"])])
+        for name, model in policies.items():
+            if name == "teacher":
+                omni = preprocess_omni_depth(np.stack([to_omni(d) for d in depth]), max_depth)  # (P, 1, H, 4W)
+                z = model.embed(omni, preprocess_goal(goal))
+                image = model.encoder(split_quads(omni)).reshape(len(goal), -1)  # (P, 4D)
+            else:
+                windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.window)  # (P, T)
+                views = select_views(rgb if model.modality == "rgb" else depth, model.modality, model.view)
+                frames = preprocess_frames(views[windows], model.modality, max_depth)  # (P, T, C, H, V*W)
+                goals = preprocess_goal(goal[windows].reshape(-1, 2)).reshape(len(goal), model.window, 2)
+                z = model(frames, goals)[1]
+                image = model.encode_frames(frames[:, -1])  # (P, V*D); (P, 0) for the blind control
+            out.setdefault(name, []).append(z.numpy())
+            out.setdefault(name + "/image", []).append(image.numpy())
+    return out
+
+
+def scene_embeddings(policies: dict, trajectories: list[dict], scenes: list[str], camera: CameraModel):
+    """The same P poses (all trajectories) rendered under each of S scenes: ({policy: (S, P, z)},
+    {policy: (S, P, D)} image features)."""
+    per_scene = []
     with World(camera) as world:
         for scene in scenes:
-            per_policy = {name: [] for name in policies}
-            for traj in trajectories:
-                world.load(make_layout(traj["options"]["layout_seed"], traj["options"]["density"],
-                                       traj["options"]["goal_mode"]), scene)
-                rgb, depth = zip(*(world.render(p) for p in traj["pose"]))
-                rgb, depth = np.stack(rgb), np.stack(depth)  # (P, 4, H, W, 3), (P, 4, H, W)
-                goal = np.stack([to_robot_frame(p, g - p[:2]) for p, g in zip(traj["pose"], traj["goal_world"])])
-                for name, model in policies.items():
-                    if name == "teacher":
-                        omni = np.stack([to_omni(d) for d in depth])  # (P, H, 4W)
-                        z = model.embed(preprocess_omni_depth(omni, camera.max_depth), preprocess_goal(goal))
-                    else:
-                        windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.window)
-                        views = select_views(rgb if model.modality == "rgb" else depth, model.modality, model.view)
-                        frames = preprocess_frames(views[windows], model.modality, camera.max_depth)
-                        goals = preprocess_goal(goal[windows].reshape(-1, 2)).reshape(len(goal), model.window, 2)
-                        z = model(frames, goals)[1]
-                    per_policy[name].append(z.numpy())
-            for name in policies:
-                out[name].append(np.concatenate(per_policy[name]))
-    return {name: np.stack(v) for name, v in out.items()}  # (S, P, z)
+            per_scene.append(trajectory_embeddings(policies, trajectories, [scene] * len(trajectories), world))
+    z = {n: np.stack([np.concatenate(e[n]) for e in per_scene]) for n in policies}
+    image = {n: np.stack([np.concatenate(e[n + "/image"]) for e in per_scene]) for n in policies}
+    return z, image
 
 
 def similarity_summary(emb: np.ndarray, scenes: list[str]) -> dict:
@@ -359,6 +475,28 @@ def similarity_summary(emb: np.ndarray, scenes: list[str]) -> dict:
     return {"scenes": scenes, "matrix": matrix.round(4).tolist(), "mean_across_scenes": float(matrix[off].mean()),
             "mean_train_vs_test": float(matrix[np.ix_(train, other)].mean()) if train and other else None,
             "different_pose_same_scene": float(different_pose.mean())}
+
+
+def cross_appearance_retrieval(features: np.ndarray, trajectory: np.ndarray, step: np.ndarray, scenes: list[str],
+                               tolerance: int = 2) -> dict | None:
+    """Is a pose's nearest neighbour (cosine) in another scene the same pose? features (S, P, D) of
+    the same P poses under S scenes; a hit is the same trajectory within `tolerance` steps (adjacent
+    poses look alike). Top-1 over ordered scene pairs, training-vs-held-out pairs apart, and chance
+    (the mean fraction of candidates that count as hits). None for features of size 0 (blind)."""
+    if features.shape[-1] == 0:
+        return None
+    unit = features / np.maximum(np.linalg.norm(features, axis=-1, keepdims=True), 1e-12)
+    hit_set = (trajectory[:, None] == trajectory[None, :]) & (np.abs(step[:, None] - step[None, :]) <= tolerance)  # (P, P)
+    train = [i for i, n in enumerate(scenes) if n in TRAIN_SCENES]
+    top1 = np.full((len(scenes), len(scenes)), np.nan)
+    for a in range(len(scenes)):
+        for b in range(len(scenes)):
+            if a != b:
+                nearest = (unit[a] @ unit[b].T).argmax(axis=1)  # (P,)
+                top1[a, b] = hit_set[np.arange(len(nearest)), nearest].mean()
+    cross = [(a, b) for a in train for b in range(len(scenes)) if b not in train]
+    return {"top1": float(np.nanmean(top1)), "top1_train_vs_held_out": float(np.mean([top1[a, b] for a, b in cross]))
+            if cross else None, "chance": float(hit_set.mean()), "tolerance_steps": tolerance}
 
 
 def encoder_feature_layer(encoder):
@@ -389,83 +527,66 @@ def grad_cam(model: StudentPolicy, frames: torch.Tensor, goals: torch.Tensor) ->
 
 
 # ----------------------------------------------------------------------------------------------
-# Figures (written atomically as PNG)
+# z2 against z1: does the student's embedding land on the teacher's, and does it where it never trained?
 # ----------------------------------------------------------------------------------------------
-def save_figure(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+def dataset_groups(data: EpisodeDataset, episodes_per_group: int, groups: int, seed: int) -> list[np.ndarray]:
+    """Random groups of tuple indices of a recorded split: each holds one random tuple of each of
+    `episodes_per_group` distinct episodes drawn at random (fixed seed)."""
+    starts = data.starts
+    ends = np.append(starts[1:], len(data))
+    if len(starts) < episodes_per_group:
+        user_error(f"--alignment-episodes {episodes_per_group}: the split {data.split_dir} has only "
+                         f"{len(starts)} episodes")
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(groups):
+        chosen = rng.choice(len(starts), episodes_per_group, replace=False)
+        out.append(np.array([rng.integers(starts[e], ends[e]) for e in chosen]))
+    return out
 
 
-def plot_trajectories(episodes: list[tuple[str, dict, dict]], path: Path) -> None:
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Circle, Polygon
-    fig, axes = plt.subplots(1, len(episodes), figsize=(5 * len(episodes), 5), squeeze=False)
-    for ax, (title, options, paths) in zip(axes[0], episodes):
-        layout = make_layout(options["layout_seed"], options["density"], options["goal_mode"])
-        for cx, cy, r, _ in layout.cylinders:
-            ax.add_patch(Circle((cx, cy), r, color="0.45"))
-        for cx, cy, hx, hy, yaw, _ in layout.boxes:
-            c, s = math.cos(yaw), math.sin(yaw)
-            corners = [(cx + c * x - s * y, cy + s * x + c * y) for x, y in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy))]
-            ax.add_patch(Polygon(corners, color="0.45"))
-        goal = layout.goal
-        if goal.mode == "circle":
-            ax.add_patch(Circle(goal.center, goal.radius, fill=False, ls="--", color="orange"))
-        ax.plot(*goal.position(0.0), "*", color="orange", ms=16, label="goal (t = 0)")
-        ax.plot(*layout.start[:2], "ko", ms=8, label="start")
-        for name, (xy, event) in paths.items():
-            ax.plot(xy[:, 0], xy[:, 1], lw=2, label=f"{name} ({event})")
-        ax.set(xlim=(-ARENA_HALF, ARENA_HALF), ylim=(-ARENA_HALF, ARENA_HALF), aspect="equal", title=title)
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(0.0, -0.08), ncol=2)
-    save_figure(fig, path)
+def trajectory_groups(lengths: list[int], groups: int, seed: int) -> list[np.ndarray]:
+    """Random groups over trajectories laid end to end: one random pose of every trajectory each."""
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    rng = np.random.default_rng(seed)
+    return [np.array([o + rng.integers(n) for o, n in zip(offsets, lengths)]) for _ in range(groups)]
 
 
-def plot_similarity(similarity: dict, path: Path) -> None:
-    import matplotlib.pyplot as plt
-    fig, axes = plt.subplots(1, len(similarity), figsize=(3.6 * len(similarity), 3.4), squeeze=False)
-    for ax, (name, s) in zip(axes[0], similarity.items()):
-        im = ax.imshow(np.array(s["matrix"]), vmin=0, vmax=1, cmap="viridis")
-        ax.set_xticks(range(len(s["scenes"])), s["scenes"], rotation=60, fontsize=7)
-        ax.set_yticks(range(len(s["scenes"])), s["scenes"], fontsize=7)
-        ax.set_title(f"{name}\nmu = {s['mean_across_scenes']:.3f}", fontsize=9)
-    fig.colorbar(im, ax=axes[0].tolist(), shrink=0.8)
-    save_figure(fig, path)
-
-
-def plot_tsne(embeddings: dict, scenes: list[str], seed: int, path: Path) -> None:
-    import matplotlib.pyplot as plt
-    from sklearn.manifold import TSNE
-    fig, axes = plt.subplots(1, len(embeddings), figsize=(3.6 * len(embeddings), 3.6), squeeze=False)
-    for ax, (name, emb) in zip(axes[0], embeddings.items()):
-        s, p, z = emb.shape
-        points = TSNE(2, perplexity=min(30.0, (s * p - 1) / 3), init="pca", random_state=seed).fit_transform(emb.reshape(-1, z))
-        for k, scene in enumerate(scenes):
-            ax.scatter(*points[k * p:(k + 1) * p].T, s=6, label=scene)
-        ax.set_title(name, fontsize=9)
-        ax.set_xticks([]), ax.set_yticks([])
-    axes[0][0].legend(fontsize=6, markerscale=2)
-    save_figure(fig, path)
+def alignment_scores(z_teacher: torch.Tensor, z_student: torch.Tensor, groups: list[np.ndarray]) -> dict:
+    """Mean cos(z1_i, z2_i) over the grouped tuples, and InfoNCE's top-1: how often z2 of a tuple is
+    nearest to its own z1 among its group's (chance: 1 / group size)."""
+    idx = np.concatenate(groups)
+    cos = torch.nn.functional.cosine_similarity(z_teacher[idx], z_student[idx]).mean().item()
+    hits = []
+    for g in groups:
+        logits = torch.nn.functional.normalize(z_teacher[g], dim=1) @ torch.nn.functional.normalize(z_student[g], dim=1).T
+        hits.append(logits.argmax(1).eq(torch.arange(len(g))).float().mean().item())
+    return {"cosine": cos, "top1": float(np.mean(hits)), "chance": 1.0 / len(groups[0]), "groups": len(groups),
+            "episodes_per_group": len(groups[0])}
 
 
 @torch.no_grad()
-def alignment_with_teacher(students: dict, teacher, data: EpisodeDataset, count: int, max_depth: float) -> dict:
-    """{student: mean cos(z1, z2) and InfoNCE top-1 within groups of 32} on `count` tuples of a split:
-    does the student's embedding land on the teacher's, and does it still where it never trained?"""
-    picks = np.linspace(0, len(data) - 1, count).round().astype(int)
-    depth = np.stack([data.omni_depth(int(i)) for i in picks])
-    z1 = teacher.embed(preprocess_omni_depth(depth, max_depth), preprocess_goal(data.goal_local[picks]))  # (N, z)
-    out = {}
+def alignment_with_teacher(students: dict, teacher, train_data: EpisodeDataset, trajectory_splits: dict,
+                           episodes_per_group: int, groups: int, seed: int, max_depth: float) -> dict:
+    """{student: {split: alignment_scores}} on three splits with equal group composition: recorded
+    training tuples ('train'), and expert trajectories on new layouts rendered in the training
+    appearances and in held-out ones (trajectory_splits: {split: trajectory_embeddings output})."""
+    students = {n: m for n, m in students.items() if m.lstm.hidden_size == teacher.projection.out_features}
+    out = {n: {} for n in students}
+    groups_train = dataset_groups(train_data, episodes_per_group, groups, seed)
+    idx = np.concatenate(groups_train)
+    z1 = teacher.embed(preprocess_omni_depth(np.stack([train_data.omni_depth(int(i)) for i in idx]), max_depth),
+                       preprocess_goal(train_data.goal_local[idx]))  # (N, z)
+    local = [np.arange(k * episodes_per_group, (k + 1) * episodes_per_group) for k in range(groups)]
     for name, model in students.items():
-        if model.lstm.hidden_size != z1.shape[1]:
-            continue
-        z2 = model(*dataset_windows(data, picks, model.modality, model.view, model.window, max_depth))[1]
-        cos = torch.nn.functional.cosine_similarity(z1, z2).mean().item()
-        hits = [(torch.nn.functional.normalize(z1[g:g + 32], dim=1) @ torch.nn.functional.normalize(z2[g:g + 32], dim=1).T)
-                .argmax(1).eq(torch.arange(len(z1[g:g + 32]))).float().mean().item() for g in range(0, len(picks), 32)]
-        out[name] = {"cosine": cos, "top1_in_32": float(np.mean(hits))}
+        z2 = model(*dataset_windows(train_data, idx, model.modality, model.view, model.window, max_depth))[1]
+        out[name]["train"] = alignment_scores(z1, z2, local)
+    for split, emb in trajectory_splits.items():
+        lengths = [len(e) for e in emb["teacher"]]
+        split_groups = trajectory_groups(lengths, groups, seed)
+        z1 = torch.from_numpy(np.concatenate(emb["teacher"]))
+        for name in students:
+            out[name][split] = alignment_scores(z1, torch.from_numpy(np.concatenate(emb[name])), split_groups)
     return out
 
 
@@ -499,11 +620,6 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
 # ----------------------------------------------------------------------------------------------
 # The report
 # ----------------------------------------------------------------------------------------------
-def paper_row(p: dict) -> dict:
-    """The paper's corresponding row, for policies trained with the paper's recipe (no augmentation)."""
-    return PAPER_ROWS.get((p["modality"], p["view"], p["kd"]), {}) if p.get("augment", "none") == "none" else {}
-
-
 def fmt(x, digits=3):
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -513,72 +629,135 @@ def sr_text(s: dict) -> str:
     return f"{100 * s['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
+def effect_text(e: dict) -> str:
+    return f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"
+
+
+PAPER_CORRESPONDENCE = {
+    "ours": "Ours-Rnet18 (Table III), the same recipe with a small CNN from scratch",
+    "teacher": "no row: the paper's teacher (omni depth, no LSTM) is not in its tables",
+    "depth omni, imitation only": "Resnet18 depth omni (finetuned, LSTM T = 5)",
+    "depth single, imitation only": "Resnet18 depth single (finetuned, LSTM T = 5)",
+    "RGB single, imitation only": "no row: the paper's RGB baselines are frozen ImageNet encoders; ours is trained "
+                                  "end to end (the stricter baseline)",
+    "RGB omni, imitation only": "no row: as for RGB single (the paper's RGB omni is frozen)",
+    "RGB single, imitation only, encoder frozen at random init": "closest to Resnet18 RGB single (frozen), but frozen "
+                                                                 "at random weights, not ImageNet's",
+    "RGB single, imitation only, encoder frozen at ImageNet weights": "Resnet18 RGB single (frozen)",
+    "blind (goal history only)": "no row: a control (how far the goal alone gets)",
+}
+
+
 def write_report(results: dict, path: Path) -> str:
-    pol = results["policies"]
+    pol, sc = results["policies"], results["scenes"]
+    prov = results["provenance"]
     lines = [f"# Evaluation of `{results['run_dir']}`", "",
-             f"Command: `{results['command']}`. {results['episodes_per_scene']} paired episodes per scene "
-             f"(static and circling goals alternate); training scenes {results['scenes']['train']}, held-out test "
-             f"scenes {results['scenes']['test']}" + (f", procedural appearances {results['scenes']['appearance']}"
-                                                      if results['scenes']['appearance'] else "") + ".",
-             "SR: success rate in % with its Wilson 95% interval; MD: moving distance (m) until the episode "
-             "ended, mean ± std; AE: the project's action error (MSE of normalized actions). The paper's numbers "
-             "are its ResNet-18 rows (its AE uses its own action scale, its episodes its own arena); compare trends, "
-             "not values.", "",
-             "## Table II: action error", "",
-             "| method | modality | view | KD | AE train | AE test | paper AE train | paper AE test |", "|-|-|-|-|-|-|-|-|"]
-    for name, p in pol.items():
-        paper = paper_row(p)
-        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
-                     f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
-    lines += ["", "## Table III: navigation", "",
-              "| method | modality | view | SR train scenes | SR test scenes | MD test (m) | collisions test | "
-              "#params | policy time ms mean (p99) | paper SR | paper MD | paper encoder time ms |",
-              "|-|-|-|-|-|-|-|-|-|-|-|-|"]
-    for name, p in pol.items():
-        tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
-        paper = paper_row(p)
-        params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
-        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
-                     f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
-                     f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | {paper.get('sr', '-')} | "
-                     f"{paper.get('md', '-')} | {paper.get('time', '-')} |")
-    if results["paired"]:
-        lines += ["", "## Ours against each baseline on the same held-out episodes", "",
-                  "| baseline | episodes | both succeed | only ours | only baseline | SR difference | sign test p |",
-                  "|-|-|-|-|-|-|-|"]
-        for name, c in results["paired"].items():
-            lines.append(f"| {name} | {c['episodes']} | {c['both']} | {c['only_ours']} | {c['only_baseline']} | "
-                         f"{100 * c['success_difference']:+.0f} pts | {c['sign_test_p']:.3f} |")
+             f"Command: `{results['command']}`; code: commit `{prov['commit']}`"
+             + (" with uncommitted changes" if prov["uncommitted_changes"] else "") + ".", "",
+             f"Protocol: {results['episodes_per_scene']} episodes per scene, each on a layout of its own (evaluation "
+             f"layout range), the same for every policy and every seed; static and circling goals alternate. "
+             f"Training scenes ({len(sc['train'])}, new layouts): {', '.join(sc['train'])}. Held-out appearances "
+             f"({len(sc['test'])}): {', '.join(sc['test'])} (procedural ones from the reserved evaluation range "
+             f"{results['appearance_seed_ranges']['eval']}). SR: success rate in % [Wilson 95% interval over layouts]; "
+             "MD: moving distance (m) until the episode ended, mean ± std; AE: the project's action error (MSE of "
+             "normalized actions) on the recorded train / test splits. The paper's numbers are its own (its robot, "
+             "arena, action scale): compare directions, not values.", ""]
+    effect = results.get("distillation_effect")
+    if effect:
+        lines += ["## The distillation effect", "",
+                  f"`{effect['ours']}` (ours) minus `{effect['baseline']}` (RGB single view, imitation only, trained "
+                  "alike), success rate in points over every (seed, layout) pair: 95% interval from the pigeonhole "
+                  "bootstrap over seeds and layouts, p from a paired permutation test at the layout level; MDE is the "
+                  "smallest effect this design detects with 80% power at 5% (2.80 x the bootstrap SE).", "",
+                  "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | layouts | seeds | "
+                  "discordant pairs | MDE (pts) |", "|-|-|-|-|-|-|-|-|-|-|"]
+        for group, label in (("held_out", "held-out appearances"), ("training_scenes", "training scenes, new layouts")):
+            e = effect[group]
+            lines.append(f"| {label} | {effect_text(e)} | {e['p_value']:.3f} | {e['sr_ours']:.1f} | "
+                         f"{e['sr_baseline']:.1f} | {e['episodes']} | {e['layouts']} | {e['seeds']} | "
+                         f"{100 * e['discordant_fraction']:.0f}% | {e['min_detectable_effect_pts']:.1f} |")
+        lines += ["", "Per seed (held-out / training scenes, points): " + "; ".join(
+            f"seed dir `{d}`: {h:+.1f} / {t:+.1f}" for d, h, t in zip(effect["seed_dirs"], effect["held_out"]["per_seed_pts"],
+                                                                    effect["training_scenes"]["per_seed_pts"])) + ".", ""]
     if results["paired_with_without_kd"]:
-        lines += ["", "## With and without distillation, trained alike, on the same episodes", "",
-                  "| comparison | scenes | episodes | only with KD | only without | SR difference | sign test p |",
-                  "|-|-|-|-|-|-|-|"]
+        lines += ["## Each distilled RGB student against its imitation-only twin (this seed)", "",
+                  "| comparison | scenes | episodes | only with KD | only without | effect (pts) [95% CI] | permutation p | "
+                  "sign test p |", "|-|-|-|-|-|-|-|-|"]
         for label, groups in results["paired_with_without_kd"].items():
             for g, c in groups.items():
                 lines.append(f"| {label} | {g} | {c['episodes']} | {c['only_ours']} | {c['only_baseline']} | "
-                             f"{100 * c['success_difference']:+.1f} pts | {c['sign_test_p']:.4f} |")
-    lines += ["", "## By scene (SR %)", "", "| method | " + " | ".join(results["scenes"]["all"]) + " |",
-              "|-|" + "-|" * len(results["scenes"]["all"])]
+                             f"{effect_text(c['effect'])} | {c['effect']['p_value']:.3f} | {c['sign_test_p']:.3f} |")
+        lines.append("")
+    lines += ["## Table II: action error", "",
+              "| method | modality | view | KD | AE train | AE test | paper AE train | paper AE test |", "|-|-|-|-|-|-|-|-|"]
     for name, p in pol.items():
-        lines.append(f"| {p['method']} | " + " | ".join(f"{100 * p['closed_loop']['by_scene'][s]['success_rate']:.0f}"
-                                                        for s in results["scenes"]["all"]) + " |")
+        paper = p.get("paper_row") or {}
+        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
+                     f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
+    lines += ["", f"## Table III: navigation (seed {results['config']['seed']}, this run directory)", "",
+              "| method | modality | view | SR training scenes | SR held-out | MD held-out (m) | collisions held-out | "
+              "#params | policy time ms mean (p99) | paper row | paper SR | paper MD |",
+              "|-|-|-|-|-|-|-|-|-|-|-|-|"]
+    for name, p in pol.items():
+        tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
+        paper = p.get("paper_row") or {}
+        params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
+        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
+                     f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
+                     f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | "
+                     f"{paper.get('method', '-')} | {paper.get('sr', '-')} | {paper.get('md', '-')} |")
+    lines += ["", "Which paper row each of ours corresponds to:", ""]
+    for name, p in pol.items():
+        if p["kind"] != "expert":
+            key = "teacher" if p["kind"] == "teacher" else p["method"]
+            lines.append(f"- {p['method']}: {PAPER_CORRESPONDENCE.get(key, 'no row (not in the paper)')}")
+    if results["paired"]:
+        lines += ["", "## Ours against each policy on the same held-out episodes (this seed)", "",
+                  "| policy | episodes | both succeed | only ours | only the other | effect (pts) [95% CI] | permutation p |",
+                  "|-|-|-|-|-|-|-|"]
+        for name, c in results["paired"].items():
+            lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
+                         f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
+    lines += ["", "## By appearance (SR %, Wilson 95% interval)", "",
+              "| method | " + " | ".join(sc["all"]) + " |", "|-|" + "-|" * len(sc["all"])]
+    for name, p in pol.items():
+        lines.append(f"| {p['method']} | " + " | ".join(sr_text(p["closed_loop"]["by_scene"][s]) for s in sc["all"]) + " |")
+    lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
+              "held-out, circling |", "|-|-|-|-|-|"]
+    for name, p in pol.items():
+        g = p["closed_loop"]["by_goal_mode"]
+        lines.append(f"| {p['method']} | " + " | ".join(sr_text(g[k]) for k in ("train_static", "train_circle",
+                                                                                 "test_static", "test_circle")) + " |")
     if results["embedding_similarity"]:
-        lines += ["", "## Embedding similarity across scenes (paper IV-B)", "",
-                  "Mean cosine similarity of embeddings at the same pose rendered in every scene (mu), between "
-                  "training and test scenes, and for reference between different poses of one scene.", "",
-                  "| policy | mu (all scene pairs) | training vs test scenes | different poses, same scene |", "|-|-|-|-|"]
+        lines += ["", "## Embeddings across appearances (paper IV-B)", "",
+                  "The same poses (expert trajectories on shared layouts) rendered under every scene. Similarity: mean "
+                  "cosine of the embeddings (z1 / z2) at the same pose across scenes (mu, the paper's measure), between "
+                  "training and held-out scenes, and between different poses of one scene for reference. High similarity "
+                  "alone cannot tell invariance from ignoring the image; retrieval can: for a pose's image features in "
+                  "one scene, is the nearest among the same trajectories' features in another scene the same pose "
+                  "(within 2 steps)? Chance is the fraction of candidates that count as hits.", "",
+                  "| policy | mu (all scene pairs) | training vs held-out | different poses, same scene | retrieval top-1 "
+                  "(all pairs) | retrieval training vs held-out | chance |", "|-|-|-|-|-|-|-|"]
         for name, s in results["embedding_similarity"].items():
-            lines.append(f"| {name} | {s['mean_across_scenes']:.3f} | {fmt(s['mean_train_vs_test'])} | "
-                         f"{s['different_pose_same_scene']:.3f} |")
+            r = results["retrieval"].get(name)
+            lines.append(f"| {pol[name]['method']} | {s['mean_across_scenes']:.3f} | {fmt(s['mean_train_vs_test'])} | "
+                         f"{s['different_pose_same_scene']:.3f} | " + (
+                             f"{100 * r['top1']:.0f}% | {fmt(None if r['top1_train_vs_held_out'] is None else 100 * r['top1_train_vs_held_out'], 0)}% | "
+                             f"{100 * r['chance']:.1f}% |" if r else "- (no image) | - | - |"))
     if results["alignment_with_teacher"]:
-        lines += ["", "## Student embedding z2 against the teacher's z1 (same tuples)", "",
-                  "Mean cosine similarity, and how often z2 picks its own z1 among 32 (InfoNCE's top-1; chance 3%), on "
-                  "the training split and the held-out test split (new layouts and scenes). Only students with "
-                  "z = the teacher's; imitation-only students are shown for reference (nothing aligns them).", "",
-                  "| student | cos train | cos test | top-1 train | top-1 test |", "|-|-|-|-|-|"]
+        splits = ("train", "new_layouts_training_appearances", "held_out_appearances")
+        first = next(iter(results["alignment_with_teacher"].values()))["train"]
+        lines += ["", "## Student embedding z2 against the teacher's z1", "",
+                  f"Mean cosine similarity, and how often z2 picks its own z1 within a group (InfoNCE's top-1; chance "
+                  f"{100 * first['chance']:.0f}%), in {first['groups']} random groups per split, each of "
+                  f"{first['episodes_per_group']} tuples from {first['episodes_per_group']} distinct episodes: recorded "
+                  "training tuples, new layouts in the training appearances, new layouts in held-out appearances. "
+                  "Imitation-only students are shown for reference (nothing aligns them).", "",
+                  "| student | cos train | cos new layouts | cos held-out | top-1 train | top-1 new layouts | "
+                  "top-1 held-out |", "|-|-|-|-|-|-|-|"]
         for name, a in results["alignment_with_teacher"].items():
-            lines.append(f"| {name} | {a['train']['cosine']:.3f} | {a['test']['cosine']:.3f} | "
-                         f"{100 * a['train']['top1_in_32']:.0f}% | {100 * a['test']['top1_in_32']:.0f}% |")
+            lines.append(f"| {pol[name]['method']} | " + " | ".join(f"{a[k]['cosine']:.3f}" for k in splits) + " | "
+                         + " | ".join(f"{100 * a[k]['top1']:.0f}%" for k in splits) + " |")
     lines += ["", "## Figures", ""]
     for title, file in results["figures"].items():
         lines += [f"### {title}", "", f"![{title}]({file})", ""]
@@ -587,12 +766,40 @@ def write_report(results: dict, path: Path) -> str:
     return text
 
 
+def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path) -> dict | None:
+    """The key comparison (ours vs RGB single imitation-only, both with the paper's recipe) over this
+    run's episodes and those of every pooled seed directory, for each group of scenes."""
+    by_method = {p["method"]: n for n, p in described.items()}
+    if not all(m in by_method for m in KEY_PAIR):
+        if pool_seed_dirs:
+            user_error(f"--pool-seed-dirs needs both {list(KEY_PAIR)} among the evaluated policies "
+                             f"(found {sorted(by_method)})")
+        return None
+    names = tuple(by_method[m] for m in KEY_PAIR)
+    out = {"ours": names[0], "baseline": names[1], "seed_dirs": [str(run_dir)] + [str(d) for d in pool_seed_dirs]}
+    for group, label in (("test", "held_out"), ("train", "training_scenes")):
+        mine = np.stack([success_matrix(episodes, n, keys[group]) for n in names])  # (2, L)
+        per_seed = [mine] + pooled_seed_episodes(pool_seed_dirs, names, keys[group])  # each (2, L)
+        diff = np.stack([m[0] - m[1] for m in per_seed])  # (S, L)
+        out[label] = {**paired_effect(diff, draws), "per_seed_pts": [100 * float(d.mean()) for d in diff],
+                      "sr_ours": 100 * float(np.mean([m[0].mean() for m in per_seed])),
+                      "sr_baseline": 100 * float(np.mean([m[1].mean() for m in per_seed]))}
+    return out
+
+
 if __name__ == "__main__":
     import sys
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     if args.backend not in ("torch", "onnx") or args.onnx_precision not in ("fp32", "fp16"):
-        raise SystemExit(f"error: --backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
+        user_error(f"--backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
                          f"expected torch|onnx and fp32|fp16")
+    if not 2 <= args.episodes_per_scene <= EPISODES_PER_SCENE_MAX:
+        user_error(f"--episodes-per-scene {args.episodes_per_scene}: at least 2 layouts per scene (the "
+                         f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
+    try:
+        appearances = held_out_appearances(args.held_out_appearances, args.test_appearance_seeds)
+    except ValueError as exc:
+        user_error(f"--test-appearance-seeds: {exc}")
     run_dir = Path(args.run_dir)
     eval_dir = run_dir / ("eval" if args.backend == "torch" else "eval_onnx")
     torch.manual_seed(args.seed)
@@ -611,114 +818,134 @@ if __name__ == "__main__":
                 [f"{name}_encoder{sfx}.onnx", f"{name}_head{sfx}.onnx"]
             missing = [f for f in needed if not (run_dir / "export" / f).is_file()]
             if missing:
-                raise SystemExit(f"error: --backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
+                user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
                                  f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
     print(args_table(args))
-    scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES),
-              "appearance": [f"proc-{s}" for s in args.test_appearance_seeds]}
-    all_scenes = scenes["train"] + scenes["test"] + scenes["appearance"]
+    scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES) + appearances}
+    all_scenes = scenes["train"] + scenes["test"]
+    keys = {g: [(all_scenes.index(s), s, i) for s in scenes[g] for i in range(args.episodes_per_scene)] for g in scenes}
 
-    # Closed loop: every policy on every (scene, episode), in parallel workers.
+    # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers.
     t0 = time.time()
-    jobs = [(name, scene, i) for name in files for scene in all_scenes for i in range(args.episodes_per_scene)]
+    jobs = [(name, *key) for name in files for g in ("train", "test") for key in keys[g]]
     episodes = {}
     ctx = mp.get_context("spawn")
     with ctx.Pool(args.workers, _worker_init, ({n: str(p) for n, p in files.items()}, meta["expert"], camera,
                                                args.max_steps, args.backend, args.onnx_precision)) as pool:
-        for job, result in tqdm(pool.imap_unordered(_episode_job, jobs), total=len(jobs), desc="[eval] episodes"):
+        for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
+                                desc="[eval] episodes"):
             episodes[job] = result
-    print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s")
+    print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / (time.time() - t0):.1f} episodes/s)")
 
     for name, p in described.items():
-        mine = {scene: [episodes[(name, scene, i)] for i in range(args.episodes_per_scene)] for scene in all_scenes}
-        groups = {g: [r for s in scenes[g] for r in mine[s]] for g in scenes}
-        p["closed_loop"] = {f"{g}_scenes" if g != "appearance" else g: summarize(rs) for g, rs in groups.items()}
-        p["closed_loop"]["by_scene"] = {s: summarize(rs) for s, rs in mine.items()}
-        p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([r for s in scenes[g] for i, r in enumerate(mine[s])
-                                                                      if episode_options(s, i)["goal_mode"] == mode])
-                                            for g in ("train", "test") for mode in ("static", "circle")}
-    ours = [n for n, p in described.items() if p["method"] == "ours"]
-    paired = {}
-    if ours:
-        test_eps = [(s, i) for s in scenes["test"] for i in range(args.episodes_per_scene)]
-        for name in described:
-            if name != ours[0]:
-                paired[name] = paired_comparison([episodes[(ours[0], s, i)] for s, i in test_eps],
-                                                 [episodes[(name, s, i)] for s, i in test_eps])
-    # Each distilled RGB single-view student against the imitation-only one trained the same way
-    # (same augmentation), in the training scenes and in the held-out ones.
+        mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}
+        p["closed_loop"] = {f"{g}_scenes": summarize(rs) for g, rs in mine.items()}
+        p["closed_loop"]["by_scene"] = {s: summarize([episodes[(name, all_scenes.index(s), s, i)]
+                                                      for i in range(args.episodes_per_scene)]) for s in all_scenes}
+        p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
+                                                                      if episode_options(*k)["goal_mode"] == mode])
+                                            for g in scenes for mode in ("static", "circle")}
+    effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir)
+    ours = next((n for n, p in described.items() if p["method"] == "ours"), None)
+    paired = {name: paired_comparison([episodes[(ours, *k)] for k in keys["test"]],
+                                      [episodes[(name, *k)] for k in keys["test"]], args.bootstrap_draws)
+              for name in described if ours and name != ours}
+    # Each distilled RGB single-view student against the imitation-only one trained the same way.
     matched = {}
     for name, p in described.items():
         if (p["kind"], p["modality"], p["view"], p["kd"]) != ("student", "rgb", "single", "infonce"):
             continue
         for base, q in described.items():
-            if (q["kind"], q["modality"], q["view"], q["kd"], q.get("augment")) == ("student", "rgb", "single", "none", p["augment"]):
+            if (q["kind"], q["modality"], q["view"], q["kd"], q.get("augment"), q.get("encoder_training")) == \
+                    ("student", "rgb", "single", "none", p["augment"], p["encoder_training"]):
                 matched[f"{name} vs {base}"] = {
-                    g: paired_comparison([episodes[(name, s, i)] for s in scenes[g] for i in range(args.episodes_per_scene)],
-                                         [episodes[(base, s, i)] for s in scenes[g] for i in range(args.episodes_per_scene)])
-                    for g in ("train", "test")}
+                    g: paired_comparison([episodes[(name, *k)] for k in keys[g]], [episodes[(base, *k)] for k in keys[g]],
+                                         args.bootstrap_draws) for g in ("train", "test")}
     eval_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
+    if effect:
+        plot_effect({"held-out appearances": effect["held_out"], "training scenes, new layouts": effect["training_scenes"]},
+                    eval_dir / "distillation_effect.png")
+        figures["The distillation effect (ours minus imitation only), pooled over seeds"] = "distillation_effect.png"
 
-    # Trajectories of every policy on one static and one circling episode of the first test scene.
+    # Trajectories of every policy on one static and one circling episode of the first held-out scene.
     shown = []
     for i in range(min(2, args.episodes_per_scene)):
-        scene = scenes["test"][0]
-        shown.append((f"{scene}, episode {i} ({episode_options(scene, i)['goal_mode']} goal)", episode_options(scene, i),
-                      {n: (episodes[(n, scene, i)]["path"], episodes[(n, scene, i)]["event"]) for n in files}))
+        k = (all_scenes.index(scenes["test"][0]), scenes["test"][0], i)
+        shown.append((f"{k[1]}, episode {i} ({episode_options(*k)['goal_mode']} goal)", episode_options(*k),
+                      {n: (episodes[(n, *k)]["path"], episodes[(n, *k)]["event"]) for n in files}))
     plot_trajectories(shown, eval_dir / "trajectories.png")
-    figures["Trajectories (held-out scene)"] = "trajectories.png"
+    figures["Trajectories (held-out appearance)"] = "trajectories.png"
 
-    # Embeddings at the same poses under every scene.
-    t0 = time.time()
+    # Embeddings at the same poses under every scene; retrieval across appearances.
     models = {n: (load_teacher(p) if n == "teacher" else load_student(p)[0]) for n, p in files.items() if n != "expert"}
-    similarity = {}
+    similarity, retrieval, alignment = {}, {}, {}
+    expert_path = files.get("expert", run_dir / "expert.pt")
     if models and args.similarity_trajectories > 0 and args.backend == "torch":  # analyses of the torch models
-        trajectories = expert_trajectories(meta["expert"], files.get("expert", run_dir / "expert.pt"),
-                                           args.similarity_trajectories, args.similarity_steps, args.max_steps)
-        embeddings = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
+        t0 = time.time()
+        trajectories = expert_trajectories(meta["expert"], expert_path, [shared_layout_options(i) for i in
+                                                                         range(args.similarity_trajectories)],
+                                           args.similarity_steps, args.max_steps)
+        print(f"[eval] embedding {len(models)} policies at {sum(len(t['pose']) for t in trajectories)} poses under "
+              f"{len(all_scenes)} scenes ...", flush=True)
+        embeddings, image_features = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
+        trajectory_of = np.concatenate([np.full(len(t["pose"]), k) for k, t in enumerate(trajectories)])
+        step_of = np.concatenate([np.arange(len(t["pose"])) for t in trajectories])
         similarity = {n: similarity_summary(e, all_scenes) for n, e in embeddings.items()}
-        print(f"[eval] embeddings of {len(models)} policies at the same poses in {len(all_scenes)} scenes: "
-              f"{time.time() - t0:.0f} s")
+        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, all_scenes) for n, f in image_features.items()}
+        print(f"[eval] embeddings in {time.time() - t0:.0f} s; t-SNE ...", flush=True)
         plot_similarity(similarity, eval_dir / "embedding_similarity.png")
         plot_tsne(embeddings, all_scenes, args.seed, eval_dir / "tsne.png")
         print(f"[eval] similarity and t-SNE figures: {time.time() - t0:.0f} s")
         figures["Embedding similarity across scenes"] = "embedding_similarity.png"
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
-    alignment = {}
-    if "teacher" in models and args.backend == "torch":  # z2 against z1 on the train and held-out test splits
-        students = {n: m for n, m in models.items() if n != "teacher"}
-        for split, data in (("train", train_data), ("test", test_data)):
-            for n, a in alignment_with_teacher(students, models["teacher"], data, args.alignment_samples,
-                                               camera["max_depth"]).items():
-                alignment.setdefault(n, {})[split] = a
-    rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"}
+    if "teacher" in models and args.backend == "torch" and args.alignment_groups > 0:
+        t0 = time.time()
+        options = [{**shared_layout_options(i), "layout_seed": SHARED_LAYOUT_BASE + 5_000 + i}
+                   for i in range(args.alignment_episodes)]  # new layouts, disjoint from every other use
+        trajectories = expert_trajectories(meta["expert"], expert_path, options, args.similarity_steps, args.max_steps)
+        with World(CameraModel(**camera)) as world:
+            splits = {"new_layouts_training_appearances": trajectory_embeddings(
+                          models, trajectories, [scenes["train"][t % len(scenes["train"])] for t in range(len(options))], world),
+                      "held_out_appearances": trajectory_embeddings(
+                          models, trajectories, [scenes["test"][t % len(scenes["test"])] for t in range(len(options))], world)}
+        alignment = alignment_with_teacher({n: m for n, m in models.items() if n != "teacher"}, models["teacher"],
+                                           train_data, splits, args.alignment_episodes, args.alignment_groups, args.seed,
+                                           camera["max_depth"])
+        print(f"[eval] z2-vs-z1 alignment on three splits: {time.time() - t0:.0f} s")
+    rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"
+                    and m.encoder.out_dim > 0}
     if rgb_students and args.attention_samples > 0 and args.backend == "torch":
         attention_figure(rgb_students, test_data, args.attention_samples, camera["max_depth"], eval_dir / "attention.png")
         figures["Grad-CAM attention on held-out test frames (RGB single-view students)"] = "attention.png"
 
     results = {"run_dir": str(run_dir), "command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args),
-               "camera": camera, "expert": meta["expert"], "episodes_per_scene": args.episodes_per_scene,
-               "scenes": {**scenes, "all": all_scenes}, "policies": described, "paired": paired,
-               "paired_with_without_kd": matched,
-               "embedding_similarity": similarity, "alignment_with_teacher": alignment, "figures": figures,
+               "provenance": provenance(), "camera": camera, "expert": meta["expert"],
+               "episodes_per_scene": args.episodes_per_scene, "appearance_seed_ranges": APPEARANCE_SEED_RANGES,
+               "scenes": {**scenes, "all": all_scenes}, "policies": described, "distillation_effect": effect,
+               "paired": paired, "paired_with_without_kd": matched, "embedding_similarity": similarity,
+               "retrieval": retrieval, "alignment_with_teacher": alignment, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
-                                      "paper": paper_row(p) or None} for n, p in described.items()],
+                                      "paper": p["paper_row"]} for n, p in described.items()],
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],
                                       "train_scenes": p["closed_loop"]["train_scenes"], "test_scenes": p["closed_loop"]["test_scenes"],
-                                      "parameters": p["parameters"],
-                                      "paper": paper_row(p) or None} for n, p in described.items()]}}
+                                      "parameters": p["parameters"], "paper": p["paper_row"]} for n, p in described.items()]}}
     buffer = io.StringIO()
     writer = csv.writer(buffer)
     writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "start_x", "start_y", "start_yaw",
                      "goal_x", "goal_y", "event", "steps", "distance_moved", "time_to_goal"])
-    for (name, scene, i), r in sorted(episodes.items()):
-        o = episode_options(scene, i)
+    for (name, scene_index, scene, i), r in sorted(episodes.items()):
+        o = episode_options(scene_index, scene, i)
         writer.writerow([name, scene, i, o["layout_seed"], o["goal_mode"], *(f"{v:.6f}" for v in r["start"]),
                          *(f"{v:.6f}" for v in r["goal_start"]), r["event"], r["steps"], f"{r['distance_moved']:.3f}",
                          r["time_to_goal"]])
     atomic_write_bytes(eval_dir / "episodes.csv", buffer.getvalue().encode())
     atomic_write_json(eval_dir / "results.json", results)
     report = write_report(results, eval_dir / "REPORT.md")
-    print(report[report.index("## Table III"):report.index("\n\n", report.index("| method | modality | view | SR"))])
+    table = report[report.index("## Table III"):]
+    print(table[:table.index("\n\n", table.index("|-|"))])
+    if effect:
+        e = effect["held_out"]
+        print(f"[eval] distillation effect, held-out: {effect_text(e)} pts (p = {e['p_value']:.3f}, {e['layouts']} layouts "
+              f"x {e['seeds']} seeds)")
     print(f"[eval] {eval_dir / 'REPORT.md'}")

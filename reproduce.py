@@ -233,15 +233,18 @@ def main(argv=None):
 
 
 def seeds_summary(seed_dirs: list[Path], path: Path) -> None:
-    """Mean +- std across seeds of each policy's AE and held-out success and moving distance."""
+    """Mean +- std across the seeds that trained each policy: AE, SR in both scene groups, MD. (The
+    key pair is on every seed; the pooled, layout-aware effect is in the first seed's REPORT.md.)"""
     results = [json.loads((d / "eval" / "results.json").read_text()) for d in seed_dirs]
     lines = [f"# Across {len(results)} seeds ({', '.join(d.name for d in seed_dirs)})", "",
-             "| policy | AE test | SR train scenes % | SR test scenes % | MD test (m) |", "|-|-|-|-|-|"]
+             "| policy | seeds | AE test | SR train scenes % | SR test scenes % | MD test (m) |", "|-|-|-|-|-|-|"]
     for name in results[0]["policies"]:
+        have = [r["policies"][name] for r in results if name in r["policies"]]
+
         def stat(get):
-            values = np.array([get(r["policies"][name]) for r in results], dtype=float)
+            values = np.array([get(p) for p in have], dtype=float)
             return f"{values.mean():.3f} ± {values.std(ddof=1):.3f}" if len(values) > 1 else f"{values[0]:.3f}"
-        lines.append(f"| {name} | {stat(lambda p: p['ae_test'])} | "
+        lines.append(f"| {name} | {len(have)} | {stat(lambda p: p['ae_test'])} | "
                      f"{stat(lambda p: 100 * p['closed_loop']['train_scenes']['success_rate'])} | "
                      f"{stat(lambda p: 100 * p['closed_loop']['test_scenes']['success_rate'])} | "
                      f"{stat(lambda p: p['closed_loop']['test_scenes']['moving_distance_mean'])} |")

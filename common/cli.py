@@ -70,3 +70,11 @@ def args_table(args) -> str:
     """The hyperparameters as a two-column markdown table, logged at the start of a stage."""
     rows = "\n".join(f"|{k}|{json.dumps(v) if not isinstance(v, str) else v}|" for k, v in dataclasses.asdict(args).items())
     return "|param|value|\n|-|-|\n" + rows
+
+
+def user_error(message: str):
+    """A user error (a bad flag value, a missing or mismatched file): one line on stderr, exit 2,
+    no traceback. `message` names the value and what is allowed."""
+    import sys
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)

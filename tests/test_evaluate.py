@@ -13,8 +13,8 @@ import torch
 
 from common.env import NavEnv
 from common.geometry import GoalMotion, Layout, make_layout
-from evaluate import (episode_options, paired_comparison, run_episode, similarity_summary, summarize,
-                      wilson_interval)
+from evaluate import (cross_appearance_retrieval, episode_options, paired_comparison, run_episode,
+                      shared_layout_options, similarity_summary, summarize, wilson_interval)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -78,14 +78,36 @@ def test_paired_sign_test():
     assert paired_comparison([ok, bad], [ok, bad])["sign_test_p"] == 1.0
 
 
-def test_episodes_are_the_same_layout_in_every_scene():
-    for i in range(4):
-        a, b = episode_options("lab", i), episode_options("night", i)
-        assert {k: v for k, v in a.items() if k != "scene"} == {k: v for k, v in b.items() if k != "scene"}
-        la, lb = (make_layout(o["layout_seed"], o["density"], o["goal_mode"]) for o in (a, b))
-        np.testing.assert_array_equal(la.start, lb.start)
-        np.testing.assert_array_equal(la.cylinders, lb.cylinders)
-    assert episode_options("lab", 0)["goal_mode"] == "static" and episode_options("lab", 1)["goal_mode"] == "circle"
+def test_every_scene_has_layouts_of_its_own():
+    seen = {}
+    for k, scene in enumerate(["lab", "office", "night", "proc-500000"]):
+        for i in range(6):
+            o = episode_options(k, scene, i)
+            assert o == episode_options(k, scene, i) and o["scene"] == scene  # a pure function: every policy, every seed
+            assert o["layout_seed"] not in seen, (o, seen.get(o["layout_seed"]))
+            seen[o["layout_seed"]] = o
+            assert o["goal_mode"] == ("static", "circle")[i % 2]
+    layouts = [make_layout(o["layout_seed"], o["density"], o["goal_mode"]) for o in list(seen.values())[:8]]
+    assert len({tuple(l.start.round(6)) for l in layouts}) == len(layouts)  # different starts: different places
+    shared = [shared_layout_options(i)["layout_seed"] for i in range(4)]
+    assert not set(shared) & set(seen)  # the embedding analyses' shared layouts are not closed-loop ones
+    with pytest.raises(ValueError, match="episode index"):
+        episode_options(0, "lab", 1000)
+
+
+def test_cross_appearance_retrieval_against_a_direct_computation():
+    rng = np.random.default_rng(1)
+    base = rng.normal(size=(10, 6))  # (P, D): ten poses
+    trajectory, step = np.repeat([0, 1], 5), np.tile(np.arange(5), 2)
+    invariant = np.stack([base, base + 1e-3 * rng.normal(size=base.shape)])  # (S=2, P, D)
+    r = cross_appearance_retrieval(invariant, trajectory, step, ["lab", "night"], tolerance=0)
+    assert r["top1"] == 1.0 and r["top1_train_vs_held_out"] == 1.0 and r["chance"] == pytest.approx(0.1)
+    shuffled = np.stack([base, base[::-1]])  # the held-out scene's features belong to other poses
+    r = cross_appearance_retrieval(shuffled, trajectory, step, ["lab", "night"], tolerance=0)
+    direct = np.mean([(np.argmax([np.dot(u, v) / np.linalg.norm(u) / np.linalg.norm(v) for v in shuffled[b]]) == p)
+                      for a, b in ((0, 1), (1, 0)) for p, u in enumerate(shuffled[a])])
+    assert r["top1"] == pytest.approx(direct)
+    assert cross_appearance_retrieval(np.zeros((2, 10, 0)), trajectory, step, ["lab", "night"]) is None
 
 
 def test_similarity_summary_against_a_direct_computation():
@@ -109,7 +131,8 @@ def run_dir(tmp_path_factory):
     run = tmp_path_factory.mktemp("evaluate") / "run"
     stages = [("collect_expert.py", ["--expert", "planner", "--phases", "record"]), ("train_teacher.py", []),
               ("train_student.py", ["--dagger-rounds", "0"]),
-              ("train_student.py", ["--dagger-rounds", "0", "--kd", "none"])]
+              ("train_student.py", ["--dagger-rounds", "0", "--kd", "none"]),
+              ("train_student.py", ["--dagger-rounds", "0", "--kd", "none", "--encoder", "none", "--name", "blind"])]
     for script, extra in stages:
         out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
                              cwd=ROOT, capture_output=True, text=True)
@@ -122,44 +145,122 @@ def evaluate(run, *extra):
                           cwd=ROOT, capture_output=True, text=True)
 
 
-def test_cli_writes_the_report_with_every_table_and_figure(run_dir):
+def read_episodes(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def recomputed_effect(rows_per_seed, ours, base, scenes):
+    """The effect in points from episodes.csv rows, written out independently of evaluate.py."""
+    diffs = []
+    for rows in rows_per_seed:
+        won = {(r["policy"], r["scene"], r["episode"]): r["event"] == "success" for r in rows}
+        diffs += [won[(ours, s, e)] - won[(base, s, e)] for (p, s, e) in won if p == ours and s in scenes]
+    return 100 * np.mean(diffs), len(diffs)
+
+
+@pytest.fixture(scope="module")
+def evaluated(run_dir):
     out = evaluate(run_dir)
     assert out.returncode == 0, out.stderr[-3000:]
-    eval_dir = run_dir / "eval"
-    results = json.loads((eval_dir / "results.json").read_text())
-    names = {"expert", "teacher", "rgb_single_infonce", "rgb_single_none"}
+    return run_dir / "eval", json.loads((run_dir / "eval" / "results.json").read_text())
+
+
+def test_cli_writes_the_report_with_every_table_and_figure(evaluated):
+    eval_dir, results = evaluated
+    names = {"expert", "teacher", "rgb_single_infonce", "rgb_single_none", "blind"}
     assert set(results["policies"]) == names
     assert {r["name"] for r in results["tables"]["table2"]} == names == {r["name"] for r in results["tables"]["table3"]}
     assert results["policies"]["rgb_single_infonce"]["method"] == "ours"
+    assert results["policies"]["blind"]["method"] == "blind (goal history only)"
     assert set(results["paired"]) == names - {"rgb_single_infonce"}
     matched = results["paired_with_without_kd"]["rgb_single_infonce vs rgb_single_none"]
-    assert set(matched) == {"train", "test"} and matched["train"]["episodes"] == 4 and matched["test"]["episodes"] == 2
+    per_scene = results["episodes_per_scene"]
+    assert matched["train"]["episodes"] == 4 * per_scene and matched["test"]["episodes"] == len(results["scenes"]["test"]) * per_scene
     assert set(results["embedding_similarity"]) == names - {"expert"}
+    assert results["retrieval"]["blind"] is None and results["retrieval"]["teacher"]["top1"] == 1.0  # depth: invariant
+    assert results["provenance"]["commit"] and isinstance(results["provenance"]["uncommitted_changes"], bool)
+    # Held-out appearances: the named test scenes and procedural ones from the evaluation range.
+    low, high = results["appearance_seed_ranges"]["eval"]
+    procedural = [s for s in results["scenes"]["test"] if s.startswith("proc-")]
+    assert len(procedural) == 1 and all(low <= int(s[5:]) < high for s in procedural)
     report = (eval_dir / "REPORT.md").read_text()
-    for heading in ("## Table II", "## Table III", "## Ours against each baseline", "## With and without distillation",
-                    "## By scene",
-                    "## Embedding similarity"):
+    for heading in ("## The distillation effect", "## Table II", "## Table III", "## Ours against each policy",
+                    "## Each distilled RGB student", "## By appearance", "## By goal motion",
+                    "## Embeddings across appearances", "## Student embedding z2", results["provenance"]["commit"]):
         assert heading in report
-    for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png"):
+    for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png", "distillation_effect.png"):
         assert f"]({figure})" in report and (eval_dir / figure).stat().st_size > 1000
-    # Pairing: every policy got every (scene, episode), with the same start and goal as reported by
-    # the environment, and every scene of an episode index had the same layout.
-    with open(eval_dir / "episodes.csv") as f:
-        rows = list(csv.DictReader(f))
+
+
+def test_layouts_are_distinct_across_scenes_and_identical_across_policies(evaluated):
+    eval_dir, results = evaluated
+    rows = read_episodes(eval_dir / "episodes.csv")
+    assert len(rows) == len(results["policies"]) * len(results["scenes"]["all"]) * results["episodes_per_scene"]
     by_episode = defaultdict(set)
-    for r in rows:
-        by_episode[r["episode"]].add((r["layout_seed"], r["goal_mode"], r["start_x"], r["start_y"], r["start_yaw"],
-                                      r["goal_x"], r["goal_y"]))
+    for r in rows:  # every policy got the same layout, start and goal as the environment reported them
+        by_episode[(r["scene"], r["episode"])].add((r["layout_seed"], r["goal_mode"], r["start_x"], r["start_y"],
+                                                    r["start_yaw"], r["goal_x"], r["goal_y"]))
     assert all(len(v) == 1 for v in by_episode.values())
-    assert len(rows) == len(names) * len(results["scenes"]["all"]) * results["episodes_per_scene"]
-    # The state-based expert does not see appearance: its episodes are identical in every scene.
-    expert = [(r["episode"], r["event"], r["steps"], r["distance_moved"]) for r in rows if r["policy"] == "expert"]
-    assert len(set(expert)) == results["episodes_per_scene"]
+    layouts = [next(iter(v))[0] for v in by_episode.values()]
+    assert len(set(layouts)) == len(layouts)  # N episodes are N layouts
+
+
+def test_distillation_effect_matches_episodes_csv(evaluated):
+    eval_dir, results = evaluated
+    effect = results["distillation_effect"]
+    assert (effect["ours"], effect["baseline"]) == ("rgb_single_infonce", "rgb_single_none")
+    rows = read_episodes(eval_dir / "episodes.csv")
+    for key, group in (("held_out", "test"), ("training_scenes", "train")):
+        e = effect[key]
+        for field in ("effect_pts", "ci95", "p_value", "episodes", "layouts", "seeds"):
+            assert field in e
+        value, n = recomputed_effect([rows], "rgb_single_infonce", "rgb_single_none", results["scenes"][group])
+        assert e["effect_pts"] == pytest.approx(value) and e["episodes"] == e["layouts"] == n and e["seeds"] == 1
+        assert e["ci95"][0] <= e["effect_pts"] <= e["ci95"][1] and 0 < e["p_value"] <= 1
+
+
+def test_alignment_groups_hold_as_many_episodes_in_every_split(evaluated):
+    _, results = evaluated
+    for student, splits in results["alignment_with_teacher"].items():
+        assert set(splits) == {"train", "new_layouts_training_appearances", "held_out_appearances"}
+        assert len({(a["episodes_per_group"], a["groups"]) for a in splits.values()}) == 1, student
+
+
+def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
+    eval_dir, results = evaluated
+    rows = read_episodes(eval_dir / "episodes.csv")
+    other = [dict(r, event="success") if r["policy"] == "rgb_single_infonce" else r for r in rows]  # a second seed
+    seed_dir = tmp_path / "seed_2"
+    (seed_dir / "eval").mkdir(parents=True)
+    with open(seed_dir / "eval" / "episodes.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(other)
+    out = evaluate(run_dir, "--pool-seed-dirs", str(seed_dir), "--similarity-trajectories", "0", "--alignment-groups", "0",
+                   "--attention-samples", "0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    pooled = json.loads((run_dir / "eval" / "results.json").read_text())["distillation_effect"]
+    for key, group in (("held_out", "test"), ("training_scenes", "train")):
+        value, n = recomputed_effect([rows, other], "rgb_single_infonce", "rgb_single_none", results["scenes"][group])
+        assert pooled[key]["effect_pts"] == pytest.approx(value) and pooled[key]["seeds"] == 2
+        assert pooled[key]["episodes"] == n == 2 * pooled[key]["layouts"]
+    # A seed directory without one of the pair is refused in one line, exit 2.
+    with open(seed_dir / "eval" / "episodes.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows([r for r in rows if r["policy"] != "rgb_single_none"])
+    out = evaluate(run_dir, "--pool-seed-dirs", str(seed_dir), "--similarity-trajectories", "0")
+    assert out.returncode == 2 and "'rgb_single_none' missing" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_bad_inputs_are_named(run_dir, tmp_path):
     out = evaluate(run_dir, "--policies", "nobody")
     assert out.returncode != 0 and "nobody" in out.stderr and "rgb_single_none" in out.stderr
+    for flags, needle in ((["--test-appearance-seeds", "17"], "17 lies in the reserved training range"),
+                          (["--episodes-per-scene", "1"], "--episodes-per-scene 1")):
+        out = evaluate(run_dir, *flags)
+        assert out.returncode == 2 and needle in out.stderr and "Traceback" not in out.stderr, out.stderr[-500:]
     ckpt = torch.load(run_dir / "rgb_single_none.pt", weights_only=True)
     ckpt["dataset"]["image_width"] = 999
     torch.save(ckpt, run_dir / "wrong_size.pt")

@@ -1,6 +1,6 @@
-"""The whole chain on the smoke preset (what `make smoke` runs), its skipping of finished stages,
-seed directories and their summary, and the DistributedDataParallel path: two gloo processes
-under torchrun write the same kind of checkpoint as one process."""
+"""The whole chain on the smoke preset over two seeds (`make smoke SEEDS="1 2"`), its skipping of
+finished stages, seed directories, the effect pooled over them, and the DistributedDataParallel
+path: two gloo processes under torchrun write the same kind of checkpoint as one process."""
 import json
 import subprocess
 import sys
@@ -11,7 +11,7 @@ import torch
 
 import numpy as np
 
-from reproduce import STUDENTS, ensure_seed_dir, seeds_summary
+from reproduce import KEY_STUDENTS, STUDENTS, ensure_seed_dir, seeds_summary
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -24,7 +24,7 @@ def reproduce(run_dir, *extra):
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("reproduce") / "run"
-    out = reproduce(run_dir)
+    out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
     return run_dir, out.stdout
 
@@ -42,23 +42,36 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     for table in ("table2", "table3"):
         assert {row["name"] for row in results["tables"][table]} == every
     assert set(results["paired"]) == every - {"rgb_single_infonce"}
+    # The second seed trains the teacher and the key pair; its evaluation is pooled into the first's.
+    assert {p.stem for p in (run_dir / "seed_2").glob("*.pt") if not p.stem.endswith("_last")} == {"teacher", *KEY_STUDENTS}
+    second = json.loads((run_dir / "seed_2" / "eval" / "results.json").read_text())
+    assert set(second["policies"]) == set(KEY_STUDENTS)
+    effect = results["distillation_effect"]
+    assert effect["held_out"]["seeds"] == effect["training_scenes"]["seeds"] == 2
+    assert effect["held_out"]["per_seed_pts"][1] == pytest.approx(second["distillation_effect"]["held_out"]["effect_pts"])
+    assert effect["held_out"]["effect_pts"] == pytest.approx(np.mean(effect["held_out"]["per_seed_pts"]))
     cost = json.loads((run_dir / "reproduce.json").read_text())
     ran = [s for s in cost["stages"] if not s["skipped"]]
-    assert len(ran) == 2 + len(STUDENTS) + 2 and all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 for s in ran)
+    assert len(ran) == 1 + (1 + len(STUDENTS)) + (1 + len(KEY_STUDENTS)) + 2 + 1
+    assert all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 and s["commit"] for s in ran)
+    assert cost["pipeline_wall_s"] == pytest.approx(sum(s["wall_s"] for s in ran), abs=0.2)
+    assert (run_dir / "SEEDS.md").is_file()
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
 
 def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     run_dir, _ = smoke_run
-    out = reproduce(run_dir)
+    before = json.loads((run_dir / "reproduce.json").read_text())
+    out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
-    stages = json.loads((run_dir / "reproduce.json").read_text())["stages"]
-    assert all(s["skipped"] for s in stages), stages
+    cost = json.loads((run_dir / "reproduce.json").read_text())
+    assert all(s["skipped"] for s in cost["stages"]), cost["stages"]
+    assert cost["pipeline_wall_s"] == pytest.approx(before["pipeline_wall_s"])  # skipped stages keep their cost
     config = run_dir / "config_rgb_single_none.json"  # a changed config: that student and what follows rerun
     recorded = json.loads(config.read_text())
     config.write_text(json.dumps({**recorded, "epochs": 99}))
-    out = reproduce(run_dir)
+    out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
     assert ran == ["rgb_single_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
@@ -81,8 +94,8 @@ def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_pat
     seeds_summary(dirs, tmp_path / "SEEDS.md")
     row = [line for line in (tmp_path / "SEEDS.md").read_text().splitlines() if line.startswith("| ours |")][0]
     cells = [c.strip() for c in row.strip("|").split("|")]
-    assert cells[1] == f"{np.mean([0.1, 0.3]):.3f} ± {np.std([0.1, 0.3], ddof=1):.3f}"
-    assert cells[3] == f"{np.mean([50, 70]):.3f} ± {np.std([50, 70], ddof=1):.3f}"
+    assert cells[1] == "2" and cells[2] == f"{np.mean([0.1, 0.3]):.3f} ± {np.std([0.1, 0.3], ddof=1):.3f}"
+    assert cells[4] == f"{np.mean([50, 70]):.3f} ± {np.std([50, 70], ddof=1):.3f}"
 
 
 @pytest.mark.parametrize("script,extra,name", [("train_teacher.py", [], "teacher"),

@@ -199,6 +199,29 @@ def test_cli_trains_every_row(run_dir, modality, view, kd):
         assert len(data) == metrics["dagger"][0]["tuples_added"]
 
 
+def test_cli_trains_the_controls(run_dir):
+    """The blind control (--encoder none) and the frozen-encoder control (--freeze-encoder)."""
+    out = train(run_dir, "--kd", "none", "--encoder", "none", "--name", "blind", "--dagger-rounds", "0")
+    assert out.returncode == 0, out.stderr[-2000:]
+    blind, _ = load_student(run_dir / "blind.pt")
+    assert blind.cameras() == () and not any(k.startswith("encoder.") for k in blind.state_dict())
+    frames = torch.randn(2, 5, 3, 32, 32)
+    goals = torch.randn(2, 5, 2)
+    np.testing.assert_array_equal(blind(frames, goals)[0].detach(), blind(torch.randn_like(frames), goals)[0].detach())
+    out = train(run_dir, "--kd", "none", "--freeze-encoder", "--name", "frozen", "--dagger-rounds", "0")
+    assert out.returncode == 0, out.stderr[-2000:]
+    frozen, ckpt = load_student(run_dir / "frozen.pt")
+    torch.manual_seed(ckpt["args"]["seed"])  # the stage's initialization, rebuilt independently
+    initial = StudentPolicy(**ckpt["model_args"]).state_dict()
+    trained = frozen.state_dict()
+    for key, value in trained.items():
+        if key.startswith("encoder."):  # weights and BatchNorm statistics untouched
+            assert torch.equal(value, initial[key]), key
+    assert any(not torch.equal(v, initial[k]) for k, v in trained.items() if k.startswith("lstm."))
+    out = train(run_dir, "--kd", "none", "--encoder", "none", "--freeze-encoder", "--dagger-rounds", "0")
+    assert out.returncode != 0 and "--encoder none" in out.stderr
+
+
 def test_cli_resume_continues_the_schedule(run_dir):
     out = train(run_dir, "--name", "resumed", "--dagger-rounds", "0", "--epochs", "1")
     assert out.returncode == 0, out.stderr[-2000:]

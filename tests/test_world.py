@@ -9,7 +9,8 @@ import pybullet as p
 import pytest
 
 from common.geometry import GoalMotion, Layout, make_layout
-from common.scenes import SCENE_NAMES, TEST_SCENES, TRAIN_SCENES, get_scene, procedural_scene
+from common.scenes import (APPEARANCE_SEED_RANGES, SCENE_NAMES, TEST_SCENES, TRAIN_SCENES, check_training_scene,
+                           get_scene, held_out_appearances, procedural_scene)
 from common.world import CAMERA_YAW_OFFSETS_DEG, CameraModel, World, split_omni, to_omni
 
 CAMERA = CameraModel(width=96, height=48)
@@ -116,6 +117,44 @@ def test_rendering_is_deterministic():
             images.append(world.render(layout.start))
     np.testing.assert_array_equal(images[0][0], images[1][0])
     np.testing.assert_array_equal(images[0][1], images[1][1])
+
+
+def test_rendering_a_subset_of_cameras_equals_those_of_the_full_render():
+    layout = make_layout(4, 0.15)
+    with World(CAMERA) as world:
+        world.load(layout, "office")
+        rgb, depth = world.render(layout.start)
+        for cameras in ((0,), (1, 3), ()):
+            sub_rgb, sub_depth = world.render(layout.start, cameras)
+            for k in range(4):
+                if k in cameras:
+                    np.testing.assert_array_equal(sub_rgb[k], rgb[k]), np.testing.assert_array_equal(sub_depth[k], depth[k])
+                else:
+                    assert not sub_rgb[k].any() and not sub_depth[k].any()
+        with pytest.raises(ValueError, match="cameras"):
+            world.render(layout.start, (4,))
+
+
+def test_reserved_appearance_ranges():
+    (train_lo, train_hi), (eval_lo, eval_hi) = APPEARANCE_SEED_RANGES["train"], APPEARANCE_SEED_RANGES["eval"]
+    assert train_hi <= eval_lo and eval_hi <= 1_000_000  # disjoint, and every seed above is the user's
+    assert check_training_scene("lab") == "lab" and check_training_scene(f"proc-{train_lo}") == f"proc-{train_lo}"
+    assert check_training_scene("proc-1000000") == "proc-1000000"  # a user's seed
+    for held_out in ("night", "desert", f"proc-{eval_lo}", f"proc-{eval_hi - 1}"):
+        with pytest.raises(ValueError, match="held out for evaluation"):
+            check_training_scene(held_out)
+    scenes = held_out_appearances(6, (2_000_000,))
+    assert scenes[:6] == [f"proc-{eval_lo + k}" for k in range(6)] and scenes[6] == "proc-2000000"
+    with pytest.raises(ValueError, match="reserved training range"):
+        held_out_appearances(6, (train_lo + 3,))
+
+
+def test_training_stages_never_draw_held_out_appearances():
+    from collect_expert import record_episode_options
+    from train_student import dagger_episode_options
+    drawn = {record_episode_options("train", i)["scene"] for i in range(200)}
+    drawn |= {dagger_episode_options(r, i)["scene"] for r in range(3) for i in range(100)}
+    assert drawn == set(TRAIN_SCENES)
 
 
 def test_appearance_changes_rgb_but_never_depth():
