@@ -4,7 +4,8 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-SEEDS ?= 1
+SEEDS ?= 1 2 3
+SMOKE_SEEDS ?= 1 2
 EXPERT ?= planner
 
 .PHONY: test reproduce smoke bench preview clean
@@ -17,13 +18,13 @@ $(VENV)/.installed: requirements.txt
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
-# The main command: the whole pipeline on the cpu preset in runs/cpu (about half an hour on 2 cores).
+# The main command: the whole pipeline on the cpu preset in runs/cpu, three training seeds (README: Results).
 reproduce: $(VENV)/.installed
 	$(PY) reproduce.py --preset cpu --run-dir runs/cpu --seeds $(SEEDS) --expert $(EXPERT)
 
-# The same chain on the smoke preset, in a couple of minutes.
+# The same chain on the smoke preset (two seeds, so that pooling runs too), in a few minutes.
 smoke: $(VENV)/.installed
-	$(PY) reproduce.py --preset smoke --run-dir runs/smoke --seeds $(SEEDS) --expert $(EXPERT)
+	$(PY) reproduce.py --preset smoke --run-dir runs/smoke --seeds $(SMOKE_SEEDS) --expert $(EXPERT)
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/bench_world.py

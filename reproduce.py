@@ -1,16 +1,25 @@
-"""The whole pipeline in one command (`make reproduce`): collect -> teacher -> students (ours and the
-baselines) -> evaluate -> export, in one run directory, skipping the stages that are already done.
+"""The whole pipeline in one command (`make reproduce`): collect -> teacher -> students (ours, the
+baselines and the controls) -> evaluate -> export, in one run directory, skipping the stages that
+are already done.
 
-    python reproduce.py --preset cpu                       # runs/cpu, seed 1 (make reproduce)
-    python reproduce.py --preset smoke --run-dir runs/smoke   # the same chain in a couple of minutes (make smoke)
-    python reproduce.py --preset cpu --seeds 1 2 3         # the training stages over three seeds
+    python reproduce.py --preset cpu                        # runs/cpu, seeds 1 2 3 (make reproduce)
+    python reproduce.py --preset smoke --seeds 1 2          # runs/smoke: the same chain in a few minutes (make smoke)
+    python reproduce.py --preset cpu --until train          # train everything now, evaluate later
+
+Seeds: the data and the expert are shared by all seeds. Every seed trains the teacher and the key
+pair (ours and the RGB single-view student trained alike without distillation); the first seed
+also trains the other rows and the controls (KEY_STUDENTS, OTHER_STUDENTS below; --extra-rows adds
+the RGB omni row and the colour-jitter pair). The first seed trains in the run directory itself,
+seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
+pair first, then every policy of the first seed, pooling the key pair's episodes over all seeds
+into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
+holds each policy's mean +- std across the seeds that trained it.
 
 A stage is skipped when its outputs exist and the config it recorded equals the one it would run
-with now (same preset, same flags); otherwise it runs again (and later stages with it). The data
-and the expert are shared by all seeds; seed 1 trains in the run directory itself, seed s > 1 in
-run_dir/seed_s/ (which links to the shared data). Each stage's wall time and peak memory (GNU time's
-maximum resident set size of the largest process) are written to run_dir/reproduce.json and
-appended to eval/REPORT.md; with several seeds, run_dir/SEEDS.md holds mean +- std across them.
+with now (same preset, same flags); otherwise it runs again (and later stages with it). Each
+stage's wall time, peak memory (GNU time's maximum resident set size of the largest process) and
+git commit are written to run_dir/reproduce.json (a skipped stage keeps what it cost when it ran,
+so `pipeline_wall_s` is the whole pipeline's cost) and appended to the first seed's eval/REPORT.md.
 
 The expert: the reproduction uses the grid planner (`--expert planner`, 98-100% success on held-out
 layouts) rather than SAC, whose cpu-budget training reaches about 80% (README); SAC, the paper's
@@ -46,14 +55,15 @@ KEY_STUDENTS = {
 # The paper's other rows and the controls, one flag apart each; trained on the first seed only
 # (the 60-minute budget), which the tables say.
 OTHER_STUDENTS = {
-    "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "depth_single_none": ["--kd", "none", "--modality", "depth"],
     "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
     "blind_none": ["--kd", "none", "--encoder", "none"],  # control: the goal history only, no image
     "rgb_single_frozen_none": ["--kd", "none", "--freeze-encoder"],  # control: the encoder frozen at its initialization
 }
-# Opt-in (--ablations): both RGB single-view students again with colour jitter (README: Results).
-ABLATION_STUDENTS = {
+# Opt-in (--extra-rows), outside the 60-minute budget: the RGB omni row (four encoder passes per
+# frame: the most expensive student, 12 minutes) and both RGB single-view students with colour jitter.
+EXTRA_STUDENTS = {
+    "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
 }
@@ -113,16 +123,17 @@ def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="every stage's preset")
-    parser.add_argument("--run-dir", default=None, help="the run directory (default: runs/<preset>)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1],
+    parser.add_argument("--run-dir", default=None, help="the run directory; None means runs/<preset>")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3],
                         help="training seeds: the key pair (ours, RGB single imitation-only) and the teacher are "
                              "trained on each; the other rows on the first")
     parser.add_argument("--expert", default="planner", choices=["planner", "sac"], help="the demonstrations' expert")
     parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
-    parser.add_argument("--ablations", action="store_true", help="also train and evaluate the colour-jitter pair")
+    parser.add_argument("--extra-rows", action="store_true",
+                        help="also train and evaluate the RGB omni row and the colour-jitter pair (about 20 more minutes)")
     opts = parser.parse_args(argv)
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")
@@ -169,7 +180,7 @@ def main(argv=None):
         stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags,
               [seed_dir / "teacher.pt"], seed_dir / "config_train_teacher.json", seed_dir, inputs=metas)
         students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == first else {}),
-                    **(ABLATION_STUDENTS if seed == first and opts.ablations else {})}
+                    **(EXTRA_STUDENTS if seed == first and opts.extra_rows else {})}
         for name, flags in students.items():
             stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags,
                   [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json", seed_dir,

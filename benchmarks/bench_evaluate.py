@@ -1,0 +1,97 @@
+"""Benchmark closed-loop evaluation: episodes/s of an RGB single-view student driven as evaluate.py
+drives it (only camera 0 rendered), against the same episodes rendering all four cameras (what
+evaluation did before it rendered per policy), and against bare rendering of camera 0 alone.
+
+    python benchmarks/bench_evaluate.py [--episodes 6] [--repeats 3]
+
+Prints one JSON line. The student is the cpu preset's shape (small CNN, z = 256, T = 5) with random
+weights: speed does not depend on the weights, and a fixed step count per episode (--steps, every
+episode truncated there) makes the work identical across variants. The bare baseline renders the
+same poses with p.getCameraImage for camera 0 only, nothing else, in the same process, interleaved
+with the variants so that load on this shared machine hits all alike; figures are medians over
+rounds and their ratios.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import pybullet as p
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from collect_expert import Args as CollectArgs, PRESETS as COLLECT_PRESETS  # noqa: E402
+from common.env import NavEnv  # noqa: E402
+from common.student import StudentPolicy, WindowPolicy  # noqa: E402
+from common.world import CameraModel  # noqa: E402
+from evaluate import StudentDriver, episode_options  # noqa: E402
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--episodes", type=int, default=6, help="episodes per round and variant")
+    parser.add_argument("--steps", type=int, default=100, help="control steps per episode (time limit)")
+    parser.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds")
+    args = parser.parse_args()
+    if min(args.episodes, args.steps, args.repeats) < 1:
+        parser.error(f"--episodes, --steps and --repeats must be >= 1, got {args.episodes}, {args.steps}, {args.repeats}")
+    torch.set_num_threads(1)  # as in evaluate.py's workers
+    cpu = {**CollectArgs().__dict__, **COLLECT_PRESETS["cpu"]}
+    camera = CameraModel(width=cpu["image_width"], height=cpu["image_height"])
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", "small_cnn", z_dim=256).eval()
+    options = [episode_options(0, "lab", i) for i in range(args.episodes)]
+
+    def drive(cameras):
+        env = NavEnv(obs_mode="images", camera=camera, max_steps=args.steps, cameras=cameras)
+        driver = StudentDriver(WindowPolicy(model, camera.max_depth), cameras)
+        poses, t0 = [], time.perf_counter()
+        for o in options:
+            obs, info = env.reset(seed=0, options=o)
+            driver.reset(env.layout)
+            while True:
+                poses.append(info["pose"])
+                obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
+                if terminated or truncated:
+                    break
+        elapsed = time.perf_counter() - t0
+        world = env._world
+        return elapsed, poses, world
+
+    def bare(poses, world):  # camera 0 only, nothing else
+        cam, scene = world.camera, world.scene
+        t0 = time.perf_counter()
+        for pose in poses:
+            p.getCameraImage(cam.width, cam.height, world.view_matrix(pose, 0), world._projection,
+                             renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, shadow=0,
+                             lightDirection=scene.light_direction, lightColor=scene.light_color,
+                             lightAmbientCoeff=scene.ambient, lightDiffuseCoeff=scene.diffuse,
+                             lightSpecularCoeff=scene.specular, physicsClientId=world.client)
+        return time.perf_counter() - t0
+
+    drive((0,))  # warm-up
+    front, every, bare_s, steps = [], [], [], 0
+    for _ in range(args.repeats):
+        elapsed, poses, world = drive((0,))
+        front.append(elapsed)
+        bare_s.append(bare(poses, world))
+        every.append(drive((0, 1, 2, 3))[0])
+        steps = len(poses)
+    front_s, every_s, bare_med = (float(np.median(v)) for v in (front, every, bare_s))
+    print(json.dumps({
+        "benchmark": "evaluate", "episodes": args.episodes, "steps_per_round": steps,
+        "image": f"{camera.width}x{camera.height}", "student": "rgb single small_cnn z256 T5",
+        "episodes_per_s_front_camera_only": round(args.episodes / front_s, 2),
+        "episodes_per_s_four_cameras": round(args.episodes / every_s, 2),
+        "bare_render_camera0_steps_per_s": round(steps / bare_med, 1),
+        "evaluation_steps_per_s": round(steps / front_s, 1),
+        "speedup_front_only_vs_four_cameras": round(every_s / front_s, 2),
+        "evaluation_vs_bare_render_time": round(front_s / bare_med, 2),
+        "rounds": args.repeats}))
+
+
+if __name__ == "__main__":
+    main()
