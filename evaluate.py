@@ -600,18 +600,22 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
         rows["depth (front)"].append(cv2.applyColorMap((255 * (1 - np.clip(depth[0] / max_depth, 0, 1))).astype(np.uint8),
                                                        cv2.COLORMAP_VIRIDIS))
     for name, model in students.items():
-        rows[f"Grad-CAM {name}"] = []
+        images, empty = [], 0
         for i in picks:
             cam = grad_cam(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
+            empty += cam.max() == 0
             heat = cv2.applyColorMap((255 * cam).astype(np.uint8), cv2.COLORMAP_JET)
             base = cv2.cvtColor(data.views(int(i))[0][0], cv2.COLOR_RGB2BGR)
-            rows[f"Grad-CAM {name}"].append(cv2.addWeighted(base, 0.5, heat, 0.5, 0))
+            images.append(cv2.addWeighted(base, 0.5, heat, 0.5, 0))
+        # An all-zero map (uniform blue) means no positive evidence survived Grad-CAM's ReLU: say so.
+        note = f"; {empty}/{len(picks)} all zero (no positive evidence)" if empty else ""
+        rows[f"Grad-CAM {name}: 0 blue..1 red{note}"] = images
     scale = max(1, 192 // rows["RGB (front)"][0].shape[1])
     strips = []
     for label, images in rows.items():
         strip = np.concatenate([cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) for im in images], 1)
         band = np.full((18, strip.shape[1], 3), 255, np.uint8)
-        cv2.putText(band, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(band, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
         strips += [band, strip]
     atomic_write_bytes(path, cv2.imencode(".png", np.concatenate(strips, 0))[1].tobytes())
     return list(rows)

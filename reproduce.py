@@ -92,6 +92,7 @@ def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
     if Path("/usr/bin/time").is_file():
         command = ["/usr/bin/time", "-v", "-o", str(time_file)] + command
     print(f"\n[reproduce] {label}: {' '.join(argv)}", flush=True)
+    commit = provenance()["commit"]  # the code the stage runs, read before it starts
     t0 = time.time()
     with open(log_dir / f"{label}.log", "w") as log:
         process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -107,7 +108,7 @@ def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
     if rc != 0:
         raise SystemExit(f"[reproduce] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
     return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak),
-            "commit": provenance()["commit"]}
+            "commit": commit}
 
 
 def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
