@@ -41,7 +41,7 @@ from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DI
 from common.expert import (PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
                            state_layout_signature)
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, wall_clearance
-from common.io import atomic_write_bytes, atomic_write_json
+from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TEST_SCENES, TRAIN_SCENES, check_training_scene
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
 
@@ -591,6 +591,6 @@ if __name__ == "__main__":
         if expert_path.is_file() and args.expert == "sac":
             ckpt = load_checkpoint(expert_path, "expert", "collect_expert.py")
             report["sac_training"] = {k: ckpt[k] for k in ("env_steps", "updates", "train_minutes", "selected")}
-        atomic_write_json(run_dir / "expert_eval.json", report)
+        atomic_write_json(run_dir / "expert_eval.json", {**report, "provenance": provenance()})
     if "record" in args.phases:
         record(args, run_dir, expert_path)

@@ -40,7 +40,7 @@ import torch.nn as nn
 
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset
-from common.io import atomic_write_bytes, atomic_write_json
+from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import ort_session
 from common.student import dataset_windows, load_student
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
@@ -349,7 +349,7 @@ if __name__ == "__main__":
                "cpu": cpu, "onnxruntime": ort.__version__, "onnx": onnx.__version__, "torch": torch.__version__,
                "opset": args.opset, "providers": ["CPUExecutionProvider"] + gpu_providers(), "tensorrt": tensorrt_note(),
                "latency_runs": args.latency_runs, "warmup_runs": args.warmup_runs, "policies": exported,
-               "latency": latency_rows}
+               "latency": latency_rows, "provenance": provenance()}
     atomic_write_json(out_dir / "latency.json", results)
     report = write_report(results, out_dir / "REPORT.md")
     print(report)

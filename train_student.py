@@ -50,7 +50,7 @@ from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_
 from common.env import NavEnv
 from common.expert import make_expert
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
-from common.io import atomic_write_json
+from common.io import atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, check_training_scene
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
@@ -554,7 +554,7 @@ if __name__ == "__main__":
                "device": str(dist.device),
                "encoder_parameters": sum(p.numel() for p in model.encoder.parameters())}
     checkpoint(run_dir / f"{name}.pt", metrics)
-    atomic_write_json(run_dir / f"{name}_metrics.json", metrics)
+    atomic_write_json(run_dir / f"{name}_metrics.json", {**metrics, "provenance": provenance()})
     print(f"[student] {name}: AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f}"
           + (f", final lambda1 {final_lambda:.3f}" if args.kd == "infonce" else "") + f" -> {run_dir / (name + '.pt')}")
     finish(dist)

@@ -27,7 +27,7 @@ from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args
 from common.dataset import EpisodeDataset
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
-from common.io import atomic_write_json
+from common.io import atomic_write_json, provenance
 from common.teacher import TeacherPolicy, preprocess_goal, preprocess_omni_depth
 
 
@@ -167,6 +167,6 @@ if __name__ == "__main__":
                "parameters": sum(p.numel() for p in model.parameters()), "world_size": dist.world_size,
                "device": str(dist.device)}
     save_teacher(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
-    atomic_write_json(run_dir / "teacher_metrics.json", metrics)
+    atomic_write_json(run_dir / "teacher_metrics.json", {**metrics, "provenance": provenance()})
     print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")
     finish(dist)

@@ -56,6 +56,12 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     assert all(s["wall_s"] > 0 and s["peak_rss_mb"] > 0 and s["commit"] for s in ran)
     assert cost["pipeline_wall_s"] == pytest.approx(sum(s["wall_s"] for s in ran), abs=0.2)
     assert (run_dir / "SEEDS.md").is_file()
+    # Every results file names the commit it came from (against git itself).
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout.strip()
+    assert cost["commit"] == head
+    for path in ["expert_eval.json", "teacher_metrics.json", "eval/results.json", "export/latency.json",
+                 "seed_2/eval/results.json"] + [f"{n}_metrics.json" for n in STUDENTS]:
+        assert json.loads((run_dir / path).read_text())["provenance"]["commit"] == head, path
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
