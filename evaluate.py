@@ -32,11 +32,13 @@ over every (seed, layout) pair; 95% interval from the pigeonhole bootstrap over 
 p from a paired permutation test at the layout level (common/stats.py), and the smallest effect
 the design could detect. Separately for the held-out appearances and the training scenes.
 
-Embeddings: the cross-scene similarity and t-SNE use a few expert trajectories on shared layouts
-rendered under every scene (the paper's IV-B); cross-appearance retrieval asks whether a pose's
-nearest embedding in another scene is the same pose; the z2-vs-z1 alignment is measured in random
-groups of 32 tuples from 32 distinct episodes in three splits: recorded training tuples, new
-layouts in the training appearances, new layouts in held-out appearances.
+Embeddings (common/embeddings.py): the cross-scene similarity and t-SNE use a few expert
+trajectories on shared layouts rendered under every scene (the paper's IV-B); cross-appearance
+retrieval asks whether a pose's nearest image features in another scene are the same pose's;
+the z2-vs-z1 alignment is measured in random groups of 32 tuples from 32 distinct episodes in
+three splits: recorded training tuples, new layouts in the training appearances, new layouts in
+held-out appearances. The figures are drawn by common/figures.py, REPORT.md is written by
+common/eval_report.py.
 """
 from __future__ import annotations
 
@@ -48,24 +50,26 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_table, parse_args, user_error
-from common.dataset import EpisodeDataset, camera_from_meta, window_indices
-from common.env import NavEnv, to_robot_frame
+from common.dataset import EpisodeDataset, camera_from_meta
+from common.env import NavEnv
 from common.expert import make_expert
+from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
+                               scene_embeddings, similarity_summary, trajectory_embeddings)
+from common.eval_report import effect_text, write_report
 from common.figures import plot_effect, plot_similarity, plot_trajectories, plot_tsne
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, make_layout
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
 from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, held_out_appearances
 from common.stats import paired_effect, sign_test, wilson_interval
-from common.student import StudentPolicy, WindowPolicy, dataset_windows, load_student, preprocess_frames, select_views
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth, split_quads
+from common.student import WindowPolicy, load_student
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
 from common.world import NUM_CAMERAS, CameraModel, World, to_omni
 
 
@@ -398,376 +402,6 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
             matrix.append(row)
         out.append(np.array(matrix, dtype=np.float64))
     return out
-
-
-# ----------------------------------------------------------------------------------------------
-# Embeddings across appearances (paper IV-B), t-SNE, Grad-CAM
-# ----------------------------------------------------------------------------------------------
-def expert_trajectories(expert_kind, expert_path, options: list[dict], steps: int, max_steps: int) -> list[dict]:
-    """The expert's poses and goals along the first `steps` steps of each episode in `options`."""
-    env, driver, out = NavEnv(obs_mode="state", max_steps=max_steps), ExpertDriver(make_expert(expert_kind, expert_path)), []
-    for opts in options:
-        obs, info = env.reset(seed=0, options=opts)
-        driver.reset(env.layout)
-        poses, goals = [], []
-        while len(poses) < steps:
-            poses.append(info["pose"]), goals.append(info["goal"])
-            obs, _, terminated, truncated, info = env.step(driver.act(obs, info))
-            if terminated or truncated:
-                break
-        out.append({"options": opts, "pose": np.array(poses), "goal_world": np.array(goals)})
-    return out
-
-
-@torch.no_grad()
-def trajectory_embeddings(policies: dict, trajectories: list[dict], scenes: list[str], world: World) -> dict:
-    """Render trajectory t under scenes[t] and embed every pose: {policy: [(P_t, z), ...]} for z (z1
-    of the teacher, z2 of a student over the trajectory's own window) and {policy + '/image':
-    [(P_t, D), ...]} for the image encoder's features of the pose's own frame (views concatenated)."""
-    max_depth = world.camera.max_depth
-    out = {}
-    for traj, scene in zip(trajectories, scenes):
-        world.load(make_layout(traj["options"]["layout_seed"], traj["options"]["density"],
-                               traj["options"]["goal_mode"]), scene)
-        rgb, depth = zip(*(world.render(p) for p in traj["pose"]))
-        rgb, depth = np.stack(rgb), np.stack(depth)  # (P, 4, H, W, 3), (P, 4, H, W)
-        goal = np.stack([to_robot_frame(p, g - p[:2]) for p, g in zip(traj["pose"], traj["goal_world"])])
-        for name, model in policies.items():
-            if name == "teacher":
-                omni = preprocess_omni_depth(np.stack([to_omni(d) for d in depth]), max_depth)  # (P, 1, H, 4W)
-                z = model.embed(omni, preprocess_goal(goal))
-                image = model.encoder(split_quads(omni)).reshape(len(goal), -1)  # (P, 4D)
-            else:
-                windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.window)  # (P, T)
-                views = select_views(rgb if model.modality == "rgb" else depth, model.modality, model.view)
-                frames = preprocess_frames(views[windows], model.modality, max_depth)  # (P, T, C, H, V*W)
-                goals = preprocess_goal(goal[windows].reshape(-1, 2)).reshape(len(goal), model.window, 2)
-                z = model(frames, goals)[1]
-                image = model.encode_frames(frames[:, -1])  # (P, V*D); (P, 0) for the blind control
-            out.setdefault(name, []).append(z.numpy())
-            out.setdefault(name + "/image", []).append(image.numpy())
-    return out
-
-
-def scene_embeddings(policies: dict, trajectories: list[dict], scenes: list[str], camera: CameraModel):
-    """The same P poses (all trajectories) rendered under each of S scenes: ({policy: (S, P, z)},
-    {policy: (S, P, D)} image features)."""
-    per_scene = []
-    with World(camera) as world:
-        for scene in scenes:
-            per_scene.append(trajectory_embeddings(policies, trajectories, [scene] * len(trajectories), world))
-    z = {n: np.stack([np.concatenate(e[n]) for e in per_scene]) for n in policies}
-    image = {n: np.stack([np.concatenate(e[n + "/image"]) for e in per_scene]) for n in policies}
-    return z, image
-
-
-def similarity_summary(emb: np.ndarray, scenes: list[str]) -> dict:
-    """Mean cosine similarity of embeddings at the same pose across scenes (the paper's mu), the
-    per-pair matrix, and for reference the similarity of different poses within one scene."""
-    unit = emb / np.maximum(np.linalg.norm(emb, axis=-1, keepdims=True), 1e-12)  # (S, P, z)
-    s, p = unit.shape[:2]
-    matrix = np.einsum("apz,bpz->ab", unit, unit) / p  # (S, S)
-    off = ~np.eye(s, dtype=bool)
-    train = [i for i, n in enumerate(scenes) if n in TRAIN_SCENES]
-    other = [i for i in range(s) if i not in train]
-    within = np.einsum("apz,aqz->apq", unit, unit)  # (S, P, P)
-    different_pose = (within.sum((1, 2)) - np.trace(within, axis1=1, axis2=2)) / max(p * (p - 1), 1)
-    return {"scenes": scenes, "matrix": matrix.round(4).tolist(), "mean_across_scenes": float(matrix[off].mean()),
-            "mean_train_vs_test": float(matrix[np.ix_(train, other)].mean()) if train and other else None,
-            "different_pose_same_scene": float(different_pose.mean())}
-
-
-def cross_appearance_retrieval(features: np.ndarray, trajectory: np.ndarray, step: np.ndarray, scenes: list[str],
-                               tolerance: int = 2) -> dict | None:
-    """Is a pose's nearest neighbour (cosine) in another scene the same pose? features (S, P, D) of
-    the same P poses under S scenes; a hit is the same trajectory within `tolerance` steps (adjacent
-    poses look alike). Top-1 over ordered scene pairs, training-vs-held-out pairs apart, and chance
-    (the mean fraction of candidates that count as hits). None for features of size 0 (blind)."""
-    if features.shape[-1] == 0:
-        return None
-    unit = features / np.maximum(np.linalg.norm(features, axis=-1, keepdims=True), 1e-12)
-    hit_set = (trajectory[:, None] == trajectory[None, :]) & (np.abs(step[:, None] - step[None, :]) <= tolerance)  # (P, P)
-    train = [i for i, n in enumerate(scenes) if n in TRAIN_SCENES]
-    top1 = np.full((len(scenes), len(scenes)), np.nan)
-    for a in range(len(scenes)):
-        for b in range(len(scenes)):
-            if a != b:
-                nearest = (unit[a] @ unit[b].T).argmax(axis=1)  # (P,)
-                top1[a, b] = hit_set[np.arange(len(nearest)), nearest].mean()
-    cross = [(a, b) for a in train for b in range(len(scenes)) if b not in train]
-    return {"top1": float(np.nanmean(top1)), "top1_train_vs_held_out": float(np.mean([top1[a, b] for a, b in cross]))
-            if cross else None, "chance": float(hit_set.mean()), "tolerance_steps": tolerance}
-
-
-def encoder_feature_layer(encoder):
-    """The encoder's last spatial feature map: layer4 of a ResNet, the last ReLU of the small CNN."""
-    return encoder.layer4 if hasattr(encoder, "layer4") else encoder.features[-2]
-
-
-def grad_cam(model: StudentPolicy, frames: torch.Tensor, goals: torch.Tensor) -> np.ndarray:
-    """Grad-CAM of the action's norm w.r.t. the last frame's final feature map: (H, V*W) in [0, 1]."""
-    store = {}
-
-    def keep(module, inputs, output):  # returns None: the output is left unchanged
-        store["features"] = output
-        output.register_hook(lambda grad: store.__setitem__("grad", grad))
-
-    handle = encoder_feature_layer(model.encoder).register_forward_hook(keep)
-    try:
-        model.zero_grad()
-        action, _ = model(frames, goals)
-        action.norm().backward()
-    finally:
-        handle.remove()
-    features, grad = store["features"][-model.views:], store["grad"][-model.views:]  # the last frame's views
-    cam = torch.relu((grad.mean((2, 3), keepdim=True) * features).sum(1)).detach().numpy()  # (V, h, w)
-    h, w = frames.shape[-2], frames.shape[-1] // model.views
-    cam = np.concatenate([cv2.resize(c, (w, h), interpolation=cv2.INTER_LINEAR) for c in cam], axis=1)
-    return cam / cam.max() if cam.max() > 0 else cam
-
-
-# ----------------------------------------------------------------------------------------------
-# z2 against z1: does the student's embedding land on the teacher's, and does it where it never trained?
-# ----------------------------------------------------------------------------------------------
-def dataset_groups(data: EpisodeDataset, episodes_per_group: int, groups: int, seed: int) -> list[np.ndarray]:
-    """Random groups of tuple indices of a recorded split: each holds one random tuple of each of
-    `episodes_per_group` distinct episodes drawn at random (fixed seed)."""
-    starts = data.starts
-    ends = np.append(starts[1:], len(data))
-    if len(starts) < episodes_per_group:
-        user_error(f"--alignment-episodes {episodes_per_group}: the split {data.split_dir} has only "
-                         f"{len(starts)} episodes")
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(groups):
-        chosen = rng.choice(len(starts), episodes_per_group, replace=False)
-        out.append(np.array([rng.integers(starts[e], ends[e]) for e in chosen]))
-    return out
-
-
-def trajectory_groups(lengths: list[int], groups: int, seed: int) -> list[np.ndarray]:
-    """Random groups over trajectories laid end to end: one random pose of every trajectory each."""
-    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    rng = np.random.default_rng(seed)
-    return [np.array([o + rng.integers(n) for o, n in zip(offsets, lengths)]) for _ in range(groups)]
-
-
-def alignment_scores(z_teacher: torch.Tensor, z_student: torch.Tensor, groups: list[np.ndarray]) -> dict:
-    """Mean cos(z1_i, z2_i) over the grouped tuples, and InfoNCE's top-1: how often z2 of a tuple is
-    nearest to its own z1 among its group's (chance: 1 / group size)."""
-    idx = np.concatenate(groups)
-    cos = torch.nn.functional.cosine_similarity(z_teacher[idx], z_student[idx]).mean().item()
-    hits = []
-    for g in groups:
-        logits = torch.nn.functional.normalize(z_teacher[g], dim=1) @ torch.nn.functional.normalize(z_student[g], dim=1).T
-        hits.append(logits.argmax(1).eq(torch.arange(len(g))).float().mean().item())
-    return {"cosine": cos, "top1": float(np.mean(hits)), "chance": 1.0 / len(groups[0]), "groups": len(groups),
-            "episodes_per_group": len(groups[0])}
-
-
-@torch.no_grad()
-def alignment_with_teacher(students: dict, teacher, train_data: EpisodeDataset, trajectory_splits: dict,
-                           episodes_per_group: int, groups: int, seed: int, max_depth: float) -> dict:
-    """{student: {split: alignment_scores}} on three splits with equal group composition: recorded
-    training tuples ('train'), and expert trajectories on new layouts rendered in the training
-    appearances and in held-out ones (trajectory_splits: {split: trajectory_embeddings output})."""
-    students = {n: m for n, m in students.items() if m.lstm.hidden_size == teacher.projection.out_features}
-    out = {n: {} for n in students}
-    groups_train = dataset_groups(train_data, episodes_per_group, groups, seed)
-    idx = np.concatenate(groups_train)
-    z1 = teacher.embed(preprocess_omni_depth(np.stack([train_data.omni_depth(int(i)) for i in idx]), max_depth),
-                       preprocess_goal(train_data.goal_local[idx]))  # (N, z)
-    local = [np.arange(k * episodes_per_group, (k + 1) * episodes_per_group) for k in range(groups)]
-    for name, model in students.items():
-        z2 = model(*dataset_windows(train_data, idx, model.modality, model.view, model.window, max_depth))[1]
-        out[name]["train"] = alignment_scores(z1, z2, local)
-    for split, emb in trajectory_splits.items():
-        lengths = [len(e) for e in emb["teacher"]]
-        split_groups = trajectory_groups(lengths, groups, seed)
-        z1 = torch.from_numpy(np.concatenate(emb["teacher"]))
-        for name in students:
-            out[name][split] = alignment_scores(z1, torch.from_numpy(np.concatenate(emb[name])), split_groups)
-    return out
-
-
-def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth: float, path: Path) -> list[str]:
-    """Rows: RGB, depth, then one Grad-CAM row per RGB single-view student; columns: test frames."""
-    picks = np.linspace(0, len(data) - 1, count).round().astype(int)
-    rows = {"RGB (front)": [], "depth (front)": []}
-    for i in picks:
-        rgb, depth = data.views(int(i))
-        rows["RGB (front)"].append(cv2.cvtColor(rgb[0], cv2.COLOR_RGB2BGR))
-        rows["depth (front)"].append(cv2.applyColorMap((255 * (1 - np.clip(depth[0] / max_depth, 0, 1))).astype(np.uint8),
-                                                       cv2.COLORMAP_VIRIDIS))
-    for name, model in students.items():
-        images, empty = [], 0
-        for i in picks:
-            cam = grad_cam(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
-            empty += cam.max() == 0
-            heat = cv2.applyColorMap((255 * cam).astype(np.uint8), cv2.COLORMAP_JET)
-            base = cv2.cvtColor(data.views(int(i))[0][0], cv2.COLOR_RGB2BGR)
-            images.append(cv2.addWeighted(base, 0.5, heat, 0.5, 0))
-        # An all-zero map (uniform blue) means no positive evidence survived Grad-CAM's ReLU: say so.
-        note = f"; {empty}/{len(picks)} all zero (no positive evidence)" if empty else ""
-        rows[f"Grad-CAM {name}: 0 blue..1 red{note}"] = images
-    scale = max(1, 192 // rows["RGB (front)"][0].shape[1])
-    strips = []
-    for label, images in rows.items():
-        strip = np.concatenate([cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) for im in images], 1)
-        band = np.full((18, strip.shape[1], 3), 255, np.uint8)
-        cv2.putText(band, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-        strips += [band, strip]
-    atomic_write_bytes(path, cv2.imencode(".png", np.concatenate(strips, 0))[1].tobytes())
-    return list(rows)
-
-
-# ----------------------------------------------------------------------------------------------
-# The report
-# ----------------------------------------------------------------------------------------------
-def fmt(x, digits=3):
-    return "-" if x is None else f"{x:.{digits}f}"
-
-
-def sr_text(s: dict) -> str:
-    lo, hi = s["success_ci95"]
-    return f"{100 * s['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
-
-
-def effect_text(e: dict) -> str:
-    return f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"
-
-
-PAPER_CORRESPONDENCE = {
-    "ours": "Ours-Rnet18 (Table III), the same recipe with a small CNN from scratch",
-    "teacher": "no row: the paper's teacher (omni depth, no LSTM) is not in its tables",
-    "depth omni, imitation only": "Resnet18 depth omni (finetuned, LSTM T = 5)",
-    "depth single, imitation only": "Resnet18 depth single (finetuned, LSTM T = 5)",
-    "RGB single, imitation only": "no row: the paper's RGB baselines are frozen ImageNet encoders; ours is trained "
-                                  "end to end (the stricter baseline)",
-    "RGB omni, imitation only": "no row: as for RGB single (the paper's RGB omni is frozen)",
-    "RGB single, imitation only, encoder frozen at random init": "closest to Resnet18 RGB single (frozen), but frozen "
-                                                                 "at random weights, not ImageNet's",
-    "RGB single, imitation only, encoder frozen at ImageNet weights": "Resnet18 RGB single (frozen)",
-    "blind (goal history only)": "no row: a control (how far the goal alone gets)",
-}
-
-
-def write_report(results: dict, path: Path) -> str:
-    pol, sc = results["policies"], results["scenes"]
-    prov = results["provenance"]
-    lines = [f"# Evaluation of `{results['run_dir']}`", "",
-             f"Command: `{results['command']}`; code: commit `{prov['commit']}`"
-             + (" with uncommitted changes" if prov["uncommitted_changes"] else "") + ".", "",
-             f"Protocol: {results['episodes_per_scene']} episodes per scene, each on a layout of its own (evaluation "
-             f"layout range), the same for every policy and every seed; static and circling goals alternate. "
-             f"Training scenes ({len(sc['train'])}, new layouts): {', '.join(sc['train'])}. Held-out appearances "
-             f"({len(sc['test'])}): {', '.join(sc['test'])} (procedural ones from the reserved evaluation range "
-             f"{results['appearance_seed_ranges']['eval']}). SR: success rate in % [Wilson 95% interval over layouts]; "
-             "MD: moving distance (m) until the episode ended, mean ± std; AE: the project's action error (MSE of "
-             "normalized actions) on the recorded train / test splits. The paper's numbers are its own (its robot, "
-             "arena, action scale): compare directions, not values.", ""]
-    effect = results.get("distillation_effect")
-    if effect:
-        lines += ["## The distillation effect", "",
-                  f"`{effect['ours']}` (ours) minus `{effect['baseline']}` (RGB single view, imitation only, trained "
-                  "alike), success rate in points over every (seed, layout) pair: 95% interval from the pigeonhole "
-                  "bootstrap over seeds and layouts, p from a paired permutation test at the layout level; MDE is the "
-                  "smallest effect this design detects with 80% power at 5% (2.80 x the bootstrap SE).", "",
-                  "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | layouts | seeds | "
-                  "discordant pairs | MDE (pts) |", "|-|-|-|-|-|-|-|-|-|-|"]
-        for group, label in (("held_out", "held-out appearances"), ("training_scenes", "training scenes, new layouts")):
-            e = effect[group]
-            lines.append(f"| {label} | {effect_text(e)} | {e['p_value']:.3f} | {e['sr_ours']:.1f} | "
-                         f"{e['sr_baseline']:.1f} | {e['episodes']} | {e['layouts']} | {e['seeds']} | "
-                         f"{100 * e['discordant_fraction']:.0f}% | {e['min_detectable_effect_pts']:.1f} |")
-        lines += ["", "Per seed (held-out / training scenes, points): " + "; ".join(
-            f"seed dir `{d}`: {h:+.1f} / {t:+.1f}" for d, h, t in zip(effect["seed_dirs"], effect["held_out"]["per_seed_pts"],
-                                                                    effect["training_scenes"]["per_seed_pts"])) + ".", ""]
-    if results["paired_with_without_kd"]:
-        lines += ["## Each distilled RGB student against its imitation-only twin (this seed)", "",
-                  "| comparison | scenes | episodes | only with KD | only without | effect (pts) [95% CI] | permutation p | "
-                  "sign test p |", "|-|-|-|-|-|-|-|-|"]
-        for label, groups in results["paired_with_without_kd"].items():
-            for g, c in groups.items():
-                lines.append(f"| {label} | {g} | {c['episodes']} | {c['only_ours']} | {c['only_baseline']} | "
-                             f"{effect_text(c['effect'])} | {c['effect']['p_value']:.3f} | {c['sign_test_p']:.3f} |")
-        lines.append("")
-    lines += ["## Table II: action error", "",
-              "| method | modality | view | KD | AE train | AE test | paper AE train | paper AE test |", "|-|-|-|-|-|-|-|-|"]
-    for name, p in pol.items():
-        paper = p.get("paper_row") or {}
-        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
-                     f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
-    lines += ["", f"## Table III: navigation (seed {results['config']['seed']}, this run directory)", "",
-              "| method | modality | view | SR training scenes | SR held-out | MD held-out (m) | collisions held-out | "
-              "#params | policy time ms mean (p99) | paper row | paper SR | paper MD |",
-              "|-|-|-|-|-|-|-|-|-|-|-|-|"]
-    for name, p in pol.items():
-        tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
-        paper = p.get("paper_row") or {}
-        params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
-        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
-                     f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
-                     f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | "
-                     f"{paper.get('method', '-')} | {paper.get('sr', '-')} | {paper.get('md', '-')} |")
-    lines += ["", "Which paper row each of ours corresponds to:", ""]
-    for name, p in pol.items():
-        if p["kind"] != "expert":
-            key = "teacher" if p["kind"] == "teacher" else p["method"]
-            lines.append(f"- {p['method']}: {PAPER_CORRESPONDENCE.get(key, 'no row (not in the paper)')}")
-    if results["paired"]:
-        lines += ["", "## Ours against each policy on the same held-out episodes (this seed)", "",
-                  "| policy | episodes | both succeed | only ours | only the other | effect (pts) [95% CI] | permutation p |",
-                  "|-|-|-|-|-|-|-|"]
-        for name, c in results["paired"].items():
-            lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
-                         f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
-    lines += ["", "## By appearance (SR %, Wilson 95% interval)", "",
-              "| method | " + " | ".join(sc["all"]) + " |", "|-|" + "-|" * len(sc["all"])]
-    for name, p in pol.items():
-        lines.append(f"| {p['method']} | " + " | ".join(sr_text(p["closed_loop"]["by_scene"][s]) for s in sc["all"]) + " |")
-    lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
-              "held-out, circling |", "|-|-|-|-|-|"]
-    for name, p in pol.items():
-        g = p["closed_loop"]["by_goal_mode"]
-        lines.append(f"| {p['method']} | " + " | ".join(sr_text(g[k]) for k in ("train_static", "train_circle",
-                                                                                 "test_static", "test_circle")) + " |")
-    if results["embedding_similarity"]:
-        lines += ["", "## Embeddings across appearances (paper IV-B)", "",
-                  "The same poses (expert trajectories on shared layouts) rendered under every scene. Similarity: mean "
-                  "cosine of the embeddings (z1 / z2) at the same pose across scenes (mu, the paper's measure), between "
-                  "training and held-out scenes, and between different poses of one scene for reference. High similarity "
-                  "alone cannot tell invariance from ignoring the image; retrieval can: for a pose's image features in "
-                  "one scene, is the nearest among the same trajectories' features in another scene the same pose "
-                  "(within 2 steps)? Chance is the fraction of candidates that count as hits.", "",
-                  "| policy | mu (all scene pairs) | training vs held-out | different poses, same scene | retrieval top-1 "
-                  "(all pairs) | retrieval training vs held-out | chance |", "|-|-|-|-|-|-|-|"]
-        for name, s in results["embedding_similarity"].items():
-            r = results["retrieval"].get(name)
-            lines.append(f"| {pol[name]['method']} | {s['mean_across_scenes']:.3f} | {fmt(s['mean_train_vs_test'])} | "
-                         f"{s['different_pose_same_scene']:.3f} | " + (
-                             f"{100 * r['top1']:.0f}% | {fmt(None if r['top1_train_vs_held_out'] is None else 100 * r['top1_train_vs_held_out'], 0)}% | "
-                             f"{100 * r['chance']:.1f}% |" if r else "- (no image) | - | - |"))
-    if results["alignment_with_teacher"]:
-        splits = ("train", "new_layouts_training_appearances", "held_out_appearances")
-        first = next(iter(results["alignment_with_teacher"].values()))["train"]
-        lines += ["", "## Student embedding z2 against the teacher's z1", "",
-                  f"Mean cosine similarity, and how often z2 picks its own z1 within a group (InfoNCE's top-1; chance "
-                  f"{100 * first['chance']:.0f}%), in {first['groups']} random groups per split, each of "
-                  f"{first['episodes_per_group']} tuples from {first['episodes_per_group']} distinct episodes: recorded "
-                  "training tuples, new layouts in the training appearances, new layouts in held-out appearances. "
-                  "Imitation-only students are shown for reference (nothing aligns them).", "",
-                  "| student | cos train | cos new layouts | cos held-out | top-1 train | top-1 new layouts | "
-                  "top-1 held-out |", "|-|-|-|-|-|-|-|"]
-        for name, a in results["alignment_with_teacher"].items():
-            lines.append(f"| {pol[name]['method']} | " + " | ".join(f"{a[k]['cosine']:.3f}" for k in splits) + " | "
-                         + " | ".join(f"{100 * a[k]['top1']:.0f}%" for k in splits) + " |")
-    lines += ["", "## Figures", ""]
-    for title, file in results["figures"].items():
-        lines += [f"### {title}", "", f"![{title}]({file})", ""]
-    text = "\n".join(lines) + "\n"
-    atomic_write_bytes(path, text.encode())
-    return text
 
 
 def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path) -> dict | None:

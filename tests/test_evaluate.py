@@ -13,8 +13,9 @@ import torch
 
 from common.env import NavEnv
 from common.geometry import GoalMotion, Layout, make_layout
-from evaluate import (cross_appearance_retrieval, episode_options, paired_comparison, run_episode,
-                      shared_layout_options, similarity_summary, summarize, wilson_interval)
+from common.embeddings import cross_appearance_retrieval, similarity_summary
+from common.stats import wilson_interval
+from evaluate import episode_options, paired_comparison, run_episode, shared_layout_options, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,0 +1,155 @@
+"""The evaluation's REPORT.md, written from results.json's dict: the distillation effect first, the
+tables laid out as the paper's Tables II and III (its rows beside ours where one corresponds), the
+paired comparisons, by appearance and by goal motion, embeddings, alignment, the figures.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from common.io import atomic_write_bytes
+
+
+def fmt(x, digits=3):
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def sr_text(s: dict) -> str:
+    lo, hi = s["success_ci95"]
+    return f"{100 * s['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def effect_text(e: dict) -> str:
+    return f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"
+
+
+PAPER_CORRESPONDENCE = {
+    "ours": "Ours-Rnet18 (Table III), the same recipe with a small CNN from scratch",
+    "teacher": "no row: the paper's teacher (omni depth, no LSTM) is not in its tables",
+    "depth omni, imitation only": "Resnet18 depth omni (finetuned, LSTM T = 5)",
+    "depth single, imitation only": "Resnet18 depth single (finetuned, LSTM T = 5)",
+    "RGB single, imitation only": "no row: the paper's RGB baselines are frozen ImageNet encoders; ours is trained "
+                                  "end to end (the stricter baseline)",
+    "RGB omni, imitation only": "no row: as for RGB single (the paper's RGB omni is frozen)",
+    "RGB single, imitation only, encoder frozen at random init": "closest to Resnet18 RGB single (frozen), but frozen "
+                                                                 "at random weights, not ImageNet's",
+    "RGB single, imitation only, encoder frozen at ImageNet weights": "Resnet18 RGB single (frozen)",
+    "blind (goal history only)": "no row: a control (how far the goal alone gets)",
+}
+
+
+def write_report(results: dict, path: Path) -> str:
+    pol, sc = results["policies"], results["scenes"]
+    prov = results["provenance"]
+    lines = [f"# Evaluation of `{results['run_dir']}`", "",
+             f"Command: `{results['command']}`; code: commit `{prov['commit']}`"
+             + (" with uncommitted changes" if prov["uncommitted_changes"] else "") + ".", "",
+             f"Protocol: {results['episodes_per_scene']} episodes per scene, each on a layout of its own (evaluation "
+             f"layout range), the same for every policy and every seed; static and circling goals alternate. "
+             f"Training scenes ({len(sc['train'])}, new layouts): {', '.join(sc['train'])}. Held-out appearances "
+             f"({len(sc['test'])}): {', '.join(sc['test'])} (procedural ones from the reserved evaluation range "
+             f"[{results['appearance_seed_ranges']['eval'][0]}, {results['appearance_seed_ranges']['eval'][1]})). SR: success rate in % [Wilson 95% interval over layouts]; "
+             "MD: moving distance (m) until the episode ended, mean ± std; AE: the project's action error (MSE of "
+             "normalized actions) on the recorded train / test splits. The paper's numbers are its own (its robot, "
+             "arena, action scale): compare directions, not values.", ""]
+    effect = results.get("distillation_effect")
+    if effect:
+        lines += ["## The distillation effect", "",
+                  f"`{effect['ours']}` (ours) minus `{effect['baseline']}` (RGB single view, imitation only, trained "
+                  "alike), success rate in points over every (seed, layout) pair: 95% interval from the pigeonhole "
+                  "bootstrap over seeds and layouts, p from a paired permutation test at the layout level; MDE is the "
+                  "smallest effect this design detects with 80% power at 5% (2.80 x the bootstrap SE).", "",
+                  "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | layouts | seeds | "
+                  "discordant pairs | MDE (pts) |", "|-|-|-|-|-|-|-|-|-|-|"]
+        for group, label in (("held_out", "held-out appearances"), ("training_scenes", "training scenes, new layouts")):
+            e = effect[group]
+            lines.append(f"| {label} | {effect_text(e)} | {e['p_value']:.3f} | {e['sr_ours']:.1f} | "
+                         f"{e['sr_baseline']:.1f} | {e['episodes']} | {e['layouts']} | {e['seeds']} | "
+                         f"{100 * e['discordant_fraction']:.0f}% | {e['min_detectable_effect_pts']:.1f} |")
+        lines += ["", "Per seed (held-out / training scenes, points): " + "; ".join(
+            f"seed dir `{d}`: {h:+.1f} / {t:+.1f}" for d, h, t in zip(effect["seed_dirs"], effect["held_out"]["per_seed_pts"],
+                                                                    effect["training_scenes"]["per_seed_pts"])) + ".", ""]
+    if results["paired_with_without_kd"]:
+        lines += ["## Each distilled RGB student against its imitation-only twin (this seed)", "",
+                  "| comparison | scenes | episodes | only with KD | only without | effect (pts) [95% CI] | permutation p | "
+                  "sign test p |", "|-|-|-|-|-|-|-|-|"]
+        for label, groups in results["paired_with_without_kd"].items():
+            for g, c in groups.items():
+                lines.append(f"| {label} | {g} | {c['episodes']} | {c['only_ours']} | {c['only_baseline']} | "
+                             f"{effect_text(c['effect'])} | {c['effect']['p_value']:.3f} | {c['sign_test_p']:.3f} |")
+        lines.append("")
+    lines += ["## Table II: action error", "",
+              "| method | modality | view | KD | AE train | AE test | paper AE train | paper AE test |", "|-|-|-|-|-|-|-|-|"]
+    for name, p in pol.items():
+        paper = p.get("paper_row") or {}
+        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
+                     f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
+    lines += ["", f"## Table III: navigation (seed {results['config']['seed']}, this run directory)", "",
+              "| method | modality | view | SR training scenes | SR held-out | MD held-out (m) | collisions held-out | "
+              "#params | policy time ms mean (p99) | paper row | paper SR | paper MD |",
+              "|-|-|-|-|-|-|-|-|-|-|-|-|"]
+    for name, p in pol.items():
+        tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
+        paper = p.get("paper_row") or {}
+        params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
+        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
+                     f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
+                     f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | "
+                     f"{paper.get('method', '-')} | {paper.get('sr', '-')} | {paper.get('md', '-')} |")
+    lines += ["", "Which paper row each of ours corresponds to:", ""]
+    for name, p in pol.items():
+        if p["kind"] != "expert":
+            key = "teacher" if p["kind"] == "teacher" else p["method"]
+            lines.append(f"- {p['method']}: {PAPER_CORRESPONDENCE.get(key, 'no row (not in the paper)')}")
+    if results["paired"]:
+        lines += ["", "## Ours against each policy on the same held-out episodes (this seed)", "",
+                  "| policy | episodes | both succeed | only ours | only the other | effect (pts) [95% CI] | permutation p |",
+                  "|-|-|-|-|-|-|-|"]
+        for name, c in results["paired"].items():
+            lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
+                         f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
+    lines += ["", "## By appearance (SR %, Wilson 95% interval)", "",
+              "| method | " + " | ".join(sc["all"]) + " |", "|-|" + "-|" * len(sc["all"])]
+    for name, p in pol.items():
+        lines.append(f"| {p['method']} | " + " | ".join(sr_text(p["closed_loop"]["by_scene"][s]) for s in sc["all"]) + " |")
+    lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
+              "held-out, circling |", "|-|-|-|-|-|"]
+    for name, p in pol.items():
+        g = p["closed_loop"]["by_goal_mode"]
+        lines.append(f"| {p['method']} | " + " | ".join(sr_text(g[k]) for k in ("train_static", "train_circle",
+                                                                                 "test_static", "test_circle")) + " |")
+    if results["embedding_similarity"]:
+        lines += ["", "## Embeddings across appearances (paper IV-B)", "",
+                  "The same poses (expert trajectories on shared layouts) rendered under every scene. Similarity: mean "
+                  "cosine of the embeddings (z1 / z2) at the same pose across scenes (mu, the paper's measure), between "
+                  "training and held-out scenes, and between different poses of one scene for reference. High similarity "
+                  "alone cannot tell invariance from ignoring the image; retrieval can: for a pose's image features in "
+                  "one scene, is the nearest among the same trajectories' features in another scene the same pose "
+                  "(within 2 steps)? Chance is the fraction of candidates that count as hits.", "",
+                  "| policy | mu (all scene pairs) | training vs held-out | different poses, same scene | retrieval top-1 "
+                  "(all pairs) | retrieval training vs held-out | chance |", "|-|-|-|-|-|-|-|"]
+        for name, s in results["embedding_similarity"].items():
+            r = results["retrieval"].get(name)
+            lines.append(f"| {pol[name]['method']} | {s['mean_across_scenes']:.3f} | {fmt(s['mean_train_vs_test'])} | "
+                         f"{s['different_pose_same_scene']:.3f} | " + (
+                             f"{100 * r['top1']:.0f}% | {fmt(None if r['top1_train_vs_held_out'] is None else 100 * r['top1_train_vs_held_out'], 0)}% | "
+                             f"{100 * r['chance']:.1f}% |" if r else "- (no image) | - | - |"))
+    if results["alignment_with_teacher"]:
+        splits = ("train", "new_layouts_training_appearances", "held_out_appearances")
+        first = next(iter(results["alignment_with_teacher"].values()))["train"]
+        lines += ["", "## Student embedding z2 against the teacher's z1", "",
+                  f"Mean cosine similarity, and how often z2 picks its own z1 within a group (InfoNCE's top-1; chance "
+                  f"{100 * first['chance']:.0f}%), in {first['groups']} random groups per split, each of "
+                  f"{first['episodes_per_group']} tuples from {first['episodes_per_group']} distinct episodes: recorded "
+                  "training tuples, new layouts in the training appearances, new layouts in held-out appearances. "
+                  "Imitation-only students are shown for reference (nothing aligns them).", "",
+                  "| student | cos train | cos new layouts | cos held-out | top-1 train | top-1 new layouts | "
+                  "top-1 held-out |", "|-|-|-|-|-|-|-|"]
+        for name, a in results["alignment_with_teacher"].items():
+            lines.append(f"| {pol[name]['method']} | " + " | ".join(f"{a[k]['cosine']:.3f}" for k in splits) + " | "
+                         + " | ".join(f"{100 * a[k]['top1']:.0f}%" for k in splits) + " |")
+    lines += ["", "## Figures", ""]
+    for title, file in results["figures"].items():
+        lines += [f"### {title}", "", f"![{title}]({file})", ""]
+    text = "\n".join(lines) + "\n"
+    atomic_write_bytes(path, text.encode())
+    return text
