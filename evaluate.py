@@ -427,7 +427,7 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
 
 if __name__ == "__main__":
     import sys
-    args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    args = parse_args(Args, PRESETS, description=" ".join(__doc__.split("\n\n")[0].split()))
     if args.backend not in ("torch", "onnx") or args.onnx_precision not in ("fp32", "fp16"):
         user_error(f"--backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
                          f"expected torch|onnx and fp32|fp16")

@@ -30,7 +30,7 @@ from evaluate import StudentDriver, episode_options  # noqa: E402
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--episodes", type=int, default=6, help="episodes per round and variant")
     parser.add_argument("--steps", type=int, default=100, help="control steps per episode (time limit)")
