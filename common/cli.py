@@ -51,7 +51,7 @@ def parse_args(args_cls, presets: dict[str, dict], argv=None, description: str =
             continue
         default = defaults.get(f.name, f.default)
         kind = hints[f.name]
-        help_text = docs.get(f.name, "")
+        help_text = docs.get(f.name, "").replace("%", "%%")  # argparse formats help with %: "25%" must stay text
         if kind is bool:
             parser.add_argument(_flag(f.name), default=default, action=argparse.BooleanOptionalAction, help=help_text)
         elif typing.get_origin(kind) in (tuple, list):

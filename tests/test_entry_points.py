@@ -1,0 +1,19 @@
+"""Every entry point answers --help (exit 0, a usage line), whatever its help strings hold: a bare
+'%' in a field's docstring once crashed argparse for collect_expert.py and export_onnx.py."""
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+ENTRY_POINTS = [["collect_expert.py"], ["train_teacher.py"], ["train_student.py"], ["evaluate.py"], ["export_onnx.py"],
+                ["reproduce.py"], ["-m", "common.world"]] + [[f"benchmarks/{p.name}"] for p in
+                                                             sorted((ROOT / "benchmarks").glob("bench_*.py"))]
+
+
+@pytest.mark.parametrize("entry", ENTRY_POINTS, ids=lambda e: e[-1])
+def test_help_exits_zero_with_a_usage_line(entry):
+    out = subprocess.run([sys.executable, *entry, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-1500:]
+    assert out.stdout.startswith("usage:") and "--help" in out.stdout
