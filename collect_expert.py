@@ -34,7 +34,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args
+from common.cli import args_table, parse_args, user_error
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
                             remove_stale_temporaries, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
@@ -565,8 +565,22 @@ def _counts(split_dir) -> dict:
             "tuples": sum(json.loads((d / "episode.json").read_text())["length"] for d in episodes.values())}
 
 
+def check_args(args: Args) -> None:
+    """User errors before anything is written: one line naming the value and what is allowed, exit 2."""
+    for flag, value, allowed in (("--expert", args.expert, ("sac", "planner")), ("--prefill", args.prefill, ("planner", "random"))):
+        if value not in allowed:
+            user_error(f"{flag} {value!r} is not one of {allowed}")
+    unknown = [p for p in args.phases if p not in ("sac", "eval", "record")]
+    if unknown or not args.phases:
+        user_error(f"--phases {' '.join(args.phases)!r}: each must be one of ('sac', 'eval', 'record')")
+    parts = args.shard.split("/")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
+        user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")
+
+
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    check_args(args)
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config_collect_expert.json", dataclasses.asdict(args))

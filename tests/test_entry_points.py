@@ -17,3 +17,15 @@ def test_help_exits_zero_with_a_usage_line(entry):
     out = subprocess.run([sys.executable, *entry, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-1500:]
     assert out.stdout.startswith("usage:") and "--help" in out.stdout
+
+
+@pytest.mark.parametrize("flags,needle", [(["--expert", "foo"], "--expert 'foo'"), (["--phases", "foo"], "--phases 'foo'"),
+                                          (["--prefill", "foo"], "--prefill 'foo'"), (["--shard", "abc"], "--shard 'abc'"),
+                                          (["--shard", "2/2"], "--shard '2/2'")])
+def test_collect_expert_refuses_bad_flags_in_one_line_before_writing(tmp_path, flags, needle):
+    run_dir = tmp_path / "run"
+    out = subprocess.run([sys.executable, "collect_expert.py", "--preset", "smoke", "--run-dir", str(run_dir), *flags],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    lines = [line for line in out.stderr.splitlines() if not line.startswith("pybullet build time")]
+    assert out.returncode == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("error: ")
+    assert not run_dir.exists()  # nothing written
