@@ -79,14 +79,19 @@ class Args:
     prefill_noise: float = 0.3
     """std of Gaussian noise on the planner's prefill actions, for diverse transitions"""
     buffer_size: int = 300_000
+    """replay buffer capacity (transitions)"""
     batch_size: int = 256
+    """transitions per SAC update"""
     hidden: int = 128
     """width of the state encoder (two layers, paper III-F) and of the heads"""
     gamma: float = 0.98
+    """discount factor"""
     tau: float = 0.005
     """target network soft-update rate"""
     q_lr: float = 3e-4
+    """learning rate of the twin Q networks"""
     policy_lr: float = 3e-4
+    """learning rate of the actor and the entropy temperature"""
     updates_per_step: float = 0.5
     """gradient updates per collected transition"""
     policy_frequency: int = 2
@@ -136,6 +141,7 @@ class Args:
     image_width: int = 64
     """pixels per view; 64 x 32 keeps the cpu pipeline within minutes (the paper: 360 x 180)"""
     image_height: int = 32
+    """pixel rows per view (the paper: 180)"""
     train_tuples: int = 24_000
     """at least this many (state, images, action) tuples in the training split"""
     test_tuples: int = 4_000

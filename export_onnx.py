@@ -69,6 +69,7 @@ class Args:
     latency_runs: int = 1000
     """timed runs per model and backend, batch 1, after the warm-up"""
     warmup_runs: int = 50
+    """untimed runs before the latency measurement"""
     threads: int = 2
     """intra-op threads for torch and ONNX Runtime (recorded)"""
 

@@ -63,6 +63,7 @@ class Args:
     """the run directory: reads data/ and teacher.pt, writes <name>.pt"""
     preset: str = "cpu"
     seed: int = 1
+    """seeds the initial weights, the sample order, the augmentation and the DAgger rollouts"""
     name: str = ""
     """output name (<name>.pt, <name>_metrics.json); empty: '<modality>_<view>_<kd>', e.g. rgb_single_infonce"""
     modality: str = "rgb"
@@ -82,6 +83,7 @@ class Args:
     z_dim: int = 1024
     """dimension of the LSTM output z2; must equal the teacher's z1 with --kd infonce"""
     goal_dim: int = 64
+    """width of the goal MLP's embedding"""
     hidden: int = 256
     """width of the action MLP"""
     window: int = 5
@@ -90,6 +92,7 @@ class Args:
     """passes over the offline demonstrations before DAgger (the cpu preset: one pass over more
     layouts generalizes better than two over fewer, for the same compute)"""
     batch_size: int = 32
+    """samples per optimizer step, also InfoNCE's negatives (per process under torchrun; the paper: 32)"""
     lr_encoder: float = 1e-3
     """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets"""
     lr_head: float = 1e-3
@@ -116,6 +119,7 @@ class Args:
     dagger_beta: float = 0.5
     """round k executes the expert's action with probability beta * beta_decay**k, else the student's"""
     dagger_beta_decay: float = 0.5
+    """beta shrinks by this factor each round"""
     dagger_max_steps: int = 300
     """time limit of a DAgger episode (control steps)"""
     dagger_max_tuples: int = 20_000
@@ -125,6 +129,7 @@ class Args:
     workers: int = 2
     """DAgger rollout processes"""
     torch_threads: int = 2
+    """torch intra-op threads"""
     device: str = "cpu"
     """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
     resume: bool = False

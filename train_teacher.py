@@ -37,6 +37,7 @@ class Args:
     """the run directory: reads data/, writes teacher.pt"""
     preset: str = "cpu"
     seed: int = 1
+    """seeds the initial weights and the epochs' sample order"""
     encoder: str = "small_cnn"
     """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's)"""
     pretrained: str = ""
@@ -44,10 +45,13 @@ class Args:
     z_dim: int = 1024
     """dimension of the teacher embedding z1 (the paper: 1024, matching the student's z2)"""
     goal_dim: int = 64
+    """width of the goal MLP's embedding"""
     hidden: int = 256
     """width of the action MLP"""
     epochs: int = 5
+    """passes over the training split"""
     batch_size: int = 64
+    """samples per optimizer step (per process under torchrun; the paper: 64)"""
     lr_encoder: float = 1e-3
     """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets, a from-scratch
     small CNN needs a larger one"""
@@ -56,6 +60,7 @@ class Args:
     max_train_samples: int = 0
     """use at most this many training tuples (0: all)"""
     torch_threads: int = 2
+    """torch intra-op threads"""
     device: str = "cpu"
     """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
     resume: bool = False

@@ -29,3 +29,17 @@ def test_collect_expert_refuses_bad_flags_in_one_line_before_writing(tmp_path, f
     lines = [line for line in out.stderr.splitlines() if not line.startswith("pybullet build time")]
     assert out.returncode == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("error: ")
     assert not run_dir.exists()  # nothing written
+
+
+@pytest.mark.parametrize("stage", ["collect_expert", "train_teacher", "train_student", "evaluate", "export_onnx"])
+def test_every_flag_of_a_stage_has_help_with_its_default(stage):
+    import dataclasses
+    import importlib
+    from common.cli import field_docs
+    module = importlib.import_module(stage)
+    fields = [f.name for f in dataclasses.fields(module.Args) if f.name != "preset"]
+    assert set(fields) <= set(field_docs(module.Args)), sorted(set(fields) - set(field_docs(module.Args)))
+    out = subprocess.run([sys.executable, f"{stage}.py", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    for name in fields:
+        assert "--" + name.replace("_", "-") in out.stdout, name
+    assert out.stdout.count("(default:") >= len(fields) + 1  # every field and --preset
