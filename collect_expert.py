@@ -589,7 +589,7 @@ if __name__ == "__main__":
     check_args(args)
     run_dir = Path(args.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(run_dir / "config_collect_expert.json", dataclasses.asdict(args))
+    (run_dir / "config_collect_expert.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
     print(args_table(args))
     expert_path = run_dir / "expert.pt"
     if "sac" in args.phases and args.expert == "sac":
@@ -614,3 +614,4 @@ if __name__ == "__main__":
         atomic_write_json(run_dir / "expert_eval.json", {**report, "provenance": provenance()})
     if "record" in args.phases:
         record(args, run_dir, expert_path)
+    atomic_write_json(run_dir / "config_collect_expert.json", dataclasses.asdict(args))  # last: the run succeeded

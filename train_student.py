@@ -408,7 +408,7 @@ if __name__ == "__main__":
             print(f"[student] note: --kd infonce with {args.modality}/{args.view}: the {args.modality} {args.view}-view "
                   f"student's z2 is aligned with the omni depth teacher's z1 (not a row of the paper's tables)")
     if dist.is_main:
-        atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))
+        (run_dir / f"config_{name}.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
         print(args_table(args))
 
     # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
@@ -560,6 +560,7 @@ if __name__ == "__main__":
                "encoder_parameters": sum(p.numel() for p in model.encoder.parameters())}
     checkpoint(run_dir / f"{name}.pt", metrics)
     atomic_write_json(run_dir / f"{name}_metrics.json", {**metrics, "provenance": provenance()})
+    atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))  # last: the run succeeded
     print(f"[student] {name}: AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f}"
           + (f", final lambda1 {final_lambda:.3f}" if args.kd == "infonce" else "") + f" -> {run_dir / (name + '.pt')}")
     finish(dist)

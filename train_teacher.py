@@ -115,7 +115,7 @@ if __name__ == "__main__":
     dataset_fields = {k: train.meta[k] for k in DATASET_FIELDS}
     max_depth = train.meta["camera"]["max_depth_m"]
     if dist.is_main:
-        atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))
+        (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
         print(args_table(args))
 
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None)
@@ -173,5 +173,6 @@ if __name__ == "__main__":
                "device": str(dist.device)}
     save_teacher(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
     atomic_write_json(run_dir / "teacher_metrics.json", {**metrics, "provenance": provenance()})
+    atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))  # last: the run succeeded
     print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")
     finish(dist)

@@ -83,6 +83,22 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     assert ran == ["rgb_single_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
 
 
+def test_a_stage_that_fails_midway_is_not_skipped_on_its_old_config(smoke_run):
+    """A run that fails after it started (here: --resume with another --z-dim, refused once the model
+    exists) leaves no config behind, so reproduce re-runs the stage instead of trusting the outputs."""
+    run_dir, _ = smoke_run
+    out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+                          "--name", "rgb_single_none", "--kd", "none", "--resume", "--z-dim", "32"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode != 0
+    assert not (run_dir / "config_rgb_single_none.json").exists()
+    out = reproduce(run_dir, "--seeds", "1", "2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
+    assert ran[0] == "rgb_single_none_seed1" and "evaluate_seed1" in ran
+    assert json.loads((run_dir / "config_rgb_single_none.json").read_text())["kd"] == "none"
+
+
 def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_path):
     (tmp_path / "data").mkdir()
     (tmp_path / "expert.pt").write_bytes(b"x")
