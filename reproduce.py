@@ -16,7 +16,9 @@ into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds,
 holds each policy's mean +- std across the seeds that trained it.
 
 A stage is skipped when its outputs exist and the config it recorded equals the one it would run
-with now (same preset, same flags); otherwise it runs again (and later stages with it). Each
+with now (same preset, same flags); otherwise it runs again (and later stages with it). Stages
+remove their config when they start and write it after they succeed, so a killed or failed run
+never leaves a config that vouches for its outputs. Each
 stage's wall time, peak memory (GNU time's maximum resident set size of the largest process) and
 git commit are written to run_dir/reproduce.json (a skipped stage keeps what it cost when it ran,
 so `pipeline_wall_s` is the whole pipeline's cost) and appended to the first seed's eval/REPORT.md.
