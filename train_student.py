@@ -44,7 +44,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args
+from common.cli import args_table, parse_args, user_error
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_to_mm, window_indices, write_episode
 from common.env import NavEnv
@@ -375,7 +375,10 @@ def check_args(args: Args) -> None:
 
 def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path: Path):
     """The frozen teacher, after checking it was trained on images like these and has z1 = z2's size."""
-    ckpt = load_checkpoint(path, "teacher", "train_teacher.py (needed by --kd infonce; or pass --kd none)")
+    if not path.is_file():
+        user_error(f"teacher checkpoint {path} does not exist: --kd infonce distils from it (run train_teacher.py "
+                   f"--run-dir {path.parent} first), or pass --kd none")
+    ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
     check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
     if ckpt["model_args"]["z_dim"] != args.z_dim:
         raise ValueError(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
@@ -440,10 +443,12 @@ if __name__ == "__main__":
         ckpt = load_checkpoint(last_path, "student", "train_student.py")
         check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
                          str(run_dir / "data" / "train" / "meta.json"))
-        saved_model_args = ckpt["model_args"]
-        if saved_model_args["modality"] != args.modality or saved_model_args["view"] != args.view:
-            raise ValueError(f"--resume: {last_path} is a {saved_model_args['modality']}/{saved_model_args['view']} "
-                             f"student, but this run asks for {args.modality}/{args.view}")
+        wanted = {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
+                  "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window}  # as save_student records them
+        differ = {k: (ckpt["model_args"].get(k), v) for k, v in wanted.items() if ckpt["model_args"].get(k) != v}
+        if differ:
+            user_error(f"--resume: {last_path} holds another network: " + ", ".join(
+                f"{k} = {saved!r} there, {now!r} asked" for k, (saved, now) in differ.items()) + "; resume with its flags")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         progress, history, dagger_stats = ckpt["progress"], ckpt["metrics"]["history"], ckpt["metrics"]["dagger"]

@@ -90,7 +90,7 @@ def test_a_stage_that_fails_midway_is_not_skipped_on_its_old_config(smoke_run):
     out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run_dir),
                           "--name", "rgb_single_none", "--kd", "none", "--resume", "--z-dim", "32"],
                          cwd=ROOT, capture_output=True, text=True)
-    assert out.returncode != 0
+    assert out.returncode == 2 and "z_dim = 64 there, 32 asked" in out.stderr and "Traceback" not in out.stderr
     assert not (run_dir / "config_rgb_single_none.json").exists()
     out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
