@@ -38,9 +38,9 @@ from common.cli import args_table, parse_args, user_error
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
                             remove_stale_temporaries, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
-from common.expert import (PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
+from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
                            state_layout_signature)
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, wall_clearance
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, spread_density, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TEST_SCENES, TRAIN_SCENES, check_training_scene
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
@@ -243,10 +243,9 @@ def record_episode_options(split: str, index: int) -> dict:
     # The train split is rendered only in appearances a training stage may use; the test split (AE
     # on held-out scenes, never trained on) in the named held-out scenes.
     scenes = tuple(check_training_scene(s) for s in TRAIN_SCENES) if split == "train" else tuple(TEST_SCENES)
-    golden = (index * 0.6180339887498949) % 1.0  # low-discrepancy spread of densities
     return {"layout_seed": LAYOUT_SEED_SPLITS[f"data_{split}"][0] + index,
             "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // len(scenes)) % 2],
-            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+            "density": spread_density(index)}
 
 
 def rollout(env: NavEnv, expert, options: dict, noise_std: float = 0.0, noise_seed: int = 0, record=False):
@@ -515,9 +514,7 @@ def dataset_meta(args: Args, split: str, expert_kind: str) -> dict:
 
 
 def record(args: Args, run_dir: Path, expert_path: Path) -> None:
-    shard_index, shard_count = (int(v) for v in args.shard.split("/"))
-    if not 0 <= shard_index < shard_count:
-        raise ValueError(f"--shard {args.shard!r} must be 'i/N' with 0 <= i < N")
+    shard_index, shard_count = (int(v) for v in args.shard.split("/"))  # checked by check_args
     env_kwargs = dict(obs_mode="images", max_steps=args.eval_max_steps,
                       camera={"width": args.image_width, "height": args.image_height})
     ctx = mp.get_context("spawn")
@@ -573,7 +570,7 @@ def _counts(split_dir) -> dict:
 
 def check_args(args: Args) -> None:
     """User errors before anything is written: one line naming the value and what is allowed, exit 2."""
-    for flag, value, allowed in (("--expert", args.expert, ("sac", "planner")), ("--prefill", args.prefill, ("planner", "random"))):
+    for flag, value, allowed in (("--expert", args.expert, EXPERT_KINDS), ("--prefill", args.prefill, ("planner", "random"))):
         if value not in allowed:
             user_error(f"{flag} {value!r} is not one of {allowed}")
     unknown = [p for p in args.phases if p not in ("sac", "eval", "record")]

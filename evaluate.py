@@ -63,7 +63,7 @@ from common.embeddings import (alignment_with_teacher, attention_figure, cross_a
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
 from common.figures import plot_effect, plot_similarity, plot_trajectories, plot_tsne
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
+from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
 from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, held_out_appearances
@@ -279,16 +279,14 @@ def episode_options(scene_index: int, scene: str, index: int) -> dict:
     if not 0 <= index < EPISODES_PER_SCENE_MAX:
         raise ValueError(f"episode index {index} outside [0, {EPISODES_PER_SCENE_MAX})")
     k = EPISODES_PER_SCENE_MAX * scene_index + index
-    golden = (k * 0.6180339887498949) % 1.0  # densities spread evenly over the training range
     return {"layout_seed": EVAL_SEED_BASE + k, "scene": scene, "goal_mode": ("static", "circle")[index % 2],
-            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+            "density": spread_density(k)}
 
 
 def shared_layout_options(index: int) -> dict:
     """The embedding analyses' layout `index`: one layout rendered under every scene."""
-    golden = (index * 0.6180339887498949) % 1.0
     return {"layout_seed": SHARED_LAYOUT_BASE + index, "scene": "lab", "goal_mode": ("static", "circle")[index % 2],
-            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+            "density": spread_density(index)}
 
 
 def run_episode(env: NavEnv, driver, options: dict) -> dict:

@@ -49,7 +49,7 @@ from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_to_mm, window_indices, write_episode
 from common.env import NavEnv
 from common.expert import make_expert
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS
+from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, check_training_scene
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
@@ -255,10 +255,9 @@ DAGGER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 50_000  # training layo
 
 
 def dagger_episode_options(round_index: int, index: int) -> dict:
-    golden = (index * 0.6180339887498949) % 1.0
     return {"layout_seed": DAGGER_SEED_BASE + 1_000 * round_index + index,
             "scene": check_training_scene(tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)]), "goal_mode": ("static", "circle")[(index // 4) % 2],
-            "density": DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden}
+            "density": spread_density(index)}
 
 
 def dagger_rollout(env: NavEnv, expert, policy: WindowPolicy, options: dict, beta: float, seed: int):

@@ -210,10 +210,13 @@ class PlannerExpert:
         return np.clip(action, -1, 1).astype(np.float32)
 
 
+EXPERT_KINDS = ("sac", "planner")
+
+
 def make_expert(kind: str, expert_path=None):
     """'sac' (needs expert_path) or 'planner'."""
     if kind == "sac":
         return SACExpert(load_expert(expert_path))
     if kind == "planner":
         return PlannerExpert()
-    raise ValueError(f"expert kind {kind!r} is not one of ('sac', 'planner')")
+    raise ValueError(f"expert kind {kind!r} is not one of {EXPERT_KINDS}")

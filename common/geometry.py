@@ -22,6 +22,13 @@ import numpy as np
 ARENA_HALF = 2.0  # m; the arena interior is [-ARENA_HALF, ARENA_HALF]^2 (4 m x 4 m, paper IV-A)
 ARENA_AREA = (2 * ARENA_HALF) ** 2
 DENSITY_RANGE = (0.05, 0.20)  # obstacle footprint area / arena area (paper IV-A)
+
+
+def spread_density(index: int) -> float:
+    """Episode `index`'s density: the golden-ratio sequence over DENSITY_RANGE, so that any run of
+    consecutive indices covers the range evenly (every stage's fixed episode lists use it)."""
+    golden = (index * 0.6180339887498949) % 1.0
+    return DENSITY_RANGE[0] + (DENSITY_RANGE[1] - DENSITY_RANGE[0]) * golden
 GOAL_MODES = ("static", "circle")
 GOAL_RADIUS = 0.3  # m; success when the robot centre is this close to the goal (paper IV-C)
 
