@@ -126,6 +126,7 @@ PRESETS = {
 EVAL_SEED_BASE = LAYOUT_SEED_SPLITS["eval_closed_loop"][0]
 EPISODES_PER_SCENE_MAX = 1000  # scene k's layouts are EVAL_SEED_BASE + 1000 k + i
 SHARED_LAYOUT_BASE = EVAL_SEED_BASE + 90_000  # the embedding analyses' shared layouts (scene-independent)
+ALIGNMENT_LAYOUT_BASE = SHARED_LAYOUT_BASE + 5_000  # the alignment splits' new layouts
 CHECKED_FIELDS = ("image_width", "image_height", "num_cameras", "camera")
 # The paper's ResNet-18 rows (Tables II and III) that correspond to ours by modality, view, KD and
 # whether the encoder is trained ("finetuned"). The paper's RGB baselines are frozen ImageNet
@@ -377,7 +378,7 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
         path = Path(seed_dir) / "eval" / "episodes.csv"
         if not path.is_file():
             user_error(f"--pool-seed-dirs {seed_dir}: {path} missing (run evaluate.py --run-dir {seed_dir} "
-                             f"--policies {' '.join(names)} first)")
+                       f"--policies {' '.join(names)} first)")
         rows = {}
         with open(path, newline="") as f:
             for r in csv.DictReader(f):
@@ -386,7 +387,7 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
         for name in names:
             if not any(p == name for p, _, _ in rows):
                 user_error(f"--pool-seed-dirs {seed_dir}: policy {name!r} missing from {path} (it has "
-                                 f"{found}); every seed must evaluate the same key pair")
+                           f"{found}); every seed must evaluate the same key pair")
         matrix = []
         for name in names:
             row = []
@@ -395,7 +396,7 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
                 layout = episode_options(scene_index, scene, i)["layout_seed"]
                 if r is None or int(r["layout_seed"]) != layout:
                     user_error(f"--pool-seed-dirs {seed_dir}: {path} has no episode {i} of {name} in "
-                                     f"{scene} on layout {layout}; evaluate every seed with the same protocol and flags")
+                               f"{scene} on layout {layout}; evaluate every seed with the same protocol and flags")
                 row.append(r["event"] == "success")
             matrix.append(row)
         out.append(np.array(matrix, dtype=np.float64))
@@ -409,7 +410,7 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
     if not all(m in by_method for m in KEY_PAIR):
         if pool_seed_dirs:
             user_error(f"--pool-seed-dirs needs both {list(KEY_PAIR)} among the evaluated policies "
-                             f"(found {sorted(by_method)})")
+                       f"(found {sorted(by_method)})")
         return None
     names = tuple(by_method[m] for m in KEY_PAIR)
     out = {"ours": names[0], "baseline": names[1], "seed_dirs": [str(run_dir)] + [str(d) for d in pool_seed_dirs]}
@@ -428,10 +429,10 @@ if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=" ".join(__doc__.split("\n\n")[0].split()))
     if args.backend not in ("torch", "onnx") or args.onnx_precision not in ("fp32", "fp16"):
         user_error(f"--backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
-                         f"expected torch|onnx and fp32|fp16")
+                   f"expected torch|onnx and fp32|fp16")
     if not 2 <= args.episodes_per_scene <= EPISODES_PER_SCENE_MAX:
         user_error(f"--episodes-per-scene {args.episodes_per_scene}: at least 2 layouts per scene (the "
-                         f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
+                   f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
     try:
         appearances = held_out_appearances(args.held_out_appearances, args.test_appearance_seeds)
     except ValueError as exc:
@@ -455,7 +456,7 @@ if __name__ == "__main__":
             missing = [f for f in needed if not (run_dir / "export" / f).is_file()]
             if missing:
                 user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
-                                 f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
+                           f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
     print(args_table(args))
     scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES) + appearances}
     all_scenes = scenes["train"] + scenes["test"]
@@ -537,7 +538,7 @@ if __name__ == "__main__":
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
     if "teacher" in models and args.backend == "torch" and args.alignment_groups > 0:
         t0 = time.time()
-        options = [{**shared_layout_options(i), "layout_seed": SHARED_LAYOUT_BASE + 5_000 + i}
+        options = [{**shared_layout_options(i), "layout_seed": ALIGNMENT_LAYOUT_BASE + i}
                    for i in range(args.alignment_episodes)]  # new layouts, disjoint from every other use
         trajectories = expert_trajectories(meta["expert"], expert_path, options, args.similarity_steps, args.max_steps)
         with World(CameraModel(**camera)) as world:

@@ -136,7 +136,7 @@ def main(argv=None):
     parser.add_argument("--expert", default="planner", choices=["planner", "sac"], help="the demonstrations' expert")
     parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     parser.add_argument("--extra-rows", action="store_true",
-                        help="also train and evaluate the RGB omni row and the colour-jitter pair (about 20 more minutes)")
+                        help="also train and evaluate the RGB omni row and the colour-jitter pair (17 more minutes measured, cpu)")
     opts = parser.parse_args(argv)
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")

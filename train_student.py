@@ -74,7 +74,7 @@ class Args:
     """infonce (ours: contrastive embedding distillation from the teacher) or none (imitation only)"""
     encoder: str = "small_cnn"
     """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's), or none: no image at all (the blind
-    control, a student that sees only its goal history; with --kd none)"""
+    control, a student that sees only its goal history)"""
     freeze_encoder: bool = False
     """keep the encoder at its initialization (random, or --pretrained weights) and train only the goal MLP,
     LSTM and action MLP (the paper's 'Finetuned: no' RGB rows use frozen ImageNet encoders)"""

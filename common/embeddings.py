@@ -159,7 +159,7 @@ def dataset_groups(data: EpisodeDataset, episodes_per_group: int, groups: int, s
     ends = np.append(starts[1:], len(data))
     if len(starts) < episodes_per_group:
         user_error(f"--alignment-episodes {episodes_per_group}: the split {data.split_dir} has only "
-                         f"{len(starts)} episodes")
+                   f"{len(starts)} episodes")
     rng = np.random.default_rng(seed)
     out = []
     for _ in range(groups):
