@@ -31,9 +31,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import multiprocessing as mp
 import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,15 +44,11 @@ from tqdm import tqdm
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_table, parse_args, user_error
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
-from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, depth_to_mm, window_indices, write_episode
-from common.env import NavEnv
-from common.expert import make_expert
-from common.geometry import LAYOUT_SEED_SPLITS, spread_density
+from common.dagger import STUDENT_SEED_BASE, collect_round, round_statistics
+from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
 from common.io import atomic_write_json, provenance
-from common.scenes import TRAIN_SCENES, check_training_scene
-from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames, select_views
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
-from common.world import CameraModel
+from common.student import StudentPolicy, preprocess_frames, select_views
+from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth, teacher_goal_history, teacher_goals
 
 
 @dataclass
@@ -171,12 +165,14 @@ def concat_tuples(parts: list[dict]) -> dict:
 
 @torch.no_grad()
 def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_size: int = 256) -> np.ndarray:
-    """z1 for every tuple of a split: the frozen teacher on the omni depth at that tuple -> (N, z_dim)."""
+    """z1 for every tuple of a split: the frozen teacher on the omni depth at that tuple and its last
+    K goals (the teacher's goal history) -> (N, z_dim)."""
     out, device = [], next(teacher.parameters()).device
     for start in range(0, len(data), batch_size):
-        idx = range(start, min(start + batch_size, len(data)))
+        idx = np.arange(start, min(start + batch_size, len(data)))
         depth = preprocess_omni_depth(np.stack([data.omni_depth(i) for i in idx]), max_depth)  # (B, 1, H, 4W)
-        out.append(teacher.embed(depth.to(device), preprocess_goal(data.goal_local[list(idx)]).to(device)).cpu().numpy())
+        goals = teacher_goals(data.goal_local, data.tuple_episode_start, idx, teacher.goal_history)  # (B, K, 2)
+        out.append(teacher.embed(depth.to(device), goals.to(device)).cpu().numpy())
     return np.concatenate(out)
 
 
@@ -249,83 +245,8 @@ def action_error(model, tuples: dict, window: int, max_depth: float, batch_size:
 
 
 # ----------------------------------------------------------------------------------------------
-# DAgger: the student drives (mixed with the expert), the expert labels every visited state.
+# DAgger (common/dagger.py): the student drives, mixed with the expert, which labels every state.
 # ----------------------------------------------------------------------------------------------
-DAGGER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 50_000  # training layouts the recording never uses
-
-
-def dagger_episode_options(round_index: int, index: int) -> dict:
-    return {"layout_seed": DAGGER_SEED_BASE + 1_000 * round_index + index,
-            "scene": check_training_scene(tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)]), "goal_mode": ("static", "circle")[(index // 4) % 2],
-            "density": spread_density(index)}
-
-
-def dagger_rollout(env: NavEnv, expert, policy: WindowPolicy, options: dict, beta: float, seed: int):
-    """One mixed-policy episode: each step executes the expert's action with probability beta, else
-    the student's. Returns (arrays in the dataset's format, with `action` = the expert's label at
-    every visited state and `executed_action` = what was driven, result dict)."""
-    rng = np.random.default_rng(seed)
-    obs, info = env.reset(seed=seed, options=options)
-    expert.reset(env.layout)
-    policy.reset()
-    frames = {k: [] for k in ("pose", "goal_local", "goal_world", "state", "action", "executed_action", "rgb",
-                              "depth_mm", "step", "success", "collision")}
-    student_steps = 0
-    while True:
-        label = expert.act(obs["state"], info["pose"], info["goal"])
-        student_action = policy.act(obs["rgb"], obs["depth"], obs["goal"])
-        from_expert = rng.random() < beta
-        executed = label if from_expert else student_action
-        student_steps += not from_expert
-        for key, value in (("pose", info["pose"]), ("goal_local", obs["goal"]), ("goal_world", info["goal"]),
-                           ("state", obs["state"]), ("action", label), ("executed_action", executed),
-                           ("rgb", obs["rgb"]), ("depth_mm", depth_to_mm(obs["depth"])), ("step", info["step"])):
-            frames[key].append(value)
-        obs, _, terminated, truncated, info = env.step(executed)
-        frames["success"].append(info["event"] == "success")
-        frames["collision"].append(info["event"] == "collision")
-        if terminated or truncated:
-            break
-    result = {"event": info["event"], "steps": info["step"], "student_steps": student_steps,
-              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene}
-    return {k: np.array(v) for k, v in frames.items()}, result
-
-
-_WORKER = {}
-
-
-def _dagger_init(checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int):
-    torch.set_num_threads(1)
-    _WORKER["policy"] = WindowPolicy(load_student(checkpoint)[0], camera["max_depth"])  # this round's student
-    _WORKER["expert"] = make_expert(expert_kind, expert_path)
-    _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
-
-
-def _dagger_job(job):
-    round_dir, round_index, index, beta, seed = job
-    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"],
-                                    dagger_episode_options(round_index, index), beta, seed)
-    write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
-                                             "beta": beta, "noise_seed": seed, **result})
-    return result
-
-
-def collect_dagger_round(args: Args, run_dir: Path, checkpoint: Path, round_dir: Path, round_index: int,
-                         train_meta: dict, camera: dict) -> list[dict]:
-    shutil.rmtree(round_dir, ignore_errors=True)  # a round is redone whole if it was interrupted
-    round_dir.mkdir(parents=True)
-    beta = args.dagger_beta * args.dagger_beta_decay ** round_index
-    atomic_write_json(round_dir / "meta.json", {**train_meta, "split": "dagger", "dagger_round": round_index,
-                                                "beta": beta, "dart_noise": 0.0})
-    jobs = [(str(round_dir), round_index, i, beta, args.seed * 1_000_003 + 1_000 * round_index + i)
-            for i in range(args.dagger_episodes)]
-    expert_path = str(run_dir / "expert.pt")
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(args.workers, _dagger_init, (str(checkpoint), train_meta["expert"], expert_path, camera, args.dagger_max_steps)) as pool:
-        results = list(tqdm(pool.imap(_dagger_job, jobs), total=len(jobs), desc=f"[dagger] round {round_index} (beta {beta:.2f})"))
-    return results
-
-
 def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: float) -> dict | None:
     """The newest rounds' tuples, at most args.dagger_max_tuples (the oldest episodes are dropped)."""
     parts, count = [], 0
@@ -377,11 +298,15 @@ def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path
     if not path.is_file():
         user_error(f"teacher checkpoint {path} does not exist: --kd infonce distils from it (run train_teacher.py "
                    f"--run-dir {path.parent} first), or pass --kd none")
-    ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
-    check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
+    try:
+        ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
+        teacher_goal_history(ckpt, path)  # an old goal input is named, not a shape mismatch
+        check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
+    except ValueError as exc:
+        user_error(str(exc))
     if ckpt["model_args"]["z_dim"] != args.z_dim:
-        raise ValueError(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
-                         f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
+        user_error(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
+                   f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
     teacher = load_teacher(path)
     for p in teacher.parameters():
         p.requires_grad_(False)  # frozen while the student trains
@@ -523,7 +448,10 @@ if __name__ == "__main__":
     for k in range(progress["rounds_done"], args.dagger_rounds):  # DAgger (paper IV-A)
         round_dir = dagger_root / f"round_{k}"
         if dist.is_main:  # rank 0 drives; every process then trains on the aggregated data
-            results = collect_dagger_round(args, run_dir, last_path, round_dir, k, train_data.meta, camera)
+            beta = args.dagger_beta * args.dagger_beta_decay ** k
+            results = collect_round("student", last_path, round_dir, k, args.dagger_episodes, beta, args.seed,
+                                    STUDENT_SEED_BASE, train_data.meta, camera, run_dir / "expert.pt",
+                                    args.dagger_max_steps, args.workers)
         barrier(dist)
         round_dirs.append(round_dir)
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
@@ -534,12 +462,7 @@ if __name__ == "__main__":
         progress["rounds_done"] = k + 1
         if not dist.is_main:
             continue
-        events = [r["event"] for r in results]
-        dagger_stats.append({"round": k, "beta": args.dagger_beta * args.dagger_beta_decay ** k,
-                             "episodes": len(results), "tuples_added": int(sum(r["steps"] for r in results)),
-                             "student_step_fraction": sum(r["student_steps"] for r in results) / max(sum(r["steps"] for r in results), 1),
-                             "success_rate": events.count("success") / len(events),
-                             "collision_rate": events.count("collision") / len(events),
+        dagger_stats.append({**round_statistics(k, args.dagger_beta * args.dagger_beta_decay ** k, results),
                              "dagger_tuples_in_memory": len(dagger["action"])})
         history.append({"phase": f"dagger round {k}", "step": progress["step"], "train_loss": loss,
                         "ae_test": action_error(unwrap(model), test, args.window, max_depth)})

@@ -1,12 +1,21 @@
-"""Stage 2: train the omni-view depth teacher by imitating the expert's actions (paper III-C, Eq. 2).
+"""Stage 2: train the omni-view depth teacher by imitating the expert's actions (paper III-C, Eq. 2),
+then DAgger rounds of its own; validate it in closed loop; probe what its z1 knows.
 
     python train_teacher.py --run-dir runs/cpu --preset cpu
+    python train_teacher.py --run-dir runs/cpu --goal-history 1 --dagger-rounds 0   # the paper's teacher
 
-Reads:  runs/NAME/data/{train,test}/ (written by collect_expert.py).
+Reads:  runs/NAME/data/{train,test}/ (written by collect_expert.py), expert.pt (the DAgger labeller,
+        when the data's expert is SAC).
 Writes: runs/NAME/config_train_teacher.json, teacher.pt (self-describing: model_args, the full
-        args, the dataset fields it depends on), teacher_last.pt (each epoch, for --resume),
-        teacher_metrics.json (action error on the train and held-out test splits).
+        args, the dataset fields it depends on), teacher_last.pt (each epoch and DAgger round, for
+        --resume), dagger/teacher/round_K/ (its DAgger rollouts, in the dataset format),
+        teacher_metrics.json (action error on the train and held-out test splits, the closed-loop
+        validation by goal mode and density band, the z1 probe).
 Next:   python train_student.py --run-dir runs/NAME
+
+Where the cpu preset differs from the paper's teacher (README: Stage 2): the goal input is the last
+--goal-history goal positions (the paper: one), and the teacher gets DAgger rounds as the students
+do (the paper: none); both were chosen on closed-loop validation layouts (common/dagger.py).
 
 Action error (AE), the project's one definition: the mean squared error between the policy's and
 the expert's normalized actions, averaged over the three components and all samples of a split.
@@ -14,6 +23,7 @@ the expert's normalized actions, averaged over the three components and all samp
 from __future__ import annotations
 
 import dataclasses
+import resource
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,11 +34,13 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args
-from common.dataset import EpisodeDataset
+from common.cli import args_table, parse_args, user_error
+from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
+from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.io import atomic_write_json, provenance
-from common.teacher import TeacherPolicy, preprocess_goal, preprocess_omni_depth
+from common.probe import probe_embeddings, probe_picks, teacher_features
+from common.teacher import TeacherPolicy, preprocess_omni_depth, teacher_goals
 
 
 @dataclass
@@ -44,6 +56,9 @@ class Args:
     """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
     z_dim: int = 1024
     """dimension of the teacher embedding z1 (the paper: 1024, matching the student's z2)"""
+    goal_history: int = 1
+    """K, the goal positions the goal MLP sees: the last K in the robot frame, oldest first, padded at an
+    episode's start as the student's windows are (the paper: 1)"""
     goal_dim: int = 64
     """width of the goal MLP's embedding"""
     hidden: int = 256
@@ -59,6 +74,25 @@ class Args:
     """learning rate of the goal MLP, projection and action MLP (the paper: 1e-4)"""
     max_train_samples: int = 0
     """use at most this many training tuples (0: all)"""
+    dagger_rounds: int = 0
+    """DAgger rounds after the offline epochs: the teacher drives (mixed with the expert), the expert labels
+    the states it visits, training continues on the aggregate (the paper: none for the teacher)"""
+    dagger_episodes: int = 24
+    """teacher-driven episodes per round, in the training scenes, on fresh training layouts"""
+    dagger_steps: int = 400
+    """optimizer steps on the aggregated data after each round"""
+    dagger_beta: float = 0.5
+    """round k executes the expert's action with probability beta * beta_decay**k, else the teacher's"""
+    dagger_beta_decay: float = 0.5
+    """beta shrinks by this factor each round"""
+    dagger_max_steps: int = 300
+    """time limit of a DAgger or validation episode (control steps)"""
+    validation_episodes: int = 60
+    """closed-loop episodes of the finished teacher on validation layouts (0: none), for choosing recipes"""
+    probe_tuples: int = 3000
+    """training tuples the z1 probe is fitted on (scored on up to half as many test tuples; 0: no probe)"""
+    workers: int = 2
+    """rollout processes (DAgger, validation)"""
     torch_threads: int = 2
     """torch intra-op threads"""
     device: str = "cpu"
@@ -68,110 +102,211 @@ class Args:
 
 
 PRESETS = {
-    "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48),
+    "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, dagger_episodes=2,
+                  dagger_steps=4, dagger_max_steps=20, validation_episodes=2, probe_tuples=40),
     "cpu": dict(z_dim=256, epochs=3),  # matches the cpu student, whose LSTM at z = 1024 costs more than its encoder; paper: 1024
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto"),
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 
 
-def batches(data: EpisodeDataset, indices: np.ndarray, batch_size: int, max_depth: float, device="cpu"):
-    """Yield (omni depth (B, 1, H, 4W), goal (B, 2), expert action (B, 3)) tensors."""
+class Splits:
+    """Several EpisodeDatasets (the recorded split and the DAgger rounds) as one: the labels
+    concatenated, omni_depth(i) read from the split that holds tuple i."""
+
+    def __init__(self, parts: list[EpisodeDataset]):
+        self.parts, sizes = parts, [len(p) for p in parts]
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)])  # (P + 1,)
+        self.goal_local = np.concatenate([p.goal_local for p in parts])  # (N, 2)
+        self.action = np.concatenate([p.action for p in parts])  # (N, 3)
+        self.tuple_episode_start = np.concatenate([p.tuple_episode_start + o for p, o in zip(parts, self.offsets)])
+
+    def __len__(self) -> int:
+        return int(self.offsets[-1])
+
+    def omni_depth(self, i: int) -> np.ndarray:
+        k = int(np.searchsorted(self.offsets, i, side="right") - 1)
+        return self.parts[k].omni_depth(int(i - self.offsets[k]))
+
+
+def batches(data, indices: np.ndarray, batch_size: int, max_depth: float, goal_history: int, device="cpu"):
+    """Yield (omni depth (B, 1, H, 4W), goals (B, K, 2), expert action (B, 3)) tensors from an
+    EpisodeDataset or Splits; the goals are the last K of each tuple's episode (teacher_goals)."""
     for start in range(0, len(indices), batch_size):
         idx = indices[start:start + batch_size]
         depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
-        yield (preprocess_omni_depth(depth, max_depth).to(device), preprocess_goal(data.goal_local[idx]).to(device),
+        goals = teacher_goals(data.goal_local, data.tuple_episode_start, idx, goal_history)  # (B, K, 2)
+        yield (preprocess_omni_depth(depth, max_depth).to(device), goals.to(device),
                torch.from_numpy(data.action[idx]).to(device))
 
 
 @torch.no_grad()
-def action_error(model, data: EpisodeDataset, batch_size: int, max_depth: float) -> float:
+def action_error(model, data, batch_size: int, max_depth: float) -> float:
     """The project's AE: mean squared error of normalized actions over a whole split."""
     model.eval()
     total, count = 0.0, 0
     device = next(model.parameters()).device
-    for depth, goal, action in batches(data, np.arange(len(data)), batch_size, max_depth, device):
-        total += F.mse_loss(model(depth, goal)[0], action, reduction="sum").item()
+    for depth, goals, action in batches(data, np.arange(len(data)), batch_size, max_depth, model.goal_history, device):
+        total += F.mse_loss(model(depth, goals)[0], action, reduction="sum").item()
         count += action.numel()
     model.train()
     return total / count
 
 
-def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict, epoch: int, metrics: dict):
+def model_args(args: Args) -> dict:
+    return {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden,
+            "goal_history": args.goal_history}
+
+
+def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict, progress: dict, metrics: dict):
     state = {k: v.cpu() for k, v in unwrap(model).state_dict().items()}
     save_checkpoint(path, {
-        "model": state, "optimizer": optimizer.state_dict(),
-        "model_args": {"encoder": args.encoder, "z_dim": args.z_dim, "goal_dim": args.goal_dim, "hidden": args.hidden},
-        "args": dataclasses.asdict(args), "dataset": dataset_fields, "epoch": epoch, "metrics": metrics})
+        "model": state, "optimizer": optimizer.state_dict(), "model_args": model_args(args),
+        "args": dataclasses.asdict(args), "dataset": dataset_fields, "progress": progress, "metrics": metrics})
+
+
+def check_args(args: Args) -> None:
+    for flag, value, low in (("goal-history", args.goal_history, 1), ("epochs", args.epochs, 0),
+                             ("dagger-rounds", args.dagger_rounds, 0), ("dagger-episodes", args.dagger_episodes, 1),
+                             ("validation-episodes", args.validation_episodes, 0), ("probe-tuples", args.probe_tuples, 0),
+                             ("batch-size", args.batch_size, 1), ("workers", args.workers, 1)):
+        if value < low:
+            user_error(f"--{flag} {value}: must be >= {low}")
+    if not 0 <= args.dagger_beta <= 1 or not 0 <= args.dagger_beta_decay <= 1:
+        user_error(f"--dagger-beta {args.dagger_beta} / --dagger-beta-decay {args.dagger_beta_decay}: each in [0, 1]")
 
 
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
+    check_args(args)
     run_dir = Path(args.run_dir)
     dist = init(args.device)
     torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
     train, test = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train.meta[k] for k in DATASET_FIELDS}
-    max_depth = train.meta["camera"]["max_depth_m"]
+    camera = camera_from_meta(train.meta)
+    max_depth = camera["max_depth"]
     if dist.is_main:
         (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
         print(args_table(args))
 
-    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None)
+    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None, args.goal_history)
     # Two learning rates (paper IV-A): one for the encoder, one for everything after it.
     head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
     optimizer = torch.optim.Adam([{"params": model.encoder.parameters(), "lr": args.lr_encoder},
                                   {"params": head, "lr": args.lr_head}])
-    start_epoch, history = 0, []
-    last_path = run_dir / "teacher_last.pt"
+    progress, history, dagger_stats = {"epochs_done": 0, "rounds_done": 0}, [], []
+    last_path, dagger_root = run_dir / "teacher_last.pt", run_dir / "dagger" / "teacher"
     if args.resume:
         ckpt = load_checkpoint(last_path, "teacher", "train_teacher.py")
         check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
                          str(run_dir / "data" / "train" / "meta.json"))
+        differ = {k: (ckpt["model_args"].get(k), v) for k, v in model_args(args).items() if ckpt["model_args"].get(k) != v}
+        if differ:
+            user_error(f"--resume: {last_path} holds another network: " + ", ".join(
+                f"{k} = {saved!r} there, {now!r} asked" for k, (saved, now) in differ.items()) + "; resume with its flags")
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        start_epoch, history = ckpt["epoch"] + 1, ckpt["metrics"]["history"]
-        print(f"[teacher] resumed from {last_path} after epoch {ckpt['epoch']}")
+        progress, history = ckpt["progress"], ckpt["metrics"]["history"]
+        dagger_stats = ckpt["metrics"].get("dagger", [])
+        print(f"[teacher] resumed from {last_path}: {progress}")
     model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
     optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 
-    n_train = min(len(train), args.max_train_samples) if args.max_train_samples else len(train)
-    started = time.time()
-    for epoch in range(start_epoch, args.epochs):
-        order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train))[:n_train], dist)
-        losses, t0 = [], time.time()
-        bar = tqdm(batches(train, order, args.batch_size, max_depth, dist.device), total=-(-len(order) // args.batch_size),
-                   desc=f"[teacher] epoch {epoch}", disable=not dist.is_main)
-        for step, (depth, goal, action) in enumerate(bar):
-            loss = F.mse_loss(model(depth, goal)[0], action)  # Eq. 2 on normalized actions
+    def train_steps(data, order: np.ndarray, phase: str) -> float:
+        """One optimizer step per batch of `order` (Eq. 2); returns the mean loss."""
+        losses = []
+        bar = tqdm(batches(data, order, args.batch_size, max_depth, args.goal_history, dist.device),
+                   total=-(-len(order) // args.batch_size), desc=f"[teacher] {phase}", disable=not dist.is_main)
+        for step, (depth, goals, action) in enumerate(bar):
+            loss = F.mse_loss(model(depth, goals)[0], action)  # Eq. 2 on normalized actions
             if not torch.isfinite(loss):
-                raise RuntimeError(f"[teacher] loss is {loss.item()} at epoch {epoch}, step {step}; "
-                                   f"no checkpoint was written for this epoch (lower --lr-encoder/--lr-head)")
+                raise RuntimeError(f"[teacher] loss is {loss.item()} at {phase}, step {step}; the last checkpoint "
+                                   f"{last_path} is intact (lower --lr-encoder/--lr-head)")
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
+        return float(np.mean(losses)) if losses else float("nan")
+
+    def checkpoint(path: Path, metrics: dict | None = None):
+        save_teacher(path, model, optimizer, args, dataset_fields, progress,
+                     {"history": history, "dagger": dagger_stats, **(metrics or {})})
+
+    n_train = min(len(train), args.max_train_samples) if args.max_train_samples else len(train)
+    started = time.time()
+    for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
+        order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train))[:n_train], dist)
+        t0 = time.time()
+        loss = train_steps(train, order, f"epoch {epoch}")
+        progress["epochs_done"] = epoch + 1
         if dist.is_main:
-            row = {"epoch": epoch, "train_loss": float(np.mean(losses)),
-                   "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
-                   "ae_test": action_error(unwrap(model), test, 256, max_depth)}
-            history.append(row)
-            print(f"[teacher] {row}")
-            save_teacher(last_path, model, optimizer, args, dataset_fields, epoch, {"history": history})
+            history.append({"phase": f"epoch {epoch}", "train_loss": loss,
+                            "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
+                            "ae_test": action_error(unwrap(model), test, 256, max_depth)})
+            print(f"[teacher] {history[-1]}")
+            checkpoint(last_path)
+        barrier(dist)
+
+    # DAgger (common/dagger.py): the teacher drives, the expert labels what it visits; the rounds aggregate.
+    round_dirs = [dagger_root / f"round_{k}" for k in range(progress["rounds_done"])]
+    for k in range(progress["rounds_done"], args.dagger_rounds):
+        round_dir, beta = dagger_root / f"round_{k}", args.dagger_beta * args.dagger_beta_decay ** k
+        if dist.is_main:
+            checkpoint(last_path)  # the teacher that drives this round
+            results = collect_round("teacher", last_path, round_dir, k, args.dagger_episodes, beta, args.seed,
+                                    TEACHER_SEED_BASE, train.meta, camera, run_dir / "expert.pt", args.dagger_max_steps,
+                                    args.workers, tag="teacher dagger")
+        barrier(dist)
+        round_dirs.append(round_dir)
+        aggregate = Splits([train] + [EpisodeDataset(d) for d in round_dirs])
+        order = np.random.default_rng([args.seed, 1_000 + k]).integers(
+            0, len(aggregate), args.dagger_steps * args.batch_size * dist.world_size)
+        loss = train_steps(aggregate, shard(order, dist), f"dagger round {k}")
+        progress["rounds_done"] = k + 1
+        if dist.is_main:
+            dagger_stats.append({**round_statistics(k, beta, results), "aggregate_tuples": len(aggregate)})
+            history.append({"phase": f"dagger round {k}", "train_loss": loss,
+                            "ae_test": action_error(unwrap(model), test, 256, max_depth)})
+            print(f"[teacher] {dagger_stats[-1]} {history[-1]}")
+            checkpoint(last_path)
         barrier(dist)
 
     if not dist.is_main:
         finish(dist)
         raise SystemExit(0)
-    model = unwrap(model)
+    model = unwrap(model).eval()
+    train_seconds = time.time() - started
     metrics = {"ae_train": action_error(model, train, 256, max_depth), "ae_test": action_error(model, test, 256, max_depth),
                "train_tuples": len(train), "test_tuples": len(test), "epochs": args.epochs,
-               "train_minutes_this_run": (time.time() - started) / 60, "history": history,
+               "dagger_rounds": args.dagger_rounds, "goal_history": args.goal_history,
+               "train_minutes_this_run": train_seconds / 60, "history": history, "dagger": dagger_stats,
                "parameters": sum(p.numel() for p in model.parameters()), "world_size": dist.world_size,
                "device": str(dist.device)}
-    save_teacher(run_dir / "teacher.pt", model, optimizer, args, dataset_fields, args.epochs - 1, metrics)
+    checkpoint(last_path, metrics)  # the finished weights, which the validation workers load
+    if args.validation_episodes:  # the teacher alone in closed loop on validation layouts (for choosing recipes)
+        t0 = time.time()
+        metrics["validation"] = closed_loop_validation("teacher", last_path, args.validation_episodes, train.meta,
+                                                       camera, run_dir / "expert.pt", args.dagger_max_steps,
+                                                       args.workers, tag="teacher validation")
+        metrics["validation"]["seconds"] = time.time() - t0
+        v = metrics["validation"]
+        print(f"[teacher] validation SR {v['success_rate']:.1%} (static {v['by_goal_mode']['static']['success_rate']:.1%}, "
+              f"circling {v['by_goal_mode']['circle']['success_rate']:.1%}), collisions {v['collision_rate']:.1%}")
+    if args.probe_tuples:  # what z1 knows that only an omni view sees (common/probe.py)
+        t0 = time.time()
+        train_idx, test_idx = probe_picks(train, args.probe_tuples), probe_picks(test, args.probe_tuples // 2)
+        metrics["probe"] = probe_embeddings(teacher_features(model, train, train_idx, max_depth),
+                                            teacher_features(model, test, test_idx, max_depth), train, test,
+                                            train_idx, test_idx)
+        metrics["probe_seconds"] = time.time() - t0
+        print("[teacher] probe R^2 (held-out tuples): " + ", ".join(
+            f"{n} {p['r2_mean']:.2f}" for n, p in metrics["probe"].items()))
+    metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
+    metrics["stage_seconds"] = time.time() - started
+    checkpoint(run_dir / "teacher.pt", metrics)
     atomic_write_json(run_dir / "teacher_metrics.json", {**metrics, "provenance": provenance()})
     atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))  # last: the run succeeded
     print(f"[teacher] AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f} -> {run_dir / 'teacher.pt'}")

@@ -43,6 +43,7 @@ LAYOUT_SEED_SPLITS = {
     "data_train": (2_000_000, 2_100_000),  # demonstrations, training split (training scenes)
     "data_test": (3_000_000, 3_100_000),  # demonstrations, test split (held-out test scenes)
     "eval_closed_loop": (4_000_000, 4_100_000),  # closed-loop evaluation of the policies
+    "validation_closed_loop": (5_000_000, 5_100_000),  # closed-loop validation, for choosing recipes
 }
 DENSITY_TOLERANCE = 0.0025  # a layout's footprint density is within this of its target, or below
 

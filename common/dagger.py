@@ -1,0 +1,171 @@
+"""DAgger rounds, shared by the teacher and the student (paper IV-A): the policy being trained
+drives, mixed with the expert, and the expert labels every state it visits.
+
+Round k executes the expert's action with probability beta_k at each step, else the policy's own;
+every visited state is recorded, in the dataset format of common/dataset.py, with `action` = the
+expert's label there and `executed_action` = what was driven. The episodes are fresh layouts from
+the training layout range, in the training scenes only (`check_training_scene`), static and
+circling goals alternating, densities spread over the training range. Rollouts run in worker
+processes, each loading the round's policy from its checkpoint (weights only).
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import shutil
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from common.dataset import depth_to_mm, write_episode
+from common.env import NavEnv
+from common.expert import make_expert
+from common.geometry import LAYOUT_SEED_SPLITS, spread_density
+from common.io import atomic_write_json
+from common.scenes import TRAIN_SCENES, check_training_scene
+from common.world import CameraModel
+
+# Training layouts the recording never uses (it takes the first ~1000 of data_train): the students'
+# rounds from STUDENT_SEED_BASE, the teacher's from TEACHER_SEED_BASE, 1000 per round.
+STUDENT_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 50_000
+TEACHER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 70_000
+EPISODES_PER_ROUND_MAX = 1_000
+
+
+def dagger_episode_options(seed_base: int, round_index: int, index: int) -> dict:
+    if not 0 <= index < EPISODES_PER_ROUND_MAX:
+        raise ValueError(f"DAgger episode index {index} outside [0, {EPISODES_PER_ROUND_MAX})")
+    return {"layout_seed": seed_base + EPISODES_PER_ROUND_MAX * round_index + index,
+            "scene": check_training_scene(tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)]),
+            "goal_mode": ("static", "circle")[(index // 4) % 2], "density": spread_density(index)}
+
+
+def dagger_rollout(env: NavEnv, expert, policy, options: dict, beta: float, seed: int):
+    """One mixed-policy episode: each step executes the expert's action with probability beta, else
+    the policy's (`policy.reset()`, `policy.act(rgb, depth, goal_local) -> (3,)`). Returns (arrays in
+    the dataset's format, with `action` = the expert's label at every visited state and
+    `executed_action` = what was driven, result dict)."""
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed, options=options)
+    expert.reset(env.layout)
+    policy.reset()
+    frames = {k: [] for k in ("pose", "goal_local", "goal_world", "state", "action", "executed_action", "rgb",
+                              "depth_mm", "step", "success", "collision")}
+    policy_steps = 0
+    while True:
+        label = expert.act(obs["state"], info["pose"], info["goal"])
+        own_action = policy.act(obs["rgb"], obs["depth"], obs["goal"])
+        from_expert = rng.random() < beta
+        executed = label if from_expert else own_action
+        policy_steps += not from_expert
+        for key, value in (("pose", info["pose"]), ("goal_local", obs["goal"]), ("goal_world", info["goal"]),
+                           ("state", obs["state"]), ("action", label), ("executed_action", executed),
+                           ("rgb", obs["rgb"]), ("depth_mm", depth_to_mm(obs["depth"])), ("step", info["step"])):
+            frames[key].append(value)
+        obs, _, terminated, truncated, info = env.step(executed)
+        frames["success"].append(info["event"] == "success")
+        frames["collision"].append(info["event"] == "collision")
+        if terminated or truncated:
+            break
+    result = {"event": info["event"], "steps": info["step"], "policy_steps": policy_steps,
+              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene}
+    return {k: np.array(v) for k, v in frames.items()}, result
+
+
+def load_driving_policy(kind: str, checkpoint: str, max_depth: float):
+    """The round's policy in its streaming form: a student's WindowPolicy or the teacher's stream."""
+    if kind == "student":
+        from common.student import WindowPolicy, load_student
+        return WindowPolicy(load_student(checkpoint)[0], max_depth)
+    if kind == "teacher":
+        from common.teacher import TorchTeacherStream, load_teacher
+        return TorchTeacherStream(load_teacher(checkpoint), max_depth)
+    raise ValueError(f"policy kind {kind!r} is not one of ('student', 'teacher')")
+
+
+_WORKER = {}
+
+
+def _worker_init(kind: str, checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int):
+    torch.set_num_threads(1)
+    _WORKER["policy"] = load_driving_policy(kind, checkpoint, camera["max_depth"])
+    _WORKER["expert"] = make_expert(expert_kind, expert_path)
+    _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
+
+
+def _job(job):
+    round_dir, seed_base, round_index, index, beta, seed = job
+    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"],
+                                    dagger_episode_options(seed_base, round_index, index), beta, seed)
+    write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
+                                             "beta": beta, "noise_seed": seed, **result})
+    return result
+
+
+def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int, episodes: int, beta: float,
+                  seed: int, seed_base: int, train_meta: dict, camera: dict, expert_path: Path, max_steps: int,
+                  workers: int, tag: str = "dagger") -> list[dict]:
+    """Drive `episodes` mixed episodes with the policy in `checkpoint` and write them to round_dir
+    (redone whole if a previous attempt was interrupted); returns one result dict per episode."""
+    shutil.rmtree(round_dir, ignore_errors=True)
+    round_dir.mkdir(parents=True)
+    atomic_write_json(round_dir / "meta.json", {**train_meta, "split": "dagger", "dagger_round": round_index,
+                                                "beta": beta, "dart_noise": 0.0})
+    jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i)
+            for i in range(episodes)]
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
+                                          max_steps)) as pool:
+        return list(tqdm(pool.imap(_job, jobs), total=len(jobs), desc=f"[{tag}] round {round_index} (beta {beta:.2f})"))
+
+
+def round_statistics(round_index: int, beta: float, results: list[dict]) -> dict:
+    events = [r["event"] for r in results]
+    steps = sum(r["steps"] for r in results)
+    return {"round": round_index, "beta": beta, "episodes": len(results), "tuples_added": int(steps),
+            "policy_step_fraction": sum(r["policy_steps"] for r in results) / max(steps, 1),
+            "success_rate": events.count("success") / len(events), "collision_rate": events.count("collision") / len(events)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed-loop validation: the policy alone (beta = 0) on validation layouts, for choosing recipes.
+# ----------------------------------------------------------------------------------------------
+VALIDATION_SEED_BASE = LAYOUT_SEED_SPLITS["validation_closed_loop"][0]
+DENSITY_BANDS = {"low": (0.05, 0.10), "mid": (0.10, 0.15), "high": (0.15, 0.20 + 1e-9)}  # thirds of DENSITY_RANGE
+
+
+def validation_episode_options(index: int) -> dict:
+    """Validation episode `index`: a layout from the validation range (disjoint from every training and
+    evaluation layout), a training scene, goal modes alternating, densities spread."""
+    return {"layout_seed": VALIDATION_SEED_BASE + index, "scene": tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)],
+            "goal_mode": ("static", "circle")[index % 2], "density": spread_density(index)}
+
+
+def _validation_job(index: int) -> dict:
+    options = validation_episode_options(index)
+    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"], options, 0.0, index)
+    own = arrays["executed_action"]  # beta = 0: the policy's own actions
+    return {**result, "index": index, "density": options["density"],
+            "action_error": float(np.mean((own - arrays["action"]) ** 2))}  # against the expert's labels on the way
+
+
+def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_meta: dict, camera: dict,
+                           expert_path: Path, max_steps: int, workers: int, tag: str = "validation") -> dict:
+    """SR, collision and timeout rates of the policy alone on `episodes` validation layouts, overall,
+    by goal mode and by density band, plus the mean action error to the expert along its own path."""
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
+                                          max_steps)) as pool:
+        results = list(tqdm(pool.imap(_validation_job, range(episodes)), total=episodes, desc=f"[{tag}] closed loop"))
+    return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],
+            **rates(results),
+            "by_goal_mode": {m: rates([r for r in results if r["goal_mode"] == m]) for m in ("static", "circle")},
+            "by_density": {b: rates([r for r in results if lo <= r["density"] < hi]) for b, (lo, hi) in DENSITY_BANDS.items()}}
+
+
+def rates(results: list[dict]) -> dict:
+    events = [r["event"] for r in results]
+    n = len(events)
+    return {"n": n, **({f"{e}_rate": events.count(e) / n for e in ("success", "collision", "timeout")} if n else {}),
+            "action_error": float(np.mean([r["action_error"] for r in results])) if n and "action_error" in results[0] else None}
