@@ -66,11 +66,12 @@ from common.figures import plot_effect, plot_similarity, plot_trajectories, plot
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
+from common.probe import probe_embeddings, probe_picks, student_features, teacher_features
 from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, held_out_appearances
 from common.stats import paired_effect, sign_test, wilson_interval
 from common.student import WindowPolicy, load_student
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
-from common.world import NUM_CAMERAS, CameraModel, World, to_omni
+from common.teacher import TorchTeacherStream, load_teacher, teacher_goal_history
+from common.world import NUM_CAMERAS, CameraModel, World
 
 
 @dataclass
@@ -103,6 +104,8 @@ class Args:
     """distinct episodes per alignment group (z2 vs z1): each group holds one tuple of each"""
     alignment_groups: int = 8
     """random groups per alignment split"""
+    probe_tuples: int = 2000
+    """training tuples the linear probe of every embedding is fitted on (scored on half as many test tuples; 0: none)"""
     bootstrap_draws: int = 4000
     """pigeonhole-bootstrap draws for the effect's interval"""
     workers: int = 2
@@ -118,7 +121,7 @@ class Args:
 
 PRESETS = {
     "smoke": dict(episodes_per_scene=2, held_out_appearances=1, max_steps=30, similarity_trajectories=2,
-                  similarity_steps=12, attention_samples=2, alignment_episodes=2, alignment_groups=2,
+                  similarity_steps=12, attention_samples=2, alignment_episodes=2, alignment_groups=2, probe_tuples=40,
                   bootstrap_draws=500, workers=2),
     "cpu": dict(),
     "paper": dict(similarity_trajectories=8),
@@ -170,18 +173,14 @@ class ExpertDriver:
 class TeacherDriver:
     obs_mode, cameras = "images", tuple(range(NUM_CAMERAS))
 
-    def __init__(self, teacher, max_depth: float):
-        self.teacher, self.max_depth = teacher, max_depth
+    def __init__(self, stream):  # a TorchTeacherStream or an OnnxTeacherPolicy: it keeps the goal history
+        self.stream = stream
 
     def reset(self, layout):
-        pass
+        self.stream.reset()
 
-    @torch.no_grad()
     def act(self, obs, info):
-        if isinstance(self.teacher, OnnxTeacherPolicy):
-            return self.teacher.act(obs["depth"], obs["goal"])
-        omni = preprocess_omni_depth(to_omni(obs["depth"]), self.max_depth)  # (1, 1, H, 4W)
-        return self.teacher(omni, preprocess_goal(obs["goal"]))[0][0].numpy()
+        return self.stream.act(obs["rgb"], obs["depth"], obs["goal"])
 
 
 class StudentDriver:
@@ -218,8 +217,9 @@ def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backe
         return ExpertDriver(make_expert(expert_kind, path))
     export_dir = path.parent / "export"
     if name == "teacher":
-        teacher = load_teacher(path) if backend == "torch" else OnnxTeacherPolicy(export_dir, max_depth, precision)
-        return TeacherDriver(teacher, max_depth)
+        teacher = load_teacher(path)
+        return TeacherDriver(TorchTeacherStream(teacher, max_depth) if backend == "torch" else
+                             OnnxTeacherPolicy(export_dir, max_depth, teacher.goal_history, precision))
     model = load_student(path)[0]
     if backend == "torch":
         return StudentDriver(WindowPolicy(model, max_depth), model.cameras())
@@ -255,9 +255,18 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
     enc_params = sum(v.numel() for k, v in ckpt["model"].items()
                      if k.startswith("encoder.") and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
     if name == "teacher":
-        return {"kind": "teacher", "method": f"omni-depth teacher ({margs['encoder']}, no LSTM)", "modality": "depth",
-                "view": "omni", "kd": "-", "encoder": margs["encoder"], "ae_train": metrics["ae_train"],
-                "ae_test": metrics["ae_test"], "parameters": params, "encoder_parameters": enc_params, "paper_row": None}
+        try:
+            history = teacher_goal_history(ckpt, path)
+        except ValueError as exc:
+            user_error(str(exc))
+        rounds = ckpt["args"].get("dagger_rounds", 0)
+        recipe = "the paper's: one goal, no DAgger" if (history, rounds) == (1, 0) else \
+            f"last {history} goals, {rounds} DAgger rounds"
+        return {"kind": "teacher", "method": f"omni-depth teacher ({margs['encoder']}, no LSTM; {recipe})",
+                "modality": "depth", "view": "omni", "kd": "-", "encoder": margs["encoder"], "goal_history": history,
+                "dagger_rounds": rounds, "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
+                "validation": metrics.get("validation"), "probe": metrics.get("probe"), "parameters": params,
+                "encoder_parameters": enc_params, "paper_row": None}
     a = ckpt["args"]
     kd, augment = a["kd"], a.get("augment", "none")
     encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if a.get("pretrained") else "frozen-random"
@@ -550,6 +559,20 @@ if __name__ == "__main__":
                                            train_data, splits, args.alignment_episodes, args.alignment_groups, args.seed,
                                            camera["max_depth"])
         print(f"[eval] z2-vs-z1 alignment on three splits: {time.time() - t0:.0f} s")
+    probe = {}
+    if models and args.probe_tuples > 0 and args.backend == "torch":  # what each embedding knows (common/probe.py)
+        t0 = time.time()
+        picks = {"train": probe_picks(train_data, args.probe_tuples), "test": probe_picks(test_data, args.probe_tuples // 2)}
+        features = {"train": {}, "test": {}}
+        for split, data in (("train", train_data), ("test", test_data)):
+            for name, model in models.items():
+                if name == "teacher":
+                    f = teacher_features(model, data, picks[split], camera["max_depth"])
+                    features[split]["teacher z1"], features[split]["goal only"] = f["z1"], f["goal only"]
+                else:
+                    features[split][f"{name} z2"] = student_features(model, data, picks[split], camera["max_depth"])
+        probe = probe_embeddings(features["train"], features["test"], train_data, test_data, picks["train"], picks["test"])
+        print(f"[eval] linear probe of {len(probe)} embeddings: {time.time() - t0:.0f} s")
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"
                     and m.encoder.out_dim > 0}
     if rgb_students and args.attention_samples > 0 and args.backend == "torch":
@@ -561,7 +584,7 @@ if __name__ == "__main__":
                "episodes_per_scene": args.episodes_per_scene, "appearance_seed_ranges": APPEARANCE_SEED_RANGES,
                "scenes": {**scenes, "all": all_scenes}, "policies": described, "distillation_effect": effect,
                "paired": paired, "paired_with_without_kd": matched, "embedding_similarity": similarity,
-               "retrieval": retrieval, "alignment_with_teacher": alignment, "figures": figures,
+               "retrieval": retrieval, "alignment_with_teacher": alignment, "probe": probe, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
                                       "paper": p["paper_row"]} for n, p in described.items()],
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],

@@ -9,7 +9,7 @@ Writes: runs/NAME/export/<name>_window[_fp16].onnx   the whole policy: frames (1
                                                      goals (1, T, 2) -> action (1, 3), z (1, z_dim)
         export/<name>_encoder[_fp16].onnx  the streaming form's per-step part: frame (1, C, H, V*W) -> (1, V*D)
         export/<name>_head[_fp16].onnx     its LSTM + MLPs: frame_embeddings (1, T, V*D), goals (1, T, 2)
-        export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goal (1, 2) -> action, z1
+        export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goals (1, K, 2) -> action, z1
         export/latency.json, export/REPORT.md (parity and latency tables)
 Next:   python evaluate.py --run-dir runs/NAME --backend onnx   (the closed loop through ONNX Runtime)
 
@@ -38,12 +38,12 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from common.cli import args_table, parse_args
+from common.cli import args_table, parse_args, user_error
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import ort_session
 from common.student import dataset_windows, load_student
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
+from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 
 MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17
 
@@ -250,10 +250,13 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
 
 
 def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float, latency_rows: list) -> dict:
-    teacher = load_teacher(path)
+    try:
+        teacher = load_teacher(path)  # an old goal input is named, not a shape mismatch
+    except ValueError as exc:
+        user_error(str(exc))
     picks = np.linspace(0, len(test) - 1, args.parity_samples).round().astype(int)
     depth = preprocess_omni_depth(np.stack([test.omni_depth(int(i)) for i in picks]), max_depth)  # (N, 1, H, 4W)
-    goal = preprocess_goal(test.goal_local[picks])  # (N, 2)
+    goal = teacher_goals(test.goal_local, test.tuple_episode_start, picks, teacher.goal_history)  # (N, K, 2)
     with torch.no_grad():
         torch_action = teacher(depth, goal)[0].numpy()
     parity = {}
@@ -261,12 +264,12 @@ def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, 
         for precision, bound in (("fp32", args.fp32_tolerance), ("fp16", args.fp16_tolerance)):
             final = out_dir / f"teacher{'' if precision == 'fp32' else '_fp16'}.onnx"
             tmp[final] = export(teacher if precision == "fp32" else HalfPrecision(teacher), (depth[:1], goal[:1]),
-                                ["omni_depth", "goal"], ["action", "z"], final, args.opset)
+                                ["omni_depth", "goals"], ["action", "z"], final, args.opset)
             session = ort_session(tmp[final], args.threads)
-            onnx_action = run_all(session, [{"omni_depth": depth[i:i + 1].numpy(), "goal": goal[i:i + 1].numpy()}
+            onnx_action = run_all(session, [{"omni_depth": depth[i:i + 1].numpy(), "goals": goal[i:i + 1].numpy()}
                                             for i in range(len(picks))])
             parity[precision] = check_parity(f"teacher {precision}", onnx_action, torch_action, bound)
-    feeds = {"omni_depth": depth[:1].numpy(), "goal": goal[:1].numpy()}
+    feeds = {"omni_depth": depth[:1].numpy(), "goals": goal[:1].numpy()}
     with torch.no_grad():
         latency_rows.append({"policy": "teacher", "form": "window", "backend": "torch eager", "precision": "fp32",
                              **timing(lambda: teacher(depth[:1], goal[:1]), args.latency_runs, args.warmup_runs)})

@@ -22,7 +22,7 @@ from common.geometry import make_layout
 from common.io import atomic_write_bytes
 from common.scenes import TRAIN_SCENES
 from common.student import StudentPolicy, dataset_windows, preprocess_frames, select_views
-from common.teacher import preprocess_goal, preprocess_omni_depth, split_quads
+from common.teacher import preprocess_goal, preprocess_omni_depth, split_quads, teacher_goals
 from common.world import CameraModel, World, to_omni
 
 
@@ -58,7 +58,8 @@ def trajectory_embeddings(policies: dict, trajectories: list[dict], scenes: list
         for name, model in policies.items():
             if name == "teacher":
                 omni = preprocess_omni_depth(np.stack([to_omni(d) for d in depth]), max_depth)  # (P, 1, H, 4W)
-                z = model.embed(omni, preprocess_goal(goal))
+                windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.goal_history)
+                z = model.embed(omni, preprocess_goal(goal[windows].reshape(-1, 2)).reshape(len(goal), -1, 2))
                 image = model.encoder(split_quads(omni)).reshape(len(goal), -1)  # (P, 4D)
             else:
                 windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.window)  # (P, T)
@@ -199,7 +200,7 @@ def alignment_with_teacher(students: dict, teacher, train_data: EpisodeDataset, 
     groups_train = dataset_groups(train_data, episodes_per_group, groups, seed)
     idx = np.concatenate(groups_train)
     z1 = teacher.embed(preprocess_omni_depth(np.stack([train_data.omni_depth(int(i)) for i in idx]), max_depth),
-                       preprocess_goal(train_data.goal_local[idx]))  # (N, z)
+                       teacher_goals(train_data.goal_local, train_data.tuple_episode_start, idx, teacher.goal_history))
     local = [np.arange(k * episodes_per_group, (k + 1) * episodes_per_group) for k in range(groups)]
     for name, model in students.items():
         z2 = model(*dataset_windows(train_data, idx, model.modality, model.view, model.window, max_depth))[1]

@@ -147,6 +147,30 @@ def write_report(results: dict, path: Path) -> str:
         for name, a in results["alignment_with_teacher"].items():
             lines.append(f"| {pol[name]['method']} | " + " | ".join(f"{a[k]['cosine']:.3f}" for k in splits) + " | "
                          + " | ".join(f"{100 * a[k]['top1']:.0f}%" for k in splits) + " |")
+    teacher = next((p for p in pol.values() if p["kind"] == "teacher" and p.get("validation")), None)
+    if teacher:
+        v = teacher["validation"]
+        lines += ["", "## The teacher on validation layouts (train_teacher.py)", "",
+                  f"{teacher['method']}: {v['episodes']} closed-loop episodes on validation layouts (seeds "
+                  f"{v['layout_seeds'][0]}+, the range recipes are chosen on), SR by goal mode and density band.", "",
+                  "| group | episodes | SR | collisions | timeouts | action error on its own path |", "|-|-|-|-|-|-|"]
+        groups = {"all": v, **{f"goal {k}": g for k, g in v["by_goal_mode"].items()},
+                  **{f"density {k}": g for k, g in v["by_density"].items()}}
+        for label, g in groups.items():
+            if g["n"]:
+                lines.append(f"| {label} | {g['n']} | {100 * g['success_rate']:.0f}% | {100 * g['collision_rate']:.0f}% | "
+                             f"{100 * g['timeout_rate']:.0f}% | {fmt(g['action_error'], 4)} |")
+    if results.get("probe"):
+        first = next(iter(results["probe"].values()))
+        lines += ["", "## What each embedding knows about the surroundings: a linear probe (common/probe.py)", "",
+                  f"Ridge regression from the embedding to what a view all around the robot shows (the free distance "
+                  f"along each camera's axis, the nearest obstacle's or wall's bearing and distance), fitted on "
+                  f"{first['train_tuples']} recorded training tuples, R^2 on {first['test_tuples']} test-split tuples "
+                  f"(other layouts, held-out appearances). 'goal only' is the teacher's goal MLP alone (a blind "
+                  f"reference).", "",
+                  "| embedding | dim | R^2 mean | " + " | ".join(first["r2"]) + " |", "|-|-|-|" + "-|" * len(first["r2"])]
+        for name, r in results["probe"].items():
+            lines.append(f"| {name} | {r['dim']} | {r['r2_mean']:.2f} | " + " | ".join(f"{v:.2f}" for v in r["r2"].values()) + " |")
     lines += ["", "## Figures", ""]
     for title, file in results["figures"].items():
         lines += [f"### {title}", "", f"![{title}]({file})", ""]

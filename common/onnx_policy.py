@@ -4,7 +4,8 @@ the files; evaluate.py --backend onnx and the export's closed-loop check drive t
 The student runs in its streaming form: per control step one pass of `<name>_encoder[_fp16].onnx`
 on the newest preprocessed frame (1, C, H, V*W) -> (1, V*D), then `<name>_head[_fp16].onnx` on the
 cached embeddings and goals of the last T steps (1, T, V*D), (1, T, 2) -> action (1, 3), z2. The
-teacher is one model, `teacher[_fp16].onnx`: omni depth (1, 1, H, 4W), goal (1, 2) -> action, z1.
+teacher is one model, `teacher[_fp16].onnx`: omni depth (1, 1, H, 4W), its last K goals (1, K, 2) ->
+action, z1, driven by `common.teacher.TeacherStream`, which keeps the goal history.
 Inputs and outputs are float32 in every precision; preprocessing is `common.student` /
 `common.teacher`'s, in numpy/torch on the robot side.
 """
@@ -15,8 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from common.student import StreamingWindow
-from common.teacher import preprocess_goal, preprocess_omni_depth
-from common.world import to_omni
+from common.teacher import TeacherStream
 
 
 def ort_session(path, threads: int = 1, providers=None):
@@ -53,12 +53,22 @@ class OnnxStudentPolicy(StreamingWindow):
         return self.head_session.run(["action"], {"frame_embeddings": frame_embeddings, "goals": goals})[0]
 
 
-class OnnxTeacherPolicy:
-    def __init__(self, export_dir, max_depth: float, precision: str = "fp32", threads: int = 1):
-        self.session = ort_session(Path(export_dir) / f"teacher{suffix(precision)}.onnx", threads)
-        self.max_depth = max_depth
+class OnnxTeacherPolicy(TeacherStream):
+    """The exported teacher, same interface as common.teacher.TorchTeacherStream:
+    reset(); act(rgb, depth, goal_local) -> (3,). `goal_history` is the checkpoint's K; an ONNX file
+    exported for another goal input is refused by name."""
 
-    def act(self, depth: np.ndarray, goal_local) -> np.ndarray:
-        omni = preprocess_omni_depth(to_omni(depth), self.max_depth).numpy()  # (1, 1, H, 4W)
-        action = self.session.run(None, {"omni_depth": omni, "goal": preprocess_goal(goal_local).numpy()})[0]
-        return action[0].astype(np.float32)
+    def __init__(self, export_dir, max_depth: float, goal_history: int, precision: str = "fp32", threads: int = 1):
+        path = Path(export_dir) / f"teacher{suffix(precision)}.onnx"
+        self.session = ort_session(path, threads)
+        goal_shape = next(i.shape for i in self.session.get_inputs() if i.name in ("goals", "goal"))
+        exported = goal_shape[1] if len(goal_shape) == 3 else None
+        if exported != goal_history:
+            raise ValueError(f"{path} takes goals {goal_shape} (" + (f"the last {exported} goals" if exported else
+                             "one goal position: exported before goal_history existed") + f"), but teacher.pt takes the "
+                             f"last {goal_history} goals (1, {goal_history}, 2); re-export it (python export_onnx.py "
+                             f"--run-dir {Path(export_dir).parent})")
+        super().__init__(goal_history, max_depth)
+
+    def run(self, omni: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        return self.session.run(["action"], {"omni_depth": omni, "goals": goals})[0][0]

@@ -16,7 +16,7 @@ from common.dataset import EpisodeDataset
 from common.env import NavEnv
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy, ort_session
 from common.student import WindowPolicy, load_student
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth
+from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 from common.world import CameraModel, to_omni
 from export_onnx import student_samples
 
@@ -32,8 +32,8 @@ def run(script, run_dir, *extra):
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("export") / "run"
-    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]), ("train_teacher.py", []),
-                          ("train_student.py", ["--dagger-rounds", "0"]), ("export_onnx.py", ["--policies", NAME, "teacher"])):
+    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]),
+                          ("train_teacher.py", ["--goal-history", "3"]), ("train_student.py", ["--dagger-rounds", "0"]), ("export_onnx.py", ["--policies", NAME, "teacher"])):
         out = run(script, run_dir, *extra)
         assert out.returncode == 0, out.stderr[-3000:]
     return run_dir
@@ -43,7 +43,7 @@ def test_files_pass_the_checker_with_named_inputs(run_dir):
     expected = {f"{NAME}_{form}{p}.onnx": names for form, names in
                 (("window", ["frames", "goals"]), ("encoder", ["frame"]), ("head", ["frame_embeddings", "goals"]))
                 for p in ("", "_fp16")}
-    expected.update({f"teacher{p}.onnx": ["omni_depth", "goal"] for p in ("", "_fp16")})
+    expected.update({f"teacher{p}.onnx": ["omni_depth", "goals"] for p in ("", "_fp16")})
     for file, inputs in expected.items():
         model = onnx.load(run_dir / "export" / file)
         onnx.checker.check_model(model, full_check=True)
@@ -67,12 +67,16 @@ def test_parity_against_torch_on_real_samples(run_dir):
         assert np.abs(actions - reference).max() <= bound, file
     teacher = load_teacher(run_dir / "teacher.pt")
     for precision, bound in (("fp32", 1e-4), ("fp16", 1e-2)):
-        onnx_teacher = OnnxTeacherPolicy(run_dir / "export", 6.0, precision)
-        for i in (0, len(test) // 2, len(test) - 1):
-            _, depth = test.views(i)
+        onnx_teacher = OnnxTeacherPolicy(run_dir / "export", 6.0, teacher.goal_history, precision)
+        onnx_teacher.reset()  # driven along the first episode: its goal history fills as on a robot
+        for i in range(min(8, test.episodes[0]["info"]["length"])):
+            rgb, depth = test.views(i)
+            goals = teacher_goals(test.goal_local, test.tuple_episode_start, [i], teacher.goal_history)
             with torch.no_grad():
-                expected = teacher(preprocess_omni_depth(to_omni(depth), 6.0), preprocess_goal(test.goal_local[i]))[0][0]
-            assert np.abs(onnx_teacher.act(depth, test.goal_local[i]) - expected.numpy()).max() <= bound
+                expected = teacher(preprocess_omni_depth(to_omni(depth), 6.0), goals)[0][0]
+            assert np.abs(onnx_teacher.act(rgb, depth, test.goal_local[i]) - expected.numpy()).max() <= bound
+    with pytest.raises(ValueError, match="re-export"):
+        OnnxTeacherPolicy(run_dir / "export", 6.0, teacher.goal_history + 1)
     report = json.loads((run_dir / "export" / "latency.json").read_text())
     parity = report["policies"][NAME]["parity"]
     assert parity["window_fp32"]["max_abs_diff"] <= 1e-4 and parity["window_fp16"]["max_abs_diff"] <= 1e-2

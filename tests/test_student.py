@@ -17,7 +17,8 @@ from common.env import NavEnv, expert_state, step_pose
 from common.expert import PlannerExpert
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
 from common.world import CameraModel
-from train_student import augment_color, dagger_episode_options, dagger_rollout, info_nce, lambda_con_at, near_pairs
+from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
+from train_student import augment_color, info_nce, lambda_con_at, near_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -139,9 +140,9 @@ def test_dagger_labels_are_the_experts_actions_at_the_visited_states():
     camera = CameraModel(32, 16)
     env = NavEnv(obs_mode="images", camera=camera, max_steps=25)
     policy = WindowPolicy(StudentPolicy("rgb", "single", z_dim=16, goal_dim=8, hidden=16, window=3), camera.max_depth)
-    arrays, result = dagger_rollout(env, PlannerExpert(), policy, dagger_episode_options(0, 1), beta=0.3, seed=7)
+    arrays, result = dagger_rollout(env, PlannerExpert(), policy, dagger_episode_options(STUDENT_SEED_BASE, 0, 1), beta=0.3, seed=7)
     env.close()
-    assert result["steps"] == len(arrays["action"]) and 0 < result["student_steps"] < result["steps"]
+    assert result["steps"] == len(arrays["action"]) and 0 < result["policy_steps"] < result["steps"]
     reference = PlannerExpert()  # a fresh expert, asked again at every recorded pose
     layout = env.layout
     reference.reset(layout)
@@ -153,7 +154,7 @@ def test_dagger_labels_are_the_experts_actions_at_the_visited_states():
         if t + 1 < result["steps"]:  # the visited states follow the executed (mixed) actions (stored as float32)
             np.testing.assert_allclose(arrays["pose"][t + 1], step_pose(pose, arrays["executed_action"][t], 0.1), atol=1e-4)
     student_driven = np.any(np.abs(arrays["executed_action"] - arrays["action"]) > 1e-6, axis=1)
-    assert student_driven.sum() == result["student_steps"]
+    assert student_driven.sum() == result["policy_steps"]
 
 
 # ------------------------------------------------------------------------------------------------

@@ -8,10 +8,16 @@ import numpy as np
 import pytest
 import torch
 
+from common.dagger import TEACHER_SEED_BASE, dagger_episode_options, dagger_rollout
+from common.dataset import EpisodeDataset
 from common.encoders import ENCODERS, make_encoder, resnet18, resnet50
-from common.teacher import (TeacherPolicy, join_quads, load_teacher, preprocess_goal, preprocess_omni_depth,
-                            split_quads)
-from common.world import split_omni
+from common.env import NavEnv, step_pose
+from common.expert import PlannerExpert
+from common.geometry import GoalMotion, Layout
+from common.probe import TARGETS, probe_targets, r2_scores, ridge_fit
+from common.teacher import (TeacherPolicy, TeacherStream, TorchTeacherStream, join_quads, load_teacher, preprocess_goal,
+                            preprocess_omni_depth, split_quads, teacher_goals)
+from common.world import CameraModel, split_omni
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,11 +91,11 @@ def test_checkpoint_round_trip_reproduces_outputs_exactly(tmp_path):
     args = Args(z_dim=48, goal_dim=8, hidden=16)
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden)
     optimizer = torch.optim.Adam(model.parameters())
-    model(torch.rand(4, 1, 16, 64), torch.randn(4, 2))  # a training-mode pass moves the BN statistics
+    model(torch.rand(4, 1, 16, 64), torch.randn(4, 1, 2))  # a training-mode pass moves the BN statistics
     model.eval()
-    save_teacher(tmp_path / "teacher.pt", model, optimizer, args, {"image_width": 16}, 0, {})
+    save_teacher(tmp_path / "teacher.pt", model, optimizer, args, {"image_width": 16}, {"epochs_done": 1}, {})
     loaded = load_teacher(tmp_path / "teacher.pt")
-    depth, goal = torch.rand(3, 1, 16, 64), torch.randn(3, 2)
+    depth, goal = torch.rand(3, 1, 16, 64), torch.randn(3, 1, 2)
     with torch.no_grad():
         (a1, z1), (a2, z2) = model(depth, goal), loaded(depth, goal)
     torch.testing.assert_close(a1, a2, rtol=0, atol=0)
@@ -99,7 +105,7 @@ def test_checkpoint_round_trip_reproduces_outputs_exactly(tmp_path):
 def test_teacher_overfits_a_tiny_batch():
     torch.manual_seed(0)
     model = TeacherPolicy("small_cnn", z_dim=32, goal_dim=8, hidden=32)
-    depth, goal, action = torch.rand(8, 1, 16, 64), torch.randn(8, 2), torch.rand(8, 3) * 1.6 - 0.8
+    depth, goal, action = torch.rand(8, 1, 16, 64), torch.randn(8, 1, 2), torch.rand(8, 3) * 1.6 - 0.8
     optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
     first = None
     for _ in range(150):
@@ -131,12 +137,124 @@ def test_cli_trains_resumes_and_round_trips(run_dir):
     metrics = json.loads((run_dir / "teacher_metrics.json").read_text())
     assert metrics["ae_train"] >= 0 and metrics["ae_test"] >= 0 and len(metrics["history"]) == 2
     teacher = load_teacher(run_dir / "teacher.pt")
-    action, z = teacher(torch.rand(3, 1, 16, 128), torch.randn(3, 2))
+    action, z = teacher(torch.rand(3, 1, 16, 128), torch.randn(3, teacher.goal_history, 2))
     assert action.shape == (3, 3) and z.shape == (3, 64)
     out = train(run_dir, "--resume", "--epochs", "3")  # one more epoch after the two done
     assert out.returncode == 0, out.stderr[-2000:]
     history = json.loads((run_dir / "teacher_metrics.json").read_text())["history"]
-    assert [row["epoch"] for row in history] == [0, 1, 2]
+    assert [row["phase"] for row in history] == ["epoch 0", "epoch 1", "epoch 2"]
+
+
+def test_cli_goal_history_dagger_validation_and_probe(run_dir, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "data").symlink_to(run_dir / "data")
+    out = train(run, "--goal-history", "3", "--dagger-rounds", "2", "--dagger-episodes", "2", "--validation-episodes", "4",
+                "--probe-tuples", "40")
+    assert out.returncode == 0, out.stderr[-2000:]
+    metrics = json.loads((run / "teacher_metrics.json").read_text())
+    assert load_teacher(run / "teacher.pt").goal_history == 3 and metrics["goal_history"] == 3
+    assert [d["round"] for d in metrics["dagger"]] == [0, 1] and [d["beta"] for d in metrics["dagger"]] == [0.5, 0.25]
+    rounds = [EpisodeDataset(run / "dagger" / "teacher" / f"round_{k}") for k in range(2)]
+    assert [sum(d["tuples_added"] for d in metrics["dagger"][:k + 1]) for k in range(2)] == \
+        [sum(len(r) for r in rounds[:k + 1]) for k in range(2)]
+    assert metrics["dagger"][1]["aggregate_tuples"] == len(EpisodeDataset(run / "data" / "train")) + sum(map(len, rounds))
+    v = metrics["validation"]
+    assert v["episodes"] == 4 and v["by_goal_mode"]["static"]["n"] == v["by_goal_mode"]["circle"]["n"] == 2
+    assert sum(b["n"] for b in v["by_density"].values()) == 4
+    assert abs(v["success_rate"] + v["collision_rate"] + v["timeout_rate"] - 1) < 1e-9
+    assert set(metrics["probe"]) == {"z1", "goal only"} and set(metrics["probe"]["z1"]["r2"]) == set(TARGETS)
+    assert json.loads((run / "config_train_teacher.json").read_text())["goal_history"] == 3
+    out = train(run, "--resume", "--goal-history", "2")
+    assert out.returncode == 2 and "goal_history = 3 there, 2 asked" in out.stderr and "Traceback" not in out.stderr
+    out = train(run, "--goal-history", "0")
+    assert out.returncode == 2 and "--goal-history 0" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_a_teacher_with_the_old_goal_input_is_refused_by_name(run_dir, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "data").symlink_to(run_dir / "data")
+    assert train(run, "--validation-episodes", "0", "--probe-tuples", "0").returncode == 0
+    ckpt = torch.load(run / "teacher.pt", weights_only=True)
+    del ckpt["model_args"]["goal_history"]  # as written before the goal history existed
+    torch.save(ckpt, run / "teacher.pt")
+    with pytest.raises(ValueError, match=r"old goal input \(one goal position, \(B, 2\).*\(B, K, 2\)"):
+        load_teacher(run / "teacher.pt")
+    for script, extra in (("train_student.py", []), ("evaluate.py", ["--policies", "teacher"])):
+        out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
+                             cwd=ROOT, capture_output=True, text=True)
+        assert out.returncode == 2 and "old goal input" in out.stderr and "Traceback" not in out.stderr, script
+
+
+def test_goal_history_input_matches_a_hand_built_sequence():
+    goal_local = np.arange(20, dtype=np.float32).reshape(10, 2)  # two episodes: tuples 0-3 and 4-9
+    episode_start = np.array([0] * 4 + [4] * 6)
+    g = goal_local / 4.0  # preprocess_goal's scale
+    expected = np.stack([[g[0], g[0], g[0]], [g[0], g[1], g[2]], [g[4], g[4], g[5]], [g[7], g[8], g[9]]])
+    np.testing.assert_allclose(teacher_goals(goal_local, episode_start, [0, 2, 5, 9], 3).numpy(), expected)
+
+    class Recorder(TeacherStream):  # the closed-loop history, step by step, as a robot would build it
+        def run(self, omni, goals):
+            self.seen.append(goals[0].copy())
+            return np.zeros(3)
+    stream = Recorder(3, 6.0)
+    stream.seen = []
+    depth = np.ones((4, 4, 8), np.float32)
+    for episode in (range(0, 4), range(4, 10)):
+        stream.reset()
+        for t in episode:
+            stream.act(None, depth, goal_local[t])
+    np.testing.assert_allclose(np.stack(stream.seen), teacher_goals(goal_local, episode_start, np.arange(10), 3).numpy())
+    with pytest.raises(ValueError, match=r"goals \(B, 3, 2\)"):
+        TeacherPolicy("small_cnn", 16, 8, 16, goal_history=3)(torch.rand(2, 1, 16, 64), torch.rand(2, 2))
+
+
+def test_teacher_dagger_labels_are_the_experts_actions_at_the_visited_states():
+    torch.manual_seed(0)
+    camera = CameraModel(32, 16)
+    env = NavEnv(obs_mode="images", camera=camera, max_steps=25)
+    policy = TorchTeacherStream(TeacherPolicy("small_cnn", 16, 8, 16, goal_history=3), camera.max_depth)
+    arrays, result = dagger_rollout(env, PlannerExpert(), policy, dagger_episode_options(TEACHER_SEED_BASE, 0, 1),
+                                    beta=0.3, seed=7)
+    env.close()
+    assert result["steps"] == len(arrays["action"]) and 0 < result["policy_steps"] < result["steps"]
+    reference = PlannerExpert()  # a fresh expert, asked again at every recorded pose
+    reference.reset(env.layout)
+    for t in range(result["steps"]):
+        pose, goal = arrays["pose"][t], arrays["goal_world"][t]
+        np.testing.assert_allclose(arrays["action"][t], reference.act(arrays["state"][t], pose, goal), atol=1e-6)
+        if t + 1 < result["steps"]:  # the visited states follow the executed (mixed) actions
+            np.testing.assert_allclose(arrays["pose"][t + 1], step_pose(pose, arrays["executed_action"][t], 0.1), atol=1e-4)
+    driven = np.any(np.abs(arrays["executed_action"] - arrays["action"]) > 1e-6, axis=1)
+    assert driven.sum() == result["policy_steps"]
+
+
+def test_ridge_probe_against_least_squares_and_sklearn():
+    from sklearn.linear_model import Ridge
+    from sklearn.metrics import r2_score
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(50, 4)) * [1, 2, 3, 4] + 5
+    y = x @ rng.normal(size=(4, 2)) + rng.normal(size=(50, 2)) * 0.1 + [1, -2]
+    design = np.c_[x, np.ones(50)]  # the unpenalized limit: ordinary least squares with an intercept
+    np.testing.assert_allclose(ridge_fit(x, y, 1e-10)(x), design @ np.linalg.lstsq(design, y, rcond=None)[0], atol=1e-8)
+    xs = (x - x.mean(0)) / (x.std(0) + 1e-8)
+    np.testing.assert_allclose(ridge_fit(x, y, 10.0)(x), Ridge(alpha=10.0).fit(xs, y).predict(xs), atol=1e-8)
+    pred = ridge_fit(x, y, 10.0)(x)
+    np.testing.assert_allclose(r2_scores(y, pred), r2_score(y, pred, multioutput="raw_values"), atol=1e-12)
+
+
+def test_probe_targets_on_a_hand_built_layout():
+    layout = Layout(seed=0, density=0.05, cylinders=np.array([[1.0, 0.0, 0.2, 0.5]]), boxes=np.zeros((0, 6)),
+                    start=np.zeros(3), goal=GoalMotion((-1.0, -1.0)))
+    facing_it, facing_left = probe_targets(layout, [[0.0, 0.0, 0.0], [0.0, 0.0, np.pi / 2]])
+    # free distances front, left, back, right: the cylinder's near side at 0.8 m, the walls at 2 m
+    np.testing.assert_allclose(facing_it[:4], [0.8, 2.0, 2.0, 2.0], atol=1e-9)
+    np.testing.assert_allclose(facing_it[4:], [1.0, 0.0, 0.8], atol=1e-9)  # nearest: straight ahead, 0.8 m
+    np.testing.assert_allclose(facing_left[:4], [2.0, 2.0, 2.0, 0.8], atol=1e-9)  # now on the right
+    np.testing.assert_allclose(facing_left[4:], [0.0, -1.0, 0.8], atol=1e-9)
+    near_wall = probe_targets(layout, [[-1.7, 1.0, 0.0]])[0]  # the west wall (0.3 m) is nearer than the cylinder
+    np.testing.assert_allclose(near_wall[4:], [-1.0, 0.0, 0.3], atol=1e-9)
 
 
 def test_bad_inputs_are_named(run_dir, tmp_path):

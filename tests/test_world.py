@@ -151,9 +151,11 @@ def test_reserved_appearance_ranges():
 
 def test_training_stages_never_draw_held_out_appearances():
     from collect_expert import record_episode_options
-    from train_student import dagger_episode_options
+    from common.dagger import STUDENT_SEED_BASE, TEACHER_SEED_BASE, dagger_episode_options, validation_episode_options
     drawn = {record_episode_options("train", i)["scene"] for i in range(200)}
-    drawn |= {dagger_episode_options(r, i)["scene"] for r in range(3) for i in range(100)}
+    drawn |= {dagger_episode_options(base, r, i)["scene"] for base in (STUDENT_SEED_BASE, TEACHER_SEED_BASE)
+              for r in range(3) for i in range(100)}
+    drawn |= {validation_episode_options(i)["scene"] for i in range(100)}
     assert drawn == set(TRAIN_SCENES)
 
 
