@@ -188,8 +188,11 @@ def test_cli_writes_the_report_with_every_table_and_figure(evaluated):
     report = (eval_dir / "REPORT.md").read_text()
     for heading in ("## The distillation effect", "## Table II", "## Table III", "## Ours against each policy",
                     "## Each distilled RGB student", "## By appearance", "## By goal motion",
-                    "## Embeddings across appearances", "## Student embedding z2", results["provenance"]["commit"]):
+                    "## Embeddings across appearances", "## Student embedding z2", "## The teacher on validation layouts",
+                    "## What each embedding knows", results["provenance"]["commit"]):
         assert heading in report
+    probed = {f"{n} z2" for n in names - {"expert", "teacher"}} | {"teacher z1", "goal only"}
+    assert set(results["probe"]) == probed and all(len(p["r2"]) == 7 for p in results["probe"].values())
     for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png", "distillation_effect.png"):
         assert f"]({figure})" in report and (eval_dir / figure).stat().st_size > 1000
 
