@@ -34,8 +34,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args, user_error
-from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm,
+from common.cli import args_table, check_run_dir, parse_args, user_error
+from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, read_episode_info,
                             remove_stale_temporaries, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
 from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
@@ -283,18 +283,28 @@ _WORKER = {}
 
 def _worker_init(expert_kind: str, expert_path: str, env_kwargs: dict):
     torch.set_num_threads(1)
-    _WORKER["expert"] = make_expert(expert_kind, expert_path)
-    env_kwargs = dict(env_kwargs)
-    camera = env_kwargs.pop("camera", None)  # passed as a dict: plain data crosses the process boundary
-    _WORKER["env"] = NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)
+    try:
+        _WORKER["expert"] = make_expert(expert_kind, expert_path)
+        env_kwargs = dict(env_kwargs)
+        camera = env_kwargs.pop("camera", None)  # passed as a dict: plain data crosses the process boundary
+        _WORKER["env"] = NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)
+    except Exception as exc:  # raised here, the pool would respawn failing workers forever: the first job reports it
+        _WORKER["init_error"] = f"{type(exc).__name__}: {exc}"
+
+
+def _check_worker():
+    if "init_error" in _WORKER:
+        raise RuntimeError(f"a rollout worker could not start: {_WORKER['init_error']}")
 
 
 def _eval_job(job):
+    _check_worker()
     options, noise_seed = job
     return rollout(_WORKER["env"], _WORKER["expert"], options, noise_seed=noise_seed)[0]
 
 
 def _record_job(job):
+    _check_worker()
     split_dir, split, index, noise_std, noise_seed = job
     result, arrays = rollout(_WORKER["env"], _WORKER["expert"], record_episode_options(split, index),
                              noise_std, noise_seed, record=True)
@@ -525,11 +535,16 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         if meta_path.is_file():
             check_meta_compatible(json.loads(meta_path.read_text()), meta, meta_path)
         split_dir.mkdir(parents=True, exist_ok=True)
-        remove_stale_temporaries(split_dir)
+        remove_stale_temporaries(split_dir, shard_index, shard_count)  # this shard's only: others may be writing
+        damaged = []
+        existing = complete_episodes(split_dir, damaged)
+        for folder in damaged:  # a truncated episode.json: the episode is recorded again
+            if int(folder.name.split("_")[1]) % shard_count == shard_index:
+                print(f"[record] {folder / 'episode.json'} is unreadable: recording that episode again")
+                shutil.rmtree(folder)
         atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
         shard_target = math.ceil(target / shard_count)
         noise = args.dart_noise if split == "train" else 0.0
-        existing = complete_episodes(split_dir)
         indices = itertools.count(shard_index, shard_count)
         jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i) for i in indices if i not in existing)
         have, done_indices = 0, []
@@ -542,7 +557,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
                 if have >= shard_target:
                     break
                 if i in existing:
-                    length = json.loads((existing[i] / "episode.json").read_text())["length"]
+                    length = read_episode_info(existing[i])["length"]
                 else:
                     index, length = next(results)
                     assert index == i, (index, i)
@@ -557,7 +572,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         for i, folder in complete_episodes(split_dir).items():
             if i % shard_count == shard_index and i > last:
                 shutil.rmtree(folder)
-        remove_stale_temporaries(split_dir)
+        remove_stale_temporaries(split_dir, shard_index, shard_count)
         atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
         print(f"[record] {split}: {have} tuples in {len(done_indices)} episodes (shard {args.shard}) -> {split_dir}")
 
@@ -565,7 +580,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
 def _counts(split_dir) -> dict:
     episodes = complete_episodes(split_dir)
     return {"episodes": len(episodes),
-            "tuples": sum(json.loads((d / "episode.json").read_text())["length"] for d in episodes.values())}
+            "tuples": sum(read_episode_info(d)["length"] for d in episodes.values())}
 
 
 def check_args(args: Args) -> None:
@@ -579,12 +594,18 @@ def check_args(args: Args) -> None:
     parts = args.shard.split("/")
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
         user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")
+    for flag, value in (("--image-width", args.image_width), ("--image-height", args.image_height),
+                        ("--train-tuples", args.train_tuples), ("--test-tuples", args.test_tuples),
+                        ("--workers", args.workers)):
+        if value < 1:
+            user_error(f"{flag} {value}: must be a positive integer")
 
 
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     check_args(args)
     run_dir = Path(args.run_dir)
+    check_run_dir(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config_collect_expert.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
     print(args_table(args))

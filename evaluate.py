@@ -55,7 +55,7 @@ import torch
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint
-from common.cli import args_table, parse_args, user_error
+from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.env import NavEnv
 from common.expert import make_expert
@@ -206,7 +206,7 @@ def policy_files(run_dir: Path, names) -> dict[str, Path]:
         return {n: p for n, p in found.items() if p.is_file() or n == "expert"}
     missing = [n for n in names if n not in found or not (found[n].is_file() or n == "expert")]
     if missing:
-        raise SystemExit(f"error: no checkpoint for {missing} in {run_dir} (found: "
+        user_error(f"no checkpoint for {missing} in {run_dir} (found: "
                          f"{sorted(n for n, p in found.items() if p.is_file())})")
     return {n: found[n] for n in names}
 
@@ -248,8 +248,9 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
     if name == "expert":
         return {"kind": "expert", "method": f"expert ({expert_kind}, state)", "modality": "state", "view": "-", "kd": "-",
                 "encoder": "-", "ae_train": 0.0, "ae_test": 0.0, "parameters": None, "paper_row": None}
-    ckpt = load_checkpoint(path, name, "train_teacher.py" if name == "teacher" else "train_student.py")
-    check_trained_on(ckpt["dataset"], dataset_fields, CHECKED_FIELDS, str(path), f"the world evaluated here ({meta_path})")
+    with user_errors():  # missing, truncated or trained on other images: one line naming the file
+        ckpt = load_checkpoint(path, name, "train_teacher.py" if name == "teacher" else "train_student.py")
+        check_trained_on(ckpt["dataset"], dataset_fields, CHECKED_FIELDS, str(path), f"the world evaluated here ({meta_path})")
     margs, metrics = ckpt["model_args"], ckpt["metrics"]
     params = sum(v.numel() for k, v in ckpt["model"].items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
     enc_params = sum(v.numel() for k, v in ckpt["model"].items()
@@ -447,11 +448,13 @@ if __name__ == "__main__":
     except ValueError as exc:
         user_error(f"--test-appearance-seeds: {exc}")
     run_dir = Path(args.run_dir)
+    check_run_dir(run_dir)
     eval_dir = run_dir / ("eval" if args.backend == "torch" else "eval_onnx")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.torch_threads)
     meta_path = run_dir / "data" / "train" / "meta.json"
-    train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
+    with user_errors():  # a missing or damaged dataset: one line naming the file
+        train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     meta = train_data.meta
     dataset_fields = {k: meta[k] for k in CHECKED_FIELDS}
     camera = camera_from_meta(meta)

@@ -38,13 +38,15 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from common.cli import args_table, parse_args, user_error
+from common.checkpoint import check_trained_on, load_checkpoint
+from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import ort_session
 from common.student import dataset_windows, load_student
 from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 
+CHECKED_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera")  # checkpoint vs data
 MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17
 
 
@@ -182,9 +184,17 @@ def run_all(session, feeds: list[dict]) -> np.ndarray:
     return np.concatenate([session.run(["action"], f)[0] for f in feeds])
 
 
+def check_matches_data(path: Path, recorded: dict, test: EpisodeDataset) -> None:
+    """A checkpoint trained on other images (size, cameras, schema) than the parity samples: one line."""
+    with user_errors():
+        check_trained_on(recorded, test.meta, CHECKED_FIELDS, str(path), f"the test split {test.split_dir / 'meta.json'}")
+
+
 def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float,
                    latency_rows: list) -> dict:
-    model, ckpt = load_student(path)
+    with user_errors():  # missing or truncated: one line naming the file
+        model, ckpt = load_student(path)
+    check_matches_data(path, ckpt["dataset"], test)
     frames, goals = student_samples(test, model, args.parity_samples, max_depth)  # (N, T, C, H, VW), (N, T, 2)
     n, t = frames.shape[:2]
     with torch.no_grad():
@@ -250,10 +260,9 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
 
 
 def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float, latency_rows: list) -> dict:
-    try:
-        teacher = load_teacher(path)  # an old goal input is named, not a shape mismatch
-    except ValueError as exc:
-        user_error(str(exc))
+    with user_errors():  # missing, truncated, or the old goal input: one line naming the file
+        check_matches_data(path, load_checkpoint(path, "teacher", "train_teacher.py")["dataset"], test)
+        teacher = load_teacher(path)
     picks = np.linspace(0, len(test) - 1, args.parity_samples).round().astype(int)
     depth = preprocess_omni_depth(np.stack([test.omni_depth(int(i)) for i in picks]), max_depth)  # (N, 1, H, 4W)
     goal = teacher_goals(test.goal_local, test.tuple_episode_start, picks, teacher.goal_history)  # (N, K, 2)
@@ -322,13 +331,15 @@ if __name__ == "__main__":
     import onnxruntime as ort
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     if not MIN_OPSET <= args.opset <= onnx.defs.onnx_opset_version():
-        raise SystemExit(f"error: --opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
+        user_error(f"--opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
                          f"{onnx.defs.onnx_opset_version()} (the newest this onnx {onnx.__version__} knows)")
     run_dir = Path(args.run_dir)
+    check_run_dir(run_dir)
+    with user_errors():  # a missing or damaged dataset: one line naming the file
+        test = EpisodeDataset(run_dir / "data" / "test")
     out_dir = run_dir / "export"
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(args.threads)
-    test = EpisodeDataset(run_dir / "data" / "test")
     max_depth = test.meta["camera"]["max_depth_m"]
     names = list(args.policies)
     if args.all:
@@ -339,7 +350,7 @@ if __name__ == "__main__":
     for name in names:
         path = run_dir / f"{name}.pt"
         if not path.is_file():
-            raise SystemExit(f"error: {path} does not exist (train it with train_student.py, or pick --policies "
+            user_error(f"{path} does not exist (train it with train_student.py, or pick --policies "
                              f"from {sorted(p.stem for p in run_dir.glob('*.pt') if not p.stem.endswith('_last'))})")
         print(f"[export] {name}")
         exported[name] = (export_teacher(path, args, test, out_dir, max_depth, latency_rows) if name == "teacher" else

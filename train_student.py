@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args, user_error
+from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
@@ -285,12 +285,12 @@ def check_args(args: Args) -> None:
     for name, value, allowed in (("modality", args.modality, ("rgb", "depth")), ("view", args.view, ("single", "omni")),
                                  ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color"))):
         if value not in allowed:
-            raise SystemExit(f"error: --{name} {value!r} is not one of {allowed}")
+            user_error(f"--{name} {value!r} is not one of {allowed}")
     if args.encoder == "none" and (args.freeze_encoder or args.pretrained):
-        raise SystemExit("error: --encoder none (the blind control) has no encoder to freeze or initialize; "
+        user_error("--encoder none (the blind control) has no encoder to freeze or initialize; "
                          "drop --freeze-encoder / --pretrained")
     if args.window < 1 or args.batch_size < 2:
-        raise SystemExit(f"error: --window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
+        user_error(f"--window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
 
 
 def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path: Path):
@@ -319,10 +319,12 @@ if __name__ == "__main__":
     check_args(args)
     name = args.name or f"{args.modality}_{args.view}_{args.kd}"
     run_dir = Path(args.run_dir)
+    check_run_dir(run_dir)
     dist = init(args.device)
     torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
-    train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
+    with user_errors():  # a missing or damaged dataset: one line naming the file
+        train_data, test_data = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train_data.meta[k] for k in DATASET_FIELDS}
     camera = camera_from_meta(train_data.meta)
     max_depth = camera["max_depth"]
@@ -364,9 +366,10 @@ if __name__ == "__main__":
     progress = {"epochs_done": 0, "rounds_done": 0, "step": 0}
     history, dagger_stats = [], []
     if args.resume:
-        ckpt = load_checkpoint(last_path, "student", "train_student.py")
-        check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
-                         str(run_dir / "data" / "train" / "meta.json"))
+        with user_errors():
+            ckpt = load_checkpoint(last_path, "student", "train_student.py")
+            check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
+                             str(run_dir / "data" / "train" / "meta.json"))
         wanted = {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
                   "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window}  # as save_student records them
         differ = {k: (ckpt["model_args"].get(k), v) for k, v in wanted.items() if ckpt["model_args"].get(k) != v}

@@ -14,8 +14,9 @@ Writes: runs/NAME/config_train_teacher.json, teacher.pt (self-describing: model_
 Next:   python train_student.py --run-dir runs/NAME
 
 Where the cpu preset differs from the paper's teacher (README: Stage 2): the goal input is the last
---goal-history goal positions (the paper: one), and the teacher gets DAgger rounds as the students
-do (the paper: none); both were chosen on closed-loop validation layouts (common/dagger.py).
+5 goal positions (--goal-history; the paper: one), and the teacher gets 4 DAgger rounds of 96
+episodes (the paper: none); both were chosen on closed-loop validation layouts (common/dagger.py).
+The paper preset keeps the paper's teacher.
 
 Action error (AE), the project's one definition: the mean squared error between the policy's and
 the expert's normalized actions, averaged over the three components and all samples of a split.
@@ -34,7 +35,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, parse_args, user_error
+from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
 from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
@@ -102,10 +103,14 @@ class Args:
 
 
 PRESETS = {
-    "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, dagger_episodes=2,
-                  dagger_steps=4, dagger_max_steps=20, validation_episodes=2, probe_tuples=40),
-    "cpu": dict(z_dim=256, epochs=3),  # matches the cpu student, whose LSTM at z = 1024 costs more than its encoder; paper: 1024
-    "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto"),
+    "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, goal_history=3,
+                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, validation_episodes=2,
+                  probe_tuples=40),
+    # z1 = 256 matches the cpu student, whose LSTM at z = 1024 costs more than its encoder (paper: 1024). The goal
+    # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation).
+    "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96),
+    "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
+                  goal_history=1, dagger_rounds=0),  # the paper's teacher: one goal position, no DAgger
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 
@@ -180,10 +185,12 @@ if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     check_args(args)
     run_dir = Path(args.run_dir)
+    check_run_dir(run_dir)
     dist = init(args.device)
     torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
-    train, test = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
+    with user_errors():  # a missing or damaged dataset: one line naming the file
+        train, test = EpisodeDataset(run_dir / "data" / "train"), EpisodeDataset(run_dir / "data" / "test")
     dataset_fields = {k: train.meta[k] for k in DATASET_FIELDS}
     camera = camera_from_meta(train.meta)
     max_depth = camera["max_depth"]
@@ -199,9 +206,10 @@ if __name__ == "__main__":
     progress, history, dagger_stats = {"epochs_done": 0, "rounds_done": 0}, [], []
     last_path, dagger_root = run_dir / "teacher_last.pt", run_dir / "dagger" / "teacher"
     if args.resume:
-        ckpt = load_checkpoint(last_path, "teacher", "train_teacher.py")
-        check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
-                         str(run_dir / "data" / "train" / "meta.json"))
+        with user_errors():
+            ckpt = load_checkpoint(last_path, "teacher", "train_teacher.py")
+            check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
+                             str(run_dir / "data" / "train" / "meta.json"))
         differ = {k: (ckpt["model_args"].get(k), v) for k, v in model_args(args).items() if ckpt["model_args"].get(k) != v}
         if differ:
             user_error(f"--resume: {last_path} holds another network: " + ", ".join(

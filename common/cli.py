@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import json
 import textwrap
 import typing
+from pathlib import Path
 
 
 def _flag(name: str) -> str:
@@ -76,5 +78,22 @@ def user_error(message: str):
     """A user error (a bad flag value, a missing or mismatched file): one line on stderr, exit 2,
     no traceback. `message` names the value and what is allowed."""
     import sys
-    print(f"error: {message}", file=sys.stderr)
+    print("error: " + " ".join(str(message).split()), file=sys.stderr)  # one line, whatever the message held
     raise SystemExit(2)
+
+
+@contextlib.contextmanager
+def user_errors():
+    """Inside: a missing, truncated or mismatched input file (FileNotFoundError, NotADirectoryError,
+    ValueError from the readers, which name the file and what was expected) is a user error: one
+    line, exit 2, no traceback. Wrap only the reading of inputs, never training code."""
+    try:
+        yield
+    except (FileNotFoundError, NotADirectoryError, ValueError) as exc:
+        user_error(str(exc))
+
+
+def check_run_dir(path) -> None:
+    """--run-dir must name a directory (or nothing yet, for a stage that creates it)."""
+    if Path(path).exists() and not Path(path).is_dir():
+        user_error(f"--run-dir {path} is a file, not a directory: name a run directory (e.g. runs/cpu)")

@@ -89,12 +89,21 @@ _WORKER = {}
 
 def _worker_init(kind: str, checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int):
     torch.set_num_threads(1)
-    _WORKER["policy"] = load_driving_policy(kind, checkpoint, camera["max_depth"])
-    _WORKER["expert"] = make_expert(expert_kind, expert_path)
-    _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
+    try:
+        _WORKER["policy"] = load_driving_policy(kind, checkpoint, camera["max_depth"])
+        _WORKER["expert"] = make_expert(expert_kind, expert_path)
+        _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
+    except Exception as exc:  # raised here, the pool would respawn failing workers forever: the first job reports it
+        _WORKER["init_error"] = f"{type(exc).__name__}: {exc}"
+
+
+def _check_worker():
+    if "init_error" in _WORKER:
+        raise RuntimeError(f"a rollout worker could not start: {_WORKER['init_error']}")
 
 
 def _job(job):
+    _check_worker()
     round_dir, seed_base, round_index, index, beta, seed = job
     arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"],
                                     dagger_episode_options(seed_base, round_index, index), beta, seed)
@@ -143,6 +152,7 @@ def validation_episode_options(index: int) -> dict:
 
 
 def _validation_job(index: int) -> dict:
+    _check_worker()
     options = validation_episode_options(index)
     arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"], options, 0.0, index)
     own = arrays["executed_action"]  # beta = 0: the policy's own actions

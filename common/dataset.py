@@ -97,21 +97,46 @@ def write_episode(split_dir, index: int, arrays: dict, info: dict) -> Path:
     return final
 
 
-def complete_episodes(split_dir) -> dict[int, Path]:
-    """{index: folder} of every whole episode (hidden temporary folders are ignored)."""
+def read_episode_info(folder) -> dict:
+    """An episode's episode.json, or a ValueError naming the file (truncated, not JSON, no length)."""
+    path = Path(folder) / "episode.json"
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"episode metadata {path} is unreadable or truncated ({exc}); re-run collect_expert.py "
+                         f"with the same flags to record that episode again") from exc
+    if not isinstance(info, dict) or not isinstance(info.get("length"), int):
+        raise ValueError(f"episode metadata {path} holds no integer 'length'")
+    return info
+
+
+def complete_episodes(split_dir, damaged: list | None = None) -> dict[int, Path]:
+    """{index: folder} of every whole episode (hidden temporary folders are ignored). An episode whose
+    episode.json cannot be read is not whole: it is left out, and appended to `damaged` if given
+    (collection records it again)."""
     split_dir = Path(split_dir)
     if not split_dir.is_dir():
         return {}
     found = {}
     for d in split_dir.iterdir():
         if d.is_dir() and d.name.startswith("episode_") and (d / "episode.json").is_file():
+            try:
+                read_episode_info(d)
+            except ValueError:
+                if damaged is not None:
+                    damaged.append(d)
+                continue
             found[int(d.name.split("_")[1])] = d
     return dict(sorted(found.items()))
 
 
-def remove_stale_temporaries(split_dir) -> None:
-    for d in Path(split_dir).glob(".tmp_episode_*"):
-        shutil.rmtree(d, ignore_errors=True)
+def remove_stale_temporaries(split_dir, shard_index: int = 0, shard_count: int = 1) -> None:
+    """Remove the temporary folders an interrupted writer left, of this shard's episodes only
+    (index % shard_count == shard_index): shards recording at the same time keep theirs."""
+    for d in Path(split_dir).glob(".tmp_episode_*"):  # .tmp_episode_<index>_<pid> (write_episode)
+        index = d.name[len(".tmp_episode_"):].split("_")[0]
+        if not index.isdigit() or int(index) % shard_count == shard_index:
+            shutil.rmtree(d, ignore_errors=True)
 
 
 def check_meta_compatible(existing: dict, wanted: dict, path) -> None:
@@ -151,8 +176,12 @@ class EpisodeDataset:
         h, w = self.meta["image_height"], self.meta["image_width"]
         state_dim = sum(n for _, n in self.meta["state_layout"])
         self.episodes, labels = [], {k: [] for k in ("pose", "goal_local", "action", "state")}
-        for index, folder in complete_episodes(split_dir).items():
-            info = json.loads((folder / "episode.json").read_text())
+        damaged = []
+        episodes = complete_episodes(split_dir, damaged)
+        if damaged:
+            read_episode_info(damaged[0])  # raises, naming the file
+        for index, folder in episodes.items():
+            info = read_episode_info(folder)
             length = info["length"]
             arrays = {}
             for name, (dtype, shape_fn) in EPISODE_ARRAYS.items():

@@ -25,7 +25,27 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import pybullet as p
+
+
+def _import_pybullet_quietly():
+    """pybullet prints 'pybullet build time: ...' on stderr when imported, once per process (15-25
+    times a run with worker processes): import it with stderr pointed at /dev/null (an import error
+    still raises, with its message)."""
+    import os
+    import sys
+    sys.stderr.flush()
+    saved, devnull = os.dup(2), os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        import pybullet
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+    return pybullet
+
+
+p = _import_pybullet_quietly()
 
 from common.geometry import ARENA_HALF, GOAL_MODES, Layout, check_in_arena, make_layout
 from common.io import atomic_write_bytes

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from collect_expert import Args, dataset_meta
-from common.dataset import (DEPTH_SCALE, EpisodeDataset, check_meta_compatible, complete_episodes,
-                            depth_to_mm, write_episode)
+from common.dataset import (DEPTH_SCALE, EpisodeDataset, check_meta_compatible, complete_episodes, depth_to_mm,
+                            remove_stale_temporaries, write_episode)
 from common.env import STATE_DIM
 from common.io import atomic_write_json
 from common.world import split_omni
@@ -80,3 +80,22 @@ def test_meta_mismatch_names_the_field(split_dir):
     (split / "meta.json").write_text(json.dumps({**meta, "schema_version": 99}))
     with pytest.raises(ValueError, match="schema_version 99"):
         EpisodeDataset(split)
+
+
+def test_a_truncated_episode_json_is_named_and_not_counted_whole(split_dir):
+    split, _ = split_dir
+    (split / "episode_000001" / "episode.json").write_text('{"index": 1, "len')  # cut mid-write
+    damaged = []
+    assert sorted(complete_episodes(split, damaged)) == [0, 3] and damaged == [split / "episode_000001"]
+    with pytest.raises(ValueError, match=r"episode_000001/episode.json is unreadable or truncated"):
+        EpisodeDataset(split)
+
+
+def test_shards_remove_only_their_own_temporaries(split_dir):
+    split, _ = split_dir
+    for name in (".tmp_episode_000004_11", ".tmp_episode_000005_12"):
+        (split / name).mkdir()
+    remove_stale_temporaries(split, 0, 2)  # shard 0/2 owns the even episodes
+    assert sorted(p.name for p in split.glob(".tmp_*")) == [".tmp_episode_000005_12"]
+    remove_stale_temporaries(split)  # one shard owns them all
+    assert not list(split.glob(".tmp_*"))

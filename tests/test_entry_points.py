@@ -21,7 +21,8 @@ def test_help_exits_zero_with_a_usage_line(entry):
 
 @pytest.mark.parametrize("flags,needle", [(["--expert", "foo"], "--expert 'foo'"), (["--phases", "foo"], "--phases 'foo'"),
                                           (["--prefill", "foo"], "--prefill 'foo'"), (["--shard", "abc"], "--shard 'abc'"),
-                                          (["--shard", "2/2"], "--shard '2/2'")])
+                                          (["--shard", "2/2"], "--shard '2/2'"), (["--image-width", "0"], "--image-width 0"),
+                                          (["--train-tuples", "0"], "--train-tuples 0")])
 def test_collect_expert_refuses_bad_flags_in_one_line_before_writing(tmp_path, flags, needle):
     run_dir = tmp_path / "run"
     out = subprocess.run([sys.executable, "collect_expert.py", "--preset", "smoke", "--run-dir", str(run_dir), *flags],
@@ -43,3 +44,21 @@ def test_every_flag_of_a_stage_has_help_with_its_default(stage):
     for name in fields:
         assert "--" + name.replace("_", "-") in out.stdout, name
     assert out.stdout.count("(default:") >= len(fields) + 1  # every field and --preset
+
+
+def one_error_line(out) -> str:
+    lines = [line for line in out.stderr.splitlines() if not line.startswith("pybullet build time")]
+    assert out.returncode == 2 and len(lines) == 1 and lines[0].startswith("error: "), out.stderr[-1500:]
+    return lines[0]
+
+
+@pytest.mark.parametrize("stage", ["collect_expert", "train_teacher", "train_student", "evaluate", "export_onnx"])
+def test_a_run_dir_that_is_a_file_or_holds_no_data_is_one_line(stage, tmp_path):
+    (tmp_path / "file").write_text("not a run directory")
+    out = subprocess.run([sys.executable, f"{stage}.py", "--preset", "smoke", "--run-dir", str(tmp_path / "file")],
+                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert "is a file, not a directory" in one_error_line(out)
+    if stage != "collect_expert":  # a reader on an empty run directory names the missing file
+        out = subprocess.run([sys.executable, f"{stage}.py", "--preset", "smoke", "--run-dir", str(tmp_path / "empty")],
+                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert "meta.json" in one_error_line(out)

@@ -269,8 +269,9 @@ def test_bad_inputs_are_named(run_dir, tmp_path):
     ckpt["dataset"]["image_width"] = 999
     torch.save(ckpt, run_dir / "wrong_size.pt")
     out = evaluate(run_dir, "--policies", "wrong_size")
-    assert out.returncode != 0 and "wrong_size.pt" in out.stderr and "999" in out.stderr
-    (run_dir / "wrong_size.pt").write_bytes(b"garbage")
+    assert out.returncode == 2 and "wrong_size.pt" in out.stderr and "999" in out.stderr and "Traceback" not in out.stderr
+    (run_dir / "wrong_size.pt").write_bytes((run_dir / "rgb_single_none.pt").read_bytes()[:5000])  # truncated
     out = evaluate(run_dir, "--policies", "wrong_size")
-    assert out.returncode != 0 and "wrong_size.pt is not a readable torch checkpoint" in out.stderr
+    assert out.returncode == 2 and "wrong_size.pt is not a readable torch checkpoint" in out.stderr
+    assert "Traceback" not in out.stderr
     (run_dir / "wrong_size.pt").unlink()

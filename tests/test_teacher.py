@@ -132,14 +132,14 @@ def train(run, *extra):
 
 
 def test_cli_trains_resumes_and_round_trips(run_dir):
-    out = train(run_dir)
+    out = train(run_dir, "--dagger-rounds", "0")  # offline epochs only: --resume adds one more
     assert out.returncode == 0, out.stderr[-2000:]
     metrics = json.loads((run_dir / "teacher_metrics.json").read_text())
     assert metrics["ae_train"] >= 0 and metrics["ae_test"] >= 0 and len(metrics["history"]) == 2
     teacher = load_teacher(run_dir / "teacher.pt")
     action, z = teacher(torch.rand(3, 1, 16, 128), torch.randn(3, teacher.goal_history, 2))
     assert action.shape == (3, 3) and z.shape == (3, 64)
-    out = train(run_dir, "--resume", "--epochs", "3")  # one more epoch after the two done
+    out = train(run_dir, "--resume", "--epochs", "3", "--dagger-rounds", "0")  # one more epoch after the two done
     assert out.returncode == 0, out.stderr[-2000:]
     history = json.loads((run_dir / "teacher_metrics.json").read_text())["history"]
     assert [row["phase"] for row in history] == ["epoch 0", "epoch 1", "epoch 2"]
