@@ -23,6 +23,7 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,9 +35,9 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_table, check_run_dir, parse_args, user_error
-from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, read_episode_info,
-                            remove_stale_temporaries, write_episode)
+from common.cli import args_summary, check_run_dir, parse_args, user_error
+from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
+                            read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
 from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
                            state_layout_signature)
@@ -148,6 +149,9 @@ class Args:
     """at least this many in the test split (held-out scenes and layouts)"""
     dart_noise: float = 0.2
     """std of Gaussian noise added to executed actions in the training split (DART); labels stay clean"""
+    verify: bool = False
+    """check every recorded episode (files readable, lengths, checksums) and exit: 0 if all are whole, 2
+    naming the damaged ones (a re-run with the same flags records those again)"""
     shard: str = "0/1"
     """'i/N': record only episodes i, i+N, i+2N, ... (and 1/N of the tuples), for N parallel jobs"""
 
@@ -538,9 +542,13 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         remove_stale_temporaries(split_dir, shard_index, shard_count)  # this shard's only: others may be writing
         damaged = []
         existing = complete_episodes(split_dir, damaged)
-        for folder in damaged:  # a truncated episode.json: the episode is recorded again
+        for i, folder in list(existing.items()):  # resume: every kept episode of this shard is checked whole
+            if i % shard_count == shard_index and verify_episode(folder, meta) is not None:
+                damaged.append(folder)
+                del existing[i]
+        for folder in damaged:  # unreadable, truncated or not matching its checksums: recorded again
             if int(folder.name.split("_")[1]) % shard_count == shard_index:
-                print(f"[record] {folder / 'episode.json'} is unreadable: recording that episode again")
+                print(f"[record] {folder} is damaged ({verify_episode(folder, meta)}): recording it again")
                 shutil.rmtree(folder)
         atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
         shard_target = math.ceil(target / shard_count)
@@ -606,9 +614,28 @@ if __name__ == "__main__":
     check_args(args)
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
+    if args.verify:  # read-only: nothing is written
+        problems = []
+        for split in ("train", "test"):
+            split_dir = run_dir / "data" / split
+            try:
+                meta = load_meta(split_dir)
+            except (FileNotFoundError, ValueError) as exc:
+                user_error(str(exc))
+            damaged = []
+            found = complete_episodes(split_dir, damaged)
+            problems += [verify_episode(f, meta) for f in damaged + list(found.values())]
+            print(f"[verify] {split}: {len(found) + len(damaged)} episodes checked")
+        problems = [p for p in problems if p is not None]
+        for problem in problems:
+            print(f"[verify] damaged: {problem}", file=sys.stderr)
+        if problems:
+            user_error(f"{len(problems)} damaged episode(s) in {run_dir / 'data'} (listed above); re-run "
+                       f"collect_expert.py with the same flags to record them again")
+        raise SystemExit(0)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config_collect_expert.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
-    print(args_table(args))
+    print(args_summary(args, PRESETS, "collect_expert"))
     expert_path = run_dir / "expert.pt"
     if "sac" in args.phases and args.expert == "sac":
         if expert_path.is_file() and not args.retrain:

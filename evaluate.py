@@ -55,7 +55,7 @@ import torch
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint
-from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.env import NavEnv
 from common.expert import make_expert
@@ -469,7 +469,7 @@ if __name__ == "__main__":
             if missing:
                 user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
                            f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
-    print(args_table(args))
+    print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
     scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES) + appearances}
     all_scenes = scenes["train"] + scenes["test"]
     keys = {g: [(all_scenes.index(s), s, i) for s in scenes[g] for i in range(args.episodes_per_scene)] for g in scenes}

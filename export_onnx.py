@@ -39,7 +39,7 @@ import torch
 import torch.nn as nn
 
 from common.checkpoint import check_trained_on, load_checkpoint
-from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import ort_session
@@ -345,7 +345,7 @@ if __name__ == "__main__":
     if args.all:
         names = [p.stem for p in sorted(run_dir.glob("*.pt")) if p.stem not in ("expert", "teacher", "expert_training")
                  and not p.stem.endswith("_last")] + ["teacher"]
-    print(args_table(args))
+    print(args_summary(args, PRESETS, "export_onnx", "export/latency.json, key 'config'"))
     latency_rows, exported = [], {}
     for name in names:
         path = run_dir / f"{name}.pt"

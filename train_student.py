@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
@@ -338,7 +338,7 @@ if __name__ == "__main__":
                   f"student's z2 is aligned with the omni depth teacher's z1 (not a row of the paper's tables)")
     if dist.is_main:
         (run_dir / f"config_{name}.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
-        print(args_table(args))
+        print(args_summary(args, PRESETS, name))
 
     # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
     train = load_tuples(train_data, args.modality, args.view)

@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_table, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
@@ -196,7 +196,7 @@ if __name__ == "__main__":
     max_depth = camera["max_depth"]
     if dist.is_main:
         (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
-        print(args_table(args))
+        print(args_summary(args, PRESETS, "train_teacher"))
 
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None, args.goal_history)
     # Two learning rates (paper IV-A): one for the encoder, one for everything after it.

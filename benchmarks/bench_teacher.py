@@ -27,7 +27,7 @@ from common.dataset import EpisodeDataset, depth_to_mm, write_episode  # noqa: E
 from common.env import STATE_DIM  # noqa: E402
 from common.io import atomic_write_json  # noqa: E402
 from common.teacher import TeacherPolicy, split_quads  # noqa: E402
-from train_teacher import batches  # noqa: E402
+from train_teacher import PRESETS as TEACHER_PRESETS, batches  # noqa: E402
 
 
 def synthetic_dataset(root, width, height, episodes=8, length=100):
@@ -64,14 +64,14 @@ def main():
         rng = np.random.default_rng(0)
         for name in args.encoders:
             torch.manual_seed(0)
-            model = TeacherPolicy(name)
+            model = TeacherPolicy(name, goal_history=TEACHER_PRESETS["cpu"]["goal_history"])
             optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
             full, bare, loading = [], [], []
             for _ in range(args.rounds + 1):  # the first round warms up
                 order = rng.permutation(len(data))[:args.steps * args.batch_size]
                 t0, load_s = time.perf_counter(), 0.0
                 kept = []
-                pipeline = batches(data, order, args.batch_size, max_depth)
+                pipeline = batches(data, order, args.batch_size, max_depth, model.goal_history)
                 while True:
                     t_load = time.perf_counter()
                     batch = next(pipeline, None)

@@ -68,10 +68,14 @@ def parse_args(args_cls, presets: dict[str, dict], argv=None, description: str =
     return args_cls(preset=namespace.preset, **{k: v for k, v in values.items() if k != "preset"})
 
 
-def args_table(args) -> str:
-    """The hyperparameters as a two-column markdown table, logged at the start of a stage."""
-    rows = "\n".join(f"|{k}|{json.dumps(v) if not isinstance(v, str) else v}|" for k, v in dataclasses.asdict(args).items())
-    return "|param|value|\n|-|-|\n" + rows
+def args_summary(args, presets: dict[str, dict], stage: str, full: str = "") -> str:
+    """One line for the terminal at a stage's start: the preset and every value that differs from it.
+    `full` names where every value is recorded (default: config_<stage>.json, written on success)."""
+    defaults = {f.name: presets[args.preset].get(f.name, f.default) for f in dataclasses.fields(args)}
+    changed = [f"{_flag(k)} {json.dumps(v) if not isinstance(v, str) else v}" for k, v in dataclasses.asdict(args).items()
+               if k != "preset" and v != defaults[k] and not (isinstance(v, tuple) and list(v) == list(defaults[k]))]
+    return (f"[{stage}] preset {args.preset}" + (f", changed: {' '.join(changed)}" if changed else ", no flags changed")
+            + f" (every value: {full or f'config_{stage}.json, after success'})")
 
 
 def user_error(message: str):

@@ -5,7 +5,8 @@ On disk (schema SCHEMA_VERSION), one folder per split, `runs/NAME/data/{train,te
     meta.json                    schema version, image size, camera model, depth units and max
                                  range, action scaling, state layout, scenes, expert, counts
     episode_000042/              one episode, written whole or not at all
-        episode.json             index, scene, layout seed, goal mode, density, length, outcome
+        episode.json             index, scene, layout seed, goal mode, density, length, outcome,
+                                 and the CRC-32 of every .npy file below (`checksums`)
         pose.npy                 (T, 3) float32   x, y, yaw in the world frame (m, rad)
         goal_local.npy           (T, 2) float32   goal in the robot frame (m)
         goal_world.npy           (T, 2) float32   goal in the world frame (m)
@@ -32,6 +33,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -77,16 +79,28 @@ def depth_to_mm(depth_m: np.ndarray) -> np.ndarray:
     return np.round(np.asarray(depth_m) * DEPTH_SCALE).astype(np.uint16)
 
 
+def file_checksum(path) -> str:
+    """'crc32:<8 hex digits>' of a file's bytes (zlib's CRC-32, read in 1 MiB chunks)."""
+    value = 0
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            value = zlib.crc32(chunk, value)
+    return f"crc32:{value:08x}"
+
+
 def write_episode(split_dir, index: int, arrays: dict, info: dict) -> Path:
-    """Write one episode atomically (temp folder, then rename); returns its folder."""
+    """Write one episode atomically (temp folder, then rename); returns its folder. episode.json
+    records every array file's checksum (`checksums`), which `verify_episode` checks."""
     final = episode_dir(split_dir, index)
     tmp = Path(split_dir) / f".tmp_{final.name}_{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
+        checksums = {}
         for name, (dtype, _) in EPISODE_ARRAYS.items():
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype), allow_pickle=False)
-        atomic_write_json(tmp / "episode.json", info)
+            checksums[f"{name}.npy"] = file_checksum(tmp / f"{name}.npy")
+        atomic_write_json(tmp / "episode.json", {**info, "checksums": checksums})
         for f in tmp.iterdir():  # flush file data before the rename makes the episode visible
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
@@ -139,6 +153,44 @@ def remove_stale_temporaries(split_dir, shard_index: int = 0, shard_count: int =
             shutil.rmtree(d, ignore_errors=True)
 
 
+def array_shapes(meta: dict, length: int) -> dict:
+    """{name: (dtype, shape)} every array file of an episode of `length` steps must have."""
+    h, w = meta["image_height"], meta["image_width"]
+    state_dim = sum(n for _, n in meta["state_layout"])
+    return {name: (dtype, (length, *(shape_fn(h, w) if shape_fn else (state_dim,))))
+            for name, (dtype, shape_fn) in EPISODE_ARRAYS.items()}
+
+
+def load_episode_array(folder, name: str, dtype: str, shape: tuple, mmap: bool = True) -> np.ndarray:
+    """One array file of an episode, checked against the dtype and shape it must have; a ValueError
+    naming the file otherwise (truncated, a garbage header, another shape)."""
+    path = Path(folder) / f"{name}.npy"
+    try:
+        array = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:  # numpy's own message may mention allow_pickle: not the cause here
+        raise ValueError(f"episode file {path} is missing, truncated or not a .npy array "
+                         f"({type(exc).__name__})") from exc
+    if array.shape != shape or array.dtype != np.dtype(dtype):
+        raise ValueError(f"episode file {path} holds {array.dtype}{list(array.shape)}, "
+                         f"expected {dtype}{list(shape)} (from {Path(folder) / 'episode.json'} and meta.json)")
+    return array
+
+
+def verify_episode(folder, meta: dict) -> str | None:
+    """None if an episode is whole (episode.json readable, every array file readable with the shape its
+    length implies, and, where recorded, the checksum episode.json holds), else what is wrong."""
+    try:
+        info = read_episode_info(folder)
+        for name, (dtype, shape) in array_shapes(meta, info["length"]).items():
+            load_episode_array(folder, name, dtype, shape)
+            recorded = info.get("checksums", {}).get(f"{name}.npy")
+            if recorded is not None and file_checksum(Path(folder) / f"{name}.npy") != recorded:
+                return f"{Path(folder) / (name + '.npy')} does not match the checksum in episode.json"
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
 def check_meta_compatible(existing: dict, wanted: dict, path) -> None:
     for key in COMPATIBLE_FIELDS:
         if existing.get(key) != wanted.get(key):
@@ -173,8 +225,6 @@ class EpisodeDataset:
     def __init__(self, split_dir):
         self.split_dir = Path(split_dir)
         self.meta = load_meta(split_dir)
-        h, w = self.meta["image_height"], self.meta["image_width"]
-        state_dim = sum(n for _, n in self.meta["state_layout"])
         self.episodes, labels = [], {k: [] for k in ("pose", "goal_local", "action", "state")}
         damaged = []
         episodes = complete_episodes(split_dir, damaged)
@@ -182,19 +232,8 @@ class EpisodeDataset:
             read_episode_info(damaged[0])  # raises, naming the file
         for index, folder in episodes.items():
             info = read_episode_info(folder)
-            length = info["length"]
-            arrays = {}
-            for name, (dtype, shape_fn) in EPISODE_ARRAYS.items():
-                path = folder / f"{name}.npy"
-                shape = (length, *(shape_fn(h, w) if shape_fn else (state_dim,)))
-                try:
-                    array = np.load(path, mmap_mode="r", allow_pickle=False)
-                except (OSError, ValueError, EOFError) as exc:
-                    raise ValueError(f"corrupt or truncated episode file {path}: {exc}") from exc
-                if array.shape != shape or array.dtype != np.dtype(dtype):
-                    raise ValueError(f"episode file {path} holds {array.dtype}{list(array.shape)}, "
-                                     f"expected {dtype}{list(shape)} (from {folder / 'episode.json'} and meta.json)")
-                arrays[name] = array
+            arrays = {name: load_episode_array(folder, name, dtype, shape)
+                      for name, (dtype, shape) in array_shapes(self.meta, info["length"]).items()}
             self.episodes.append({"index": index, "info": info, **arrays})
             for k in labels:
                 labels[k].append(np.asarray(arrays[k]))

@@ -62,3 +62,14 @@ def test_a_run_dir_that_is_a_file_or_holds_no_data_is_one_line(stage, tmp_path):
         out = subprocess.run([sys.executable, f"{stage}.py", "--preset", "smoke", "--run-dir", str(tmp_path / "empty")],
                              cwd=ROOT, capture_output=True, text=True, timeout=120)
         assert "meta.json" in one_error_line(out)
+
+
+def test_the_start_line_names_the_preset_and_only_the_changed_values():
+    import train_teacher
+    from common.cli import args_summary, parse_args
+    args = parse_args(train_teacher.Args, train_teacher.PRESETS, ["--preset", "smoke", "--goal-history", "2"])
+    line = args_summary(args, train_teacher.PRESETS, "train_teacher")
+    assert "\n" not in line and line.startswith("[train_teacher] preset smoke, changed: --goal-history 2 (")
+    assert "--epochs" not in line and "config_train_teacher.json" in line
+    plain = parse_args(train_teacher.Args, train_teacher.PRESETS, ["--preset", "smoke"])
+    assert "no flags changed" in args_summary(plain, train_teacher.PRESETS, "train_teacher")
