@@ -172,33 +172,10 @@ def test_bad_inputs_are_named(tmp_path):
     assert out.returncode != 0 and "3/2" in out.stderr
 
 
-def test_damaged_episodes_are_found_by_verify_and_recorded_again_on_resume(tmp_path):
-    """A truncated episode.json and an array whose bytes changed (same length, so only the checksum
-    can tell) are named by --verify (exit 2) and re-recorded, identical to the originals, by a re-run."""
-    run = tmp_path / "run"
-    common = ["--preset", "smoke", "--expert", "planner", "--phases", "record", "--run-dir", str(run)]
-    assert run_stage(*common).returncode == 0
-    assert run_stage(*common, "--verify").returncode == 0
-    original = _episode_arrays(run / "data" / "train")
-    episodes = sorted(complete_episodes(run / "data" / "train").values())
-    (episodes[0] / "episode.json").write_text('{"index": 0, "len')  # cut mid-write
-    depth = bytearray((episodes[1] / "depth_mm.npy").read_bytes())
-    depth[-1] ^= 0xFF  # one flipped byte: a readable array of the right shape, with other values
-    (episodes[1] / "depth_mm.npy").write_bytes(bytes(depth))
-    out = run_stage(*common, "--verify")
-    assert out.returncode == 2 and "episode_000000/episode.json" in out.stderr and "checksum" in out.stderr
-    assert "episode_000001/depth_mm.npy" in out.stderr and "Traceback" not in out.stderr
-    out = run_stage(*common)
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert run_stage(*common, "--verify").returncode == 0
-    again = _episode_arrays(run / "data" / "train")
-    assert sorted(again) == sorted(original)
-    for i in original:
-        for name in EPISODE_ARRAYS:
-            np.testing.assert_array_equal(again[i][name], original[i][name], err_msg=f"episode {i} {name}")
-
-
-def test_two_shards_recording_at_once_into_one_dataset(tmp_path):
+def test_two_shards_at_once_then_damaged_episodes_found_by_verify_and_recorded_again(tmp_path):
+    """Two shards record into one dataset at the same time: both finish, nothing lost. Then a truncated
+    episode.json and an array whose bytes changed (same length, so only the checksum can tell) are
+    named by --verify (exit 2) and re-recorded, identical to the originals, by a re-run."""
     run = tmp_path / "run"
     common = ["--preset", "smoke", "--expert", "planner", "--phases", "record", "--run-dir", str(run), "--workers", "1"]
     procs = [subprocess.Popen([sys.executable, str(ROOT / "collect_expert.py"), *common, "--shard", f"{k}/2"], cwd=ROOT,
@@ -212,3 +189,21 @@ def test_two_shards_recording_at_once_into_one_dataset(tmp_path):
             assert mine and mine == list(range(k, k + 2 * len(mine), 2))
         assert not list((run / "data" / split).glob(".tmp_*"))
     assert run_stage(*common, "--verify").returncode == 0
+    original = _episode_arrays(run / "data" / "train")
+    episodes = sorted(complete_episodes(run / "data" / "train").values())
+    (episodes[0] / "episode.json").write_text('{"index": 0, "len')  # cut mid-write
+    depth = bytearray((episodes[1] / "depth_mm.npy").read_bytes())
+    depth[-1] ^= 0xFF  # one flipped byte: a readable array of the right shape, with other values
+    (episodes[1] / "depth_mm.npy").write_bytes(bytes(depth))
+    out = run_stage(*common, "--verify")
+    assert out.returncode == 2 and "episode_000000/episode.json" in out.stderr and "checksum" in out.stderr
+    assert "episode_000001/depth_mm.npy" in out.stderr and "Traceback" not in out.stderr
+    for k in range(2):  # each shard re-records its own damaged episode
+        out = run_stage(*common, "--shard", f"{k}/2")
+        assert out.returncode == 0, out.stderr[-3000:]
+    assert run_stage(*common, "--verify").returncode == 0
+    again = _episode_arrays(run / "data" / "train")
+    assert sorted(again) == sorted(original)
+    for i in original:
+        for name in EPISODE_ARRAYS:
+            np.testing.assert_array_equal(again[i][name], original[i][name], err_msg=f"episode {i} {name}")
