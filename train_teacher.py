@@ -103,8 +103,10 @@ class Args:
 
 
 PRESETS = {
+    # smoke: no DAgger or validation pools by default (seconds matter in the tests; tests/test_teacher.py runs
+    # both through the CLI with --dagger-rounds and --validation-episodes)
     "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, goal_history=3,
-                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, validation_episodes=2,
+                  dagger_rounds=0, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, validation_episodes=0,
                   probe_tuples=40),
     # z1 = 256 matches the cpu student, whose LSTM at z = 1024 costs more than its encoder (paper: 1024). The goal
     # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation).
