@@ -43,7 +43,7 @@ from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, 
                            state_layout_signature)
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, spread_density, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json, provenance
-from common.scenes import TEST_SCENES, TRAIN_SCENES, check_training_scene
+from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene, episode_appearances
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
 
 
@@ -147,6 +147,13 @@ class Args:
     """at least this many (state, images, action) tuples in the training split"""
     test_tuples: int = 4_000
     """at least this many in the test split (held-out scenes and layouts)"""
+    train_appearances: str = "named"
+    """the training split's appearance pool: 'named' (the four training scenes), 'named:N' (the first N),
+    'named+proc:N' (them and procedural proc-0 ... proc-<N-1>), or a comma-separated list of scenes"""
+    appearances_per_episode: int = 1
+    """K: each training episode is rendered under K distinct appearances of the pool at the same poses,
+    with the same labels (depth stored once); --train-tuples counts images, so K > 1 records 1/K as many
+    poses and layouts (README: Stage 1)"""
     dart_noise: float = 0.2
     """std of Gaussian noise added to executed actions in the training split (DART); labels stay clean"""
     verify: bool = False
@@ -242,11 +249,11 @@ def eval_episode_options(i: int, n: int, seed_base: int) -> dict:
     return {"layout_seed": seed_base + i, "goal_mode": ("static", "circle")[i % 2], "density": density}
 
 
-def record_episode_options(split: str, index: int) -> dict:
-    """Which layout, scene and goal a recorded episode uses: a pure function of (split, index)."""
-    # The train split is rendered only in appearances a training stage may use; the test split (AE
-    # on held-out scenes, never trained on) in the named held-out scenes.
-    scenes = tuple(check_training_scene(s) for s in TRAIN_SCENES) if split == "train" else tuple(TEST_SCENES)
+def record_episode_options(split: str, index: int, pool: tuple[str, ...] = tuple(TRAIN_SCENES)) -> dict:
+    """Which layout, scene and goal a recorded episode uses: a pure function of (split, index, pool)."""
+    # The train split is rendered only in appearances a training stage may use (its pool); the test
+    # split (AE on held-out scenes, never trained on) in the named held-out scenes.
+    scenes = tuple(check_training_scene(s) for s in pool) if split == "train" else tuple(TEST_SCENES)
     return {"layout_seed": LAYOUT_SEED_SPLITS[f"data_{split}"][0] + index,
             "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // len(scenes)) % 2],
             "density": spread_density(index)}
@@ -309,11 +316,15 @@ def _eval_job(job):
 
 def _record_job(job):
     _check_worker()
-    split_dir, split, index, noise_std, noise_seed = job
-    result, arrays = rollout(_WORKER["env"], _WORKER["expert"], record_episode_options(split, index),
+    split_dir, split, index, noise_std, noise_seed, pool, per_episode = job
+    env = _WORKER["env"]
+    result, arrays = rollout(env, _WORKER["expert"], record_episode_options(split, index, pool),
                              noise_std, noise_seed, record=True)
+    scenes = episode_appearances(list(pool), index, per_episode) if split == "train" else [result["scene"]]
+    if len(scenes) > 1:  # the same poses under the other appearances: (T, K-1, 4, H, W, 3)
+        arrays["rgb_paired"] = np.stack([env.render_appearance(arrays["pose"], scene) for scene in scenes[1:]], axis=1)
     info = {"index": index, "split": split, "length": result["steps"], "noise_std": noise_std,
-            "noise_seed": noise_seed, **result}
+            "noise_seed": noise_seed, **result, "scenes": scenes}
     write_episode(split_dir, index, arrays, info)
     return index, result["steps"]
 
@@ -522,7 +533,8 @@ def dataset_meta(args: Args, split: str, expert_kind: str) -> dict:
             "action": {"normalized": True, "order": ["vx", "vy", "omega"], "max_linear_speed_mps": MAX_LINEAR_SPEED,
                        "max_angular_speed_radps": MAX_ANGULAR_SPEED, "control_hz": CONTROL_HZ},
             "state_layout": state_layout_signature(), "expert": expert_kind,
-            "scenes": list(TRAIN_SCENES) if split == "train" else list(TEST_SCENES),
+            "scenes": appearance_pool(args.train_appearances) if split == "train" else list(TEST_SCENES),
+            "appearances_per_episode": args.appearances_per_episode if split == "train" else 1,
             "layout_seed_base": LAYOUT_SEED_SPLITS[f"data_{split}"][0],
             "dart_noise": args.dart_noise if split == "train" else 0.0}
 
@@ -551,10 +563,12 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
                 print(f"[record] {folder} is damaged ({verify_episode(folder, meta)}): recording it again")
                 shutil.rmtree(folder)
         atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
-        shard_target = math.ceil(target / shard_count)
+        per_episode = meta["appearances_per_episode"]  # the budget counts images: 1/K as many poses
+        shard_target = math.ceil(target / per_episode / shard_count)
         noise = args.dart_noise if split == "train" else 0.0
         indices = itertools.count(shard_index, shard_count)
-        jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i) for i in indices if i not in existing)
+        jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i, tuple(meta["scenes"]), per_episode)
+                for i in indices if i not in existing)
         have, done_indices = 0, []
         bar = tqdm(total=shard_target, desc=f"[record] {split} tuples")
         # Walk the shard's episodes in index order: existing ones count, missing ones are recorded
@@ -582,7 +596,8 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
                 shutil.rmtree(folder)
         remove_stale_temporaries(split_dir, shard_index, shard_count)
         atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
-        print(f"[record] {split}: {have} tuples in {len(done_indices)} episodes (shard {args.shard}) -> {split_dir}")
+        print(f"[record] {split}: {have} poses x {per_episode} appearance(s) in {len(done_indices)} episodes "
+              f"(shard {args.shard}) -> {split_dir}")
 
 
 def _counts(split_dir) -> dict:
@@ -607,6 +622,13 @@ def check_args(args: Args) -> None:
                         ("--workers", args.workers)):
         if value < 1:
             user_error(f"{flag} {value}: must be a positive integer")
+    try:
+        pool = appearance_pool(args.train_appearances)
+    except ValueError as exc:
+        user_error(f"--train-appearances: {exc}")
+    if not 1 <= args.appearances_per_episode <= len(pool):
+        user_error(f"--appearances-per-episode {args.appearances_per_episode}: must be in [1, {len(pool)}], the size of "
+                   f"the pool --train-appearances {args.train_appearances!r} ({len(pool)} appearances)")
 
 
 if __name__ == "__main__":

@@ -15,11 +15,19 @@ Writes: runs/NAME/<name>.pt (self-describing: model_args, args, dataset fields, 
         dataset format of common/dataset.py, labelled with the expert's actions).
 Next:   python evaluate.py --run-dir runs/NAME
 
-The loss (Eq. 3): L = lambda0 * L_act + lambda1 * L_con, with L_act the mean squared error of the
-normalized actions (Eq. 4) and L_con the InfoNCE loss (Eq. 5) between the teacher's z1 and the
-student's z2: cosine similarity / tau over the batch, the positive for sample i is (z1_i, z2_i),
-and batch samples from the same layout within --negative-radius metres of sample i's position are
-left out of its negatives (they are views of the same place, not "spatially distant states").
+The loss (Eq. 3): L = lambda0 * L_act + lambda1 * L_con, with L_act the action loss (Eq. 4:
+--action-loss l2, the paper's ||a_S - a_E||_2 averaged over the batch, or mse) on normalized actions
+and L_con the InfoNCE loss (Eq. 5) between the teacher's z1 and the student's z2: cosine similarity
+/ tau over the batch. --positives diagonal (the paper's form): the positive for sample i is
+(z1_i, z2_i), and batch samples from the same layout within --negative-radius metres of sample i's
+position are left out of its negatives (views of the same place, not "spatially distant states").
+--positives pose: those samples are positives too (the multi-positive InfoNCE of supervised
+contrastive learning), among them the same pose rendered in another appearance. --negatives
+same-appearance: only samples rendered in sample i's appearance are its negatives, so telling
+scenes apart never lowers the loss; batches are then drawn from one appearance.
+
+Data recorded with K > 1 appearances per pose (collect_expert.py --appearances-per-episode) gives
+paired batches, for every student alike: B/2 tuples, each under two of its appearances.
 lambda1 decays linearly from --lambda-con-start (0.9) at the first optimizer step to
 --lambda-con-end (0.1) at the last, over the offline phase and all DAgger rounds together.
 
@@ -33,6 +41,7 @@ import csv
 import dataclasses
 import os
 import time
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,10 +52,12 @@ from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
-from common.distributed import barrier, finish, init, shard, unwrap, wrap
-from common.dagger import STUDENT_SEED_BASE, collect_round, round_statistics
+from common.distributed import barrier, finish, init, unwrap, wrap
+from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
 from common.io import atomic_write_json, provenance
+from common.losses import ACTION_LOSSES, action_loss
+from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
 from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth, teacher_goal_history, teacher_goals
 
@@ -100,7 +111,17 @@ class Args:
     lambda_con_end: float = 0.1
     """lambda1 at the last optimizer step (linear in between)"""
     negative_radius: float = 0.3
-    """m: batch samples of the same layout closer than this to sample i are not its negatives"""
+    """m: batch samples of the same layout closer than this to sample i are not its negatives (with
+    --positives pose: they are its positives)"""
+    positives: str = "diagonal"
+    """diagonal (the paper's: z2_i alone is z1_i's positive) or pose (every sample of the same layout within
+    --negative-radius, in any appearance, is a positive: multi-positive InfoNCE)"""
+    negatives: str = "all"
+    """all (the paper's: every other batch sample) or same-appearance (only samples rendered in the anchor's
+    appearance; batches are drawn from one appearance)"""
+    action_loss: str = "mse"
+    """mse (mean squared error of normalized actions) or l2 (the paper's Eq. 4: the mean over the batch of
+    the Euclidean norm ||a_S - a_E||_2)"""
     augment: str = "none"
     """none (the paper's recipe) or color: random brightness, contrast, saturation and per-channel gains
     per training window (the same for its T frames), RGB only; not in the paper (see README: Results)"""
@@ -128,6 +149,11 @@ class Args:
     """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
     resume: bool = False
     """continue from <name>_last.pt"""
+    validation_episodes: int = 0
+    """after training, closed-loop episodes on validation layouts in the training scenes and as many in
+    validation appearances (procedural, from the training range, never in a pool): for choosing recipes"""
+    validation_appearances: int = 8
+    """how many validation appearances those episodes cycle through"""
 
 
 PRESETS = {
@@ -136,7 +162,7 @@ PRESETS = {
     "cpu": dict(z_dim=256),  # the LSTM at z = 1024 costs more than the encoder on a CPU; the paper preset keeps 1024
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
-                  device="auto"),
+                  device="auto", action_loss="l2"),
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
@@ -145,22 +171,63 @@ TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a t
 # ----------------------------------------------------------------------------------------------
 # Data: each split as arrays in memory, the student's views only, windows as index arrays.
 # ----------------------------------------------------------------------------------------------
+def appearance_code(name: str) -> int:
+    """A stable integer for an appearance name (equal names, equal codes, in every split and round)."""
+    return zlib.crc32(name.encode())
+
+
 def load_tuples(data: EpisodeDataset, modality: str, view: str) -> dict:
-    """The tuples of a split as arrays: frames (N, V, H, W, 3) uint8 or (N, V, H, W) uint16 mm,
-    goal (N, 2), action (N, 3), pose (N, 3), layout (N,) layout seed, episode_start (N,)."""
-    source = "rgb" if modality == "rgb" else "depth_mm"
-    frames = np.concatenate([select_views(np.asarray(e[source]), modality, view) for e in data.episodes])
+    """The tuples of a split as arrays: frames (N, K, V, H, W, 3) uint8 or (N, K, V, H, W) uint16 mm in
+    each of the K appearances the split pairs, appearance (N, K) codes, goal (N, 2), action (N, 3),
+    pose (N, 3), layout (N,) layout seed, episode_start (N,)."""
+    if modality == "rgb":
+        frames = np.concatenate([select_views(data.episode_rgb(e), modality, view) for e in data.episodes])
+    else:  # depth does not change with appearance: one slot serves all K (make_batch reads slot 0)
+        frames = np.concatenate([select_views(np.asarray(e["depth_mm"]), modality, view)[:, None] for e in data.episodes])
+    appearance = np.concatenate([np.tile([appearance_code(s) for s in data.episode_scenes(e)], (e["info"]["length"], 1))
+                                 for e in data.episodes])
     layout = np.concatenate([np.full(e["info"]["length"], e["info"]["layout_seed"]) for e in data.episodes])
-    return {"frames": frames, "goal": data.goal_local, "action": data.action, "pose": data.pose,
-            "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64), "z_teacher": None}
+    return {"frames": frames, "appearance": appearance, "goal": data.goal_local, "action": data.action,
+            "pose": data.pose, "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64),
+            "z_teacher": None}
 
 
 def concat_tuples(parts: list[dict]) -> dict:
     offsets = np.cumsum([0] + [len(p["action"]) for p in parts[:-1]])
-    out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "goal", "action", "pose", "layout")}
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "appearance", "goal", "action", "pose", "layout")}
     out["episode_start"] = np.concatenate([p["episode_start"] + o for p, o in zip(parts, offsets)])
     out["z_teacher"] = None if any(p["z_teacher"] is None for p in parts) else np.concatenate([p["z_teacher"] for p in parts])
     return out
+
+
+def sample_batches(appearance: np.ndarray, batch_size: int, samples: int, same_appearance: bool,
+                   rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """About `samples` samples as batches of (tuple index (B,), appearance slot (B,)).
+
+    appearance (N, K) codes. Each batch's first part are "primary" samples, random (tuple, slot)
+    pairs, each once before any repeats. K = 1: B primaries. K >= 2: B/2 primaries, then the same
+    tuples under another of their appearances (paired batches: the same pose in two looks).
+    same_appearance: all primaries of a batch share one appearance code (the batches of each
+    appearance, then shuffled)."""
+    n, k = appearance.shape
+    per_batch = batch_size // 2 if k > 1 else batch_size
+    need = max(samples // batch_size, 1) * per_batch
+    flat = np.concatenate([rng.permutation(n * k) for _ in range(-(-need // (n * k)))])[:need]  # tuple * k + slot
+    groups = [flat]
+    if same_appearance:
+        codes = appearance.reshape(-1)[flat]
+        groups = [flat[codes == c] for c in np.unique(codes)]
+    batches = []
+    for group in groups:
+        for start in range(0, len(group), per_batch):
+            chunk = group[start:start + per_batch]
+            if len(chunk) * (2 if k > 1 else 1) < 2:
+                continue  # a contrastive batch needs a negative
+            idx, slot = chunk // k, chunk % k
+            if k > 1:  # the partner: the same tuple under another of its K appearances
+                idx, slot = np.concatenate([idx, idx]), np.concatenate([slot, (slot + rng.integers(1, k, len(slot))) % k])
+            batches.append((idx, slot))
+    return [batches[i] for i in rng.permutation(len(batches))]
 
 
 @torch.no_grad()
@@ -193,10 +260,12 @@ def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu",
-               augment_rng: np.random.Generator | None = None):
-    """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None."""
+               augment_rng: np.random.Generator | None = None, slot: np.ndarray | None = None):
+    """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None; the
+    frames of tuple idx[b] in its appearance slot[b] (slot 0, the episode's own, if None)."""
     windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
-    frames = tuples["frames"][windows]  # (B, T, V, H, W[, 3])
+    slot = np.zeros(len(windows), np.int64) if slot is None or tuples["frames"].shape[1] == 1 else np.asarray(slot)
+    frames = tuples["frames"][windows, slot[:, None]]  # (B, T, V, H, W[, 3]): one appearance per window
     if augment_rng is not None and modality == "rgb":
         frames = augment_color(frames, augment_rng)
     if modality == "depth":
@@ -217,18 +286,40 @@ def near_pairs(pose: torch.Tensor, layout: torch.Tensor, radius: float) -> torch
     return near & ~torch.eye(len(pose), dtype=torch.bool)
 
 
-def info_nce(z_teacher: torch.Tensor, z_student: torch.Tensor, tau: float, exclude: torch.Tensor | None = None):
+def info_nce(z_teacher: torch.Tensor, z_student: torch.Tensor, tau: float, exclude: torch.Tensor | None = None,
+             positive: torch.Tensor | None = None):
     """Eq. 5: -mean_i log( exp(sim(z1_i, z2_i)/tau) / sum_j exp(sim(z1_i, z2_j)/tau) ), sim = cosine;
-    pairs (i, j) with exclude[i, j] are dropped from i's denominator (never the positive j = i)."""
+    pairs (i, j) with exclude[i, j] are dropped from i's denominator (never the positive j = i).
+    With `positive` (B, B) bool (its diagonal is taken as True), the multi-positive form of supervised
+    contrastive learning: -mean_i mean_{p in P(i)} log( exp(s_ip) / sum_{j not excluded} exp(s_ij) )."""
     logits = F.normalize(z_teacher, dim=1) @ F.normalize(z_student, dim=1).T / tau  # (B, B)
+    eye = torch.eye(len(logits), dtype=torch.bool, device=logits.device)
     if exclude is not None:
-        logits = logits.masked_fill(exclude, float("-inf"))
-    return F.cross_entropy(logits, torch.arange(len(logits), device=logits.device))
+        logits = logits.masked_fill(exclude & ~eye, float("-inf"))
+    if positive is None:
+        return F.cross_entropy(logits, torch.arange(len(logits), device=logits.device))
+    positive = (positive | eye) & torch.isfinite(logits)
+    log_prob = logits - torch.logsumexp(logits, dim=1, keepdim=True)  # (B, B)
+    return -(log_prob.masked_fill(~positive, 0.0).sum(1) / positive.sum(1)).mean()
+
+
+def contrastive_masks(pose: torch.Tensor, layout: torch.Tensor, appearance: torch.Tensor, radius: float,
+                      positives: str, negatives: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(exclude (B, B), positive (B, B) or None) for info_nce from a batch's poses (B, 3), layout seeds
+    (B,) and appearance codes (B,), for --positives diagonal|pose and --negatives all|same-appearance."""
+    near = near_pairs(pose, layout, radius)  # same layout, within the radius, j != i
+    positive = near if positives == "pose" else None
+    exclude = torch.zeros_like(near) if positives == "pose" else near  # diagonal: near samples are not negatives
+    if negatives == "same-appearance":
+        exclude = exclude | (appearance[:, None] != appearance[None, :])
+        if positive is not None:
+            exclude = exclude & ~positive  # a positive in another appearance stays in the denominator
+    return exclude, positive
 
 
 def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> float:
-    """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1."""
-    return start + (end - start) * step / max(total_steps - 1, 1)
+    """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1 (and stays there)."""
+    return start + (end - start) * min(step / max(total_steps - 1, 1), 1.0)
 
 
 @torch.no_grad()
@@ -283,9 +374,17 @@ def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict,
 
 def check_args(args: Args) -> None:
     for name, value, allowed in (("modality", args.modality, ("rgb", "depth")), ("view", args.view, ("single", "omni")),
-                                 ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color"))):
+                                 ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color")),
+                                 ("positives", args.positives, ("diagonal", "pose")),
+                                 ("negatives", args.negatives, ("all", "same-appearance")),
+                                 ("action-loss", args.action_loss, ACTION_LOSSES)):
         if value not in allowed:
             user_error(f"--{name} {value!r} is not one of {allowed}")
+    if args.positives == "pose" and not args.negative_radius > 0:
+        user_error(f"--positives pose needs --negative-radius > 0 (the positives' radius, m), got {args.negative_radius}")
+    if args.validation_episodes < 0 or args.validation_appearances < 1:
+        user_error(f"--validation-episodes must be >= 0 and --validation-appearances >= 1, got "
+                   f"{args.validation_episodes}, {args.validation_appearances}")
     if args.encoder == "none" and (args.freeze_encoder or args.pretrained):
         user_error("--encoder none (the blind control) has no encoder to freeze or initialize; "
                          "drop --freeze-encoder / --pretrained")
@@ -348,9 +447,18 @@ if __name__ == "__main__":
         train["z_teacher"] = teacher_embeddings(teacher, train_data, max_depth)
         print(f"[student] cached teacher z1 for {len(train_data)} tuples in {time.time() - t0:.0f} s")
     n_offline = min(len(train_data), args.max_train_samples) if args.max_train_samples else len(train_data)
-    n_shard = n_offline // dist.world_size  # tuples per process and epoch
-    steps_per_epoch = n_shard // args.batch_size + (n_shard % args.batch_size >= 2)  # a last batch of 1 is skipped
-    total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * args.dagger_steps
+    k_appearances = train["appearance"].shape[1]  # an epoch draws every (tuple, appearance) sample once on average
+    offline = {**train, "appearance": train["appearance"][:n_offline]}  # the tuples an epoch samples from
+
+    def epoch_batches(tuples: dict, samples: int, rng: np.random.Generator) -> list:
+        """This process's batches: every world-th of sample_batches', equal counts on all ranks."""
+        batches = sample_batches(tuples["appearance"], args.batch_size, samples, args.negatives == "same-appearance", rng)
+        return batches[:len(batches) // dist.world_size * dist.world_size][dist.rank::dist.world_size]
+
+    steps_per_epoch = len(epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, 0])))
+    steps_per_round = len(epoch_batches(train, args.dagger_steps * args.batch_size * dist.world_size,
+                                        np.random.default_rng([args.seed, 1_000])))
+    total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
                           args.pretrained or None)
@@ -388,27 +496,26 @@ if __name__ == "__main__":
     log_file = open(log_path if dist.is_main else os.devnull, "a", newline="")
     log = csv.writer(log_file)
     if progress["step"] == 0:
-        log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con"])
+        log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con", "weighted_con"])
 
-    def train_steps(tuples: dict, order: np.ndarray, phase: str) -> float:
-        """ALGO LOGIC: one optimizer step per batch of `order` (Eq. 3); returns the mean loss."""
+    def train_steps(tuples: dict, batches: list, phase: str) -> float:
+        """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
         losses = []
         augment_rng = np.random.default_rng([args.seed, dist.rank, progress["step"]]) if args.augment == "color" else None
-        bar = tqdm(range(0, len(order), args.batch_size), desc=f"[student] {phase}", disable=not dist.is_main)
-        for start in bar:
-            idx = order[start:start + args.batch_size]
-            if len(idx) < 2:
-                continue  # a contrastive batch needs negatives
+        bar = tqdm(batches, desc=f"[student] {phase}", disable=not dist.is_main)
+        for idx, slot in bar:
             frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth, dist.device,
-                                                          augment_rng)
+                                                          augment_rng, slot)
             action_pred, z_student = model(frames, goals)
-            loss_act = F.mse_loss(action_pred, action)  # Eq. 4 on normalized actions
+            loss_act = action_loss(action_pred, action, args.action_loss)  # Eq. 4 on normalized actions
             lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)
             loss_con = torch.zeros((), device=dist.device)
             if args.kd == "infonce":
-                exclude = near_pairs(torch.from_numpy(tuples["pose"][idx]), torch.from_numpy(tuples["layout"][idx]),
-                                     args.negative_radius).to(dist.device)
-                loss_con = info_nce(z_teacher, z_student, args.tau, exclude)  # Eq. 5
+                exclude, positive = contrastive_masks(
+                    torch.from_numpy(tuples["pose"][idx]), torch.from_numpy(tuples["layout"][idx]),
+                    torch.from_numpy(tuples["appearance"][idx, slot]), args.negative_radius, args.positives, args.negatives)
+                loss_con = info_nce(z_teacher, z_student, args.tau, exclude.to(dist.device),
+                                    None if positive is None else positive.to(dist.device))  # Eq. 5
             loss = args.lambda_act * loss_act + (lambda_con * loss_con if args.kd == "infonce" else 0.0)
             if not torch.isfinite(loss):
                 raise RuntimeError(f"[student] loss is {loss.item()} at step {progress['step']} ({phase}); the last "
@@ -416,8 +523,10 @@ if __name__ == "__main__":
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
-            log.writerow([progress["step"], phase, f"{lambda_con:.6f}" if args.kd == "infonce" else "",
-                          f"{loss.item():.6f}", f"{loss_act.item():.6f}", f"{loss_con.item():.6f}"])
+            kd = args.kd == "infonce"
+            log.writerow([progress["step"], phase, f"{lambda_con:.6f}" if kd else "", f"{loss.item():.6f}",
+                          f"{loss_act.item():.6f}", f"{loss_con.item():.6f}",
+                          f"{lambda_con * loss_con.item():.6f}" if kd else ""])
             progress["step"] += 1
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", act=f"{loss_act.item():.4f}", lambda1=f"{lambda_con:.2f}")
@@ -432,11 +541,11 @@ if __name__ == "__main__":
 
     started = time.time()
     for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
-        order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train_data))[:n_offline], dist)
+        batches = epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, epoch]))
         t0 = time.time()
-        loss = train_steps(train, order, f"epoch {epoch}")
+        loss = train_steps(train, batches, f"epoch {epoch}")
         history.append({"phase": f"epoch {epoch}", "step": progress["step"], "train_loss": loss,
-                        "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
+                        "samples_per_s": sum(len(b[0]) for b in batches) * dist.world_size / (time.time() - t0),
                         "ae_test": action_error(unwrap(model), test, args.window, max_depth) if dist.is_main else None})
         if dist.is_main:
             print(f"[student] {history[-1]}")
@@ -459,9 +568,9 @@ if __name__ == "__main__":
         round_dirs.append(round_dir)
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
         aggregated = concat_tuples([train, dagger])
-        order = np.random.default_rng([args.seed, 1_000 + k]).integers(0, len(aggregated["action"]),
-                                                                       args.dagger_steps * args.batch_size * dist.world_size)
-        loss = train_steps(aggregated, shard(order, dist), f"dagger round {k}")
+        batches = epoch_batches(aggregated, args.dagger_steps * args.batch_size * dist.world_size,
+                                np.random.default_rng([args.seed, 1_000 + k]))
+        loss = train_steps(aggregated, batches, f"dagger round {k}")
         progress["rounds_done"] = k + 1
         if not dist.is_main:
             continue
@@ -489,6 +598,18 @@ if __name__ == "__main__":
                "device": str(dist.device),
                "encoder_parameters": sum(p.numel() for p in model.encoder.parameters())}
     checkpoint(run_dir / f"{name}.pt", metrics)
+    if args.validation_episodes:  # closed loop on validation layouts, for choosing recipes (never held-out looks)
+        t0 = time.time()
+        metrics["validation"] = {
+            group: closed_loop_validation("student", run_dir / f"{name}.pt", args.validation_episodes, train_data.meta,
+                                          camera, run_dir / "expert.pt", args.dagger_max_steps, args.workers,
+                                          tag=f"validation, {group.replace('_', ' ')}", scenes=scenes)
+            for group, scenes in (("training_appearances", train_data.meta["scenes"]),
+                                  ("validation_appearances", validation_appearances(args.validation_appearances)))}
+        metrics["validation_seconds"] = time.time() - t0
+        print("[student] validation SR: " + ", ".join(f"{g.replace('_', ' ')} {v['success_rate']:.1%}"
+                                                       for g, v in metrics["validation"].items()))
+        checkpoint(run_dir / f"{name}.pt", metrics)
     atomic_write_json(run_dir / f"{name}_metrics.json", {**metrics, "provenance": provenance()})
     atomic_write_json(run_dir / f"config_{name}.json", dataclasses.asdict(args))  # last: the run succeeded
     print(f"[student] {name}: AE train {metrics['ae_train']:.4f}, AE test {metrics['ae_test']:.4f}"

@@ -40,6 +40,7 @@ from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_rou
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.io import atomic_write_json, provenance
+from common.losses import ACTION_LOSSES, action_loss
 from common.probe import probe_embeddings, probe_picks, teacher_features
 from common.teacher import TeacherPolicy, preprocess_omni_depth, teacher_goals
 
@@ -73,6 +74,9 @@ class Args:
     small CNN needs a larger one"""
     lr_head: float = 1e-3
     """learning rate of the goal MLP, projection and action MLP (the paper: 1e-4)"""
+    action_loss: str = "mse"
+    """mse (mean squared error of normalized actions; the cpu teacher's measured recipe) or l2 (the paper's
+    Eq. 2: the mean over the batch of the Euclidean norm ||a_T - a_E||_2)"""
     max_train_samples: int = 0
     """use at most this many training tuples (0: all)"""
     dagger_rounds: int = 0
@@ -112,7 +116,7 @@ PRESETS = {
     # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation).
     "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
-                  goal_history=1, dagger_rounds=0),  # the paper's teacher: one goal position, no DAgger
+                  goal_history=1, dagger_rounds=0, action_loss="l2"),  # the paper's teacher: one goal, no DAgger, L2
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 
@@ -181,6 +185,8 @@ def check_args(args: Args) -> None:
             user_error(f"--{flag} {value}: must be >= {low}")
     if not 0 <= args.dagger_beta <= 1 or not 0 <= args.dagger_beta_decay <= 1:
         user_error(f"--dagger-beta {args.dagger_beta} / --dagger-beta-decay {args.dagger_beta_decay}: each in [0, 1]")
+    if args.action_loss not in ACTION_LOSSES:
+        user_error(f"--action-loss {args.action_loss!r} is not one of {ACTION_LOSSES}")
 
 
 if __name__ == "__main__":
@@ -230,7 +236,7 @@ if __name__ == "__main__":
         bar = tqdm(batches(data, order, args.batch_size, max_depth, args.goal_history, dist.device),
                    total=-(-len(order) // args.batch_size), desc=f"[teacher] {phase}", disable=not dist.is_main)
         for step, (depth, goals, action) in enumerate(bar):
-            loss = F.mse_loss(model(depth, goals)[0], action)  # Eq. 2 on normalized actions
+            loss = action_loss(model(depth, goals)[0], action, args.action_loss)  # Eq. 2 on normalized actions
             if not torch.isfinite(loss):
                 raise RuntimeError(f"[teacher] loss is {loss.item()} at {phase}, step {step}; the last checkpoint "
                                    f"{last_path} is intact (lower --lr-encoder/--lr-head)")

@@ -18,12 +18,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.dataset import depth_to_mm, write_episode
+from common.dataset import appearances_per_episode, depth_to_mm, write_episode
 from common.env import NavEnv
 from common.expert import make_expert
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_json
-from common.scenes import TRAIN_SCENES, check_training_scene
+from common.scenes import TRAIN_SCENES, check_training_scene, episode_appearances
 from common.world import CameraModel
 
 # Training layouts the recording never uses (it takes the first ~1000 of data_train): the students'
@@ -33,11 +33,12 @@ TEACHER_SEED_BASE = LAYOUT_SEED_SPLITS["data_train"][0] + 70_000
 EPISODES_PER_ROUND_MAX = 1_000
 
 
-def dagger_episode_options(seed_base: int, round_index: int, index: int) -> dict:
+def dagger_episode_options(seed_base: int, round_index: int, index: int, pool=tuple(TRAIN_SCENES)) -> dict:
+    """Episode `index` of a round: a fresh training layout, the pool's appearances in turn."""
     if not 0 <= index < EPISODES_PER_ROUND_MAX:
         raise ValueError(f"DAgger episode index {index} outside [0, {EPISODES_PER_ROUND_MAX})")
     return {"layout_seed": seed_base + EPISODES_PER_ROUND_MAX * round_index + index,
-            "scene": check_training_scene(tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)]),
+            "scene": check_training_scene(tuple(pool)[index % len(pool)]),
             "goal_mode": ("static", "circle")[(index // 4) % 2], "density": spread_density(index)}
 
 
@@ -104,11 +105,15 @@ def _check_worker():
 
 def _job(job):
     _check_worker()
-    round_dir, seed_base, round_index, index, beta, seed = job
-    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"],
-                                    dagger_episode_options(seed_base, round_index, index), beta, seed)
+    round_dir, seed_base, round_index, index, beta, seed, pool, per_episode = job
+    env = _WORKER["env"]
+    arrays, result = dagger_rollout(env, _WORKER["expert"], _WORKER["policy"],
+                                    dagger_episode_options(seed_base, round_index, index, pool), beta, seed)
+    scenes = episode_appearances(list(pool), index, per_episode)  # as the recording pairs them
+    if per_episode > 1:
+        arrays["rgb_paired"] = np.stack([env.render_appearance(arrays["pose"], s) for s in scenes[1:]], axis=1)
     write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
-                                             "beta": beta, "noise_seed": seed, **result})
+                                             "beta": beta, "noise_seed": seed, **result, "scenes": scenes})
     return result
 
 
@@ -116,13 +121,17 @@ def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int
                   seed: int, seed_base: int, train_meta: dict, camera: dict, expert_path: Path, max_steps: int,
                   workers: int, tag: str = "dagger") -> list[dict]:
     """Drive `episodes` mixed episodes with the policy in `checkpoint` and write them to round_dir
-    (redone whole if a previous attempt was interrupted); returns one result dict per episode."""
+    (redone whole if a previous attempt was interrupted); returns one result dict per episode. The
+    episodes use the training split's appearance pool; a student's rounds are rendered in as many
+    appearances per episode as its data (the teacher sees depth only: one)."""
     shutil.rmtree(round_dir, ignore_errors=True)
     round_dir.mkdir(parents=True)
+    pool = tuple(train_meta.get("scenes", TRAIN_SCENES))
+    per_episode = appearances_per_episode(train_meta) if kind == "student" else 1
     atomic_write_json(round_dir / "meta.json", {**train_meta, "split": "dagger", "dagger_round": round_index,
-                                                "beta": beta, "dart_noise": 0.0})
-    jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i)
-            for i in range(episodes)]
+                                                "beta": beta, "dart_noise": 0.0, "appearances_per_episode": per_episode})
+    jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i, pool,
+             per_episode) for i in range(episodes)]
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
                                           max_steps)) as pool:
@@ -144,16 +153,18 @@ VALIDATION_SEED_BASE = LAYOUT_SEED_SPLITS["validation_closed_loop"][0]
 DENSITY_BANDS = {"low": (0.05, 0.10), "mid": (0.10, 0.15), "high": (0.15, 0.20 + 1e-9)}  # thirds of DENSITY_RANGE
 
 
-def validation_episode_options(index: int) -> dict:
+def validation_episode_options(index: int, scenes=tuple(TRAIN_SCENES)) -> dict:
     """Validation episode `index`: a layout from the validation range (disjoint from every training and
-    evaluation layout), a training scene, goal modes alternating, densities spread."""
-    return {"layout_seed": VALIDATION_SEED_BASE + index, "scene": tuple(TRAIN_SCENES)[index % len(TRAIN_SCENES)],
+    evaluation layout), the given scenes in turn (the training scenes, or validation appearances of
+    the training range: never the held-out ones), goal modes alternating, densities spread."""
+    return {"layout_seed": VALIDATION_SEED_BASE + index, "scene": check_training_scene(scenes[index % len(scenes)]),
             "goal_mode": ("static", "circle")[index % 2], "density": spread_density(index)}
 
 
-def _validation_job(index: int) -> dict:
+def _validation_job(job) -> dict:
     _check_worker()
-    options = validation_episode_options(index)
+    index, scenes = job
+    options = validation_episode_options(index, scenes)
     arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"], options, 0.0, index)
     own = arrays["executed_action"]  # beta = 0: the policy's own actions
     return {**result, "index": index, "density": options["density"],
@@ -161,14 +172,18 @@ def _validation_job(index: int) -> dict:
 
 
 def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_meta: dict, camera: dict,
-                           expert_path: Path, max_steps: int, workers: int, tag: str = "validation") -> dict:
+                           expert_path: Path, max_steps: int, workers: int, tag: str = "validation",
+                           scenes=tuple(TRAIN_SCENES)) -> dict:
     """SR, collision and timeout rates of the policy alone on `episodes` validation layouts, overall,
     by goal mode and by density band, plus the mean action error to the expert along its own path."""
     ctx = mp.get_context("spawn")
+    scenes = tuple(scenes)
     with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
                                           max_steps)) as pool:
-        results = list(tqdm(pool.imap(_validation_job, range(episodes)), total=episodes, desc=f"[{tag}] closed loop"))
+        results = list(tqdm(pool.imap(_validation_job, [(i, scenes) for i in range(episodes)]), total=episodes,
+                            desc=f"[{tag}] closed loop"))
     return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],
+            "scenes": list(scenes), "outcomes": [r["event"] == "success" for r in results],
             **rates(results),
             "by_goal_mode": {m: rates([r for r in results if r["goal_mode"] == m]) for m in ("static", "circle")},
             "by_density": {b: rates([r for r in results if lo <= r["density"] < hi]) for b, (lo, hi) in DENSITY_BANDS.items()}}

@@ -13,7 +13,11 @@ On disk (schema SCHEMA_VERSION), one folder per split, `runs/NAME/data/{train,te
         state.npy                (T, STATE_DIM) float32   the expert's state vector
         action.npy               (T, 3) float32   the expert's clean normalized action (the label)
         executed_action.npy      (T, 3) float32   what was executed (the label plus DART noise)
-        rgb.npy                  (T, 4, H, W, 3) uint8    cameras 0..3 (0 = front)
+        rgb.npy                  (T, 4, H, W, 3) uint8    cameras 0..3 (0 = front), in the episode's `scene`
+        rgb_paired.npy           (T, K-1, 4, H, W, 3) uint8   only when meta's appearances_per_episode
+                                 K > 1: the same poses under the episode's other appearances, in the
+                                 order of episode.json's `scenes` (scenes[0] = scene is rgb.npy);
+                                 depth does not change with appearance, so it is stored once
         depth_mm.npy             (T, 4, H, W) uint16      metric depth in millimetres
         step.npy                 (T,) int32
         success.npy, collision.npy   (T,) bool   whether step t ended the episode so
@@ -58,7 +62,13 @@ EPISODE_ARRAYS = {  # name: (dtype, per-step shape given image size H, W)
 }
 # Fields of meta.json that must match for episodes to belong to one dataset.
 COMPATIBLE_FIELDS = ("schema_version", "split", "image_width", "image_height", "num_cameras", "camera",
-                     "depth_units", "action", "state_layout", "expert", "scenes")
+                     "depth_units", "action", "state_layout", "expert", "scenes", "appearances_per_episode")
+FIELD_DEFAULTS = {"appearances_per_episode": 1}  # what a dataset recorded before the field existed holds
+
+
+def appearances_per_episode(meta: dict) -> int:
+    """K: how many appearances each episode of a split is rendered in (1 for datasets before pairing)."""
+    return int(meta.get("appearances_per_episode", 1))
 
 
 def episode_dir(split_dir, index: int) -> Path:
@@ -97,7 +107,8 @@ def write_episode(split_dir, index: int, arrays: dict, info: dict) -> Path:
     tmp.mkdir(parents=True)
     try:
         checksums = {}
-        for name, (dtype, _) in EPISODE_ARRAYS.items():
+        for name in [*EPISODE_ARRAYS, *(["rgb_paired"] if "rgb_paired" in arrays else [])]:
+            dtype = EPISODE_ARRAYS.get(name, ("uint8",))[0]
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype), allow_pickle=False)
             checksums[f"{name}.npy"] = file_checksum(tmp / f"{name}.npy")
         atomic_write_json(tmp / "episode.json", {**info, "checksums": checksums})
@@ -157,8 +168,11 @@ def array_shapes(meta: dict, length: int) -> dict:
     """{name: (dtype, shape)} every array file of an episode of `length` steps must have."""
     h, w = meta["image_height"], meta["image_width"]
     state_dim = sum(n for _, n in meta["state_layout"])
-    return {name: (dtype, (length, *(shape_fn(h, w) if shape_fn else (state_dim,))))
-            for name, (dtype, shape_fn) in EPISODE_ARRAYS.items()}
+    shapes = {name: (dtype, (length, *(shape_fn(h, w) if shape_fn else (state_dim,))))
+              for name, (dtype, shape_fn) in EPISODE_ARRAYS.items()}
+    if appearances_per_episode(meta) > 1:
+        shapes["rgb_paired"] = ("uint8", (length, appearances_per_episode(meta) - 1, meta["num_cameras"], h, w, 3))
+    return shapes
 
 
 def load_episode_array(folder, name: str, dtype: str, shape: tuple, mmap: bool = True) -> np.ndarray:
@@ -193,9 +207,10 @@ def verify_episode(folder, meta: dict) -> str | None:
 
 def check_meta_compatible(existing: dict, wanted: dict, path) -> None:
     for key in COMPATIBLE_FIELDS:
-        if existing.get(key) != wanted.get(key):
-            raise ValueError(f"dataset {path} holds {key} = {existing.get(key)!r}, but this run would write "
-                             f"{key} = {wanted.get(key)!r}; use another --run-dir, or delete the dataset")
+        held, asked = existing.get(key, FIELD_DEFAULTS.get(key)), wanted.get(key, FIELD_DEFAULTS.get(key))
+        if held != asked:
+            raise ValueError(f"dataset {path} holds {key} = {held!r}, but this run would write "
+                             f"{key} = {asked!r}; use another --run-dir, or delete the dataset")
 
 
 def camera_from_meta(meta: dict) -> dict:
@@ -249,6 +264,22 @@ class EpisodeDataset:
 
     def __len__(self) -> int:
         return len(self.episode_of)
+
+    @property
+    def appearances_per_episode(self) -> int:
+        return appearances_per_episode(self.meta)
+
+    @staticmethod
+    def episode_rgb(episode: dict) -> np.ndarray:
+        """(T, K, 4, H, W, 3) uint8: an episode's frames in each of its K appearances (memory-mapped
+        files read whole), in the order of `episode_scenes`."""
+        rgb = np.asarray(episode["rgb"])[:, None]
+        return np.concatenate([rgb, np.asarray(episode["rgb_paired"])], axis=1) if "rgb_paired" in episode else rgb
+
+    @staticmethod
+    def episode_scenes(episode: dict) -> list[str]:
+        """The appearances an episode was rendered in, rgb.npy's first."""
+        return list(episode["info"].get("scenes", [episode["info"]["scene"]]))
 
     def _locate(self, i: int):
         if not 0 <= i < len(self):

@@ -219,6 +219,19 @@ class NavEnv(gym.Env):
         event = "success" if success else "collision" if hit else "timeout" if truncated else None
         return self._observation(), float(reward), terminated, truncated, self._info(event, hit)
 
+    def render_appearance(self, poses, scene: str) -> np.ndarray:
+        """The four RGB views at each of `poses` (T, 3) under another appearance of the current layout:
+        (T, 4, H, W, 3) uint8 (paired recordings). Geometry is untouched, so depth would be the same;
+        the episode's own appearance is restored afterwards."""
+        if self._world is None or self.layout is None:
+            raise RuntimeError("NavEnv.render_appearance needs an images-mode env after reset")
+        own = self.scene
+        self._world.set_scene(scene)
+        try:
+            return np.stack([self._world.render(pose)[0] for pose in np.asarray(poses)])
+        finally:
+            self._world.set_scene(own)
+
     def render(self):
         """rgb_array: the preview picture (four views, depth, top-down map) as (H, W, 3) uint8 RGB."""
         if self.render_mode != "rgb_array" or self.layout is None:

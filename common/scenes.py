@@ -186,3 +186,58 @@ def held_out_appearances(count: int, extra_seeds=()) -> list[str]:
     start = APPEARANCE_SEED_RANGES["eval"][0]
     seeds = list(range(start, start + count)) + [s for s in extra_seeds if not start <= s < start + count]
     return [f"{PROCEDURAL_PREFIX}{s}" for s in seeds]
+
+
+# ----------------------------------------------------------------------------------------------
+# Training appearance pools and paired rendering (collect_expert.py --train-appearances,
+# --appearances-per-episode; the student's DAgger rounds render the same way).
+# ----------------------------------------------------------------------------------------------
+# Procedural appearances a pool may hold come from [0, VALIDATION_APPEARANCE_START) of the training
+# range; the rest of the training range is kept for choosing recipes (never trained on, never held out).
+VALIDATION_APPEARANCE_START = 400_000
+POOL_SPEC_HELP = ("'named' (the four training scenes), 'named:N' (the first N of them), 'named+proc:N' (them and "
+                  f"proc-0 ... proc-<N-1>), or a comma-separated list of training scenes and proc-<seed> with seed "
+                  f"in [0, {VALIDATION_APPEARANCE_START})")
+
+
+def appearance_pool(spec: str) -> list[str]:
+    """The training appearances a spec names, in order (see POOL_SPEC_HELP); ValueError naming the
+    spec and the rule otherwise."""
+    named = list(TRAIN_SCENES)
+    if spec == "named":
+        return named
+    if spec.startswith("named:") and spec[6:].isdigit() and 1 <= int(spec[6:]) <= len(named):
+        return named[:int(spec[6:])]
+    if spec.startswith("named+proc:") and spec[11:].isdigit() and 1 <= int(spec[11:]) <= VALIDATION_APPEARANCE_START:
+        return named + [f"{PROCEDURAL_PREFIX}{s}" for s in range(int(spec[11:]))]
+    if "," in spec or spec in TRAIN_SCENES or spec.startswith(PROCEDURAL_PREFIX):
+        pool = [s.strip() for s in spec.split(",") if s.strip()]
+        for name in pool:
+            check_training_scene(name)
+            seed = appearance_seed(name)
+            if seed is not None and not 0 <= seed < VALIDATION_APPEARANCE_START:
+                raise ValueError(f"appearance {name!r} in {spec!r} lies outside the training pool range "
+                                 f"[0, {VALIDATION_APPEARANCE_START}) of procedural seeds")
+        if len(set(pool)) != len(pool):
+            raise ValueError(f"appearance pool {spec!r} names an appearance twice")
+        return pool
+    raise ValueError(f"appearance pool {spec!r} is not understood; allowed: {POOL_SPEC_HELP}")
+
+
+def episode_appearances(pool: list[str], index: int, count: int) -> list[str]:
+    """The `count` distinct appearances episode `index` is rendered in: pool[index % len(pool)] first
+    (so that count = 1 over the named scenes is the original one-scene-per-layout recording), then
+    count - 1 others drawn without replacement by a generator seeded with the index: a pure function."""
+    if not 1 <= count <= len(pool):
+        raise ValueError(f"{count} appearances per episode from a pool of {len(pool)} ({pool}): must be in "
+                         f"[1, {len(pool)}]")
+    first = index % len(pool)
+    others = [i for i in range(len(pool)) if i != first]
+    extra = np.random.default_rng([index, 7349]).choice(others, count - 1, replace=False) if count > 1 else []
+    return [pool[first]] + [pool[int(i)] for i in extra]
+
+
+def validation_appearances(count: int) -> list[str]:
+    """Procedural appearances from the top of the training range that no pool may hold: new looks for
+    choosing a recipe without touching the held-out evaluation appearances."""
+    return [f"{PROCEDURAL_PREFIX}{VALIDATION_APPEARANCE_START + i}" for i in range(count)]
