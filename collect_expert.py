@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_run_dir, parse_args, user_error
+from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
                             read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
@@ -549,7 +549,8 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         meta = dataset_meta(args, split, args.expert)
         meta_path = split_dir / "meta.json"
         if meta_path.is_file():
-            check_meta_compatible(json.loads(meta_path.read_text()), meta, meta_path)
+            with user_errors():  # another image size, pool or K: one line naming both values, nothing written
+                check_meta_compatible(json.loads(meta_path.read_text()), meta, meta_path)
         split_dir.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(split_dir, shard_index, shard_count)  # this shard's only: others may be writing
         damaged = []

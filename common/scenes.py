@@ -210,7 +210,7 @@ def appearance_pool(spec: str) -> list[str]:
         return named[:int(spec[6:])]
     if spec.startswith("named+proc:") and spec[11:].isdigit() and 1 <= int(spec[11:]) <= VALIDATION_APPEARANCE_START:
         return named + [f"{PROCEDURAL_PREFIX}{s}" for s in range(int(spec[11:]))]
-    if "," in spec or spec in TRAIN_SCENES or spec.startswith(PROCEDURAL_PREFIX):
+    if "," in spec or spec in SCENE_NAMES or spec.startswith(PROCEDURAL_PREFIX):
         pool = [s.strip() for s in spec.split(",") if s.strip()]
         for name in pool:
             check_training_scene(name)
