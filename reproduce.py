@@ -9,7 +9,7 @@ are already done.
 Seeds: the data and the expert are shared by all seeds. Every seed trains the teacher and the key
 pair (ours and the RGB single-view student trained alike without distillation); the first seed
 also trains the other rows and the controls (KEY_STUDENTS, OTHER_STUDENTS below; --extra-rows adds
-the RGB omni row and the colour-jitter pair). The first seed trains in the run directory itself,
+the two omni rows and the colour-jitter pair). The first seed trains in the run directory itself,
 seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
 pair first, then every policy of the first seed, pooling the key pair's episodes over all seeds
 into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
@@ -58,13 +58,14 @@ KEY_STUDENTS = {
 # (the 60-minute budget), which the tables say.
 OTHER_STUDENTS = {
     "depth_single_none": ["--kd", "none", "--modality", "depth"],
-    "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
     "blind_none": ["--kd", "none", "--encoder", "none"],  # control: the goal history only, no image
     "rgb_single_frozen_none": ["--kd", "none", "--freeze-encoder"],  # control: the encoder frozen at its initialization
 }
-# Opt-in (--extra-rows), outside the 60-minute budget: the RGB omni row (four encoder passes per
-# frame: the most expensive student, 12 minutes) and both RGB single-view students with colour jitter.
+# Opt-in (--extra-rows), outside the 60-minute budget: the two omni rows (four encoder passes per
+# frame: the depth omni student takes 10 minutes, the RGB omni one 12) and both RGB single-view
+# students with colour jitter.
 EXTRA_STUDENTS = {
+    "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
     "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
