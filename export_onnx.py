@@ -28,9 +28,11 @@ import contextlib
 import copy
 import dataclasses
 import importlib.util
+import logging
 import os
 import platform
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -113,14 +115,33 @@ class HalfPrecision(nn.Module):
         return outputs.float() if torch.is_tensor(outputs) else tuple(out.float() for out in outputs)
 
 
+@contextlib.contextmanager
+def known_exporter_notices_silenced():
+    """The dynamo exporter's notices that say nothing about our models, about 12 lines per export:
+    'torchvision is not installed' (its operators are not used here), the LSTM's `_flat_weights` being
+    treated as constants (they are: weights are frozen in an export; parity checks the result), and a
+    pytree deprecation inside torch. Any other warning still shows."""
+    registration = logging.getLogger("torch.onnx._internal.exporter._registration")
+    level = registration.level
+    registration.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=r"The tensor attributes .*_flat_weights", category=UserWarning)
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\)", category=FutureWarning)
+            yield
+    finally:
+        registration.setLevel(level)
+
+
 def export(module: nn.Module, inputs: tuple, input_names, output_names, path: Path, opset: int) -> Path:
     """torch.onnx.export (the dynamo exporter) into a temporary file next to `path`, then
     onnx.checker; returns the temporary file (renamed into place once parity holds)."""
     import onnx
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        program = torch.onnx.export(module.eval(), inputs, dynamo=True, opset_version=opset, input_names=input_names,
-                                    output_names=output_names, verbose=False)
+        with known_exporter_notices_silenced():
+            program = torch.onnx.export(module.eval(), inputs, dynamo=True, opset_version=opset, input_names=input_names,
+                                        output_names=output_names, verbose=False)
         program.save(str(tmp), external_data=False)
         onnx.checker.check_model(str(tmp), full_check=True)
     except BaseException:

@@ -36,6 +36,9 @@ def run_dir(tmp_path_factory):
                           ("train_teacher.py", ["--goal-history", "3"]), ("train_student.py", ["--dagger-rounds", "0"]), ("export_onnx.py", ["--policies", NAME, "teacher"])):
         out = run(script, run_dir, *extra)
         assert out.returncode == 0, out.stderr[-3000:]
+    # the exporter's known notices are silenced; nothing else is (see known_exporter_notices_silenced)
+    assert not [line for line in out.stderr.splitlines() if "torchvision is not installed" in line or "_flat_weights" in line
+                or "LeafSpec" in line], out.stderr[-2000:]
     return run_dir
 
 
