@@ -322,7 +322,7 @@ def _record_job(job):
                              noise_std, noise_seed, record=True)
     scenes = episode_appearances(list(pool), index, per_episode) if split == "train" else [result["scene"]]
     if len(scenes) > 1:  # the same poses under the other appearances: (T, K-1, 4, H, W, 3)
-        arrays["rgb_paired"] = np.stack([env.render_appearance(arrays["pose"], scene) for scene in scenes[1:]], axis=1)
+        arrays["rgb_paired"] = env.render_appearances(arrays["pose"], scenes[1:])
     info = {"index": index, "split": split, "length": result["steps"], "noise_std": noise_std,
             "noise_seed": noise_seed, **result, "scenes": scenes}
     write_episode(split_dir, index, arrays, info)

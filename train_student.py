@@ -59,7 +59,8 @@ from common.io import atomic_write_json, provenance
 from common.losses import ACTION_LOSSES, action_loss
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
-from common.teacher import load_teacher, preprocess_goal, preprocess_omni_depth, teacher_goal_history, teacher_goals
+from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
+                            teacher_goals)
 
 
 @dataclass
@@ -406,7 +407,7 @@ def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path
     if ckpt["model_args"]["z_dim"] != args.z_dim:
         user_error(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
                    f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
-    teacher = load_teacher(path)
+    teacher = teacher_from_checkpoint(ckpt, path)
     for p in teacher.parameters():
         p.requires_grad_(False)  # frozen while the student trains
     return teacher, {"path": str(path), "model_args": ckpt["model_args"], "metrics": {

@@ -111,7 +111,7 @@ def _job(job):
                                     dagger_episode_options(seed_base, round_index, index, pool), beta, seed)
     scenes = episode_appearances(list(pool), index, per_episode)  # as the recording pairs them
     if per_episode > 1:
-        arrays["rgb_paired"] = np.stack([env.render_appearance(arrays["pose"], s) for s in scenes[1:]], axis=1)
+        arrays["rgb_paired"] = env.render_appearances(arrays["pose"], scenes[1:])
     write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
                                              "beta": beta, "noise_seed": seed, **result, "scenes": scenes})
     return result

@@ -219,18 +219,20 @@ class NavEnv(gym.Env):
         event = "success" if success else "collision" if hit else "timeout" if truncated else None
         return self._observation(), float(reward), terminated, truncated, self._info(event, hit)
 
-    def render_appearance(self, poses, scene: str) -> np.ndarray:
-        """The four RGB views at each of `poses` (T, 3) under another appearance of the current layout:
-        (T, 4, H, W, 3) uint8 (paired recordings). Geometry is untouched, so depth would be the same;
-        the episode's own appearance is restored afterwards."""
+    def render_appearances(self, poses, scenes) -> np.ndarray:
+        """The four RGB views at each of `poses` (T, 3) under other appearances of the current layout:
+        (T, len(scenes), 4, H, W, 3) uint8 (paired recordings). Geometry is untouched, so depth would be
+        the same; the episode's own appearance is restored afterwards."""
         if self._world is None or self.layout is None:
-            raise RuntimeError("NavEnv.render_appearance needs an images-mode env after reset")
-        own = self.scene
-        self._world.set_scene(scene)
+            raise RuntimeError("NavEnv.render_appearances needs an images-mode env after reset")
+        own, looks = self.scene, []
         try:
-            return np.stack([self._world.render(pose)[0] for pose in np.asarray(poses)])
+            for scene in scenes:
+                self._world.set_scene(scene)
+                looks.append(np.stack([self._world.render(pose)[0] for pose in np.asarray(poses)]))
         finally:
             self._world.set_scene(own)
+        return np.stack(looks, axis=1)
 
     def render(self):
         """rgb_array: the preview picture (four views, depth, top-down map) as (H, W, 3) uint8 RGB."""

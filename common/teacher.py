@@ -152,7 +152,11 @@ def teacher_goal_history(ckpt: dict, path) -> int:
 
 def load_teacher(path) -> TeacherPolicy:
     """Rebuild the teacher from a self-describing teacher.pt (weights only, no code), in eval mode."""
-    ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
+    return teacher_from_checkpoint(load_checkpoint(path, "teacher", "train_teacher.py"), path)
+
+
+def teacher_from_checkpoint(ckpt: dict, path) -> TeacherPolicy:
+    """The teacher a checkpoint already read describes (its goal input checked), in eval mode."""
     teacher_goal_history(ckpt, path)
     model = TeacherPolicy(**ckpt["model_args"])
     model.load_state_dict(ckpt["model"])
