@@ -253,9 +253,12 @@ def record_episode_options(split: str, index: int, pool: tuple[str, ...] = tuple
     """Which layout, scene and goal a recorded episode uses: a pure function of (split, index, pool)."""
     # The train split is rendered only in appearances a training stage may use (its pool); the test
     # split (AE on held-out scenes, never trained on) in the named held-out scenes.
+    # Goal modes alternate every 4 episodes whatever the pool, so that the trajectories (and depth)
+    # of episode i are the same for every pool: pools differ in their images only.
     scenes = tuple(check_training_scene(s) for s in pool) if split == "train" else tuple(TEST_SCENES)
+    every = 4 if split == "train" else len(scenes)
     return {"layout_seed": LAYOUT_SEED_SPLITS[f"data_{split}"][0] + index,
-            "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // len(scenes)) % 2],
+            "scene": scenes[index % len(scenes)], "goal_mode": ("static", "circle")[(index // every) % 2],
             "density": spread_density(index)}
 
 
