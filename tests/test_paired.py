@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from collect_expert import record_episode_options
 from common.dataset import EpisodeDataset, complete_episodes, depth_to_mm
 from common.geometry import make_layout
 from common.losses import action_loss
@@ -48,6 +49,10 @@ def test_pools_and_episode_appearances():
             appearance_pool(bad)
     with pytest.raises(ValueError, match=r"\[1, 4\]"):
         episode_appearances(list(TRAIN_SCENES), 0, 5)
+    for index in range(40):  # pools of any size give episode i the same layout, goal and density: only looks differ
+        options = [record_episode_options("train", index, tuple(appearance_pool(spec))) for spec in ("named:1", "named", "named+proc:12")]
+        assert all({k: v for k, v in o.items() if k != "scene"} == {k: v for k, v in options[0].items() if k != "scene"}
+                   for o in options)
 
 
 # ------------------------------------------------------------------------------------------------
