@@ -175,9 +175,11 @@ def train(run, *extra):
                            *extra], cwd=ROOT, capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("modality", ["rgb", "depth"])
-@pytest.mark.parametrize("view", ["single", "omni"])
-@pytest.mark.parametrize("kd", ["infonce", "none"])
+# The paper's rows: ours, and every modality and view without distillation (a depth or omni student
+# with --kd infonce runs the same code as ours on other frames; tests/test_paired.py distils on paired data).
+@pytest.mark.parametrize("modality, view, kd", [("rgb", "single", "infonce"), ("rgb", "single", "none"),
+                                                ("rgb", "omni", "none"), ("depth", "single", "none"),
+                                                ("depth", "omni", "none")])
 def test_cli_trains_every_row(run_dir, modality, view, kd):
     name = f"{modality}_{view}_{kd}"
     dagger = [] if (modality, view) == ("rgb", "single") else ["--dagger-rounds", "0"]  # DAgger once per kd
