@@ -168,7 +168,7 @@ PRESETS = {
                   hidden=32, validation_episodes=2, validation_interval=600, eval_episodes=4,
                   eval_max_steps=40, max_episode_steps=40, image_width=32, image_height=16,
                   train_tuples=60, test_tuples=30, workers=2, eval_planner=True),
-    "cpu": dict(),
+    "cpu": dict(appearances_per_episode=2),  # paired looks: chosen on validation layouts (README: Stage 3)
     "paper": dict(total_env_steps=5_000_000, hidden=256, time_budget_minutes=600.0, num_envs=16, buffer_size=1_000_000,
                   updates_per_step=1.0, eval_episodes=400, image_width=360, image_height=180,
                   train_tuples=50_000, test_tuples=10_000, workers=os.cpu_count() or 2, torch_threads=4),
@@ -566,7 +566,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
             if int(folder.name.split("_")[1]) % shard_count == shard_index:
                 print(f"[record] {folder} is damaged ({verify_episode(folder, meta)}): recording it again")
                 shutil.rmtree(folder)
-        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, meta["appearances_per_episode"])})
         per_episode = meta["appearances_per_episode"]  # the budget counts images: 1/K as many poses
         shard_target = math.ceil(target / per_episode / shard_count)
         noise = args.dart_noise if split == "train" else 0.0
@@ -599,15 +599,16 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
             if i % shard_count == shard_index and i > last:
                 shutil.rmtree(folder)
         remove_stale_temporaries(split_dir, shard_index, shard_count)
-        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir)})
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, meta["appearances_per_episode"])})
         print(f"[record] {split}: {have} poses x {per_episode} appearance(s) in {len(done_indices)} episodes "
               f"(shard {args.shard}) -> {split_dir}")
 
 
-def _counts(split_dir) -> dict:
+def _counts(split_dir, per_episode: int) -> dict:
+    """Episodes, tuples (poses) and images (poses x appearances: what --train-tuples counts)."""
     episodes = complete_episodes(split_dir)
-    return {"episodes": len(episodes),
-            "tuples": sum(read_episode_info(d)["length"] for d in episodes.values())}
+    tuples = sum(read_episode_info(d)["length"] for d in episodes.values())
+    return {"episodes": len(episodes), "tuples": tuples, "images": tuples * per_episode}
 
 
 def check_args(args: Args) -> None:

@@ -170,7 +170,8 @@ def main(argv=None):
     collect_args = collect_expert.parse_args(collect_expert.Args, collect_expert.PRESETS, common + collect_flags)
 
     def recorded_enough():  # meta.json is written when recording starts; its counts when it ends
-        counts = [(recorded(m) or {}).get("counts", {}).get("tuples", 0) for m in metas]
+        counts = [(recorded(m) or {}).get("counts", {}) for m in metas]  # images = poses x appearances per pose
+        counts = [c.get("images", c.get("tuples", 0)) for c in counts]
         return counts[0] >= collect_args.train_tuples and counts[1] >= collect_args.test_tuples
 
     stage("collect_expert", "collect_expert.py", collect_expert, collect_flags, [run_dir / "expert_eval.json", *metas],

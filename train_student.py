@@ -160,7 +160,9 @@ class Args:
 PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
-    "cpu": dict(z_dim=256),  # the LSTM at z = 1024 costs more than the encoder on a CPU; the paper preset keeps 1024
+    # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024); the
+    # loss and batches chosen on validation layouts (README: Stage 3), on the cpu data's paired appearances
+    "cpu": dict(z_dim=256, action_loss="l2", negatives="same-appearance", positives="pose"),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
                   device="auto", action_loss="l2"),
