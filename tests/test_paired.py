@@ -189,15 +189,28 @@ def test_paired_bad_inputs(paired_run):
     out = stage("collect_expert.py", "--run-dir", str(paired_run), *other_k)
     assert out.returncode == 2 and "appearances_per_episode = 3" in out.stderr and "appearances_per_episode = 2" in out.stderr
     assert meta.read_bytes() == before
-    for flags, match in ((["--appearances-per-episode", "5"], "[1, 4]"),
-                         (["--train-appearances", "lab,proc-600000"], "held out"),
-                         (["--train-appearances", "proc-450000"], "training pool range")):
-        out = stage("collect_expert.py", "--run-dir", str(paired_run / "new"), "--expert", "planner", "--phases", "record", *flags)
-        assert out.returncode == 2 and match in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
-        assert not (paired_run / "new").exists()
-    out = stage("train_student.py", "--run-dir", str(paired_run), "--kd", "none", "--positives", "pose",
-                "--negative-radius", "0")
-    assert out.returncode == 2 and "--negative-radius > 0" in out.stderr
+    out = stage("collect_expert.py", "--run-dir", str(paired_run / "new"), "--expert", "planner", "--phases", "record",
+                "--appearances-per-episode", "5")
+    assert out.returncode == 2 and "[1, 4]" in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert not (paired_run / "new").exists()  # refused before anything is written
+
+
+@pytest.mark.parametrize("module, flags, match", [
+    ("collect_expert", ["--train-appearances", "lab,proc-600000"], "held out"),
+    ("collect_expert", ["--train-appearances", "proc-450000"], "training pool range"),
+    ("collect_expert", ["--train-appearances", "named:2", "--appearances-per-episode", "3"], "[1, 2]"),
+    ("train_student", ["--positives", "pose", "--negative-radius", "0"], "--negative-radius > 0"),
+    ("train_student", ["--negatives", "other"], "same-appearance"),
+    ("train_student", ["--action-loss", "huber"], "'l2', 'mse'"),
+    ("train_teacher", ["--action-loss", "huber"], "'l2', 'mse'"),
+])
+def test_new_flags_refuse_bad_values_in_one_line(module, flags, match, capsys):
+    stage_module = __import__(module)
+    args = stage_module.parse_args(stage_module.Args, stage_module.PRESETS, ["--preset", "smoke", *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        stage_module.check_args(args)
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_stages_train_on_paired_data_with_every_new_flag(paired_run):

@@ -66,7 +66,11 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
 
-def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
+def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_run):
+    """A re-run skips everything; then one student's recorded config differs from what would run now
+    (blind_none) and another's run failed after it started (rgb_single_none: --resume with another
+    --z-dim, refused once the model exists, which leaves no config behind): both are re-run, and
+    what follows them, instead of trusting their old outputs."""
     run_dir, _ = smoke_run
     before = json.loads((run_dir / "reproduce.json").read_text())
     out = reproduce(run_dir, "--seeds", "1", "2")
@@ -74,19 +78,8 @@ def test_rerun_skips_finished_stages_and_redoes_changed_ones(smoke_run):
     cost = json.loads((run_dir / "reproduce.json").read_text())
     assert all(s["skipped"] for s in cost["stages"]), cost["stages"]
     assert cost["pipeline_wall_s"] == pytest.approx(before["pipeline_wall_s"])  # skipped stages keep their cost
-    config = run_dir / "config_rgb_single_none.json"  # a changed config: that student and what follows rerun
-    recorded = json.loads(config.read_text())
-    config.write_text(json.dumps({**recorded, "epochs": 99}))
-    out = reproduce(run_dir, "--seeds", "1", "2")
-    assert out.returncode == 0, out.stderr[-3000:]
-    ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
-    assert ran == ["rgb_single_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
-
-
-def test_a_stage_that_fails_midway_is_not_skipped_on_its_old_config(smoke_run):
-    """A run that fails after it started (here: --resume with another --z-dim, refused once the model
-    exists) leaves no config behind, so reproduce re-runs the stage instead of trusting the outputs."""
-    run_dir, _ = smoke_run
+    config = run_dir / "config_blind_none.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "epochs": 99}))
     out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run_dir),
                           "--name", "rgb_single_none", "--kd", "none", "--resume", "--z-dim", "32"],
                          cwd=ROOT, capture_output=True, text=True)
@@ -95,8 +88,9 @@ def test_a_stage_that_fails_midway_is_not_skipped_on_its_old_config(smoke_run):
     out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
-    assert ran[0] == "rgb_single_none_seed1" and "evaluate_seed1" in ran
+    assert ran == ["rgb_single_none_seed1", "blind_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
     assert json.loads((run_dir / "config_rgb_single_none.json").read_text())["kd"] == "none"
+    assert json.loads((run_dir / "config_blind_none.json").read_text())["epochs"] == 1
 
 
 def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_path):
