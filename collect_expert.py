@@ -43,7 +43,7 @@ from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, 
                            state_layout_signature)
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, spread_density, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json, provenance
-from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene, episode_appearances
+from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
 
 
@@ -323,9 +323,7 @@ def _record_job(job):
     env = _WORKER["env"]
     result, arrays = rollout(env, _WORKER["expert"], record_episode_options(split, index, pool),
                              noise_std, noise_seed, record=True)
-    scenes = episode_appearances(list(pool), index, per_episode) if split == "train" else [result["scene"]]
-    if len(scenes) > 1:  # the same poses under the other appearances: (T, K-1, 4, H, W, 3)
-        arrays["rgb_paired"] = env.render_appearances(arrays["pose"], scenes[1:])
+    scenes = env.record_appearances(arrays, pool, index, per_episode)  # the test split: its one scene
     info = {"index": index, "split": split, "length": result["steps"], "noise_std": noise_std,
             "noise_seed": noise_seed, **result, "scenes": scenes}
     write_episode(split_dir, index, arrays, info)
@@ -566,8 +564,8 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
             if int(folder.name.split("_")[1]) % shard_count == shard_index:
                 print(f"[record] {folder} is damaged ({verify_episode(folder, meta)}): recording it again")
                 shutil.rmtree(folder)
-        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, meta["appearances_per_episode"])})
         per_episode = meta["appearances_per_episode"]  # the budget counts images: 1/K as many poses
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, per_episode)})
         shard_target = math.ceil(target / per_episode / shard_count)
         noise = args.dart_noise if split == "train" else 0.0
         indices = itertools.count(shard_index, shard_count)
@@ -599,7 +597,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
             if i % shard_count == shard_index and i > last:
                 shutil.rmtree(folder)
         remove_stale_temporaries(split_dir, shard_index, shard_count)
-        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, meta["appearances_per_episode"])})
+        atomic_write_json(meta_path, {**meta, "counts": _counts(split_dir, per_episode)})
         print(f"[record] {split}: {have} poses x {per_episode} appearance(s) in {len(done_indices)} episodes "
               f"(shard {args.shard}) -> {split_dir}")
 

@@ -23,7 +23,7 @@ from common.env import NavEnv
 from common.expert import make_expert
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_json
-from common.scenes import TRAIN_SCENES, check_training_scene, episode_appearances
+from common.scenes import TRAIN_SCENES, check_training_scene
 from common.world import CameraModel
 
 # Training layouts the recording never uses (it takes the first ~1000 of data_train): the students'
@@ -105,13 +105,11 @@ def _check_worker():
 
 def _job(job):
     _check_worker()
-    round_dir, seed_base, round_index, index, beta, seed, pool, per_episode = job
+    round_dir, seed_base, round_index, index, beta, seed, looks, per_episode = job
     env = _WORKER["env"]
     arrays, result = dagger_rollout(env, _WORKER["expert"], _WORKER["policy"],
-                                    dagger_episode_options(seed_base, round_index, index, pool), beta, seed)
-    scenes = episode_appearances(list(pool), index, per_episode)  # as the recording pairs them
-    if per_episode > 1:
-        arrays["rgb_paired"] = env.render_appearances(arrays["pose"], scenes[1:])
+                                    dagger_episode_options(seed_base, round_index, index, looks), beta, seed)
+    scenes = env.record_appearances(arrays, looks, index, per_episode)  # as the recording pairs them
     write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
                                              "beta": beta, "noise_seed": seed, **result, "scenes": scenes})
     return result
@@ -126,11 +124,11 @@ def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int
     appearances per episode as its data (the teacher sees depth only: one)."""
     shutil.rmtree(round_dir, ignore_errors=True)
     round_dir.mkdir(parents=True)
-    pool = tuple(train_meta.get("scenes", TRAIN_SCENES))
+    looks = tuple(train_meta.get("scenes", TRAIN_SCENES))  # the training split's appearance pool
     per_episode = appearances_per_episode(train_meta) if kind == "student" else 1
     atomic_write_json(round_dir / "meta.json", {**train_meta, "split": "dagger", "dagger_round": round_index,
                                                 "beta": beta, "dart_noise": 0.0, "appearances_per_episode": per_episode})
-    jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i, pool,
+    jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i, looks,
              per_episode) for i in range(episodes)]
     ctx = mp.get_context("spawn")
     with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,

@@ -60,6 +60,7 @@ EPISODE_ARRAYS = {  # name: (dtype, per-step shape given image size H, W)
     "success": ("bool", lambda h, w: ()),
     "collision": ("bool", lambda h, w: ()),
 }
+OPTIONAL_ARRAYS = {"rgb_paired": "uint8"}  # written only when meta's appearances_per_episode K > 1
 # Fields of meta.json that must match for episodes to belong to one dataset.
 COMPATIBLE_FIELDS = ("schema_version", "split", "image_width", "image_height", "num_cameras", "camera",
                      "depth_units", "action", "state_layout", "expert", "scenes", "appearances_per_episode")
@@ -68,7 +69,7 @@ FIELD_DEFAULTS = {"appearances_per_episode": 1}  # what a dataset recorded befor
 
 def appearances_per_episode(meta: dict) -> int:
     """K: how many appearances each episode of a split is rendered in (1 for datasets before pairing)."""
-    return int(meta.get("appearances_per_episode", 1))
+    return int(meta.get("appearances_per_episode", FIELD_DEFAULTS["appearances_per_episode"]))
 
 
 def episode_dir(split_dir, index: int) -> Path:
@@ -107,8 +108,9 @@ def write_episode(split_dir, index: int, arrays: dict, info: dict) -> Path:
     tmp.mkdir(parents=True)
     try:
         checksums = {}
-        for name in [*EPISODE_ARRAYS, *(["rgb_paired"] if "rgb_paired" in arrays else [])]:
-            dtype = EPISODE_ARRAYS.get(name, ("uint8",))[0]
+        dtypes = {**{name: dtype for name, (dtype, _) in EPISODE_ARRAYS.items()},
+                  **{name: dtype for name, dtype in OPTIONAL_ARRAYS.items() if name in arrays}}
+        for name, dtype in dtypes.items():
             np.save(tmp / f"{name}.npy", np.ascontiguousarray(arrays[name], dtype=dtype), allow_pickle=False)
             checksums[f"{name}.npy"] = file_checksum(tmp / f"{name}.npy")
         atomic_write_json(tmp / "episode.json", {**info, "checksums": checksums})
@@ -171,7 +173,7 @@ def array_shapes(meta: dict, length: int) -> dict:
     shapes = {name: (dtype, (length, *(shape_fn(h, w) if shape_fn else (state_dim,))))
               for name, (dtype, shape_fn) in EPISODE_ARRAYS.items()}
     if appearances_per_episode(meta) > 1:
-        shapes["rgb_paired"] = ("uint8", (length, appearances_per_episode(meta) - 1, meta["num_cameras"], h, w, 3))
+        shapes["rgb_paired"] = (OPTIONAL_ARRAYS["rgb_paired"], (length, appearances_per_episode(meta) - 1, meta["num_cameras"], h, w, 3))
     return shapes
 
 

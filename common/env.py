@@ -25,7 +25,7 @@ import numpy as np
 
 from common.geometry import (ARENA_HALF, GOAL_MODES, GOAL_RADIUS, Layout, closest_obstacle_points,
                              first_collision, make_layout, ray_cast, wrap_angle)
-from common.scenes import TRAIN_SCENES, get_scene
+from common.scenes import TRAIN_SCENES, episode_appearances, get_scene
 from common.world import CameraModel, World, preview_image, top_down_map
 
 CONTROL_HZ = 10.0  # actions per second
@@ -233,6 +233,15 @@ class NavEnv(gym.Env):
         finally:
             self._world.set_scene(own)
         return np.stack(looks, axis=1)
+
+    def record_appearances(self, arrays: dict, pool, index: int, count: int) -> list[str]:
+        """The `count` appearances episode `index` is recorded in (`episode_appearances`: the pool's
+        index-th first, as the episode was driven); with more than one, the other looks of the
+        episode's poses are added to `arrays` as "rgb_paired" (T, count-1, 4, H, W, 3)."""
+        scenes = episode_appearances(list(pool), index, count)
+        if count > 1:
+            arrays["rgb_paired"] = self.render_appearances(arrays["pose"], scenes[1:])
+        return scenes
 
     def render(self):
         """rgb_array: the preview picture (four views, depth, top-down map) as (H, W, 3) uint8 RGB."""
