@@ -20,7 +20,6 @@ import io
 import itertools
 import json
 import math
-import multiprocessing as mp
 import os
 import shutil
 import sys
@@ -44,6 +43,7 @@ from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, 
 from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, spread_density, wall_clearance
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene
+from common.workers import worker_pool, worker_state
 from common.world import CAMERA_YAW_OFFSETS_DEG, NUM_CAMERAS, CameraModel
 
 
@@ -292,36 +292,25 @@ def rollout(env: NavEnv, expert, options: dict, noise_std: float = 0.0, noise_se
     return result, ({k: np.array(v) for k, v in frames.items()} if record else None)
 
 
-_WORKER = {}
-
-
-def _worker_init(expert_kind: str, expert_path: str, env_kwargs: dict):
-    torch.set_num_threads(1)
-    try:
-        _WORKER["expert"] = make_expert(expert_kind, expert_path)
-        env_kwargs = dict(env_kwargs)
-        camera = env_kwargs.pop("camera", None)  # passed as a dict: plain data crosses the process boundary
-        _WORKER["env"] = NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)
-    except Exception as exc:  # raised here, the pool would respawn failing workers forever: the first job reports it
-        _WORKER["init_error"] = f"{type(exc).__name__}: {exc}"
-
-
-def _check_worker():
-    if "init_error" in _WORKER:
-        raise RuntimeError(f"a rollout worker could not start: {_WORKER['init_error']}")
+def _setup_worker(expert_kind: str, expert_path: str, env_kwargs: dict) -> dict:
+    """A rollout worker's expert and environment (common/workers.py)."""
+    env_kwargs = dict(env_kwargs)
+    camera = env_kwargs.pop("camera", None)  # passed as a dict: plain data crosses the process boundary
+    return {"expert": make_expert(expert_kind, expert_path),
+            "env": NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)}
 
 
 def _eval_job(job):
-    _check_worker()
+    worker = worker_state()
     options, noise_seed = job
-    return rollout(_WORKER["env"], _WORKER["expert"], options, noise_seed=noise_seed)[0]
+    return rollout(worker["env"], worker["expert"], options, noise_seed=noise_seed)[0]
 
 
 def _record_job(job):
-    _check_worker()
+    worker = worker_state()
     split_dir, split, index, noise_std, noise_seed, pool, per_episode = job
-    env = _WORKER["env"]
-    result, arrays = rollout(env, _WORKER["expert"], record_episode_options(split, index, pool),
+    env = worker["env"]
+    result, arrays = rollout(env, worker["expert"], record_episode_options(split, index, pool),
                              noise_std, noise_seed, record=True)
     scenes = env.record_appearances(arrays, pool, index, per_episode)  # the test split: its one scene
     info = {"index": index, "split": split, "length": result["steps"], "noise_std": noise_std,
@@ -354,8 +343,7 @@ def summarize(results: list[dict]) -> dict:
 def evaluate_expert(kind: str, expert_path, args: Args, n: int, seed_base: int, progress=True) -> list[dict]:
     jobs = [(eval_episode_options(i, n, seed_base), args.seed * 100_003 + i) for i in range(n)]
     env_kwargs = dict(obs_mode="state", max_steps=args.eval_max_steps)
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(args.workers, _worker_init, (kind, str(expert_path), env_kwargs)) as pool:
+    with worker_pool(args.workers, _setup_worker, kind, str(expert_path), env_kwargs) as pool:
         return list(tqdm(pool.imap(_eval_job, jobs), total=n, desc=f"[eval] {kind}", disable=not progress))
 
 
@@ -540,18 +528,24 @@ def dataset_meta(args: Args, split: str, expert_kind: str) -> dict:
             "dart_noise": args.dart_noise if split == "train" else 0.0}
 
 
+def check_existing_datasets(args: Args, run_dir: Path) -> None:
+    """A dataset already in the run directory must be one this run would write (image size, pool, K, ...):
+    else one line naming both values, before anything is written or removed."""
+    for split in ("train", "test"):
+        meta_path = run_dir / "data" / split / "meta.json"
+        if meta_path.is_file():
+            with user_errors():  # unreadable, another schema, or another image size, pool or K
+                check_meta_compatible(load_meta(meta_path.parent), dataset_meta(args, split, args.expert), meta_path)
+
+
 def record(args: Args, run_dir: Path, expert_path: Path) -> None:
     shard_index, shard_count = (int(v) for v in args.shard.split("/"))  # checked by check_args
     env_kwargs = dict(obs_mode="images", max_steps=args.eval_max_steps,
                       camera={"width": args.image_width, "height": args.image_height})
-    ctx = mp.get_context("spawn")
     for split, target in (("train", args.train_tuples), ("test", args.test_tuples)):
         split_dir = run_dir / "data" / split
-        meta = dataset_meta(args, split, args.expert)
+        meta = dataset_meta(args, split, args.expert)  # an existing one is compatible: check_existing_datasets
         meta_path = split_dir / "meta.json"
-        if meta_path.is_file():
-            with user_errors():  # another image size, pool or K: one line naming both values, nothing written
-                check_meta_compatible(json.loads(meta_path.read_text()), meta, meta_path)
         split_dir.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries(split_dir, shard_index, shard_count)  # this shard's only: others may be writing
         damaged = []
@@ -575,7 +569,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         bar = tqdm(total=shard_target, desc=f"[record] {split} tuples")
         # Walk the shard's episodes in index order: existing ones count, missing ones are recorded
         # (imap returns them in the order of `jobs`, which is the missing ones in index order).
-        with ctx.Pool(args.workers, _worker_init, (args.expert, str(expert_path), env_kwargs)) as pool:
+        with worker_pool(args.workers, _setup_worker, args.expert, str(expert_path), env_kwargs) as pool:
             results = pool.imap(_record_job, jobs)
             for i in itertools.count(shard_index, shard_count):
                 if have >= shard_target:
@@ -658,6 +652,8 @@ if __name__ == "__main__":
             user_error(f"{len(problems)} damaged episode(s) in {run_dir / 'data'} (listed above); re-run "
                        f"collect_expert.py with the same flags to record them again")
         raise SystemExit(0)
+    if "record" in args.phases:
+        check_existing_datasets(args, run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config_collect_expert.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
     print(args_summary(args, PRESETS, "collect_expert"))

@@ -29,7 +29,6 @@ expert, is one flag away (`--expert sac`, or `make reproduce EXPERT=sac`).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -45,6 +44,7 @@ import collect_expert
 import evaluate
 import train_student
 import train_teacher
+from common.cli import OneLineParser
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 
 ROOT = Path(__file__).resolve().parent
@@ -127,8 +127,7 @@ def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
 
 
 def main(argv=None):
-    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="every stage's preset")
     parser.add_argument("--run-dir", default=None, help="the run directory; None means runs/<preset>")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3],

@@ -439,7 +439,6 @@ if __name__ == "__main__":
             print(f"[student] note: --kd infonce with {args.modality}/{args.view}: the {args.modality} {args.view}-view "
                   f"student's z2 is aligned with the omni depth teacher's z1 (not a row of the paper's tables)")
     if dist.is_main:
-        (run_dir / f"config_{name}.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
         print(args_summary(args, PRESETS, name))
 
     # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
@@ -493,6 +492,8 @@ if __name__ == "__main__":
         print(f"[student] resumed from {last_path}: {progress}")
     elif log_path.exists() and dist.is_main:
         log_path.unlink()  # a fresh run starts a fresh log
+    if dist.is_main:  # the inputs are checked: from here on the recorded config no longer describes the outputs
+        (run_dir / f"config_{name}.json").unlink(missing_ok=True)  # rewritten on success
     model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
     optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 

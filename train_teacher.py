@@ -203,7 +203,6 @@ if __name__ == "__main__":
     camera = camera_from_meta(train.meta)
     max_depth = camera["max_depth"]
     if dist.is_main:
-        (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # describes finished outputs only: rewritten on success
         print(args_summary(args, PRESETS, "train_teacher"))
 
     model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None, args.goal_history)
@@ -227,6 +226,8 @@ if __name__ == "__main__":
         progress, history = ckpt["progress"], ckpt["metrics"]["history"]
         dagger_stats = ckpt["metrics"].get("dagger", [])
         print(f"[teacher] resumed from {last_path}: {progress}")
+    if dist.is_main:  # the inputs are checked: from here on the recorded config no longer describes the outputs
+        (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # rewritten on success
     model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
     optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 

@@ -12,7 +12,6 @@ Prints one JSON line:
   workers x bare four-camera render rate measured in the same run (the ratio is the figure: what
   the pipeline keeps of the render rate once it steps, plans, converts and writes to disk).
 """
-import argparse
 import json
 import os
 import shutil
@@ -22,17 +21,17 @@ import tempfile
 import time
 
 import numpy as np
-import pybullet as p
 import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args, ReplayBuffer, SoftQNetwork, soft_update  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
 from common.dataset import complete_episodes  # noqa: E402
 from common.env import STATE_DIM, NavEnv  # noqa: E402
 from common.expert import SACActor  # noqa: E402
 from common.geometry import make_layout  # noqa: E402
-from common.world import NUM_CAMERAS, CameraModel, World  # noqa: E402
+from common.world import NUM_CAMERAS, CameraModel, World, p  # noqa: E402  (p: pybullet, imported without its banner)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -112,13 +111,13 @@ def record_rate(workers: int, tuples: int, width: int, height: int) -> float:
 
 def main():
     defaults = Args()
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--hidden", type=int, default=defaults.hidden)
-    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
-    parser.add_argument("--threads", type=int, default=defaults.torch_threads)
-    parser.add_argument("--workers", type=int, default=defaults.workers)
-    parser.add_argument("--record-tuples", type=int, default=4000)
-    parser.add_argument("--seconds", type=float, default=10.0)
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--hidden", type=positive(int), default=defaults.hidden, help="SAC network width")
+    parser.add_argument("--batch-size", type=positive(int), default=defaults.batch_size, help="SAC update batch")
+    parser.add_argument("--threads", type=positive(int), default=defaults.torch_threads, help="torch threads")
+    parser.add_argument("--workers", type=positive(int), default=defaults.workers, help="recording worker processes")
+    parser.add_argument("--record-tuples", type=positive(int), default=4000, help="tuples the recording benchmark writes")
+    parser.add_argument("--seconds", type=positive(float), default=10.0, help="seconds each timed loop runs")
     args = parser.parse_args()
     env_rate, update_rate = sac_rates(args.hidden, args.batch_size, args.threads, args.seconds)
     render = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)

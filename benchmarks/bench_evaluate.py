@@ -11,30 +11,28 @@ same poses with p.getCameraImage for camera 0 only, nothing else, in the same pr
 with the variants so that load on this shared machine hits all alike; figures are medians over
 rounds and their ratios.
 """
-import argparse
 import json
 import os
 import sys
 import time
 
 import numpy as np
-import pybullet as p
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs, PRESETS as COLLECT_PRESETS  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.student import StudentPolicy, WindowPolicy  # noqa: E402
-from common.world import CameraModel  # noqa: E402
+from common.world import CameraModel, p  # noqa: E402  (p: pybullet, imported without its banner)
 from evaluate import StudentDriver, episode_options  # noqa: E402
 
 
 def main():
-    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--episodes", type=int, default=6, help="episodes per round and variant")
-    parser.add_argument("--steps", type=int, default=100, help="control steps per episode (time limit)")
-    parser.add_argument("--repeats", type=int, default=3, help="interleaved timing rounds")
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    parser.add_argument("--episodes", type=positive(int), default=6, help="episodes per round and variant")
+    parser.add_argument("--steps", type=positive(int), default=100, help="control steps per episode (time limit)")
+    parser.add_argument("--repeats", type=positive(int), default=3, help="interleaved timing rounds")
     args = parser.parse_args()
     if min(args.episodes, args.steps, args.repeats) < 1:
         parser.error(f"--episodes, --steps and --repeats must be >= 1, got {args.episodes}, {args.steps}, {args.repeats}")

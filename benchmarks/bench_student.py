@@ -9,7 +9,6 @@ backward on the same preprocessed B*T frames, timed alternately in the same run;
 whole step's overhead over the encoder. Synthetic tuples at the cpu preset's image size, so no run
 directory is needed. Medians over rounds (this machine is shared and noisy).
 """
-import argparse
 import json
 import os
 import sys
@@ -21,7 +20,8 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs  # noqa: E402
-from common.student import StudentPolicy  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
+from common.student import VIEWS, StudentPolicy  # noqa: E402
 from train_student import Args as StudentArgs, info_nce, make_batch, near_pairs  # noqa: E402
 
 
@@ -35,12 +35,12 @@ def synthetic_tuples(n, views, height, width, z_dim, episode_length=100):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--views", nargs="+", default=["single", "omni"])
-    parser.add_argument("--steps", type=int, default=10, help="batches per timing round")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--z-dim", type=int, default=256, help="LSTM size (the cpu preset: 256; the paper: 1024)")
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--views", nargs="+", default=list(VIEWS), choices=VIEWS, help="student views to time")
+    parser.add_argument("--steps", type=positive(int), default=10, help="batches per timing round")
+    parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (median reported)")
+    parser.add_argument("--threads", type=positive(int), default=2, help="torch threads")
+    parser.add_argument("--z-dim", type=positive(int), default=256, help="LSTM size (the cpu preset: 256; the paper: 1024)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     collect, student = CollectArgs(), StudentArgs()

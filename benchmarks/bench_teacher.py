@@ -10,7 +10,6 @@ preprocessing) over the bare encoder's, and the whole step's overhead over the b
 (the pipeline plus the goal MLP, projection, action MLP and the Adam step).
 The dataset is synthetic (random depth, cpu-preset image size) so the benchmark needs no run.
 """
-import argparse
 import json
 import os
 import sys
@@ -23,7 +22,9 @@ import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs, dataset_meta  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
 from common.dataset import EpisodeDataset, depth_to_mm, write_episode  # noqa: E402
+from common.encoders import ENCODERS  # noqa: E402
 from common.env import STATE_DIM  # noqa: E402
 from common.io import atomic_write_json  # noqa: E402
 from common.teacher import TeacherPolicy, split_quads  # noqa: E402
@@ -47,12 +48,13 @@ def synthetic_dataset(root, width, height, episodes=8, length=100):
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--encoders", nargs="+", default=["small_cnn", "resnet18"])
-    parser.add_argument("--batch-size", type=int, default=64)
-    parser.add_argument("--steps", type=int, default=20, help="batches per timing round")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=2)
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--encoders", nargs="+", default=["small_cnn", "resnet18"],
+                        choices=[e for e in ENCODERS if e != "none"], help="encoders to time")
+    parser.add_argument("--batch-size", type=positive(int), default=64, help="samples per training step")
+    parser.add_argument("--steps", type=positive(int), default=20, help="batches per timing round")
+    parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (median reported)")
+    parser.add_argument("--threads", type=positive(int), default=2, help="torch threads")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     defaults = CollectArgs()

@@ -8,30 +8,38 @@ flags and light) with nothing else, timed in the same process and interleaved wi
 render so that load on this shared machine hits both alike; the figure is the median ratio
 world / bare (the world's overhead for view matrices, depth linearization and array copies).
 """
-import argparse
 import json
+import argparse
 import math
 import os
 import sys
 import time
 
 import numpy as np
-import pybullet as p
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.geometry import make_layout  # noqa: E402
-from common.world import NUM_CAMERAS, CameraModel, World  # noqa: E402
+from common.world import NUM_CAMERAS, CameraModel, World, p  # noqa: E402  (p: pybullet, imported without its banner)
+
+
+def image_size(text: str) -> tuple[int, int]:
+    """'WIDTHxHEIGHT' -> (width, height), both positive, or argparse's one-line error."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(part.isdigit() and int(part) > 0 for part in parts):
+        raise argparse.ArgumentTypeError(f"{text!r} is not WIDTHxHEIGHT with positive integers (e.g. 96x48)")
+    return int(parts[0]), int(parts[1])
 
 
 def main():
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--size", default="96x48", help="WIDTHxHEIGHT per view")
-    parser.add_argument("--repeats", type=int, default=7, help="interleaved timing rounds")
-    parser.add_argument("--renders", type=int, default=100, help="four-camera renders per round")
-    parser.add_argument("--env-seconds", type=float, default=5.0)
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--size", type=image_size, default="96x48", help="WIDTHxHEIGHT per view")
+    parser.add_argument("--repeats", type=positive(int), default=7, help="interleaved timing rounds")
+    parser.add_argument("--renders", type=positive(int), default=100, help="four-camera renders per round")
+    parser.add_argument("--env-seconds", type=positive(float), default=5.0, help="seconds of env.step per variant")
     args = parser.parse_args()
-    width, height = (int(v) for v in args.size.lower().split("x"))
+    width, height = args.size
     camera = CameraModel(width=width, height=height)
     layout = make_layout(0, 0.15)
     rng = np.random.default_rng(0)

@@ -32,19 +32,45 @@ def field_docs(args_cls) -> dict[str, str]:
     return docs
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with the project's rule for user errors: a bad flag or value is one line on stderr,
+    `error: <prog>: <what argparse found>`, exit 2 (argparse's own form adds a usage block), and
+    every flag's help shows its default."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", argparse.ArgumentDefaultsHelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message):
+        user_error(f"{self.prog}: {message} (see --help)")
+
+
+def positive(kind):
+    """An argparse type: a number of `kind` (int or float) above zero, or the one-line error."""
+    def convert(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}")
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"{text} must be above 0")
+        return value
+    convert.__name__ = f"positive {kind.__name__}"
+    return convert
+
+
 def parse_args(args_cls, presets: dict[str, dict], argv=None, description: str = ""):
-    pre = argparse.ArgumentParser(add_help=False)
+    pre = OneLineParser(add_help=False)
     pre.add_argument("--preset", default="cpu")
     known, _ = pre.parse_known_args(argv)
     if known.preset not in presets:
-        raise SystemExit(f"error: unknown preset {known.preset!r}; allowed: {sorted(presets)}")
+        user_error(f"--preset {known.preset!r} is not a preset; allowed: {', '.join(sorted(presets))}")
     defaults = presets[known.preset]
     names = {f.name for f in dataclasses.fields(args_cls)}
     unknown = set(defaults) - names
     if unknown:
         raise ValueError(f"preset {known.preset!r} sets unknown field(s) {sorted(unknown)}")
-    parser = argparse.ArgumentParser(description=description,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser = OneLineParser(description=description)
     parser.add_argument("--preset", default="cpu", choices=sorted(presets),
                         help="named set of defaults; any flag below overrides it")
     hints, docs = typing.get_type_hints(args_cls), field_docs(args_cls)

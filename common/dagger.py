@@ -10,12 +10,10 @@ processes, each loading the round's policy from its checkpoint (weights only).
 """
 from __future__ import annotations
 
-import multiprocessing as mp
 import shutil
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from common.dataset import appearances_per_episode, depth_to_mm, write_episode
@@ -24,6 +22,7 @@ from common.expert import make_expert
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_json
 from common.scenes import TRAIN_SCENES, check_training_scene
+from common.workers import worker_pool, worker_state
 from common.world import CameraModel
 
 # Training layouts the recording never uses (it takes the first ~1000 of data_train): the students'
@@ -85,29 +84,18 @@ def load_driving_policy(kind: str, checkpoint: str, max_depth: float):
     raise ValueError(f"policy kind {kind!r} is not one of ('student', 'teacher')")
 
 
-_WORKER = {}
-
-
-def _worker_init(kind: str, checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int):
-    torch.set_num_threads(1)
-    try:
-        _WORKER["policy"] = load_driving_policy(kind, checkpoint, camera["max_depth"])
-        _WORKER["expert"] = make_expert(expert_kind, expert_path)
-        _WORKER["env"] = NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)
-    except Exception as exc:  # raised here, the pool would respawn failing workers forever: the first job reports it
-        _WORKER["init_error"] = f"{type(exc).__name__}: {exc}"
-
-
-def _check_worker():
-    if "init_error" in _WORKER:
-        raise RuntimeError(f"a rollout worker could not start: {_WORKER['init_error']}")
+def _setup_worker(kind: str, checkpoint: str, expert_kind: str, expert_path: str, camera: dict, max_steps: int) -> dict:
+    """A rollout worker's policy, expert and environment (common/workers.py)."""
+    return {"policy": load_driving_policy(kind, checkpoint, camera["max_depth"]),
+            "expert": make_expert(expert_kind, expert_path),
+            "env": NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)}
 
 
 def _job(job):
-    _check_worker()
+    worker = worker_state()
     round_dir, seed_base, round_index, index, beta, seed, looks, per_episode = job
-    env = _WORKER["env"]
-    arrays, result = dagger_rollout(env, _WORKER["expert"], _WORKER["policy"],
+    env = worker["env"]
+    arrays, result = dagger_rollout(env, worker["expert"], worker["policy"],
                                     dagger_episode_options(seed_base, round_index, index, looks), beta, seed)
     scenes = env.record_appearances(arrays, looks, index, per_episode)  # as the recording pairs them
     write_episode(round_dir, index, arrays, {"index": index, "split": "dagger", "length": result["steps"],
@@ -130,9 +118,8 @@ def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int
                                                 "beta": beta, "dart_noise": 0.0, "appearances_per_episode": per_episode})
     jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i, looks,
              per_episode) for i in range(episodes)]
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
-                                          max_steps)) as pool:
+    with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
+                     max_steps) as pool:
         return list(tqdm(pool.imap(_job, jobs), total=len(jobs), desc=f"[{tag}] round {round_index} (beta {beta:.2f})"))
 
 
@@ -160,10 +147,10 @@ def validation_episode_options(index: int, scenes=tuple(TRAIN_SCENES)) -> dict:
 
 
 def _validation_job(job) -> dict:
-    _check_worker()
+    worker = worker_state()
     index, scenes = job
     options = validation_episode_options(index, scenes)
-    arrays, result = dagger_rollout(_WORKER["env"], _WORKER["expert"], _WORKER["policy"], options, 0.0, index)
+    arrays, result = dagger_rollout(worker["env"], worker["expert"], worker["policy"], options, 0.0, index)
     own = arrays["executed_action"]  # beta = 0: the policy's own actions
     return {**result, "index": index, "density": options["density"],
             "action_error": float(np.mean((own - arrays["action"]) ** 2))}  # against the expert's labels on the way
@@ -174,10 +161,9 @@ def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_met
                            scenes=tuple(TRAIN_SCENES)) -> dict:
     """SR, collision and timeout rates of the policy alone on `episodes` validation layouts, overall,
     by goal mode and by density band, plus the mean action error to the expert along its own path."""
-    ctx = mp.get_context("spawn")
     scenes = tuple(scenes)
-    with ctx.Pool(workers, _worker_init, (kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
-                                          max_steps)) as pool:
+    with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
+                     max_steps) as pool:
         results = list(tqdm(pool.imap(_validation_job, [(i, scenes) for i in range(episodes)]), total=episodes,
                             desc=f"[{tag}] closed loop"))
     return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],

@@ -19,6 +19,8 @@ import torch
 import torch.distributed as torch_dist
 from torch.nn.parallel import DistributedDataParallel
 
+from common.cli import user_error
+
 
 @dataclass
 class Dist:
@@ -35,10 +37,13 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit(f"error: --device {name}: CUDA is not available on this machine (use --device cpu or auto)")
+        user_error(f"--device {name}: CUDA is not available on this machine; allowed here: cpu, auto")
     if name != "cpu" and not name.startswith("cuda"):
-        raise SystemExit(f"error: --device {name!r} is not one of auto, cpu, cuda, cuda:N")
-    return torch.device(name)
+        user_error(f"--device {name!r} is not a device; allowed: auto, cpu, cuda, cuda:N")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        user_error(f"--device {name!r} is not a device; allowed: auto, cpu, cuda, cuda:N")
 
 
 def init(device_name: str) -> Dist:

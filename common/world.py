@@ -47,7 +47,7 @@ def _import_pybullet_quietly():
 
 p = _import_pybullet_quietly()
 
-from common.geometry import ARENA_HALF, GOAL_MODES, Layout, check_in_arena, make_layout
+from common.geometry import ARENA_HALF, DENSITY_RANGE, GOAL_MODES, Layout, check_in_arena, make_layout
 from common.io import atomic_write_bytes
 from common.scenes import SCENE_NAMES, Scene, Texture, get_scene
 
@@ -322,17 +322,23 @@ def preview_image(rgb: np.ndarray, depth: np.ndarray, map_bgr: np.ndarray, max_d
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description="Render one layout and write a preview PNG.")
+    from common.cli import OneLineParser, positive, user_error, user_errors
+    parser = OneLineParser(description="Render one layout and write a preview PNG.")
     parser.add_argument("--preview", required=True, help="output PNG path")
     parser.add_argument("--scene", default="lab", help=f"one of {SCENE_NAMES} or proc-<seed>")
-    parser.add_argument("--layout-seed", type=int, default=0)
-    parser.add_argument("--density", type=float, default=None, help="default: drawn from the seed")
-    parser.add_argument("--goal-mode", default="static", choices=GOAL_MODES)
-    parser.add_argument("--width", type=int, default=96, help="pixels per view")
-    parser.add_argument("--height", type=int, default=48)
+    parser.add_argument("--layout-seed", type=int, default=0, help="the layout's seed (obstacles, start, goal)")
+    parser.add_argument("--density", type=float, default=None,
+                        help=f"footprint density in [{DENSITY_RANGE[0]}, {DENSITY_RANGE[1]}]; None: drawn from the seed")
+    parser.add_argument("--goal-mode", default="static", choices=GOAL_MODES, help="static or circling goal")
+    parser.add_argument("--width", type=positive(int), default=96, help="pixels per view")
+    parser.add_argument("--height", type=positive(int), default=48, help="pixels per view")
     args = parser.parse_args(argv)
+    if args.density is not None and not DENSITY_RANGE[0] <= args.density <= DENSITY_RANGE[1]:
+        user_error(f"--density {args.density:g} is outside the range the layouts use, "
+                   f"[{DENSITY_RANGE[0]}, {DENSITY_RANGE[1]}]")
     camera = CameraModel(width=args.width, height=args.height)
-    scene = get_scene(args.scene)
+    with user_errors():  # an unknown scene name: the allowed names in one line
+        scene = get_scene(args.scene)
     layout = make_layout(args.layout_seed, args.density, args.goal_mode)
     with World(camera) as world:
         world.load(layout, scene)

@@ -1,5 +1,7 @@
-"""Every entry point answers --help (exit 0, a usage line), whatever its help strings hold: a bare
-'%' in a field's docstring once crashed argparse for collect_expert.py and export_onnx.py."""
+"""Every entry point answers --help (exit 0, a usage line, every flag's default), whatever its help
+strings hold: a bare '%' in a field's docstring once crashed argparse for collect_expert.py and
+export_onnx.py. Bad inputs, entry point by entry point: test_bad_input.py."""
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -17,19 +19,8 @@ def test_help_exits_zero_with_a_usage_line(entry):
     out = subprocess.run([sys.executable, *entry, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-1500:]
     assert out.stdout.startswith("usage:") and "--help" in out.stdout
-
-
-@pytest.mark.parametrize("flags,needle", [(["--expert", "foo"], "--expert 'foo'"), (["--phases", "foo"], "--phases 'foo'"),
-                                          (["--prefill", "foo"], "--prefill 'foo'"), (["--shard", "abc"], "--shard 'abc'"),
-                                          (["--shard", "2/2"], "--shard '2/2'"), (["--image-width", "0"], "--image-width 0"),
-                                          (["--train-tuples", "0"], "--train-tuples 0")])
-def test_collect_expert_refuses_bad_flags_in_one_line_before_writing(tmp_path, flags, needle):
-    run_dir = tmp_path / "run"
-    out = subprocess.run([sys.executable, "collect_expert.py", "--preset", "smoke", "--run-dir", str(run_dir), *flags],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
-    lines = [line for line in out.stderr.splitlines() if not line.startswith("pybullet build time")]
-    assert out.returncode == 2 and len(lines) == 1 and needle in lines[0] and lines[0].startswith("error: ")
-    assert not run_dir.exists()  # nothing written
+    flags = set(re.findall(r"^ {2}(--[a-z][a-z-]*)", out.stdout, re.M)) - {"--help"}
+    assert flags and out.stdout.count("(default:") >= len(flags), out.stdout  # every flag shows its default
 
 
 @pytest.mark.parametrize("stage", ["collect_expert", "train_teacher", "train_student", "evaluate", "export_onnx"])

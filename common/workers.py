@@ -1,0 +1,49 @@
+"""Process pools whose workers set themselves up once (a policy, an expert, a NavEnv): the rollout
+workers of collection, of DAgger and of closed-loop validation.
+
+An exception in a multiprocessing Pool initializer kills the worker, and the pool starts another,
+which fails again, forever (hundreds of tracebacks a minute). Here the initializer keeps the error;
+the worker's first job raises it as WorkerStartError, which stops the pool, and `worker_pool` turns
+it into the project's one-line error in the parent (exit 2).
+"""
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+
+import torch
+
+from common.cli import user_error
+
+STATE: dict = {}  # this worker's objects, as its setup function returned them
+
+
+class WorkerStartError(RuntimeError):
+    pass
+
+
+def _start(setup, args) -> None:
+    torch.set_num_threads(1)  # the workers share the machine's cores between them
+    try:
+        STATE.update(setup(*args))
+    except Exception as exc:  # raised here, the pool would respawn failing workers forever
+        STATE["start_error"] = f"{type(exc).__name__}: {exc}"
+
+
+def worker_state() -> dict:
+    """This worker's objects; raises WorkerStartError if its setup failed (call it first in every job)."""
+    if "start_error" in STATE:
+        raise WorkerStartError(f"a rollout worker could not start: {STATE['start_error']}")
+    return STATE
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int, setup, *args):
+    """A spawn Pool of `workers` processes, each set up by `setup(*args)` (a module-level function
+    returning a dict of objects, read in jobs through worker_state())."""
+    with mp.get_context("spawn").Pool(workers, _start, (setup, args)) as pool:
+        try:
+            yield pool
+        except WorkerStartError as exc:
+            pool.terminate()
+            user_error(str(exc))

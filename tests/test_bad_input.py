@@ -1,0 +1,169 @@
+"""Every entry point x every bad input a user has met: exit 2, one line on stderr that starts with
+'error: ' and names the value, no traceback, and nothing in the run directory changed (every
+file's checksum before and after).
+
+The entry points run in this process (runpy, as `python script.py` would run them): a traceback
+would surface here as an exception other than SystemExit and fail the case. The subprocess form
+is tested in test_entry_points.py."""
+import hashlib
+import json
+import runpy
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+NAME = "rgb_single_infonce"
+STAGES = ("collect_expert.py", "train_teacher.py", "train_student.py", "evaluate.py", "export_onnx.py")
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    """A whole smoke run: planner demonstrations, a teacher, a distilled student."""
+    run = tmp_path_factory.mktemp("bad_input") / "run"
+    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]),
+                          ("train_teacher.py", ["--probe-tuples", "0"]), ("train_student.py", ["--dagger-rounds", "0"])):
+        out = subprocess.run([sys.executable, script, "--preset", "smoke", "--run-dir", str(run), *extra], cwd=ROOT,
+                             capture_output=True, text=True, timeout=600)
+        assert out.returncode == 0, out.stderr[-3000:]
+    return run
+
+
+def checksums(folder: Path) -> dict:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def first_episode(run: Path, split: str = "train") -> Path:
+    return sorted((run / "data" / split).glob("episode_*"))[0]
+
+
+def truncate(path: Path, keep: int = 40) -> None:
+    path.write_bytes(path.read_bytes()[:keep])
+
+
+def set_meta(run: Path, **changes) -> None:
+    for split in ("train", "test"):
+        meta_path = run / "data" / split / "meta.json"
+        meta = json.loads(meta_path.read_text())
+        meta.update(changes)
+        meta_path.write_text(json.dumps(meta))
+
+
+def teacher_of_other_images(run: Path) -> None:
+    """teacher.pt as a teacher trained on 48-pixel-wide views would record itself."""
+    import torch
+    ckpt = torch.load(run / "teacher.pt", weights_only=True)
+    ckpt["dataset"]["image_width"] = 48
+    torch.save(ckpt, run / "teacher.pt")
+
+
+def garbage_npy(run: Path) -> None:
+    (first_episode(run) / "action.npy").write_bytes(b"\x93NUMPY\x01\x00garbage header, not a dict" + b"\0" * 64)
+
+
+# (case id, entry point, flags (RUN = the run directory), how to damage a private copy of the run or None,
+#  what the one line must name)
+CASES = [
+    ("collect-expert-foo", "collect_expert.py", ["--run-dir", "NEW", "--expert", "foo"], None, "--expert 'foo'"),
+    ("collect-phases-foo", "collect_expert.py", ["--run-dir", "NEW", "--phases", "foo"], None, "--phases 'foo'"),
+    ("collect-prefill-foo", "collect_expert.py", ["--run-dir", "NEW", "--prefill", "foo"], None, "--prefill 'foo'"),
+    ("collect-shard-abc", "collect_expert.py", ["--run-dir", "NEW", "--shard", "abc"], None, "--shard 'abc'"),
+    ("collect-image-width-0", "collect_expert.py", ["--run-dir", "NEW", "--image-width", "0"], None, "--image-width 0"),
+    ("collect-int-abc", "collect_expert.py", ["--run-dir", "NEW", "--train-tuples", "abc"], None, "'abc'"),
+    ("collect-preset-foo", "collect_expert.py", ["--run-dir", "NEW", "--preset", "foo"], None, "'foo'"),
+    ("collect-run-dir-file", "collect_expert.py", ["--run-dir", "RUN/teacher_metrics.json"], None, "is a file"),
+    ("collect-other-image-size", "collect_expert.py", ["--run-dir", "RUN", "--image-width", "48", "--phases", "record",
+                                                       "--expert", "planner"], None, "image_width"),
+    ("teacher-empty-run-dir", "train_teacher.py", ["--run-dir", "NEW"], None, "meta.json"),
+    ("teacher-device-cuda", "train_teacher.py", ["--run-dir", "RUN", "--device", "cuda"], None, "--device cuda"),
+    ("teacher-device-foo", "train_teacher.py", ["--run-dir", "RUN", "--device", "foo"], None, "--device 'foo'"),
+    ("teacher-truncated-episode-json", "train_teacher.py", ["--run-dir", "RUN"],
+     lambda run: truncate(first_episode(run) / "episode.json"), "episode.json"),
+    ("teacher-garbage-npy", "train_teacher.py", ["--run-dir", "RUN"], garbage_npy, "action.npy"),
+    ("teacher-resume-other-z", "train_teacher.py", ["--run-dir", "RUN", "--resume", "--z-dim", "32"], None, "z_dim"),
+    ("teacher-schema", "train_teacher.py", ["--run-dir", "RUN"], lambda run: set_meta(run, schema_version=-1),
+     "schema_version"),
+    ("student-missing-teacher", "train_student.py", ["--run-dir", "RUN"], lambda run: (run / "teacher.pt").unlink(),
+     "teacher.pt"),
+    ("student-truncated-teacher", "train_student.py", ["--run-dir", "RUN"], lambda run: truncate(run / "teacher.pt"),
+     "teacher.pt"),
+    ("student-resume-other-net", "train_student.py", ["--run-dir", "RUN", "--resume", "--hidden", "16"], None,
+     "hidden = 32 there, 16 asked"),
+    ("student-epochs-abc", "train_student.py", ["--run-dir", "RUN", "--epochs", "abc"], None, "'abc'"),
+    ("evaluate-truncated-student", "evaluate.py", ["--run-dir", "RUN"], lambda run: truncate(run / f"{NAME}.pt"),
+     f"{NAME}.pt"),
+    ("evaluate-unknown-policy", "evaluate.py", ["--run-dir", "RUN", "--policies", "nobody"], None, "nobody"),
+    ("export-other-image-size", "export_onnx.py", ["--run-dir", "RUN", "--policies", "teacher"], teacher_of_other_images,
+     "image_width = 48"),
+    ("student-teacher-other-image-size", "train_student.py", ["--run-dir", "RUN"], teacher_of_other_images,
+     "image_width = 48"),
+    ("export-schema", "export_onnx.py", ["--run-dir", "RUN", "--policies", "teacher"],
+     lambda run: set_meta(run, schema_version=-1), "schema_version"),
+    ("export-truncated-teacher", "export_onnx.py", ["--run-dir", "RUN", "--policies", "teacher"],
+     lambda run: truncate(run / "teacher.pt"), "teacher.pt"),
+    ("reproduce-seeds-0", "reproduce.py", ["--preset", "smoke", "--run-dir", "RUN", "--seeds", "0"], None, "--seeds"),
+    ("reproduce-until-foo", "reproduce.py", ["--preset", "smoke", "--run-dir", "RUN", "--until", "foo"], None, "'foo'"),
+    ("world-scene-foo", "-m common.world", ["--preview", "RUN/preview.png", "--scene", "foo"], None, "'foo'"),
+    ("world-density-5", "-m common.world", ["--preview", "RUN/preview.png", "--density", "5"], None, "--density 5"),
+    ("world-width-0", "-m common.world", ["--preview", "RUN/preview.png", "--width", "0"], None, "--width: 0"),
+    ("bench-world-size", "benchmarks/bench_world.py", ["--size", "abc"], None, "--size: 'abc'"),
+    ("bench-teacher-encoder", "benchmarks/bench_teacher.py", ["--encoders", "foo"], None, "'foo'"),
+    ("bench-student-views", "benchmarks/bench_student.py", ["--views", "foo"], None, "'foo'"),
+    ("bench-student-steps-0", "benchmarks/bench_student.py", ["--steps", "0"], None, "--steps: 0"),
+    ("bench-evaluate-episodes-0", "benchmarks/bench_evaluate.py", ["--episodes", "0"], None, "--episodes: 0"),
+    ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
+]
+
+
+@pytest.mark.filterwarnings("ignore:'common.world' found in sys.modules:RuntimeWarning")  # runpy, for -m common.world
+@pytest.mark.parametrize("entry, flags, damage, needle", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_a_bad_input_is_one_line_exit_2_and_changes_nothing(entry, flags, damage, needle, base_run, tmp_path, capsys,
+                                                           monkeypatch):
+    run = base_run
+    if damage is not None:  # a private copy, damaged as the case says
+        run = tmp_path / "run"
+        shutil.copytree(base_run, run, symlinks=True)
+        damage(run)
+    argv = [str(run) if f == "RUN" else str(tmp_path / "new") if f == "NEW" else f.replace("RUN", str(run))
+            for f in flags]
+    if entry in STAGES and "--preset" not in argv:
+        argv = ["--preset", "smoke", *argv]
+    before = checksums(run)
+    monkeypatch.setattr(sys, "argv", [entry.split()[-1], *argv])
+    monkeypatch.chdir(ROOT)
+    with pytest.raises(SystemExit) as exit_info:
+        if entry.startswith("-m "):
+            runpy.run_module(entry.split()[1], run_name="__main__", alter_sys=True)
+        else:
+            runpy.run_path(str(ROOT / entry), run_name="__main__")
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert exit_info.value.code == 2, lines[-5:]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], lines[-5:]
+    assert checksums(run) == before  # nothing written, nothing removed
+    assert not (tmp_path / "new").exists()
+
+
+def test_the_cases_cover_every_entry_point():
+    entries = {c[1] for c in CASES}
+    assert {"collect_expert.py", "train_teacher.py", "train_student.py", "evaluate.py", "export_onnx.py", "reproduce.py",
+            "-m common.world"} <= entries
+    assert {f"benchmarks/{p.name}" for p in (ROOT / "benchmarks").glob("bench_*.py")} <= entries
+
+
+def test_a_worker_that_cannot_start_stops_the_pool_in_one_line(base_run, tmp_path, capsys):
+    """A missing checkpoint met by the rollout workers themselves (not checked before): the first job
+    reports the worker's start error, the pool stops (a failing Pool initializer would be respawned
+    forever), one line, exit 2."""
+    from common.dagger import closed_loop_validation
+    from common.dataset import camera_from_meta, load_meta
+    meta = load_meta(base_run / "data" / "train")
+    missing = tmp_path / "no_teacher.pt"
+    with pytest.raises(SystemExit) as exit_info:
+        closed_loop_validation("teacher", missing, 4, meta, camera_from_meta(meta), base_run / "expert.pt", 10, 2)
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip() and "closed loop" not in line]
+    assert exit_info.value.code == 2 and len(lines) == 1, lines
+    assert lines[0].startswith("error: a rollout worker could not start: FileNotFoundError") and str(missing) in lines[0]
