@@ -7,6 +7,7 @@ PY := $(VENV)/bin/python
 SEEDS ?= 1 2 3
 SMOKE_SEEDS ?= 1 2
 EXPERT ?= planner
+PRETRAINED ?=
 
 .PHONY: test reproduce smoke bench preview clean
 
@@ -20,7 +21,7 @@ test: $(VENV)/.installed
 
 # The main command: the whole pipeline on the cpu preset in runs/cpu, three training seeds (README: Results).
 reproduce: $(VENV)/.installed
-	$(PY) reproduce.py --preset cpu --run-dir runs/cpu --seeds $(SEEDS) --expert $(EXPERT)
+	$(PY) reproduce.py --preset cpu --run-dir runs/cpu --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
 
 # The same chain on the smoke preset (two seeds, so that pooling runs too), in a few minutes.
 smoke: $(VENV)/.installed

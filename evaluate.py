@@ -270,7 +270,7 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
                 "encoder_parameters": enc_params, "paper_row": None}
     a = ckpt["args"]
     kd, augment = a["kd"], a.get("augment", "none")
-    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if a.get("pretrained") else "frozen-random"
+    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if a.get("pretrained") not in (None, "", "none") else "frozen-random"
     row = PAPER_ROWS.get((margs["modality"], margs["view"], kd, encoder_training)) if augment == "none" and \
         margs["encoder"] != "none" else None
     return {"kind": "student", "method": student_method(margs["modality"], margs["view"], kd, margs["encoder"],

@@ -45,6 +45,7 @@ import evaluate
 import train_student
 import train_teacher
 from common.cli import OneLineParser
+from common.encoders import resolve_pretrained
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 
 ROOT = Path(__file__).resolve().parent
@@ -137,7 +138,14 @@ def main(argv=None):
     parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     parser.add_argument("--extra-rows", action="store_true",
                         help="also train and evaluate the RGB omni row and the colour-jitter pair (17 more minutes measured, cpu)")
+    parser.add_argument("--pretrained", default="",
+                        help="a torchvision ResNet .pth (ImageNet weights) for the teacher's and every student's "
+                             "ResNet, or 'none' (from scratch); the paper preset needs one of the two")
     opts = parser.parse_args(argv)
+    # Refused here, before the hours of collection, as the training stages would refuse it.
+    resolve_pretrained(opts.pretrained, train_teacher.PRESETS[opts.preset].get("encoder", train_teacher.Args.encoder),
+                       opts.preset)
+    pretrained = ["--pretrained", opts.pretrained] if opts.pretrained else []
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
@@ -181,12 +189,13 @@ def main(argv=None):
     first = opts.seeds[0]
     for seed, seed_dir in seed_dirs.items() if opts.until != "collect" else ():
         seed_flags = ["--seed", str(seed)]
-        stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags,
+        stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags + pretrained,
               [seed_dir / "teacher.pt"], seed_dir / "config_train_teacher.json", seed_dir, inputs=metas)
         students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == first else {}),
                     **(EXTRA_STUDENTS if seed == first and opts.extra_rows else {})}
         for name, flags in students.items():
-            stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags,
+            weights = pretrained if "--encoder" not in flags else []  # the blind control has no encoder
+            stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags + weights,
                   [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json", seed_dir,
                   inputs=metas + ([seed_dir / "teacher.pt"] if "--kd" not in flags else []))
 

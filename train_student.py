@@ -55,6 +55,7 @@ from common.cli import args_summary, check_run_dir, parse_args, user_error, user
 from common.distributed import barrier, finish, init, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
+from common.encoders import resolve_pretrained
 from common.io import atomic_write_json, provenance
 from common.losses import ACTION_LOSSES, action_loss
 from common.scenes import validation_appearances
@@ -85,7 +86,8 @@ class Args:
     """keep the encoder at its initialization (random, or --pretrained weights) and train only the goal MLP,
     LSTM and action MLP (the paper's 'Finetuned: no' RGB rows use frozen ImageNet encoders)"""
     pretrained: str = ""
-    """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
+    """a torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper); 'none': from scratch.
+    The paper preset refuses to start without one of the two"""
     z_dim: int = 1024
     """dimension of the LSTM output z2; must equal the teacher's z1 with --kd infonce"""
     goal_dim: int = 64
@@ -388,9 +390,11 @@ def check_args(args: Args) -> None:
     if args.validation_episodes < 0 or args.validation_appearances < 1:
         user_error(f"--validation-episodes must be >= 0 and --validation-appearances >= 1, got "
                    f"{args.validation_episodes}, {args.validation_appearances}")
-    if args.encoder == "none" and (args.freeze_encoder or args.pretrained):
+    if args.encoder == "none" and (args.freeze_encoder or args.pretrained not in ("", "none")):
         user_error("--encoder none (the blind control) has no encoder to freeze or initialize; "
-                         "drop --freeze-encoder / --pretrained")
+                   "drop --freeze-encoder / --pretrained")
+    if args.encoder != "none":
+        resolve_pretrained(args.pretrained, args.encoder, args.preset)
     if args.window < 1 or args.batch_size < 2:
         user_error(f"--window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
 
@@ -463,7 +467,7 @@ if __name__ == "__main__":
     total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
-                          args.pretrained or None)
+                          resolve_pretrained(args.pretrained, args.encoder, args.preset) if args.encoder != "none" else None)
     if args.freeze_encoder:
         model.freeze_encoder()
     # Two learning rates (paper IV-A): one for the encoder, one for the goal MLP, LSTM and action MLP.

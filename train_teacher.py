@@ -39,6 +39,7 @@ from common.cli import args_summary, check_run_dir, parse_args, user_error, user
 from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
+from common.encoders import resolve_pretrained
 from common.io import atomic_write_json, provenance
 from common.losses import ACTION_LOSSES, action_loss
 from common.probe import probe_embeddings, probe_picks, teacher_features
@@ -55,7 +56,8 @@ class Args:
     encoder: str = "small_cnn"
     """small_cnn (fast on a CPU), resnet18 or resnet50 (the paper's)"""
     pretrained: str = ""
-    """optional torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper)"""
+    """a torchvision ResNet .pth file to start the encoder from (ImageNet, as the paper); 'none': from scratch.
+    The paper preset refuses to start without one of the two"""
     z_dim: int = 1024
     """dimension of the teacher embedding z1 (the paper: 1024, matching the student's z2)"""
     goal_history: int = 1
@@ -187,6 +189,7 @@ def check_args(args: Args) -> None:
         user_error(f"--dagger-beta {args.dagger_beta} / --dagger-beta-decay {args.dagger_beta_decay}: each in [0, 1]")
     if args.action_loss not in ACTION_LOSSES:
         user_error(f"--action-loss {args.action_loss!r} is not one of {ACTION_LOSSES}")
+    resolve_pretrained(args.pretrained, args.encoder, args.preset)
 
 
 if __name__ == "__main__":
@@ -205,7 +208,8 @@ if __name__ == "__main__":
     if dist.is_main:
         print(args_summary(args, PRESETS, "train_teacher"))
 
-    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden, args.pretrained or None, args.goal_history)
+    model = TeacherPolicy(args.encoder, args.z_dim, args.goal_dim, args.hidden,
+                          resolve_pretrained(args.pretrained, args.encoder, args.preset), args.goal_history)
     # Two learning rates (paper IV-A): one for the encoder, one for everything after it.
     head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
     optimizer = torch.optim.Adam([{"params": model.encoder.parameters(), "lr": args.lr_encoder},

@@ -141,6 +141,29 @@ def load_pretrained(model: ResNet, path) -> None:
                          f"unexpected {unexpected[:5]}")
 
 
+PRETRAINED_SOURCE = ("a torchvision ResNet state_dict .pth with ImageNet weights, saved once on a machine with torchvision: "
+                     "torch.save(torchvision.models.resnet18(weights='IMAGENET1K_V1').state_dict(), 'resnet18.pth')")
+
+
+def resolve_pretrained(value: str, encoder: str, preset: str) -> str | None:
+    """--pretrained as the training stages read it: a file, '' (not given) or 'none' (from scratch, on
+    purpose). The paper preset starts its ResNets from ImageNet weights (paper IV-A) and refuses to
+    start without a file or 'none'. Returns the file, or None; a bad value is a one-line user error."""
+    from common.cli import user_error
+    if value == "none":
+        return None
+    if not value:
+        if preset == "paper" and encoder in ("resnet18", "resnet50"):
+            user_error(f"--preset paper starts its {encoder} from ImageNet weights, as the paper does: pass "
+                       f"--pretrained PATH ({PRETRAINED_SOURCE}), or --pretrained none to train from scratch on purpose")
+        return None
+    if encoder not in ("resnet18", "resnet50"):
+        user_error(f"--pretrained {value}: applies to --encoder resnet18 or resnet50, not {encoder}")
+    if not Path(value).is_file():
+        user_error(f"--pretrained {value} does not exist; expected {PRETRAINED_SOURCE}")
+    return value
+
+
 def make_encoder(name: str, in_channels: int, pretrained=None) -> nn.Module:
     """An encoder by name; it has `.out_dim`. pretrained: a torchvision .pth for the ResNets."""
     if name == "small_cnn":
