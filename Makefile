@@ -8,6 +8,7 @@ SEEDS ?= 1 2 3
 SMOKE_SEEDS ?= 1 2
 EXPERT ?= planner
 PRETRAINED ?=
+PRESET ?= cpu
 
 .PHONY: test reproduce smoke bench preview clean
 
@@ -20,8 +21,9 @@ test: $(VENV)/.installed
 	$(PY) -m pytest -q
 
 # The main command: the whole pipeline on the cpu preset in runs/cpu, three training seeds (README: Results).
+# On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).
 reproduce: $(VENV)/.installed
-	$(PY) reproduce.py --preset cpu --run-dir runs/cpu --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
 
 # The same chain on the smoke preset (two seeds, so that pooling runs too), in a few minutes.
 smoke: $(VENV)/.installed
