@@ -19,14 +19,29 @@ from common.student import StreamingWindow
 from common.teacher import TeacherStream
 
 
-def ort_session(path, threads: int = 1, providers=None):
+def ort_session(path, threads: int = 1, providers=None, spinning: bool = True):
+    """An ONNX Runtime session with `threads` intra-op threads (1: the caller's thread alone, no pool);
+    spinning=False makes the pool's threads sleep as soon as a run ends instead of spinning for more
+    work (ONNX Runtime's default), which matters when two sessions run one after the other."""
     import onnxruntime as ort
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"ONNX model {path} does not exist (run export_onnx.py first)")
     options = ort.SessionOptions()
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+    if not spinning:
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
+
+
+# The streaming step's two sessions (encoder, head): ort_session keyword arguments from the thread
+# count a pooled session gets (benchmarks/bench_export.py times each).
+STREAMING_VARIANTS = {
+    "spinning": (lambda n: {"threads": n}, lambda n: {"threads": n}),
+    "no-spin": (lambda n: {"threads": n, "spinning": False}, lambda n: {"threads": n, "spinning": False}),
+    "head-1": (lambda n: {"threads": n}, lambda n: {"threads": 1}),
+    "single": (lambda n: {"threads": 1}, lambda n: {"threads": 1}),
+}
 
 
 def suffix(precision: str) -> str:

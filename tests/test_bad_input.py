@@ -125,6 +125,7 @@ CASES = [
     ("bench-student-views", "benchmarks/bench_student.py", ["--views", "foo"], None, "'foo'"),
     ("bench-student-steps-0", "benchmarks/bench_student.py", ["--steps", "0"], None, "--steps: 0"),
     ("bench-evaluate-episodes-0", "benchmarks/bench_evaluate.py", ["--episodes", "0"], None, "--episodes: 0"),
+    ("bench-export-runs-0", "benchmarks/bench_export.py", ["--runs", "0"], None, "--runs: 0"),
     ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
 ]
 

@@ -1,0 +1,88 @@
+"""Benchmark the exported student's streaming control step through ONNX Runtime, by how its two
+sessions use threads, against the window model (the bare baseline) in the same run.
+
+    python benchmarks/bench_export.py [--runs 2000] [--rounds 3] [--threads 2]
+
+The streaming step is two session runs: the frame encoder on the newest frame, then the LSTM head
+on the cached embeddings. Each ONNX Runtime session owns an intra-op thread pool whose threads
+spin for a while after a run; with two sessions on two cores the encoder's spinning threads and
+the head's compete with the caller's thread, and the OS preempts one of them now and then: the
+tail. Variants (each a pair of session configurations, timed interleaved in rounds):
+  spinning      every session --threads intra-op threads, spinning on (ONNX Runtime's default)
+  no-spin       the same threads, spinning off (session.intra_op.allow_spinning = 0)
+  head-1        the encoder as `spinning`, the head on the caller's thread alone (1 thread)
+  single        both sessions on the caller's thread (1 intra-op thread, no pool)
+The window model runs with the `spinning` configuration, as export_onnx.py timed it before.
+
+Prints one JSON line: per variant mean, p50, p99 (ms, medians over rounds) and p99 / mean; the
+window model's the same. A student at the cpu preset's shapes (small CNN, z = 256, T = 5, 64 x 32),
+random weights, exported by export_onnx.export into a temporary directory.
+"""
+import json
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from collect_expert import Args as CollectArgs  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
+from common.onnx_policy import STREAMING_VARIANTS, ort_session  # noqa: E402
+from common.student import StudentPolicy  # noqa: E402
+from export_onnx import FrameEncoder, WindowHead, export, timing  # noqa: E402
+from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
+
+
+def main():
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", type=positive(int), default=2000, help="timed calls per variant and round")
+    parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (medians reported)")
+    parser.add_argument("--threads", type=positive(int), default=2, help="intra-op threads of a pooled session")
+    args = parser.parse_args()
+    cpu = {**{f: getattr(StudentArgs, f) for f in ("encoder", "goal_dim", "hidden", "window")},
+           **{k: v for k, v in STUDENT_PRESETS["cpu"].items() if k == "z_dim"}}
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", cpu["encoder"], cpu["z_dim"], cpu["goal_dim"], cpu["hidden"],
+                          cpu["window"]).eval()
+    h, w, t = CollectArgs.image_height, CollectArgs.image_width, cpu["window"]
+    frames, goals = torch.rand(1, t, 3, h, w), torch.randn(1, t, 2)  # (1, T, C, H, W), (1, T, 2)
+    with torch.no_grad():
+        embeddings = model.encode_frames(frames[0])[None]  # (1, T, D)
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {}
+        for form, module, inputs, names, outputs in (
+                ("window", model, (frames, goals), ["frames", "goals"], ["action", "z"]),
+                ("encoder", FrameEncoder(model), (frames[:, 0],), ["frame"], ["embedding"]),
+                ("head", WindowHead(model), (embeddings, goals), ["frame_embeddings", "goals"], ["action", "z"])):
+            final = Path(tmp) / f"{form}.onnx"
+            os.replace(export(module, inputs, names, outputs, final, 18), final)
+            paths[form] = final
+        f_window = {"frames": frames.numpy(), "goals": goals.numpy()}
+        f_frame, f_head = {"frame": frames[:, -1].numpy()}, {"frame_embeddings": embeddings.numpy(), "goals": goals.numpy()}
+        calls = {}
+        for variant, (encoder_cfg, head_cfg) in STREAMING_VARIANTS.items():
+            encoder = ort_session(paths["encoder"], **encoder_cfg(args.threads))
+            head = ort_session(paths["head"], **head_cfg(args.threads))
+            calls[variant] = (lambda e=encoder, hd=head: (e.run(None, f_frame), hd.run(None, f_head)))
+        window = ort_session(paths["window"], **STREAMING_VARIANTS["spinning"][0](args.threads))
+        calls["window model"] = lambda: window.run(None, f_window)
+        rounds = {name: [] for name in calls}
+        for _ in range(args.rounds):  # interleaved, so that a noisy moment touches every variant
+            for name, fn in calls.items():
+                rounds[name].append(timing(fn, args.runs, warmup=200))
+    result = {}
+    for name, rs in rounds.items():
+        med = {k: float(np.median([r[k] for r in rs])) for k in ("mean_ms", "p50_ms", "p99_ms")}
+        result[name] = {**{k: round(v, 4) for k, v in med.items()}, "p99_over_mean": round(med["p99_ms"] / med["mean_ms"], 2)}
+    window_mean = result["window model"]["mean_ms"]
+    for name in STREAMING_VARIANTS:
+        result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
+    print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
+                      "rounds": args.rounds, "cpu_count": os.cpu_count(), "variants": result}))
+
+
+if __name__ == "__main__":
+    main()
