@@ -37,7 +37,7 @@ from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noq
 
 
 def main():
-    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--runs", type=positive(int), default=2000, help="timed calls per variant and round")
     parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (medians reported)")
     parser.add_argument("--threads", type=positive(int), default=2, help="intra-op threads of a pooled session")
