@@ -111,7 +111,7 @@ def record_rate(workers: int, tuples: int, width: int, height: int) -> float:
 
 def main():
     defaults = Args()
-    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--hidden", type=positive(int), default=defaults.hidden, help="SAC network width")
     parser.add_argument("--batch-size", type=positive(int), default=defaults.batch_size, help="SAC update batch")
     parser.add_argument("--threads", type=positive(int), default=defaults.torch_threads, help="torch threads")

@@ -35,7 +35,7 @@ def synthetic_tuples(n, views, height, width, z_dim, episode_length=100):
 
 
 def main():
-    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--views", nargs="+", default=list(VIEWS), choices=VIEWS, help="student views to time")
     parser.add_argument("--steps", type=positive(int), default=10, help="batches per timing round")
     parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (median reported)")

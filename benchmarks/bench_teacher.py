@@ -48,7 +48,7 @@ def synthetic_dataset(root, width, height, episodes=8, length=100):
 
 
 def main():
-    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--encoders", nargs="+", default=["small_cnn", "resnet18"],
                         choices=[e for e in ENCODERS if e != "none"], help="encoders to time")
     parser.add_argument("--batch-size", type=positive(int), default=64, help="samples per training step")

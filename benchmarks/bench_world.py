@@ -33,7 +33,7 @@ def image_size(text: str) -> tuple[int, int]:
 
 
 def main():
-    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--size", type=image_size, default="96x48", help="WIDTHxHEIGHT per view")
     parser.add_argument("--repeats", type=positive(int), default=7, help="interleaved timing rounds")
     parser.add_argument("--renders", type=positive(int), default=100, help="four-camera renders per round")
