@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import os
 import time
 import zlib
@@ -57,6 +58,7 @@ from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_rou
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
 from common.encoders import resolve_pretrained
 from common.io import atomic_write_json, provenance
+from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
@@ -150,6 +152,12 @@ class Args:
     """torch intra-op threads"""
     device: str = "cpu"
     """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
+    precision: str = "fp32"
+    """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
+    channels_last: bool = False
+    """the encoder's convolutions in the NHWC memory layout (faster on GPUs)"""
+    loader_workers: int = 0
+    """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
     """continue from <name>_last.pt"""
     validation_episodes: int = 0
@@ -167,7 +175,8 @@ PRESETS = {
     "cpu": dict(z_dim=256, action_loss="l2", negatives="same-appearance", positives="pose"),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
-                  device="auto", action_loss="l2"),
+                  device="auto", action_loss="l2",
+                  precision="bf16", channels_last=True, loader_workers=8),  # the GPU path (README: Paper scale)
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
@@ -262,6 +271,14 @@ def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     x = grey + (x - grey) * rng.uniform(0.5, 1.5, shape)  # saturation
     x = x * rng.uniform(0.8, 1.2, (b, 1, 1, 1, 1, 3))  # colour balance
     return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+def planned_batch(tuples: dict, plan: tuple, window: int, modality: str, max_depth: float, augment: bool):
+    """make_batch on the CPU for one plan (tuple indices (B,), appearance slots (B,), seed): the form a
+    loader worker prepares (common/loader.py); the colour jitter, if any, is drawn from the plan's seed."""
+    idx, slot, seed = plan
+    return make_batch(tuples, idx, window, modality, max_depth, "cpu",
+                      np.random.default_rng(seed) if augment else None, slot)
 
 
 def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu",
@@ -395,6 +412,8 @@ def check_args(args: Args) -> None:
                    "drop --freeze-encoder / --pretrained")
     if args.encoder != "none":
         resolve_pretrained(args.pretrained, args.encoder, args.preset)
+    if args.loader_workers < 0:
+        user_error(f"--loader-workers {args.loader_workers}: must be >= 0")
     if args.window < 1 or args.batch_size < 2:
         user_error(f"--window must be >= 1 and --batch-size >= 2, got {args.window}, {args.batch_size}")
 
@@ -427,6 +446,7 @@ if __name__ == "__main__":
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
     dist = init(args.device)
+    check_precision(args.precision, dist.device)
     torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
     with user_errors():  # a missing or damaged dataset: one line naming the file
@@ -498,7 +518,10 @@ if __name__ == "__main__":
         log_path.unlink()  # a fresh run starts a fresh log
     if dist.is_main:  # the inputs are checked: from here on the recorded config no longer describes the outputs
         (run_dir / f"config_{name}.json").unlink(missing_ok=True)  # rewritten on success
+    if args.channels_last:  # NHWC convolutions, the layout GPUs' tensor cores prefer
+        model = model.to(memory_format=torch.channels_last)
     model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
+    scaler = grad_scaler(args.precision, dist.device)
     optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 
     log_file = open(log_path if dist.is_main else os.devnull, "a", newline="")
@@ -509,12 +532,16 @@ if __name__ == "__main__":
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
         losses = []
-        augment_rng = np.random.default_rng([args.seed, dist.rank, progress["step"]]) if args.augment == "color" else None
-        bar = tqdm(batches, desc=f"[student] {phase}", disable=not dist.is_main)
-        for idx, slot in bar:
-            frames, goals, action, z_teacher = make_batch(tuples, idx, args.window, args.modality, max_depth, dist.device,
-                                                          augment_rng, slot)
-            action_pred, z_student = model(frames, goals)
+        plans = [(idx, slot, [args.seed, dist.rank, progress["step"] + k]) for k, (idx, slot) in enumerate(batches)]
+        make = functools.partial(planned_batch, tuples, window=args.window, modality=args.modality, max_depth=max_depth,
+                                 augment=args.augment == "color")
+        loader = batch_loader(make, plans, args.loader_workers, pin_memory=dist.device.type == "cuda")
+        bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=not dist.is_main)
+        for (idx, slot), batch in bar:
+            frames, goals, action, z_teacher = to_device(batch, dist.device)
+            with autocast(args.precision, dist.device):
+                action_pred, z_student = model(frames, goals)
+            action_pred, z_student = action_pred.float(), z_student.float()  # the losses in fp32
             loss_act = action_loss(action_pred, action, args.action_loss)  # Eq. 4 on normalized actions
             lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)
             loss_con = torch.zeros((), device=dist.device)
@@ -529,8 +556,9 @@ if __name__ == "__main__":
                 raise RuntimeError(f"[student] loss is {loss.item()} at step {progress['step']} ({phase}); the last "
                                    f"checkpoint {last_path} is intact (lower --lr-encoder/--lr-head)")
             optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
             kd = args.kd == "infonce"
             log.writerow([progress["step"], phase, f"{lambda_con:.6f}" if kd else "", f"{loss.item():.6f}",
                           f"{loss_act.item():.6f}", f"{loss_con.item():.6f}",

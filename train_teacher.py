@@ -24,6 +24,7 @@ the expert's normalized actions, averaged over the three components and all samp
 from __future__ import annotations
 
 import dataclasses
+import functools
 import resource
 import time
 from dataclasses import dataclass
@@ -41,6 +42,7 @@ from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
 from common.encoders import resolve_pretrained
 from common.io import atomic_write_json, provenance
+from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
 from common.probe import probe_embeddings, probe_picks, teacher_features
 from common.teacher import TeacherPolicy, preprocess_omni_depth, teacher_goals
@@ -104,6 +106,12 @@ class Args:
     """torch intra-op threads"""
     device: str = "cpu"
     """cpu, cuda, cuda:N or auto (CUDA when present); under torchrun, DistributedDataParallel (common/distributed.py)"""
+    precision: str = "fp32"
+    """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
+    channels_last: bool = False
+    """the encoder's convolutions in the NHWC memory layout (faster on GPUs)"""
+    loader_workers: int = 0
+    """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
     """continue from teacher_last.pt"""
 
@@ -118,6 +126,7 @@ PRESETS = {
     # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation).
     "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
+                  precision="bf16", channels_last=True, loader_workers=8,  # the GPU path (README: Paper scale)
                   goal_history=1, dagger_rounds=0, action_loss="l2"),  # the paper's teacher: one goal, no DAgger, L2
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
@@ -142,15 +151,22 @@ class Splits:
         return self.parts[k].omni_depth(int(i - self.offsets[k]))
 
 
-def batches(data, indices: np.ndarray, batch_size: int, max_depth: float, goal_history: int, device="cpu"):
-    """Yield (omni depth (B, 1, H, 4W), goals (B, K, 2), expert action (B, 3)) tensors from an
-    EpisodeDataset or Splits; the goals are the last K of each tuple's episode (teacher_goals)."""
-    for start in range(0, len(indices), batch_size):
-        idx = indices[start:start + batch_size]
-        depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
-        goals = teacher_goals(data.goal_local, data.tuple_episode_start, idx, goal_history)  # (B, K, 2)
-        yield (preprocess_omni_depth(depth, max_depth).to(device), goals.to(device),
-               torch.from_numpy(data.action[idx]).to(device))
+def teacher_batch(data, idx: np.ndarray, max_depth: float, goal_history: int):
+    """(omni depth (B, 1, H, 4W), goals (B, K, 2), expert action (B, 3)) CPU tensors of tuples `idx`
+    of an EpisodeDataset or Splits; the goals are the last K of each tuple's episode (teacher_goals)."""
+    depth = np.stack([data.omni_depth(i) for i in idx])  # (B, H, 4W) metres
+    goals = teacher_goals(data.goal_local, data.tuple_episode_start, idx, goal_history)  # (B, K, 2)
+    return preprocess_omni_depth(depth, max_depth), goals, torch.from_numpy(data.action[idx])
+
+
+def batches(data, indices: np.ndarray, batch_size: int, max_depth: float, goal_history: int, device="cpu",
+            workers: int = 0, channels_last: bool = False):
+    """Yield teacher_batch's tensors on `device` for consecutive chunks of `indices`, read by `workers`
+    loader processes (0: in this process; common/loader.py)."""
+    plans = [indices[start:start + batch_size] for start in range(0, len(indices), batch_size)]
+    make = functools.partial(teacher_batch, data, max_depth=max_depth, goal_history=goal_history)
+    for batch in batch_loader(make, plans, workers, pin_memory=torch.device(device).type == "cuda"):
+        yield to_device(batch, torch.device(device), channels_last)
 
 
 @torch.no_grad()
@@ -182,7 +198,8 @@ def check_args(args: Args) -> None:
     for flag, value, low in (("goal-history", args.goal_history, 1), ("epochs", args.epochs, 0),
                              ("dagger-rounds", args.dagger_rounds, 0), ("dagger-episodes", args.dagger_episodes, 1),
                              ("validation-episodes", args.validation_episodes, 0), ("probe-tuples", args.probe_tuples, 0),
-                             ("batch-size", args.batch_size, 1), ("workers", args.workers, 1)):
+                             ("batch-size", args.batch_size, 1), ("workers", args.workers, 1),
+                             ("loader-workers", args.loader_workers, 0)):
         if value < low:
             user_error(f"--{flag} {value}: must be >= {low}")
     if not 0 <= args.dagger_beta <= 1 or not 0 <= args.dagger_beta_decay <= 1:
@@ -198,6 +215,7 @@ if __name__ == "__main__":
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
     dist = init(args.device)
+    check_precision(args.precision, dist.device)
     torch.manual_seed(args.seed)  # the same initial weights in every process
     torch.set_num_threads(args.torch_threads)
     with user_errors():  # a missing or damaged dataset: one line naming the file
@@ -232,22 +250,29 @@ if __name__ == "__main__":
         print(f"[teacher] resumed from {last_path}: {progress}")
     if dist.is_main:  # the inputs are checked: from here on the recorded config no longer describes the outputs
         (run_dir / "config_train_teacher.json").unlink(missing_ok=True)  # rewritten on success
+    if args.channels_last:  # NHWC convolutions, the layout GPUs' tensor cores prefer
+        model = model.to(memory_format=torch.channels_last)
     model = wrap(model, dist)  # to the device; DistributedDataParallel under torchrun
+    scaler = grad_scaler(args.precision, dist.device)
     optimizer.load_state_dict(optimizer.state_dict())  # moves a resumed optimizer's state to the device
 
     def train_steps(data, order: np.ndarray, phase: str) -> float:
         """One optimizer step per batch of `order` (Eq. 2); returns the mean loss."""
         losses = []
-        bar = tqdm(batches(data, order, args.batch_size, max_depth, args.goal_history, dist.device),
+        bar = tqdm(batches(data, order, args.batch_size, max_depth, args.goal_history, dist.device, args.loader_workers,
+                           args.channels_last),
                    total=-(-len(order) // args.batch_size), desc=f"[teacher] {phase}", disable=not dist.is_main)
         for step, (depth, goals, action) in enumerate(bar):
-            loss = action_loss(model(depth, goals)[0], action, args.action_loss)  # Eq. 2 on normalized actions
+            with autocast(args.precision, dist.device):
+                action_pred = model(depth, goals)[0]
+            loss = action_loss(action_pred.float(), action, args.action_loss)  # Eq. 2 on normalized actions
             if not torch.isfinite(loss):
                 raise RuntimeError(f"[teacher] loss is {loss.item()} at {phase}, step {step}; the last checkpoint "
                                    f"{last_path} is intact (lower --lr-encoder/--lr-head)")
             optimizer.zero_grad()
-            loss.backward()
-            optimizer.step()
+            scaler.scale(loss).backward()
+            scaler.step(optimizer)
+            scaler.update()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}")
         return float(np.mean(losses)) if losses else float("nan")

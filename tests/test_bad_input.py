@@ -81,6 +81,8 @@ CASES = [
     ("teacher-empty-run-dir", "train_teacher.py", ["--run-dir", "NEW"], None, "meta.json"),
     ("teacher-device-cuda", "train_teacher.py", ["--run-dir", "RUN", "--device", "cuda"], None, "--device cuda"),
     ("teacher-device-foo", "train_teacher.py", ["--run-dir", "RUN", "--device", "foo"], None, "--device 'foo'"),
+    ("teacher-fp16-on-cpu", "train_teacher.py", ["--run-dir", "RUN", "--precision", "fp16"], None, "--precision fp16"),
+    ("student-precision-foo", "train_student.py", ["--run-dir", "RUN", "--precision", "fp64"], None, "'fp64'"),
     ("teacher-truncated-episode-json", "train_teacher.py", ["--run-dir", "RUN"],
      lambda run: truncate(first_episode(run) / "episode.json"), "episode.json"),
     ("teacher-garbage-npy", "train_teacher.py", ["--run-dir", "RUN"], garbage_npy, "action.npy"),

@@ -214,10 +214,11 @@ def test_new_flags_refuse_bad_values_in_one_line(module, flags, match, capsys):
 
 
 def test_stages_train_on_paired_data_with_every_new_flag(paired_run):
-    out = stage("train_teacher.py", "--run-dir", str(paired_run), "--action-loss", "l2")
+    gpu_path = ["--loader-workers", "2", "--precision", "bf16", "--channels-last"]  # as the paper preset, on the CPU
+    out = stage("train_teacher.py", "--run-dir", str(paired_run), "--action-loss", "l2", *gpu_path)
     assert out.returncode == 0, out.stderr[-3000:]
     out = stage("train_student.py", "--run-dir", str(paired_run), "--positives", "pose", "--negatives", "same-appearance",
-                "--action-loss", "l2", "--validation-episodes", "2", "--validation-appearances", "2")
+                "--action-loss", "l2", "--validation-episodes", "2", "--validation-appearances", "2", *gpu_path)
     assert out.returncode == 0, out.stderr[-3000:]
     metrics = json.loads((paired_run / "rgb_single_infonce_metrics.json").read_text())
     assert set(metrics["validation"]) == {"training_appearances", "validation_appearances"}

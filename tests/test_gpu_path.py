@@ -1,0 +1,85 @@
+"""The GPU path of the training stages, where it runs on a CPU: loader worker processes give the
+same batches as the single-process reader, bf16 autocast gives the fp32 step's loss to bf16's
+precision, channels-last convolutions give the same outputs, and the CLI flags run end to end
+(tests/test_paired.py). CUDA itself, pinned memory and fp16 loss scaling need a GPU."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import train_student
+import train_teacher
+from common.dataset import EpisodeDataset
+from common.loader import autocast, batch_loader
+from common.student import StudentPolicy
+from common.teacher import TeacherPolicy
+
+ROOT = Path(__file__).resolve().parents[1]
+MAX_DEPTH = 6.0
+
+
+@pytest.fixture(scope="module")
+def train_split(tmp_path_factory):
+    run = tmp_path_factory.mktemp("gpu_path") / "run"
+    out = subprocess.run([sys.executable, "collect_expert.py", "--preset", "smoke", "--run-dir", str(run), "--expert",
+                          "planner", "--phases", "record"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return EpisodeDataset(run / "data" / "train")
+
+
+def test_teacher_loader_workers_give_the_single_process_batches(train_split):
+    order = np.random.default_rng(3).permutation(len(train_split))
+    alone = list(train_teacher.batches(train_split, order, 7, MAX_DEPTH, 3))
+    pooled = list(train_teacher.batches(train_split, order, 7, MAX_DEPTH, 3, workers=2))
+    assert len(alone) == len(pooled) == -(-len(order) // 7)
+    for a, b in zip(alone, pooled):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+@pytest.mark.parametrize("augment", [False, True])
+def test_student_loader_workers_give_the_single_process_batches(train_split, augment):
+    import functools
+    tuples = train_student.load_tuples(train_split, "rgb", "single")
+    batches = train_student.sample_batches(tuples["appearance"], 6, 30, False, np.random.default_rng(5))
+    plans = [(idx, slot, [1, 0, k]) for k, (idx, slot) in enumerate(batches)]
+    make = functools.partial(train_student.planned_batch, tuples, window=3, modality="rgb", max_depth=MAX_DEPTH,
+                             augment=augment)
+    alone, pooled = list(batch_loader(make, plans, 0)), list(batch_loader(make, plans, 2))
+    assert len(alone) == len(pooled) == len(plans)
+    for a, b in zip(alone, pooled):
+        assert all((x is None and y is None) or torch.equal(x, y) for x, y in zip(a, b))
+    if augment:  # the jitter is drawn from each plan's seed: the same with or without workers, not a no-op
+        plain = train_student.make_batch(tuples, *plans[0][:1], 3, "rgb", MAX_DEPTH, slot=plans[0][1])
+        assert not torch.equal(plain[0], alone[0][0])
+
+
+def test_bf16_autocast_on_the_cpu_gives_the_fp32_outputs_to_bf16_precision():
+    torch.manual_seed(0)
+    teacher = TeacherPolicy("small_cnn", 32, 16, 32, goal_history=3).eval()
+    student = StudentPolicy("rgb", "single", "small_cnn", 32, 16, 32, window=3).eval()
+    depth, goals = torch.rand(4, 1, 16, 128), torch.randn(4, 3, 2)
+    frames = torch.rand(4, 3, 3, 16, 32)
+    cpu = torch.device("cpu")
+    with torch.no_grad():
+        for model, inputs in ((teacher, (depth, goals)), (student, (frames, goals))):
+            reference = model(*inputs)[0]
+            with autocast("bf16", cpu):
+                low = model(*inputs)[0]
+            assert low.dtype == torch.bfloat16  # autocast did run the layers in bf16
+            torch.testing.assert_close(low.float(), reference, atol=3e-2, rtol=3e-2)  # bf16: 8 bits of mantissa
+
+
+def test_channels_last_gives_the_same_outputs():
+    torch.manual_seed(0)
+    teacher = TeacherPolicy("small_cnn", 32, 16, 32, goal_history=3).eval()
+    depth, goals = torch.rand(4, 1, 16, 128), torch.randn(4, 3, 2)
+    with torch.no_grad():
+        reference = teacher(depth, goals)[0]
+        nhwc = teacher.to(memory_format=torch.channels_last)
+        conv = next(m for m in nhwc.modules() if isinstance(m, torch.nn.Conv2d) and m.in_channels > 1)
+        assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
+        out = nhwc(depth.contiguous(memory_format=torch.channels_last), goals)[0]
+    torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-5)
