@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test reproduce smoke bench preview clean
+.PHONY: test test-paper reproduce smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,10 @@ $(VENV)/.installed: requirements.txt
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# The paper preset's shapes end to end on the CPU (tests/test_paper_shapes.py; minutes): before a GPU run.
+test-paper: $(VENV)/.installed
+	$(PY) -m pytest -q -m paper_shape
 
 # The main command: the whole pipeline on the cpu preset in runs/cpu, three training seeds (README: Results).
 # On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).

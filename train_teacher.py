@@ -338,9 +338,9 @@ if __name__ == "__main__":
                                                        camera, run_dir / "expert.pt", args.dagger_max_steps,
                                                        args.workers, tag="teacher validation")
         metrics["validation"]["seconds"] = time.time() - t0
-        v = metrics["validation"]
-        print(f"[teacher] validation SR {v['success_rate']:.1%} (static {v['by_goal_mode']['static']['success_rate']:.1%}, "
-              f"circling {v['by_goal_mode']['circle']['success_rate']:.1%}), collisions {v['collision_rate']:.1%}")
+        v, rate = metrics["validation"], lambda r: f"{r['success_rate']:.1%}" if r["n"] else "no episodes"
+        print(f"[teacher] validation SR {rate(v)} (static {rate(v['by_goal_mode']['static'])}, circling "
+              f"{rate(v['by_goal_mode']['circle'])}), collisions {v['collision_rate']:.1%}")
     if args.probe_tuples:  # what z1 knows that only an omni view sees (common/probe.py)
         t0 = time.time()
         train_idx, test_idx = probe_picks(train, args.probe_tuples), probe_picks(test, args.probe_tuples // 2)
