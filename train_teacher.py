@@ -15,7 +15,8 @@ Next:   python train_student.py --run-dir runs/NAME
 
 Where the cpu preset differs from the paper's teacher (README: Stage 2): the goal input is the last
 5 goal positions (--goal-history; the paper: one), and the teacher gets 4 DAgger rounds of 96
-episodes (the paper: none); both were chosen on closed-loop validation layouts (common/dagger.py).
+episodes and 540 optimizer steps each (the paper: none); all chosen on closed-loop validation layouts
+(common/dagger.py).
 The paper preset keeps the paper's teacher.
 
 Action error (AE), the project's one definition: the mean squared error between the policy's and
@@ -123,8 +124,9 @@ PRESETS = {
                   dagger_rounds=0, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, validation_episodes=0,
                   probe_tuples=40),
     # z1 = 256 matches the cpu student, whose LSTM at z = 1024 costs more than its encoder (paper: 1024). The goal
-    # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation).
-    "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96),
+    # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation);
+    # 540 steps a round (variant I of the paired-data comparison) restore the steps the paired recording halved.
+    "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96, dagger_steps=540),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
                   precision="bf16", channels_last=True, loader_workers=8,  # the GPU path (README: Paper scale)
                   goal_history=1, dagger_rounds=0, action_loss="l2"),  # the paper's teacher: one goal, no DAgger, L2
