@@ -268,14 +268,19 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             options = None
             if provider == "TensorrtExecutionProvider":  # TensorRT builds its engine, in FP16 for the FP16 file
                 options = [(provider, {"trt_fp16_enable": precision == "fp16"})]
-            mk = lambda f: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", args.threads, options or [provider])  # noqa: E731
-            window, encoder, head = mk("window"), mk("encoder"), mk("head")
-            forms_ort = {"window": lambda: window.run(None, f_window),
-                         "streaming step": lambda: (encoder.run(None, f_frame), head.run(None, f_head)),
-                         "encoder": lambda: encoder.run(None, f_frame)}
-            for form, fn in forms_ort.items():
+            mk = lambda f, n: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", n, options or [provider])  # noqa: E731
+            # The streaming step's head runs on the caller's thread: two pooled sessions one after the other
+            # left the encoder's spinning threads competing with the head's, a p99 of 11x the median
+            # (benchmarks/bench_export.py measures each arrangement).
+            window, encoder, head = mk("window", args.threads), mk("encoder", args.threads), mk("head", 1)
+            forms_ort = {"window": (lambda: window.run(None, f_window), args.threads),
+                         "streaming step": (lambda: (encoder.run(None, f_frame), head.run(None, f_head)),
+                                            f"encoder {args.threads}, head 1"),
+                         "encoder": (lambda: encoder.run(None, f_frame), args.threads)}
+            for form, (fn, threads) in forms_ort.items():
                 latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
-                                     "precision": precision, **timing(fn, args.latency_runs, args.warmup_runs)})
+                                     "precision": precision, "threads": threads,
+                                     **timing(fn, args.latency_runs, args.warmup_runs)})
     return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
             "files": sorted(p.name for p in tmp)}
 

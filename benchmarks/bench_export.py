@@ -11,6 +11,7 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
   spinning      every session --threads intra-op threads, spinning on (ONNX Runtime's default)
   no-spin       the same threads, spinning off (session.intra_op.allow_spinning = 0)
   head-1        the encoder as `spinning`, the head on the caller's thread alone (1 thread)
+  head-1 no-spin  the encoder as `no-spin`, the head on the caller's thread alone
   single        both sessions on the caller's thread (1 intra-op thread, no pool)
 The window model runs with the `spinning` configuration, as export_onnx.py timed it before.
 

@@ -40,6 +40,7 @@ STREAMING_VARIANTS = {
     "spinning": (lambda n: {"threads": n}, lambda n: {"threads": n}),
     "no-spin": (lambda n: {"threads": n, "spinning": False}, lambda n: {"threads": n, "spinning": False}),
     "head-1": (lambda n: {"threads": n}, lambda n: {"threads": 1}),
+    "head-1 no-spin": (lambda n: {"threads": n, "spinning": False}, lambda n: {"threads": 1}),
     "single": (lambda n: {"threads": 1}, lambda n: {"threads": 1}),
 }
 
