@@ -4,6 +4,7 @@ path: two gloo processes under torchrun write the same kind of checkpoint as one
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -67,10 +68,11 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
 
 
 def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_run):
-    """A re-run skips everything; then one student's recorded config differs from what would run now
-    (blind_none) and another's run failed after it started (rgb_single_none: --resume with another
-    --z-dim, refused once the model exists, which leaves no config behind): both are re-run, and
-    what follows them, instead of trusting their old outputs."""
+    """A re-run skips everything; a refused run (--resume with another --z-dim) changes nothing, its
+    config included; then one student's recorded config differs from what would run now (blind_none)
+    and another's run is killed once it has started (rgb_single_none: killed as soon as its config
+    is gone, i.e. after its inputs were checked): both are re-run, and what follows them, instead of
+    trusting their old outputs."""
     run_dir, _ = smoke_run
     before = json.loads((run_dir / "reproduce.json").read_text())
     out = reproduce(run_dir, "--seeds", "1", "2")
@@ -80,11 +82,20 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
     assert cost["pipeline_wall_s"] == pytest.approx(before["pipeline_wall_s"])  # skipped stages keep their cost
     config = run_dir / "config_blind_none.json"
     config.write_text(json.dumps({**json.loads(config.read_text()), "epochs": 99}))
-    out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run_dir),
-                          "--name", "rgb_single_none", "--kd", "none", "--resume", "--z-dim", "32"],
-                         cwd=ROOT, capture_output=True, text=True)
+    student = [sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+               "--name", "rgb_single_none", "--kd", "none"]
+    killed_config = run_dir / "config_rgb_single_none.json"
+    recorded = killed_config.read_text()
+    out = subprocess.run(student + ["--resume", "--z-dim", "32"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 2 and "z_dim = 64 there, 32 asked" in out.stderr and "Traceback" not in out.stderr
-    assert not (run_dir / "config_rgb_single_none.json").exists()
+    assert killed_config.read_text() == recorded  # refused before anything changed
+    process = subprocess.Popen(student, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while killed_config.exists() and process.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    process.kill()
+    process.wait()
+    assert not killed_config.exists()  # killed mid-run: no config vouches for its outputs
     out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
