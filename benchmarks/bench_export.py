@@ -31,10 +31,17 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
-from common.onnx_policy import STREAMING_VARIANTS, ort_session  # noqa: E402
+from common.onnx_policy import ort_session  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
 from export_onnx import FrameEncoder, WindowHead, export, timing  # noqa: E402
 from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
+
+
+def streaming_variants(n: int) -> dict:
+    """{variant: (encoder session kwargs, head session kwargs)} for ort_session, n = --threads."""
+    pooled, quiet = {"threads": n}, {"threads": n, "spinning": False}
+    return {"spinning": (pooled, pooled), "no-spin": (quiet, quiet), "head-1": (pooled, {"threads": 1}),
+            "head-1 no-spin": (quiet, {"threads": 1}), "single": ({"threads": 1}, {"threads": 1})}
 
 
 def main():
@@ -64,11 +71,12 @@ def main():
         f_window = {"frames": frames.numpy(), "goals": goals.numpy()}
         f_frame, f_head = {"frame": frames[:, -1].numpy()}, {"frame_embeddings": embeddings.numpy(), "goals": goals.numpy()}
         calls = {}
-        for variant, (encoder_cfg, head_cfg) in STREAMING_VARIANTS.items():
-            encoder = ort_session(paths["encoder"], **encoder_cfg(args.threads))
-            head = ort_session(paths["head"], **head_cfg(args.threads))
+        variants = streaming_variants(args.threads)
+        for variant, (encoder_kwargs, head_kwargs) in variants.items():
+            encoder = ort_session(paths["encoder"], **encoder_kwargs)
+            head = ort_session(paths["head"], **head_kwargs)
             calls[variant] = (lambda e=encoder, hd=head: (e.run(None, f_frame), hd.run(None, f_head)))
-        window = ort_session(paths["window"], **STREAMING_VARIANTS["spinning"][0](args.threads))
+        window = ort_session(paths["window"], **variants["spinning"][0])
         calls["window model"] = lambda: window.run(None, f_window)
         rounds = {name: [] for name in calls}
         for _ in range(args.rounds):  # interleaved, so that a noisy moment touches every variant
@@ -79,7 +87,7 @@ def main():
         med = {k: float(np.median([r[k] for r in rs])) for k in ("mean_ms", "p50_ms", "p99_ms")}
         result[name] = {**{k: round(v, 4) for k, v in med.items()}, "p99_over_mean": round(med["p99_ms"] / med["mean_ms"], 2)}
     window_mean = result["window model"]["mean_ms"]
-    for name in STREAMING_VARIANTS:
+    for name in variants:
         result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
     print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
                       "rounds": args.rounds, "cpu_count": os.cpu_count(), "variants": result}))

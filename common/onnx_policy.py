@@ -34,17 +34,6 @@ def ort_session(path, threads: int = 1, providers=None, spinning: bool = True):
     return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
 
 
-# The streaming step's two sessions (encoder, head): ort_session keyword arguments from the thread
-# count a pooled session gets (benchmarks/bench_export.py times each).
-STREAMING_VARIANTS = {
-    "spinning": (lambda n: {"threads": n}, lambda n: {"threads": n}),
-    "no-spin": (lambda n: {"threads": n, "spinning": False}, lambda n: {"threads": n, "spinning": False}),
-    "head-1": (lambda n: {"threads": n}, lambda n: {"threads": 1}),
-    "head-1 no-spin": (lambda n: {"threads": n, "spinning": False}, lambda n: {"threads": 1}),
-    "single": (lambda n: {"threads": 1}, lambda n: {"threads": 1}),
-}
-
-
 def suffix(precision: str) -> str:
     if precision not in ("fp32", "fp16"):
         raise ValueError(f"precision {precision!r} is not one of ('fp32', 'fp16')")
