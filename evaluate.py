@@ -45,7 +45,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import multiprocessing as mp
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,6 +70,7 @@ from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, hel
 from common.stats import paired_effect, sign_test, wilson_interval
 from common.student import WindowPolicy, load_student
 from common.teacher import TorchTeacherStream, load_teacher, teacher_goal_history
+from common.workers import worker_pool, worker_state
 from common.world import NUM_CAMERAS, CameraModel, World
 
 
@@ -319,26 +319,24 @@ def run_episode(env: NavEnv, driver, options: dict) -> dict:
             "start": start, "goal_start": goal_start}
 
 
-_WORKER = {}
-
-
-def _worker_init(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str, precision: str):
-    torch.set_num_threads(1)
-    _WORKER.update(files=files, expert_kind=expert_kind, camera=camera, max_steps=max_steps, drivers={}, envs={},
-                   backend=backend, precision=precision)
+def _setup_worker(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str, precision: str) -> dict:
+    """A rollout worker's settings (common/workers.py); drivers and environments are made on first use."""
+    return dict(files=files, expert_kind=expert_kind, camera=camera, max_steps=max_steps, drivers={}, envs={},
+                backend=backend, precision=precision)
 
 
 def _episode_job(job):
+    worker = worker_state()
     name, scene_index, scene, index = job
-    if name not in _WORKER["drivers"]:
-        _WORKER["drivers"][name] = load_driver(name, Path(_WORKER["files"][name]), _WORKER["expert_kind"],
-                                               _WORKER["camera"]["max_depth"], _WORKER["backend"], _WORKER["precision"])
-    driver = _WORKER["drivers"][name]
+    if name not in worker["drivers"]:
+        worker["drivers"][name] = load_driver(name, Path(worker["files"][name]), worker["expert_kind"],
+                                              worker["camera"]["max_depth"], worker["backend"], worker["precision"])
+    driver = worker["drivers"][name]
     key = (driver.obs_mode, driver.cameras)  # one environment per rendering need, reused across episodes
-    if key not in _WORKER["envs"]:
-        _WORKER["envs"][key] = NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**_WORKER["camera"]),
-                                      max_steps=_WORKER["max_steps"], cameras=driver.cameras)
-    return job, run_episode(_WORKER["envs"][key], driver, episode_options(scene_index, scene, index))
+    if key not in worker["envs"]:
+        worker["envs"][key] = NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**worker["camera"]),
+                                     max_steps=worker["max_steps"], cameras=driver.cameras)
+    return job, run_episode(worker["envs"][key], driver, episode_options(scene_index, scene, index))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -478,9 +476,8 @@ if __name__ == "__main__":
     t0 = time.time()
     jobs = [(name, *key) for name in files for g in ("train", "test") for key in keys[g]]
     episodes = {}
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(args.workers, _worker_init, ({n: str(p) for n, p in files.items()}, meta["expert"], camera,
-                                               args.max_steps, args.backend, args.onnx_precision)) as pool:
+    with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
+                     args.max_steps, args.backend, args.onnx_precision) as pool:
         for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
                                 desc="[eval] episodes"):
             episodes[job] = result

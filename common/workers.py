@@ -1,5 +1,5 @@
 """Process pools whose workers set themselves up once (a policy, an expert, a NavEnv): the rollout
-workers of collection, of DAgger and of closed-loop validation.
+workers of collection, of DAgger, of closed-loop validation and of the evaluation.
 
 An exception in a multiprocessing Pool initializer kills the worker, and the pool starts another,
 which fails again, forever (hundreds of tracebacks a minute). Here the initializer keeps the error;
