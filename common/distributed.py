@@ -38,12 +38,13 @@ def resolve_device(name: str) -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
         user_error(f"--device {name}: CUDA is not available on this machine; allowed here: cpu, auto")
-    if name != "cpu" and not name.startswith("cuda"):
-        user_error(f"--device {name!r} is not a device; allowed: auto, cpu, cuda, cuda:N")
     try:
-        return torch.device(name)
-    except RuntimeError:
+        device = torch.device(name)
+    except RuntimeError:  # e.g. cuda:abc
+        device = None
+    if device is None or device.type not in ("cpu", "cuda"):
         user_error(f"--device {name!r} is not a device; allowed: auto, cpu, cuda, cuda:N")
+    return device
 
 
 def init(device_name: str) -> Dist:

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 
+from common.cli import user_error
+
 ENCODERS = ("small_cnn", "resnet18", "resnet50", "none")
 
 
@@ -149,7 +151,6 @@ def resolve_pretrained(value: str, encoder: str, preset: str) -> str | None:
     """--pretrained as the training stages read it: a file, '' (not given) or 'none' (from scratch, on
     purpose). The paper preset starts its ResNets from ImageNet weights (paper IV-A) and refuses to
     start without a file or 'none'. Returns the file, or None; a bad value is a one-line user error."""
-    from common.cli import user_error
     if value == "none":
         return None
     if not value:

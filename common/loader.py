@@ -15,6 +15,8 @@ import contextlib
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from common.cli import user_error
+
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 
@@ -65,7 +67,6 @@ def grad_scaler(precision: str, device: torch.device) -> torch.amp.GradScaler:
 
 
 def check_precision(precision: str, device: torch.device) -> None:
-    from common.cli import user_error
     if precision not in PRECISIONS:
         user_error(f"--precision {precision!r} is not one of {PRECISIONS}")
     if precision == "fp16" and device.type != "cuda":

@@ -16,7 +16,6 @@ Preview one layout as a picture:
 """
 from __future__ import annotations
 
-import argparse
 import math
 import shutil
 import tempfile
@@ -47,6 +46,7 @@ def _import_pybullet_quietly():
 
 p = _import_pybullet_quietly()
 
+from common.cli import OneLineParser, positive, user_error, user_errors
 from common.geometry import ARENA_HALF, DENSITY_RANGE, GOAL_MODES, Layout, check_in_arena, make_layout
 from common.io import atomic_write_bytes
 from common.scenes import SCENE_NAMES, Scene, Texture, get_scene
@@ -322,7 +322,6 @@ def preview_image(rgb: np.ndarray, depth: np.ndarray, map_bgr: np.ndarray, max_d
 
 
 def main(argv=None) -> None:
-    from common.cli import OneLineParser, positive, user_error, user_errors
     parser = OneLineParser(description="Render one layout and write a preview PNG.")
     parser.add_argument("--preview", required=True, help="output PNG path")
     parser.add_argument("--scene", default="lab", help=f"one of {SCENE_NAMES} or proc-<seed>")
