@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test test-paper reproduce smoke bench preview clean
+.PHONY: test test-paper reproduce study smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,10 @@ test-paper: $(VENV)/.installed
 # On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).
 reproduce: $(VENV)/.installed
 	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+
+# The appearance study (README: The appearance study): A in 1 4 16 64 training appearances, 3 seeds, in runs/study.
+study: $(VENV)/.installed
+	$(PY) study.py --preset $(PRESET) --seeds $(SEEDS)
 
 # The same chain on the smoke preset (two seeds, so that pooling runs too), in a few minutes.
 smoke: $(VENV)/.installed

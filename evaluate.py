@@ -284,9 +284,20 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
 # ----------------------------------------------------------------------------------------------
 # Closed-loop rollouts in worker processes
 # ----------------------------------------------------------------------------------------------
+def evaluation_keys(pool: list[str], held_out: list[str], episodes_per_scene: int) -> dict:
+    """The episodes (block, scene, i) of each group: 'train', len(TRAIN_SCENES) blocks of layouts in the
+    data's training appearance pool, block k's episode i rendered in pool[(k + 4 i) % len(pool)] (for
+    the named pool: block k is scene k, the original protocol); 'test', one block per held-out
+    appearance, numbered after the training blocks. Layouts follow the block, never the pool: runs
+    trained on any pool drive the same layouts, and the same held-out episodes exactly."""
+    blocks = len(TRAIN_SCENES)
+    return {"train": [(k, pool[(k + blocks * i) % len(pool)], i) for k in range(blocks) for i in range(episodes_per_scene)],
+            "test": [(blocks + j, s, i) for j, s in enumerate(held_out) for i in range(episodes_per_scene)]}
+
+
 def episode_options(scene_index: int, scene: str, index: int) -> dict:
-    """Episode `index` of the scene at position `scene_index` of the run's scene list: a layout of its
-    own (scenes do not share layouts), the same for every policy and every seed."""
+    """Episode `index` of block `scene_index` (evaluation_keys), rendered in `scene`: a layout of its
+    own (no two episodes share a layout), the same for every policy and every seed."""
     if not 0 <= index < EPISODES_PER_SCENE_MAX:
         raise ValueError(f"episode index {index} outside [0, {EPISODES_PER_SCENE_MAX})")
     k = EPISODES_PER_SCENE_MAX * scene_index + index
@@ -380,7 +391,7 @@ def success_matrix(episodes: dict, name: str, keys: list[tuple]) -> np.ndarray:
 
 def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -> list[np.ndarray]:
     """For each other seed's run directory: (2, L) success of policies `names` on the episodes `keys`
-    (scene_index, scene, i), read from its eval/episodes.csv; the episodes must be the same layouts."""
+    (block, scene, i), read from its eval/episodes.csv; the episodes must be the same layouts."""
     out = []
     for seed_dir in seed_dirs:
         path = Path(seed_dir) / "eval" / "episodes.csv"
@@ -390,19 +401,19 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
         rows = {}
         with open(path, newline="") as f:
             for r in csv.DictReader(f):
-                rows[(r["policy"], r["scene"], int(r["episode"]))] = r
-        found = sorted({p for p, _, _ in rows})
+                rows[(r["policy"], int(r["layout_seed"]))] = r  # every episode has a layout of its own
+        found = sorted({p for p, _ in rows})
         for name in names:
-            if not any(p == name for p, _, _ in rows):
+            if not any(p == name for p, _ in rows):
                 user_error(f"--pool-seed-dirs {seed_dir}: policy {name!r} missing from {path} (it has "
                            f"{found}); every seed must evaluate the same key pair")
         matrix = []
         for name in names:
             row = []
             for scene_index, scene, i in keys:
-                r = rows.get((name, scene, i))
                 layout = episode_options(scene_index, scene, i)["layout_seed"]
-                if r is None or int(r["layout_seed"]) != layout:
+                r = rows.get((name, layout))
+                if r is None or r["scene"] != scene or int(r["episode"]) != i:
                     user_error(f"--pool-seed-dirs {seed_dir}: {path} has no episode {i} of {name} in "
                                f"{scene} on layout {layout}; evaluate every seed with the same protocol and flags")
                 row.append(r["event"] == "success")
@@ -468,9 +479,10 @@ if __name__ == "__main__":
                 user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
                            f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
     print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
-    scenes = {"train": list(TRAIN_SCENES), "test": list(TEST_SCENES) + appearances}
+    # The training group: new layouts in the appearances the data was recorded in (meta "scenes").
+    keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), list(TEST_SCENES) + appearances, args.episodes_per_scene)
+    scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
     all_scenes = scenes["train"] + scenes["test"]
-    keys = {g: [(all_scenes.index(s), s, i) for s in scenes[g] for i in range(args.episodes_per_scene)] for g in scenes}
 
     # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers.
     t0 = time.time()
@@ -486,8 +498,8 @@ if __name__ == "__main__":
     for name, p in described.items():
         mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}
         p["closed_loop"] = {f"{g}_scenes": summarize(rs) for g, rs in mine.items()}
-        p["closed_loop"]["by_scene"] = {s: summarize([episodes[(name, all_scenes.index(s), s, i)]
-                                                      for i in range(args.episodes_per_scene)]) for s in all_scenes}
+        p["closed_loop"]["by_scene"] = {s: summarize([episodes[(name, *k)] for g in keys for k in keys[g] if k[1] == s])
+                                        for s in all_scenes}
         p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
                                                                       if episode_options(*k)["goal_mode"] == mode])
                                             for g in scenes for mode in ("static", "circle")}
@@ -516,8 +528,8 @@ if __name__ == "__main__":
 
     # Trajectories of every policy on one static and one circling episode of the first held-out scene.
     shown = []
-    for i in range(min(2, args.episodes_per_scene)):
-        k = (all_scenes.index(scenes["test"][0]), scenes["test"][0], i)
+    for k in keys["test"][:2]:
+        i = k[2]
         shown.append((f"{k[1]}, episode {i} ({episode_options(*k)['goal_mode']} goal)", episode_options(*k),
                       {n: (episodes[(n, *k)]["path"], episodes[(n, *k)]["event"]) for n in files}))
     plot_trajectories(shown, eval_dir / "trajectories.png")
@@ -537,8 +549,9 @@ if __name__ == "__main__":
         embeddings, image_features = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
         trajectory_of = np.concatenate([np.full(len(t["pose"]), k) for k, t in enumerate(trajectories)])
         step_of = np.concatenate([np.arange(len(t["pose"])) for t in trajectories])
-        similarity = {n: similarity_summary(e, all_scenes) for n, e in embeddings.items()}
-        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, all_scenes) for n, f in image_features.items()}
+        similarity = {n: similarity_summary(e, all_scenes, scenes["train"]) for n, e in embeddings.items()}
+        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, all_scenes, scenes["train"])
+                     for n, f in image_features.items()}
         print(f"[eval] embeddings in {time.time() - t0:.0f} s; t-SNE ...", flush=True)
         plot_similarity(similarity, eval_dir / "embedding_similarity.png")
         plot_tsne(embeddings, all_scenes, args.seed, eval_dir / "tsne.png")

@@ -88,14 +88,14 @@ def recorded(path: Path):
         return None
 
 
-def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
+def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce") -> dict:
     """Run one stage under GNU time (wall time, peak RSS); its output goes to the terminal and a log."""
     log_dir.mkdir(parents=True, exist_ok=True)
     time_file = log_dir / f"{label}.time"
     command = [sys.executable, *argv]
     if Path("/usr/bin/time").is_file():
         command = ["/usr/bin/time", "-v", "-o", str(time_file)] + command
-    print(f"\n[reproduce] {label}: {' '.join(argv)}", flush=True)
+    print(f"\n[{tag}] {label}: {' '.join(argv)}", flush=True)
     commit = provenance()["commit"]  # the code the stage runs, read before it starts
     t0 = time.time()
     with open(log_dir / f"{label}.log", "w") as log:
@@ -110,7 +110,7 @@ def run_stage(label: str, argv: list[str], log_dir: Path) -> dict:
         match = re.search(r"Maximum resident set size \(kbytes\): (\d+)", time_file.read_text())
         peak = int(match.group(1)) / 1024 if match else None
     if rc != 0:
-        raise SystemExit(f"[reproduce] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
+        raise SystemExit(f"[{tag}] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
     return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak),
             "commit": commit}
 
@@ -125,6 +125,43 @@ def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
         if (run_dir / shared).exists() and not link.exists():
             link.symlink_to(Path("..") / shared)
     return seed_dir
+
+
+class StageRunner:
+    """Runs the stages of one run directory in order, or skips those already done, and keeps what
+    each cost (`stages`). A skipped stage keeps what it cost when it ran (from the previous
+    reproduce.json), so that reproduce.json always holds the whole pipeline's cost, however many
+    invocations it took. Used by reproduce.py and study.py."""
+
+    def __init__(self, run_dir: Path, common: list[str], cost_file: str = "reproduce.json", tag: str = "reproduce"):
+        self.run_dir, self.common, self.stages, self.tag = run_dir, common, [], tag
+        self.earlier = {s["stage"]: s for s in (recorded(run_dir / cost_file) or {}).get("stages", [])
+                        if not s.get("skipped") or "wall_s" in s}
+
+    def skip(self, label: str, why: str) -> None:
+        print(f"[{self.tag}] {label}: {why}, skipped")
+        kept = {k: v for k, v in self.earlier.get(label, {}).items() if k in ("wall_s", "peak_rss_mb", "commit")}
+        self.stages.append({"stage": label, "skipped": True, **kept})
+
+    def stage(self, label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
+        """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
+        argv = self.common + ["--run-dir", str(stage_dir)] + flags
+        want = expected_config(module, argv)
+        if all(p.exists() for p in outputs) and recorded(config_path) == want and complete() and \
+                min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
+            return self.skip(label, f"done already ({config_path} matches)")
+        self.stages.append(run_stage(label, [script] + argv, self.run_dir / "logs", self.tag))
+
+    def evaluation(self, label, stage_dir, flags, inputs):
+        """evaluate.py in stage_dir, unless its results are newer than every input (checkpoints, pooled
+        seeds' episodes) and were written with the same config."""
+        argv = self.common + ["--run-dir", str(stage_dir)] + flags
+        results = stage_dir / "eval" / "results.json"
+        newest = max(p.stat().st_mtime for p in inputs)
+        if results.is_file() and results.stat().st_mtime > newest and \
+                (recorded(results) or {}).get("config") == expected_config(evaluate, argv):
+            return self.skip(label, "results are newer than every input")
+        self.stages.append(run_stage(label, ["evaluate.py"] + argv, self.run_dir / "logs", self.tag))
 
 
 def main(argv=None):
@@ -151,25 +188,9 @@ def main(argv=None):
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
     run_dir.mkdir(parents=True, exist_ok=True)
     common = ["--preset", opts.preset]
-    stages, started = [], time.time()
-    # A skipped stage keeps what it cost when it ran (from the previous reproduce.json), so that
-    # reproduce.json always holds the whole pipeline's cost, however many invocations it took.
-    earlier = {s["stage"]: s for s in (recorded(run_dir / "reproduce.json") or {}).get("stages", [])
-               if not s.get("skipped") or "wall_s" in s}
-
-    def skip(label, why):
-        print(f"[reproduce] {label}: {why}, skipped")
-        kept = {k: v for k, v in earlier.get(label, {}).items() if k in ("wall_s", "peak_rss_mb", "commit")}
-        stages.append({"stage": label, "skipped": True, **kept})
-
-    def stage(label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
-        """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
-        argv = common + ["--run-dir", str(stage_dir)] + flags
-        want = expected_config(module, argv)
-        if all(p.exists() for p in outputs) and recorded(config_path) == want and complete() and \
-                min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
-            return skip(label, f"done already ({config_path} matches)")
-        stages.append(run_stage(label, [script] + argv, run_dir / "logs"))
+    started = time.time()
+    runner = StageRunner(run_dir, common)
+    stage, stages = runner.stage, runner.stages
 
     # Stage 1 (shared by all seeds): the expert, its evaluation, the recorded dataset.
     collect_flags = ["--expert", opts.expert] + (["--phases", "eval", "record"] if opts.expert == "planner" else [])
@@ -203,13 +224,7 @@ def main(argv=None):
     # key pair's episodes over all seeds (evaluate.py --pool-seed-dirs). Reruns whenever a
     # checkpoint (or a pooled seed's episodes) is newer than the results, or the config differs.
     def evaluate_seed(seed, seed_dir, flags, inputs):
-        argv = common + ["--run-dir", str(seed_dir), "--seed", str(seed)] + flags
-        results = seed_dir / "eval" / "results.json"
-        newest = max(p.stat().st_mtime for p in inputs)
-        if results.is_file() and results.stat().st_mtime > newest and \
-                (recorded(results) or {}).get("config") == expected_config(evaluate, argv):
-            return skip(f"evaluate_seed{seed}", "results are newer than every input")
-        stages.append(run_stage(f"evaluate_seed{seed}", ["evaluate.py"] + argv, run_dir / "logs"))
+        runner.evaluation(f"evaluate_seed{seed}", seed_dir, ["--seed", str(seed)] + flags, inputs)
 
     if opts.until in ("evaluate", "export"):
         others = [s for s in opts.seeds if s != first]
@@ -224,7 +239,7 @@ def main(argv=None):
         seed_dir = seed_dirs[first]
         latency = seed_dir / "export" / "latency.json"
         if latency.is_file() and latency.stat().st_mtime > max(p.stat().st_mtime for p in seed_dir.glob("*.pt")):
-            skip(f"export_onnx_seed{first}", "latency.json is newer than every checkpoint")
+            runner.skip(f"export_onnx_seed{first}", "latency.json is newer than every checkpoint")
         else:
             stages.append(run_stage(f"export_onnx_seed{first}", ["export_onnx.py"] + common + [
                 "--run-dir", str(seed_dir), "--policies", "rgb_single_infonce", "teacher"], run_dir / "logs"))

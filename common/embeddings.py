@@ -85,14 +85,15 @@ def scene_embeddings(policies: dict, trajectories: list[dict], scenes: list[str]
     return z, image
 
 
-def similarity_summary(emb: np.ndarray, scenes: list[str]) -> dict:
+def similarity_summary(emb: np.ndarray, scenes: list[str], training=tuple(TRAIN_SCENES)) -> dict:
     """Mean cosine similarity of embeddings at the same pose across scenes (the paper's mu), the
-    per-pair matrix, and for reference the similarity of different poses within one scene."""
+    per-pair matrix, the mean between `training` scenes and the others, and for reference the
+    similarity of different poses within one scene."""
     unit = emb / np.maximum(np.linalg.norm(emb, axis=-1, keepdims=True), 1e-12)  # (S, P, z)
     s, p = unit.shape[:2]
     matrix = np.einsum("apz,bpz->ab", unit, unit) / p  # (S, S)
     off = ~np.eye(s, dtype=bool)
-    train = [i for i, n in enumerate(scenes) if n in TRAIN_SCENES]
+    train = [i for i, n in enumerate(scenes) if n in training]
     other = [i for i in range(s) if i not in train]
     within = np.einsum("apz,aqz->apq", unit, unit)  # (S, P, P)
     different_pose = (within.sum((1, 2)) - np.trace(within, axis1=1, axis2=2)) / max(p * (p - 1), 1)
@@ -102,7 +103,7 @@ def similarity_summary(emb: np.ndarray, scenes: list[str]) -> dict:
 
 
 def cross_appearance_retrieval(features: np.ndarray, trajectory: np.ndarray, step: np.ndarray, scenes: list[str],
-                               tolerance: int = 2) -> dict | None:
+                               training=tuple(TRAIN_SCENES), tolerance: int = 2) -> dict | None:
     """Is a pose's nearest neighbour (cosine) in another scene the same pose? features (S, P, D) of
     the same P poses under S scenes; a hit is the same trajectory within `tolerance` steps (adjacent
     poses look alike). Top-1 over ordered scene pairs, training-vs-held-out pairs apart, and chance
@@ -111,7 +112,7 @@ def cross_appearance_retrieval(features: np.ndarray, trajectory: np.ndarray, ste
         return None
     unit = features / np.maximum(np.linalg.norm(features, axis=-1, keepdims=True), 1e-12)
     hit_set = (trajectory[:, None] == trajectory[None, :]) & (np.abs(step[:, None] - step[None, :]) <= tolerance)  # (P, P)
-    train = [i for i, n in enumerate(scenes) if n in TRAIN_SCENES]
+    train = [i for i, n in enumerate(scenes) if n in training]
     top1 = np.full((len(scenes), len(scenes)), np.nan)
     for a in range(len(scenes)):
         for b in range(len(scenes)):

@@ -14,8 +14,9 @@ import torch
 from common.env import NavEnv
 from common.geometry import GoalMotion, Layout, make_layout
 from common.embeddings import cross_appearance_retrieval, similarity_summary
+from common.scenes import TRAIN_SCENES, appearance_pool
 from common.stats import wilson_interval
-from evaluate import episode_options, paired_comparison, run_episode, shared_layout_options, summarize
+from evaluate import episode_options, evaluation_keys, paired_comparison, run_episode, shared_layout_options, summarize
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -94,6 +95,21 @@ def test_every_scene_has_layouts_of_its_own():
     assert not set(shared) & set(seen)  # the embedding analyses' shared layouts are not closed-loop ones
     with pytest.raises(ValueError, match="episode index"):
         episode_options(0, "lab", 1000)
+
+
+def test_the_training_group_follows_the_data_pool_on_the_same_layouts():
+    held_out = ["desert", "proc-500000"]
+    named = evaluation_keys(list(TRAIN_SCENES), held_out, 5)
+    # The named pool is the original protocol: block k is training scene k.
+    assert named["train"] == [(k, s, i) for k, s in enumerate(TRAIN_SCENES) for i in range(5)]
+    layouts = lambda keys: [episode_options(*k)["layout_seed"] for k in keys]
+    for pool in (["lab"], appearance_pool("named+proc:12"), appearance_pool("named+proc:60")):
+        keys = evaluation_keys(pool, held_out, 5)
+        assert keys["test"] == named["test"]  # the held-out episodes do not depend on the pool
+        assert layouts(keys["train"]) == layouts(named["train"])  # nor the training group's layouts
+        shown = [s for _, s, _ in keys["train"]]
+        assert set(shown) <= set(pool) and len(set(shown)) == min(len(pool), len(shown))  # cycles through the pool
+    assert len(set(layouts(named["train"] + named["test"]))) == 4 * 5 + 2 * 5  # a layout per episode
 
 
 def test_cross_appearance_retrieval_against_a_direct_computation():
