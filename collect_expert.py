@@ -27,6 +27,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import torch
 import torch.nn as nn
@@ -97,6 +98,14 @@ class Args:
     """gradient updates per collected transition"""
     policy_frequency: int = 2
     """delayed actor updates, as CleanRL (twice every second critic update)"""
+    critics: int = 2
+    """Q networks in the critic ensemble (batched as one network): 2 is SAC's clipped double Q; more is
+    REDQ's rule (the target is the minimum of a random pair, the actor maximizes the ensemble mean)"""
+    critic_layer_norm: bool = False
+    """LayerNorm after each hidden layer of the critics, before the ReLU (as RLPD's critics)"""
+    demo_fraction: float = 0.0
+    """fraction of every batch drawn from the prefill planner's transitions, kept in a buffer of their own
+    (RLPD's symmetric sampling: 0.5); 0: the prefill transitions are mixed into the one replay buffer"""
     alpha: float = 0.2
     """initial entropy coefficient"""
     autotune: bool = True
@@ -190,6 +199,100 @@ class SoftQNetwork(nn.Module):
         return self.head(torch.cat([self.encoder(state), action], dim=1))
 
 
+class CriticEnsemble(nn.Module):
+    """N soft Q networks of SoftQNetwork's layout as one batched network: each layer's weights stacked
+    (N, in, out), one batched matmul per layer for all members: (B, S), (B, 3) -> (N, B, 1). With
+    layer_norm, each hidden layer is normalized (per member affine) before its ReLU."""
+
+    def __init__(self, members: int, state_dim: int, action_dim: int, hidden: int, layer_norm: bool = False):
+        super().__init__()
+        sizes = [(state_dim, hidden), (hidden, hidden), (hidden + action_dim, hidden), (hidden, 1)]
+        bounds = [1 / math.sqrt(fan_in) for fan_in, _ in sizes]  # nn.Linear's default initialization
+        self.weights = nn.ParameterList([nn.Parameter(torch.empty(members, i, o).uniform_(-b, b))
+                                         for (i, o), b in zip(sizes, bounds)])
+        self.biases = nn.ParameterList([nn.Parameter(torch.empty(members, 1, o).uniform_(-b, b))
+                                        for (_, o), b in zip(sizes, bounds)])
+        self.norms = nn.ParameterList([nn.Parameter(torch.ones(3, members, 1, hidden)),
+                                       nn.Parameter(torch.zeros(3, members, 1, hidden))]) if layer_norm else None
+        self.members, self.hidden = members, hidden
+
+    def forward(self, state, action):
+        x = state.unsqueeze(0).expand(self.members, -1, -1)  # (N, B, S)
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            if k == 2:  # the action joins after the two-layer state encoder
+                x = torch.cat([x, action.unsqueeze(0).expand(self.members, -1, -1)], dim=2)
+            x = torch.baddbmm(b, x, w)  # (N, B, out)
+            if k < 3:
+                if self.norms is not None:
+                    x = F.layer_norm(x, (self.hidden,)) * self.norms[0][k] + self.norms[1][k]
+                x = F.relu(x)
+        return x
+
+    @torch.no_grad()
+    def load_networks(self, networks: list[SoftQNetwork]) -> "CriticEnsemble":
+        """Copy separate SoftQNetworks' weights into the members (for tests and comparisons)."""
+        layers = lambda q: [q.encoder.net[0], q.encoder.net[2], q.head[0], q.head[2]]  # noqa: E731
+        for m, q in enumerate(networks):
+            for k, linear in enumerate(layers(q)):
+                self.weights[k][m].copy_(linear.weight.T)
+                self.biases[k][m, 0].copy_(linear.bias)
+        return self
+
+
+class SACLearner:
+    """SAC's update (CleanRL's sac_continuous_action): the critic ensemble and its target, the actor,
+    the entropy temperature. One call of `update` is one critic step, plus policy_frequency actor
+    steps every policy_frequency-th call (TD3-style delay, compensated), plus the target update."""
+
+    def __init__(self, args: Args, state_dim: int = STATE_DIM, action_dim: int = 3):
+        self.args, self.updates = args, 0
+        self.actor = SACActor(state_dim, action_dim, args.hidden)
+        self.critic = CriticEnsemble(args.critics, state_dim, action_dim, args.hidden, args.critic_layer_norm)
+        self.critic_target = CriticEnsemble(args.critics, state_dim, action_dim, args.hidden, args.critic_layer_norm)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.q_optimizer = torch.optim.Adam(self.critic.parameters(), lr=args.q_lr)
+        self.actor_optimizer = torch.optim.Adam(self.actor.parameters(), lr=args.policy_lr)
+        self.target_entropy = -float(action_dim)
+        self.log_alpha = torch.tensor(math.log(args.alpha), requires_grad=True)
+        self.alpha_optimizer = torch.optim.Adam([self.log_alpha], lr=args.q_lr)
+        self.alpha = args.alpha
+
+    def target_min(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, B, 1) -> (B, 1): the minimum over both critics, or over a random pair of an ensemble (REDQ)."""
+        if self.args.critics > 2:
+            q = q[torch.randperm(self.args.critics)[:2]]
+        return q.min(dim=0).values
+
+    def update(self, obs, actions, next_obs, rewards, dones) -> None:
+        args = self.args
+        self.updates += 1
+        with torch.no_grad():
+            next_actions, next_log_pi, _ = self.actor.get_action(next_obs)
+            min_q_next = self.target_min(self.critic_target(next_obs, next_actions)) - self.alpha * next_log_pi
+            next_q = rewards + (1 - dones) * args.gamma * min_q_next  # (B, 1)
+        q = self.critic(obs, actions)  # (N, B, 1)
+        qf_loss = F.mse_loss(q, next_q.expand_as(q), reduction="sum") / len(obs)  # the members' MSEs summed
+        self.q_optimizer.zero_grad()
+        qf_loss.backward()
+        self.q_optimizer.step()
+        if self.updates % args.policy_frequency == 0:
+            for _ in range(args.policy_frequency):
+                pi, log_pi, _ = self.actor.get_action(obs)
+                q_pi = self.critic(obs, pi)
+                q_pi = q_pi.min(dim=0).values if args.critics == 2 else q_pi.mean(dim=0)
+                actor_loss = (self.alpha * log_pi - q_pi).mean()
+                self.actor_optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor_optimizer.step()
+                if args.autotune:
+                    alpha_loss = (-self.log_alpha.exp() * (log_pi.detach() + self.target_entropy)).mean()
+                    self.alpha_optimizer.zero_grad()
+                    alpha_loss.backward()
+                    self.alpha_optimizer.step()
+                    self.alpha = self.log_alpha.exp().item()
+        soft_update(self.critic_target, self.critic, args.tau)
+
+
 class ReplayBuffer:
     """A ring buffer of transitions in preallocated numpy arrays."""
 
@@ -208,9 +311,20 @@ class ReplayBuffer:
             self.pos = (self.pos + 1) % self.size
             self.full = self.full or self.pos == 0
 
+    def __len__(self) -> int:
+        return self.size if self.full else self.pos
+
     def sample(self, batch_size: int):
-        idx = self.rng.integers(0, self.size if self.full else self.pos, batch_size)
+        idx = self.rng.integers(0, len(self), batch_size)
         return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones)]
+
+
+def sample_mixed(online: ReplayBuffer, demos: ReplayBuffer | None, batch_size: int, demo_fraction: float):
+    """A batch with round(demo_fraction * batch_size) transitions from `demos` and the rest from `online`
+    (all from online when there are no demos): obs, actions, next_obs, rewards, dones."""
+    k = int(round(demo_fraction * batch_size)) if demos is not None and len(demos) else 0
+    parts = [online.sample(batch_size - k)] + ([demos.sample(k)] if k else [])
+    return [torch.cat(columns) for columns in zip(*parts)]
 
 
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
@@ -238,6 +352,52 @@ def curriculum_density(fraction_done: float, args: Args, rng) -> float:
     ceiling = args.curriculum_start_density + (DENSITY_RANGE[1] - args.curriculum_start_density) * \
         min(fraction_done / max(args.curriculum_fraction, 1e-9), 1.0)
     return float(rng.uniform(DENSITY_RANGE[0], ceiling))
+
+
+class TrainingEnv(gym.Wrapper):
+    """NavEnv as SAC trains in it (ours and the peer benchmark's): each reset draws a goal mode and a
+    curriculum density from `rng` on a layout of the training range; each step's reward is
+    shaped_reward (the paper's terms plus the shaping), the progress measured as the geodesic distance
+    by `planner` (reset on every layout; it also acts during the planner prefill). `fraction_done`
+    () -> [0, 1] is the training progress that raises the curriculum's density ceiling."""
+
+    def __init__(self, args: Args, rng: np.random.Generator, fraction_done=lambda: 0.0):
+        super().__init__(NavEnv(obs_mode="state", max_steps=args.max_episode_steps,
+                                layout_seed_range=LAYOUT_SEED_SPLITS["expert_train"],
+                                distance_reward_scale=args.distance_reward_scale, collision_penalty=args.collision_penalty))
+        self.args, self.rng, self.fraction_done = args, rng, fraction_done
+        self.planner = PlannerExpert()
+
+    def reset(self, *, seed=None, options=None):
+        args, rng = self.args, self.rng
+        mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
+        obs, info = self.env.reset(seed=int(rng.integers(2 ** 31)), options={
+            "goal_mode": mode, "density": curriculum_density(self.fraction_done(), args, rng)})
+        if args.progress_distance == "geodesic" or args.prefill == "planner":
+            self.planner.reset(self.env.unwrapped.layout)
+        self.previous = self.goal_distance(info)
+        return obs, info
+
+    def goal_distance(self, info) -> np.ndarray:
+        """(euclidean, geodesic) distance to the goal, for the progress reward."""
+        geodesic = self.planner.geodesic_distance(info["pose"][:2], info["goal"]) \
+            if self.args.progress_distance == "geodesic" else float("inf")
+        return np.array([info["goal_distance"], geodesic])
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        env = self.env.unwrapped
+        clearance = min(obstacle_clearance(env.pose[None, :2], env.layout)[0],
+                        wall_clearance(env.pose[None, :2])[0]) - env.robot_radius
+        distance = self.goal_distance(info)
+        use = 1 if np.isfinite(distance[1]) and np.isfinite(self.previous[1]) else 0  # geodesic where both have one
+        reward = shaped_reward(reward, self.previous[use] - distance[use], info, clearance, self.args)
+        self.previous = distance
+        return obs, reward, terminated, truncated, info
+
+    def planner_action(self) -> np.ndarray:
+        env = self.env.unwrapped
+        return self.planner.act(None, env.pose, env.goal_position())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -352,38 +512,13 @@ def train_sac(args: Args, run_dir: Path) -> None:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     torch.set_num_threads(args.torch_threads)
-    envs = [NavEnv(obs_mode="state", max_steps=args.max_episode_steps,
-                   layout_seed_range=LAYOUT_SEED_SPLITS["expert_train"],
-                   distance_reward_scale=args.distance_reward_scale, collision_penalty=args.collision_penalty)
-            for _ in range(args.num_envs)]
-    actor = SACActor(STATE_DIM, 3, args.hidden)
-    qf1, qf2 = SoftQNetwork(STATE_DIM, 3, args.hidden), SoftQNetwork(STATE_DIM, 3, args.hidden)
-    qf1_target, qf2_target = SoftQNetwork(STATE_DIM, 3, args.hidden), SoftQNetwork(STATE_DIM, 3, args.hidden)
-    qf1_target.load_state_dict(qf1.state_dict()), qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
-    target_entropy = -3.0
-    log_alpha = torch.tensor(math.log(args.alpha), requires_grad=True)
-    alpha_optimizer = torch.optim.Adam([log_alpha], lr=args.q_lr)
-    alpha = args.alpha
+    global_step = 0
+    envs = [TrainingEnv(args, rng, lambda: global_step / args.total_env_steps) for _ in range(args.num_envs)]
+    sac = SACLearner(args)
+    actor = sac.actor
     rb = ReplayBuffer(args.buffer_size, STATE_DIM, 3, rng)
+    demos = ReplayBuffer(max(args.learning_starts, 1), STATE_DIM, 3, rng) if args.demo_fraction > 0 else None
     val_env = NavEnv(obs_mode="state", max_steps=args.eval_max_steps)
-
-    planners = [PlannerExpert() for _ in envs]
-
-    def reset_env(i, fraction_done, prefilling=True):
-        mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
-        obs, info = envs[i].reset(seed=int(rng.integers(2 ** 31)), options={
-            "goal_mode": mode, "density": curriculum_density(fraction_done, args, rng)})
-        if args.progress_distance == "geodesic" or (prefilling and args.prefill == "planner"):
-            planners[i].reset(envs[i].layout)
-        return obs, goal_distance(i, info)
-
-    def goal_distance(i, info):
-        """(euclidean, geodesic) distance to the goal, for the progress reward."""
-        geodesic = planners[i].geodesic_distance(info["pose"][:2], info["goal"]) \
-            if args.progress_distance == "geodesic" else float("inf")
-        return np.array([info["goal_distance"], geodesic])
 
     def save(best, status):
         ckpt = {"actor": best[1], "model_args": {"state_dim": STATE_DIM, "action_dim": 3, "hidden": args.hidden},
@@ -395,12 +530,11 @@ def train_sac(args: Args, run_dir: Path) -> None:
         save_checkpoint(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), ckpt)
 
     started = time.time()
-    obs, prev_distance = map(np.array, zip(*(reset_env(i, 0.0) for i in range(args.num_envs))))
+    obs = np.stack([env.reset()[0] for env in envs])
     outcomes, curve, best = [], [], (-1.0, None)
     update_credit, num_updates = 0.0, 0
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
     bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
-    global_step = 0
     while global_step < args.total_env_steps:
         minutes = (time.time() - started) / 60
         if minutes > args.time_budget_minutes:
@@ -408,7 +542,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
             break
         # ALGO LOGIC: put action logic here
         if global_step < args.learning_starts and args.prefill == "planner":
-            clean = np.stack([planners[i].act(None, env.pose, env.goal_position()) for i, env in enumerate(envs)])
+            clean = np.stack([env.planner_action() for env in envs])
             actions = np.clip(clean + args.prefill_noise * rng.standard_normal(clean.shape), -1, 1).astype(np.float32)
         elif global_step < args.learning_starts:
             actions = rng.uniform(-1, 1, (args.num_envs, 3)).astype(np.float32)
@@ -418,18 +552,13 @@ def train_sac(args: Args, run_dir: Path) -> None:
         next_obs, real_next_obs = np.empty_like(obs), np.empty_like(obs)
         rewards, dones = np.zeros(args.num_envs), np.zeros(args.num_envs)
         for i, env in enumerate(envs):
-            o, r, terminated, truncated, info = env.step(actions[i])
-            clearance = min(obstacle_clearance(env.pose[None, :2], env.layout)[0],
-                            wall_clearance(env.pose[None, :2])[0]) - env.robot_radius
-            distance = goal_distance(i, info)
-            use = 1 if np.isfinite(distance[1]) and np.isfinite(prev_distance[i, 1]) else 0
-            rewards[i] = shaped_reward(r, prev_distance[i, use] - distance[use], info, clearance, args)
-            dones[i], real_next_obs[i], next_obs[i], prev_distance[i] = terminated, o, o, distance
+            o, rewards[i], terminated, truncated, info = env.step(actions[i])
+            dones[i], real_next_obs[i], next_obs[i] = terminated, o, o
             if terminated or truncated:  # auto-reset; the buffer keeps the true final observation
                 outcomes.append(info["event"])
-                next_obs[i], prev_distance[i] = reset_env(i, global_step / args.total_env_steps,
-                                                          global_step + args.num_envs < args.learning_starts)
-        rb.add(obs, real_next_obs, actions, rewards, dones)
+                next_obs[i] = env.reset()[0]
+        prefilling = global_step < args.learning_starts
+        (demos if prefilling and demos is not None else rb).add(obs, real_next_obs, actions, rewards, dones)
         obs = next_obs
         global_step += args.num_envs
         bar.update(args.num_envs)
@@ -440,31 +569,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
             while update_credit >= 1:
                 update_credit -= 1
                 num_updates += 1
-                b_obs, b_actions, b_next_obs, b_rewards, b_dones = rb.sample(args.batch_size)
-                with torch.no_grad():
-                    next_actions, next_log_pi, _ = actor.get_action(b_next_obs)
-                    min_q_next = torch.min(qf1_target(b_next_obs, next_actions),
-                                           qf2_target(b_next_obs, next_actions)) - alpha * next_log_pi
-                    next_q = b_rewards + (1 - b_dones) * args.gamma * min_q_next
-                qf_loss = F.mse_loss(qf1(b_obs, b_actions), next_q) + F.mse_loss(qf2(b_obs, b_actions), next_q)
-                q_optimizer.zero_grad()
-                qf_loss.backward()
-                q_optimizer.step()
-                if num_updates % args.policy_frequency == 0:  # TD3-style delayed update, compensated
-                    for _ in range(args.policy_frequency):
-                        pi, log_pi, _ = actor.get_action(b_obs)
-                        actor_loss = (alpha * log_pi - torch.min(qf1(b_obs, pi), qf2(b_obs, pi))).mean()
-                        actor_optimizer.zero_grad()
-                        actor_loss.backward()
-                        actor_optimizer.step()
-                        if args.autotune:
-                            alpha_loss = (-log_alpha.exp() * (log_pi.detach() + target_entropy)).mean()
-                            alpha_optimizer.zero_grad()
-                            alpha_loss.backward()
-                            alpha_optimizer.step()
-                            alpha = log_alpha.exp().item()
-                soft_update(qf1_target, qf1, args.tau)
-                soft_update(qf2_target, qf2, args.tau)
+                sac.update(*sample_mixed(rb, demos, args.batch_size, args.demo_fraction))
 
         if global_step % args.validation_interval < args.num_envs and global_step >= args.learning_starts:
             results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
@@ -475,7 +580,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
                    "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
                    "val_success_static": val["goal_static"]["success_rate"],
                    "val_success_circle": val["goal_circle"]["success_rate"],
-                   "val_collision": val["all"]["collision_rate"], "alpha": round(alpha, 4)}
+                   "val_collision": val["all"]["collision_rate"], "alpha": round(sac.alpha, 4)}
             curve.append(row)
             bar.write(f"[sac] {row}")
             score = val["all"]["success_rate"]
@@ -611,6 +716,10 @@ def check_args(args: Args) -> None:
     unknown = [p for p in args.phases if p not in ("sac", "eval", "record")]
     if unknown or not args.phases:
         user_error(f"--phases {' '.join(args.phases)!r}: each must be one of ('sac', 'eval', 'record')")
+    if args.critics < 2:
+        user_error(f"--critics {args.critics}: at least 2 (the target is a minimum over two)")
+    if not 0.0 <= args.demo_fraction < 1.0:
+        user_error(f"--demo-fraction {args.demo_fraction}: must be in [0, 1) (a batch keeps online transitions)")
     parts = args.shard.split("/")
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
         user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")

@@ -1,12 +1,15 @@
 """Benchmark collect_expert.py's hot loops: SAC environment steps and gradient updates per second,
 and demonstration recording throughput against the bare render rate.
 
-    python benchmarks/bench_collect.py [--hidden 128] [--batch-size 256] [--workers 2]
+    python benchmarks/bench_collect.py [--hidden 128] [--batch-size 256] [--workers 2] [--critics 2]
 
 Prints one JSON line:
 - sac_env_steps_per_s: state-only NavEnv steps with the actor choosing actions (num_envs envs);
-- sac_updates_per_s: full SAC updates (both critics, actor, temperature, target update) at the
-  cpu preset's sizes;
+- sac_updates_per_s: full SAC updates (collect_expert.SACLearner: the critics as one batched
+  network, the delayed actor, temperature, target update) at the cpu preset's sizes, against the
+  same update with two separate critic networks (CleanRL's form) and the bare arithmetic (one
+  forward+backward of the critics and of the actor through them) in the same run: ms per update
+  of each, and the batched/separate speed-up;
 - record_tuples_per_s: recorded (state, 4 RGB + 4 depth, action) tuples per second through the
   real worker pool (planner expert, cpu preset image size), against
   workers x bare four-camera render rate measured in the same run (the ratio is the figure: what
@@ -25,7 +28,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from collect_expert import Args, ReplayBuffer, SoftQNetwork, soft_update  # noqa: E402
+from collect_expert import Args, ReplayBuffer, SACLearner, SoftQNetwork, soft_update  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.dataset import complete_episodes  # noqa: E402
 from common.env import STATE_DIM, NavEnv  # noqa: E402
@@ -36,12 +39,8 @@ from common.world import NUM_CAMERAS, CameraModel, World, p  # noqa: E402  (p: p
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def sac_rates(hidden: int, batch_size: int, threads: int, seconds: float, num_envs: int = 8):
-    torch.set_num_threads(threads)
-    actor = SACActor(STATE_DIM, 3, hidden)
-    qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(STATE_DIM, 3, hidden) for _ in range(4))
-    q_opt = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=1e-3)
-    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+def env_rate(actor, seconds: float, num_envs: int = 8) -> tuple[float, ReplayBuffer]:
+    """State-only NavEnv steps per second with the actor choosing actions; the buffer they filled."""
     rb = ReplayBuffer(20_000, STATE_DIM, 3, np.random.default_rng(0))
     envs = [NavEnv() for _ in range(num_envs)]
     obs = np.stack([e.reset(seed=i)[0] for i, e in enumerate(envs)])
@@ -56,26 +55,65 @@ def sac_rates(hidden: int, batch_size: int, threads: int, seconds: float, num_en
         rb.add(obs, nxt, actions, np.zeros(num_envs), np.zeros(num_envs))
         obs = nxt
         steps += num_envs
-    env_rate = steps / (time.perf_counter() - t0)
-    updates, t0 = 0, time.perf_counter()
+    return steps / (time.perf_counter() - t0), rb
+
+
+def timed(step, seconds: float) -> float:
+    """Calls of step() per second over `seconds` (after 20 warm-up calls)."""
+    for _ in range(20):
+        step()
+    n, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        o, a, o2, r, d = rb.sample(batch_size)
+        step()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def update_rates(args: Args, rb: ReplayBuffer, seconds: float) -> dict:
+    """Updates per second: collect_expert's SACLearner (batched critics), the same update with two
+    separate critic networks (CleanRL's form, kept here as the comparison), and the bare arithmetic:
+    one forward and backward of the critics on a batch and one of the actor through them."""
+    sac = SACLearner(args)
+    batched = timed(lambda: sac.update(*rb.sample(args.batch_size)), seconds)
+
+    actor = SACActor(STATE_DIM, 3, args.hidden)
+    qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(STATE_DIM, 3, args.hidden) for _ in range(4))
+    q_opt = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
+    a_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    counter = [0]
+
+    def separate_update():
+        o, a, o2, r, d = rb.sample(args.batch_size)
+        counter[0] += 1
         with torch.no_grad():
             a2, logp2, _ = actor.get_action(o2)
-            target = r + (1 - d) * 0.98 * (torch.min(qf1_t(o2, a2), qf2_t(o2, a2)) - 0.1 * logp2)
+            target = r + (1 - d) * args.gamma * (torch.min(qf1_t(o2, a2), qf2_t(o2, a2)) - args.alpha * logp2)
         loss = F.mse_loss(qf1(o, a), target) + F.mse_loss(qf2(o, a), target)
         q_opt.zero_grad()
         loss.backward()
         q_opt.step()
-        pi, logp, _ = actor.get_action(o)
-        a_loss = (0.1 * logp - torch.min(qf1(o, pi), qf2(o, pi))).mean()
-        a_opt.zero_grad()
-        a_loss.backward()
-        a_opt.step()
-        soft_update(qf1_t, qf1, 0.005)
-        soft_update(qf2_t, qf2, 0.005)
-        updates += 1
-    return env_rate, updates / (time.perf_counter() - t0)
+        if counter[0] % args.policy_frequency == 0:
+            for _ in range(args.policy_frequency):
+                pi, logp, _ = actor.get_action(o)
+                a_loss = (args.alpha * logp - torch.min(qf1(o, pi), qf2(o, pi))).mean()
+                a_opt.zero_grad()
+                a_loss.backward()
+                a_opt.step()
+        soft_update(qf1_t, qf1, args.tau)
+        soft_update(qf2_t, qf2, args.tau)
+    separate = timed(separate_update, seconds)
+
+    o, a = rb.sample(args.batch_size)[:2]
+
+    def bare():  # the arithmetic of one update with one actor step: no optimizer, no sampling, no targets
+        sac.critic.zero_grad(set_to_none=True), sac.actor.zero_grad(set_to_none=True)
+        sac.critic(o, a).sum().backward()
+        sac.critic(o, sac.actor.get_action(o)[0]).sum().backward()
+    floor = timed(bare, seconds)
+    return {"sac_updates_per_s": round(batched, 1), "separate_critics_updates_per_s": round(separate, 1),
+            "bare_forward_backward_per_s": round(floor, 1), "ms_per_update": round(1000 / batched, 2),
+            "ms_per_update_separate_critics": round(1000 / separate, 2), "ms_bare_forward_backward": round(1000 / floor, 2),
+            "batched_over_separate_speedup": round(batched / separate, 2)}
 
 
 def bare_render_rate(width: int, height: int, seconds: float) -> float:
@@ -118,13 +156,20 @@ def main():
     parser.add_argument("--workers", type=positive(int), default=defaults.workers, help="recording worker processes")
     parser.add_argument("--record-tuples", type=positive(int), default=4000, help="tuples the recording benchmark writes")
     parser.add_argument("--seconds", type=positive(float), default=10.0, help="seconds each timed loop runs")
+    parser.add_argument("--critics", type=positive(int), default=defaults.critics, help="critic ensemble size")
+    parser.add_argument("--critic-layer-norm", action="store_true", help="LayerNorm in the critics")
     args = parser.parse_args()
-    env_rate, update_rate = sac_rates(args.hidden, args.batch_size, args.threads, args.seconds)
+    torch.set_num_threads(args.threads)
+    sac_args = Args(hidden=args.hidden, batch_size=args.batch_size, critics=args.critics,
+                    critic_layer_norm=args.critic_layer_norm)
+    steps_per_s, rb = env_rate(SACActor(STATE_DIM, 3, args.hidden), args.seconds)
+    updates = update_rates(sac_args, rb, args.seconds)
     render = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)
     recorded = record_rate(args.workers, args.record_tuples, defaults.image_width, defaults.image_height)
     print(json.dumps({
         "benchmark": "collect", "hidden": args.hidden, "batch_size": args.batch_size, "torch_threads": args.threads,
-        "sac_env_steps_per_s": round(env_rate, 1), "sac_updates_per_s": round(update_rate, 1),
+        "critics": args.critics, "critic_layer_norm": args.critic_layer_norm,
+        "sac_env_steps_per_s": round(steps_per_s, 1), **updates,
         "view_size": f"{defaults.image_width}x{defaults.image_height}", "workers": args.workers,
         "bare_four_camera_renders_per_s": round(render, 1),
         "record_tuples_per_s": round(recorded, 1),

@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
-from collect_expert import ReplayBuffer, SoftQNetwork, shaped_reward, soft_update
+from collect_expert import (Args, CriticEnsemble, ReplayBuffer, SACLearner, SoftQNetwork, sample_mixed, shaped_reward,
+                            soft_update)
 from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
 from common.env import NavEnv
@@ -52,6 +54,73 @@ def test_soft_update_is_the_polyak_average():
     soft_update(target, source, 0.1)
     for b, s, t in zip(before, source.parameters(), target.parameters()):
         torch.testing.assert_close(t, 0.1 * s + 0.9 * b)
+
+
+def test_the_batched_twin_critic_equals_two_separate_critics():
+    torch.manual_seed(0)
+    separate = [SoftQNetwork(7, 3, 16), SoftQNetwork(7, 3, 16)]
+    batched = CriticEnsemble(2, 7, 3, 16).load_networks(separate)
+    state, action = torch.randn(9, 7), torch.rand(9, 3) * 2 - 1
+    q = batched(state, action)  # (2, 9, 1)
+    for m, net in enumerate(separate):
+        torch.testing.assert_close(q[m], net(state, action))
+    # Gradients of the same loss (the two MSEs summed) against the same targets, member by member.
+    target = torch.randn(9, 1)
+    (F.mse_loss(separate[0](state, action), target) + F.mse_loss(separate[1](state, action), target)).backward()
+    (F.mse_loss(q, target.expand_as(q), reduction="sum") / 9).backward()
+    for m, net in enumerate(separate):
+        layers = [net.encoder.net[0], net.encoder.net[2], net.head[0], net.head[2]]
+        for k, linear in enumerate(layers):
+            torch.testing.assert_close(batched.weights[k].grad[m], linear.weight.grad.T)
+            torch.testing.assert_close(batched.biases[k].grad[m, 0], linear.bias.grad)
+
+
+def test_the_critic_layer_norm_is_torchs_layer_norm_per_member():
+    torch.manual_seed(1)
+    critic = CriticEnsemble(3, 7, 3, 16, layer_norm=True)
+    with torch.no_grad():
+        critic.norms[0].uniform_(0.5, 1.5), critic.norms[1].uniform_(-0.2, 0.2)
+    state, action = torch.randn(5, 7), torch.rand(5, 3)
+    for m in range(3):
+        x = state
+        for k in range(4):
+            if k == 2:
+                x = torch.cat([x, action], 1)
+            x = x @ critic.weights[k][m] + critic.biases[k][m]
+            if k < 3:
+                norm = torch.nn.LayerNorm(16)
+                norm.weight.data, norm.bias.data = critic.norms[0][k, m, 0], critic.norms[1][k, m, 0]
+                x = torch.relu(norm(x))
+        torch.testing.assert_close(critic(state, action)[m], x)
+
+
+def test_demonstrations_fill_their_fraction_of_every_batch():
+    rng = np.random.default_rng(0)
+    online, demos = ReplayBuffer(100, 2, 3, rng), ReplayBuffer(100, 2, 3, rng)
+    online.add(np.zeros((50, 2)), np.zeros((50, 2)), np.zeros((50, 3)), np.zeros(50), np.zeros(50))
+    assert (sample_mixed(online, demos, 256, 0.5)[3] == 0).all()  # no demonstrations yet: all online
+    demos.add(np.zeros((20, 2)), np.zeros((20, 2)), np.zeros((20, 3)), np.ones(20), np.zeros(20))
+    for fraction, batch in ((0.5, 256), (0.25, 256), (0.3, 33), (0.0, 64)):
+        rewards = sample_mixed(online, demos, batch, fraction)[3]
+        assert len(rewards) == batch and int(rewards.sum()) == round(fraction * batch)
+
+
+def test_sac_learner_fits_terminal_rewards_and_polyak_averages_its_target():
+    torch.manual_seed(0)
+    args = Args(hidden=32, critics=4, critic_layer_norm=True, policy_frequency=2)
+    sac = SACLearner(args, state_dim=7)
+    # Terminal transitions: the TD target is the reward itself, so the critic loss is (Q - r)^2.
+    batch = [torch.randn(64, 7), torch.rand(64, 3) * 2 - 1, torch.randn(64, 7), torch.randn(64, 1), torch.ones(64, 1)]
+
+    def loss():
+        with torch.no_grad():
+            return float(((sac.critic(batch[0], batch[1]) - batch[3]) ** 2).mean())
+    before = loss()
+    for _ in range(150):
+        sac.update(*batch)
+    assert sac.updates == 150 and loss() < 0.5 * before
+    # The target network follows the critic by Polyak averaging (not a copy).
+    assert not torch.equal(sac.critic_target.weights[0], sac.critic.weights[0])
 
 
 def test_replay_buffer_keeps_the_newest_transitions():

@@ -10,7 +10,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 ENTRY_POINTS = [["collect_expert.py"], ["train_teacher.py"], ["train_student.py"], ["evaluate.py"], ["export_onnx.py"],
-                ["reproduce.py"], ["-m", "common.world"]] + [[f"benchmarks/{p.name}"] for p in
+                ["reproduce.py"], ["study.py"], ["-m", "common.world"]] + [[f"benchmarks/{p.name}"] for p in
                                                              sorted((ROOT / "benchmarks").glob("bench_*.py"))]
 
 

@@ -1,0 +1,101 @@
+"""The appearance study (study.py) on the smoke preset, A in {1, 2}, one seed, through the real
+stages: the equal image budget, the same poses where K is equal, the same held-out episodes at every
+A, the table recomputed from every run's results.json, and a re-run that skips every stage."""
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.dataset import EpisodeDataset
+from study import GROUPS, STUDENTS, SIZES, pool_spec, study_table
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def study_run(tmp_path_factory):
+    run = tmp_path_factory.mktemp("study") / "study"
+    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "2", "1", "--seeds", "1",
+                          "--run-dir", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    return run
+
+
+def test_pools_are_named_first_then_procedural():
+    assert [pool_spec(a) for a in (1, 4, 16, 64)] == ["named:1", "named:4", "named+proc:12", "named+proc:60"]
+
+
+def test_every_point_has_the_same_image_budget_and_equal_k_means_the_same_poses(study_run):
+    budget = SIZES["smoke"]["train_tuples"]
+    metas = {a: json.loads((study_run / f"A{a}" / "data" / "train" / "meta.json").read_text()) for a in (1, 2)}
+    assert [metas[a]["appearances_per_episode"] for a in (1, 2)] == [1, 2]  # K = min(2, A)
+    assert metas[1]["scenes"] == ["lab"] and metas[2]["scenes"] == ["lab", "warehouse"]
+    max_steps = 40  # the smoke preset's episode limit: the budget overshoots by less than one episode
+    for a, meta in metas.items():
+        images = meta["counts"]["images"]
+        assert budget <= images < budget + max_steps * meta["appearances_per_episode"]
+        assert images == meta["counts"]["tuples"] * meta["appearances_per_episode"]
+    # The trajectory of episode i does not depend on the pool or K: A = 2's episodes are A = 1's first ones.
+    one, two = EpisodeDataset(study_run / "A1" / "data" / "train"), EpisodeDataset(study_run / "A2" / "data" / "train")
+    assert len(two.episodes) <= len(one.episodes)
+    for e in two.episodes:
+        f = next(x for x in one.episodes if x["index"] == e["index"])
+        np.testing.assert_array_equal(np.asarray(e["pose"]), np.asarray(f["pose"]))
+        np.testing.assert_array_equal(np.asarray(e["action"]), np.asarray(f["action"]))
+        np.testing.assert_array_equal(np.asarray(e["depth_mm"]), np.asarray(f["depth_mm"]))
+    # One teacher distils every student.
+    assert (study_run / "A1" / "s1" / "teacher.pt").resolve() == (study_run / "teacher" / "teacher.pt").resolve()
+
+
+def episodes(run: Path) -> list[dict]:
+    with open(run / "eval" / "episodes.csv", newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_every_point_drives_the_same_held_out_episodes_and_its_own_pool(study_run):
+    runs = {a: study_run / f"A{a}" / "s1" for a in (1, 2)}
+    results = {a: json.loads((r / "eval" / "results.json").read_text()) for a, r in runs.items()}
+    assert results[1]["scenes"]["train"] == ["lab"] and results[2]["scenes"]["train"] == ["lab", "warehouse"]
+    assert results[1]["scenes"]["test"] == results[2]["scenes"]["test"]
+    held_out = {a: sorted((r["policy"], r["scene"], r["layout_seed"]) for r in episodes(run)
+                          if r["scene"] in results[a]["scenes"]["test"]) for a, run in runs.items()}
+    assert held_out[1] == held_out[2] and held_out[1]
+    training = {a: sorted((r["policy"], r["layout_seed"]) for r in episodes(run) if r["scene"] in results[a]["scenes"]["train"])
+                for a, run in runs.items()}
+    assert training[1] == training[2]  # the same layouts, each in its point's appearances
+
+
+def test_the_table_is_recomputed_from_every_runs_results(study_run):
+    table = json.loads((study_run / "study.json").read_text())
+    assert table["appearances"] == [1, 2] and table["seeds"] == [1]
+    for a in (1, 2):
+        results = json.loads((study_run / f"A{a}" / "s1" / "eval" / "results.json").read_text())
+        for label, (group, _) in GROUPS.items():
+            point = table["points"][str(a)][label]
+            sr = {name: 100 * results["policies"][name]["closed_loop"][f"{group}_scenes"]["success_rate"] for name in STUDENTS}
+            ours, imitation = sr.values()
+            assert point["sr_ours"]["pts"] == pytest.approx(ours)
+            assert point["sr_imitation"]["pts"] == pytest.approx(imitation)
+            assert point["effect"]["pts"] == pytest.approx(ours - imitation)
+            n = results["policies"]["rgb_single_infonce"]["closed_loop"][f"{group}_scenes"]["episodes"]
+            assert point["effect"]["layouts"] == n
+    teacher = json.loads((study_run / "teacher" / "eval" / "results.json").read_text())["policies"]["teacher"]
+    assert table["teacher"]["held_out"]["pts"] == pytest.approx(100 * teacher["closed_loop"]["test_scenes"]["success_rate"])
+    assert study_table(study_run, [1, 2], [1], draws=200)["points"]["2"]["held_out"]["effect"]["pts"] == \
+        pytest.approx(table["points"]["2"]["held_out"]["effect"]["pts"])
+    report = (study_run / "STUDY.md").read_text()
+    assert "effect_change_A1_to_A2" in report and "imitation_A2_minus_ours_A1" in report
+    assert (study_run / "study.png").stat().st_size > 10_000
+
+
+def test_a_rerun_skips_every_finished_stage(study_run):
+    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
+                          "--run-dir", str(study_run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    cost = json.loads((study_run / "study_cost.json").read_text())
+    assert cost["stages"] and all(s["skipped"] for s in cost["stages"]), [s["stage"] for s in cost["stages"]]
+    assert all("wall_s" in s for s in cost["stages"])  # each keeps what it cost when it ran
