@@ -14,7 +14,9 @@ Writes: runs/NAME/eval/results.json (every number, `distillation_effect` among t
         eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention).
 Next:   python export_onnx.py --run-dir runs/NAME
 
-The protocol. Appearances: the four training scenes, and the held-out ones: the two named test
+The protocol. Appearances: the training appearances (the data's pool, meta.json "scenes": the four
+named training scenes by default; a larger pool is cycled through four blocks of layouts, the same
+layouts whatever the pool: evaluation_keys), and the held-out ones: the two named test
 scenes plus `held_out_appearances` procedural scenes from the reserved evaluation appearance-seed
 range (common/scenes.py; no training stage may draw from it) plus the user's own
 `--test-appearance-seeds`. Layouts: every (scene, episode) has a layout of its own, from the

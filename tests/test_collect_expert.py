@@ -188,6 +188,15 @@ def test_smoke_run_end_to_end(tmp_path):
     assert (run / "expert.pt").stat().st_mtime_ns == before
 
 
+def test_smoke_sac_runs_with_every_new_flag(tmp_path):
+    out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "--critics", "3",
+                    "--critic-layer-norm", "--demo-fraction", "0.5", "--updates-per-step", "1.0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "run" / "expert.pt", weights_only=True)
+    assert ckpt["args"]["critics"] == 3 and ckpt["args"]["demo_fraction"] == 0.5 and ckpt["updates"] > 0
+    assert isinstance(load_expert(tmp_path / "run" / "expert.pt"), SACActor)
+
+
 def _episode_arrays(split_dir):
     return {i: {n: np.load(d / f"{n}.npy") for n in EPISODE_ARRAYS} for i, d in complete_episodes(split_dir).items()}
 
