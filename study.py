@@ -77,7 +77,6 @@ def link(path: Path, target: str) -> None:
 def outcomes(run_dir: Path, policy: str, group_keys: set) -> tuple[list[int], np.ndarray]:
     """From run_dir/eval/episodes.csv: the layout seeds of `policy`'s episodes in one group (its scenes'
     blocks, `group_keys` = the group's scene names) in order, and (L,) 1.0 where it succeeded."""
-    rows = []
     with open(run_dir / "eval" / "episodes.csv", newline="") as f:
         rows = [r for r in csv.DictReader(f) if r["policy"] == policy and r["scene"] in group_keys]
     rows.sort(key=lambda r: int(r["layout_seed"]))
@@ -156,12 +155,15 @@ def signed(c: dict) -> str:
 
 
 def study_report(table: dict, cost: dict, command: str) -> str:
+    sizes = cost["sizes"]
     lines = ["# The appearance study", "",
              f"Command: `{command}`; code: commit `{cost['commit']}`"
              + (" with uncommitted changes" if cost["uncommitted_changes"] else "") +
              f". Wall time: {cost['pipeline_wall_s'] / 60:.1f} min for the whole study (every stage's own "
-             f"measurement, study_cost.json). Seeds {', '.join(map(str, table['seeds']))}; one teacher (seed 1) for "
-             "every student. SR and effects in points with 95% pigeonhole-bootstrap intervals over seeds and layouts "
+             f"measurement, study_cost.json). Preset {cost['preset']}: {sizes['train_tuples']} images per recording at "
+             f"every A, {sizes['episodes_per_scene']} evaluation episodes per scene. Seeds "
+             f"{', '.join(map(str, table['seeds']))}; one teacher (seed 1, omni depth: the same depth in every pool) "
+             "distils every student. SR and effects in points with 95% pigeonhole-bootstrap intervals over seeds and layouts "
              "(layouts are the unit; every A drives the same held-out episodes); p: the paired permutation test at "
              "the layout level; MDE: the smallest effect detectable with 80% power at 5%.", ""]
     for label, (_, title) in GROUPS.items():
@@ -207,6 +209,7 @@ def plot_study(table: dict, path: Path) -> None:
         ax.set(xscale="log", xlabel="training appearances A", ylabel="success rate (%)", title=f"SR, {title}",
                ylim=(0, 100))
         ax.set_xticks(a, [str(int(x)) for x in a])
+        ax.minorticks_off()
         ax.legend(loc="lower right", fontsize=8)
         ax = axes[row, 1]
         c = [table["points"][str(int(x))][label]["effect"] for x in a]
@@ -217,6 +220,7 @@ def plot_study(table: dict, path: Path) -> None:
         ax.set(xscale="log", xlabel="training appearances A", ylabel="ours minus imitation only (SR points)",
                title=f"distillation effect, {title}")
         ax.set_xticks(a, [str(int(x)) for x in a])
+        ax.minorticks_off()
     fig.suptitle(f"The appearance study: {len(table['seeds'])} seed(s), 95% intervals over seeds and layouts")
     fig.tight_layout()
     save_figure(fig, path)
