@@ -40,7 +40,7 @@ import numpy as np
 import collect_expert
 import train_student
 import train_teacher
-from common.cli import OneLineParser, positive
+from common.cli import OneLineParser, positive, user_error
 from common.encoders import resolve_pretrained
 from common.figures import save_figure
 from common.io import atomic_write_bytes, atomic_write_json, provenance
@@ -244,6 +244,8 @@ def main(argv=None):
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth for the teacher's and the students' ResNets, or 'none' (the "
                              "paper preset needs one of the two; as reproduce.py)")
+    parser.add_argument("--summary-only", action="store_true",
+                        help="run no stage: recompute STUDY.md, study.png and study.json from the finished runs")
     parser.add_argument("--bootstrap-draws", type=positive(int), default=4000, help="for every interval")
     opts = parser.parse_args(argv)
     for flag, values in (("--appearances", opts.appearances), ("--seeds", opts.seeds)):
@@ -261,6 +263,12 @@ def main(argv=None):
     if sizes["episodes_per_scene"] < 2:
         parser.error(f"--episodes-per-scene {sizes['episodes_per_scene']}: at least 2 (the intervals resample layouts)")
     run_dir = Path(opts.run_dir or ("runs/study" if opts.preset == "cpu" else f"runs/study_{opts.preset}"))
+    command = "python study.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if opts.summary_only:
+        cost = recorded(run_dir / "study_cost.json")
+        if cost is None:
+            parser.error(f"--summary-only: {run_dir / 'study_cost.json'} missing or unreadable (run the study first)")
+        return summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, cost["command"])
     run_dir.mkdir(parents=True, exist_ok=True)
     runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study")
     started = time.time()
@@ -307,19 +315,28 @@ def main(argv=None):
                               [seed_dir / f"{name}.pt" for name in STUDENTS])
 
     # 5. The table, the figure, the report: recomputed from every run's eval/ files.
-    command = "python study.py " + " ".join(argv if argv is not None else sys.argv[1:])
     cost = {"preset": opts.preset, "appearances": appearances, "seeds": seeds, "sizes": sizes,
             "wall_s_this_invocation": round(time.time() - started, 1),
             "pipeline_wall_s": round(sum(s.get("wall_s", 0.0) for s in runner.stages), 1),
             "stages": runner.stages, **provenance(), "command": command}
     atomic_write_json(run_dir / "study_cost.json", cost)
-    table = study_table(run_dir, appearances, seeds, opts.bootstrap_draws)
-    atomic_write_json(run_dir / "study.json", {**table, "sizes": sizes, "command": command, "provenance": provenance()})
+    summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, command)
+    print(f"[study] done in {(time.time() - started) / 60:.1f} min")
+
+
+def summarize(run_dir: Path, appearances: list[int], seeds: list[int], draws: int, cost: dict, command: str) -> None:
+    """study.json, study.png and STUDY.md from the finished runs (and the study's cost)."""
+    try:
+        table = study_table(run_dir, appearances, seeds, draws)
+    except (OSError, KeyError, ValueError) as exc:  # a run not finished, or evaluated with another protocol
+        user_error(f"the study in {run_dir} cannot be summarized: {exc}")
+    atomic_write_json(run_dir / "study.json", {**table, "sizes": cost["sizes"], "command": command,
+                                               "provenance": provenance()})
     plot_study(table, run_dir / "study.png")
     report = study_report(table, cost, command)
     atomic_write_bytes(run_dir / "STUDY.md", report.encode())
     print("\n" + report.split("![")[0].rstrip())
-    print(f"\n[study] done in {(time.time() - started) / 60:.1f} min; {run_dir / 'STUDY.md'}")
+    print(f"\n[study] {run_dir / 'STUDY.md'}")
 
 
 if __name__ == "__main__":

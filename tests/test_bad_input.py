@@ -129,6 +129,8 @@ CASES = [
     ("study-appearances-too-many", "study.py", ["--preset", "smoke", "--run-dir", "RUN", "--appearances", "500000"],
      None, "--appearances 500000"),
     ("study-paper-without-weights", "study.py", ["--preset", "paper", "--run-dir", "RUN"], None, "--pretrained none"),
+    ("study-summary-only-nothing-run", "study.py", ["--preset", "smoke", "--run-dir", "NEW", "--summary-only"], None,
+     "study_cost.json"),
     ("world-scene-foo", "-m common.world", ["--preview", "RUN/preview.png", "--scene", "foo"], None, "'foo'"),
     ("world-density-5", "-m common.world", ["--preview", "RUN/preview.png", "--density", "5"], None, "--density 5"),
     ("world-width-0", "-m common.world", ["--preview", "RUN/preview.png", "--width", "0"], None, "--width: 0"),

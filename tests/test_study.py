@@ -92,6 +92,17 @@ def test_the_table_is_recomputed_from_every_runs_results(study_run):
     assert (study_run / "study.png").stat().st_size > 10_000
 
 
+def test_summary_only_redraws_the_same_table_without_running_a_stage(study_run):
+    before = json.loads((study_run / "study.json").read_text())
+    (study_run / "STUDY.md").unlink()
+    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
+                          "--run-dir", str(study_run), "--summary-only"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "[study] collect" not in out.stdout and (study_run / "STUDY.md").is_file()
+    assert json.loads((study_run / "study.json").read_text())["points"] == before["points"]
+
+
 def test_a_rerun_skips_every_finished_stage(study_run):
     out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
                           "--run-dir", str(study_run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
