@@ -321,8 +321,10 @@ class ReplayBuffer:
 
 def sample_mixed(online: ReplayBuffer, demos: ReplayBuffer | None, batch_size: int, demo_fraction: float):
     """A batch with round(demo_fraction * batch_size) transitions from `demos` and the rest from `online`
-    (all from online when there are no demos): obs, actions, next_obs, rewards, dones."""
+    (all from online while there are no demos, all from demos while there is nothing online yet):
+    obs, actions, next_obs, rewards, dones."""
     k = int(round(demo_fraction * batch_size)) if demos is not None and len(demos) else 0
+    k = batch_size if k and not len(online) else k
     parts = [online.sample(batch_size - k)] + ([demos.sample(k)] if k else [])
     return [torch.cat(columns) for columns in zip(*parts)]
 

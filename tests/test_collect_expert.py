@@ -97,6 +97,9 @@ def test_the_critic_layer_norm_is_torchs_layer_norm_per_member():
 def test_demonstrations_fill_their_fraction_of_every_batch():
     rng = np.random.default_rng(0)
     online, demos = ReplayBuffer(100, 2, 3, rng), ReplayBuffer(100, 2, 3, rng)
+    demos.add(np.zeros((5, 2)), np.zeros((5, 2)), np.zeros((5, 3)), np.ones(5), np.zeros(5))
+    assert (sample_mixed(online, demos, 16, 0.5)[3] == 1).all()  # nothing online yet: all demonstrations
+    demos = ReplayBuffer(100, 2, 3, rng)
     online.add(np.zeros((50, 2)), np.zeros((50, 2)), np.zeros((50, 3)), np.zeros(50), np.zeros(50))
     assert (sample_mixed(online, demos, 256, 0.5)[3] == 0).all()  # no demonstrations yet: all online
     demos.add(np.zeros((20, 2)), np.zeros((20, 2)), np.zeros((20, 3)), np.ones(20), np.zeros(20))
