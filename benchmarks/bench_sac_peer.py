@@ -95,7 +95,8 @@ def run_ours(flags: list[str], minutes: float, seed: int) -> dict:
         t0 = time.time()
         subprocess.run([sys.executable, os.path.join(ROOT, "collect_expert.py"), "--run-dir", run_dir, "--expert", "sac",
                         "--phases", "sac", "eval", "--no-eval-planner", "--seed", str(seed),
-                        "--time-budget-minutes", str(minutes), *flags], check=True, cwd=ROOT)
+                        "--time-budget-minutes", str(minutes), *flags], check=True, cwd=ROOT,
+                       stdout=sys.stderr)  # its progress to stderr: stdout is the one JSON line
         report = json.load(open(os.path.join(run_dir, "expert_eval.json")))
         training = report["sac_training"]
         return {"held_out": report["sac"], "env_steps": training["env_steps"], "updates": training["updates"],
