@@ -75,7 +75,7 @@ def run_sb3(args: Args, minutes: float, validation_episodes: int, validation_ste
                        "updates": int(model._n_updates), "val_success_static": v["goal_static"]["success_rate"],
                        "val_success_circle": v["goal_circle"]["success_rate"]}
                 curve.append(row)
-                print(f"[sb3] {row}", flush=True)
+                print(f"[sb3] {row}", file=sys.stderr, flush=True)
                 if v["all"]["success_rate"] >= best[0]:
                     best[:] = [v["all"]["success_rate"], {k: t.clone() for k, t in model.policy.state_dict().items()}]
             return time.time() - started < 60 * minutes
