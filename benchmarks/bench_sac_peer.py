@@ -118,7 +118,8 @@ def _curve(path: str) -> list[dict]:
 def headline(r: dict) -> dict:
     h = r["held_out"]
     return {"static": h["goal_static"]["success_rate"], "circle": h["goal_circle"]["success_rate"],
-            "all": h["all"]["success_rate"], "collision": h["all"]["collision_rate"]}
+            "all": h["all"]["success_rate"], "collision": h["all"]["collision_rate"],
+            "by_density": {k: v["success_rate"] for k, v in h.items() if k.startswith("density_")}}
 
 
 def main():
