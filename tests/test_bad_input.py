@@ -140,6 +140,7 @@ CASES = [
     ("bench-student-steps-0", "benchmarks/bench_student.py", ["--steps", "0"], None, "--steps: 0"),
     ("bench-evaluate-episodes-0", "benchmarks/bench_evaluate.py", ["--episodes", "0"], None, "--episodes: 0"),
     ("bench-export-runs-0", "benchmarks/bench_export.py", ["--runs", "0"], None, "--runs: 0"),
+    ("bench-sac-peer-minutes-0", "benchmarks/bench_sac_peer.py", ["--minutes", "0"], None, "--minutes: 0"),
     ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
 ]
 

@@ -193,7 +193,8 @@ def test_smoke_run_end_to_end(tmp_path):
 
 def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "--critics", "3",
-                    "--critic-layer-norm", "--demo-fraction", "0.5", "--updates-per-step", "1.0")
+                    "--critic-layer-norm", "--demo-fraction", "0.5", "--updates-per-step", "1.0",
+                    "--total-env-steps", "600", "--validation-interval", "600")  # half the smoke run: one validation
     assert out.returncode == 0, out.stderr[-3000:]
     ckpt = torch.load(tmp_path / "run" / "expert.pt", weights_only=True)
     assert ckpt["args"]["critics"] == 3 and ckpt["args"]["demo_fraction"] == 0.5 and ckpt["updates"] > 0
