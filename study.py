@@ -74,11 +74,11 @@ def link(path: Path, target: str) -> None:
         path.symlink_to(target)
 
 
-def outcomes(run_dir: Path, policy: str, group_keys: set) -> tuple[list[int], np.ndarray]:
-    """From run_dir/eval/episodes.csv: the layout seeds of `policy`'s episodes in one group (its scenes'
-    blocks, `group_keys` = the group's scene names) in order, and (L,) 1.0 where it succeeded."""
+def outcomes(run_dir: Path, policy: str, scenes: set) -> tuple[list[int], np.ndarray]:
+    """From run_dir/eval/episodes.csv: the layout seeds of `policy`'s episodes in one group (the group's
+    `scenes`; training and held-out names never overlap) in order, and (L,) 1.0 where it succeeded."""
     with open(run_dir / "eval" / "episodes.csv", newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r["policy"] == policy and r["scene"] in group_keys]
+        rows = [r for r in csv.DictReader(f) if r["policy"] == policy and r["scene"] in scenes]
     rows.sort(key=lambda r: int(r["layout_seed"]))
     return [int(r["layout_seed"]) for r in rows], np.array([r["event"] == "success" for r in rows], dtype=np.float64)
 
@@ -100,9 +100,9 @@ def point_matrices(run_dirs: list[Path], group: str) -> dict:
         rows = []
         for run_dir in run_dirs:
             results = json.loads((run_dir / "eval" / "results.json").read_text())
-            seeds_layouts, success = outcomes(run_dir, policy, set(results["scenes"][group]))
-            layouts = seeds_layouts if layouts is None else layouts
-            if seeds_layouts != layouts or not layouts:
+            run_layouts, success = outcomes(run_dir, policy, set(results["scenes"][group]))
+            layouts = run_layouts if layouts is None else layouts
+            if run_layouts != layouts or not layouts:
                 raise ValueError(f"{run_dir}/eval/episodes.csv: {policy}'s {group} episodes are not the layouts of "
                                  f"{run_dirs[0]}; evaluate every run with the same protocol")
             rate = results["policies"][policy]["closed_loop"][f"{group}_scenes"]["success_rate"]
