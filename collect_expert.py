@@ -360,7 +360,8 @@ class TrainingEnv(gym.Wrapper):
     """NavEnv as SAC trains in it (ours and the peer benchmark's): each reset draws a goal mode and a
     curriculum density from `rng` on a layout of the training range; each step's reward is
     shaped_reward (the paper's terms plus the shaping), the progress measured as the geodesic distance
-    by `planner` (reset on every layout; it also acts during the planner prefill). `fraction_done`
+    by `planner` (reset on every layout; it also acts during the planner prefill, planning a layout on
+    its first action there when the progress is Euclidean). `fraction_done`
     () -> [0, 1] is the training progress that raises the curriculum's density ceiling."""
 
     def __init__(self, args: Args, rng: np.random.Generator, fraction_done=lambda: 0.0):
@@ -375,7 +376,7 @@ class TrainingEnv(gym.Wrapper):
         mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
         obs, info = self.env.reset(seed=int(rng.integers(2 ** 31)), options={
             "goal_mode": mode, "density": curriculum_density(self.fraction_done(), args, rng)})
-        if args.progress_distance == "geodesic" or args.prefill == "planner":
+        if args.progress_distance == "geodesic":
             self.planner.reset(self.env.unwrapped.layout)
         self.previous = self.goal_distance(info)
         return obs, info
@@ -399,6 +400,8 @@ class TrainingEnv(gym.Wrapper):
 
     def planner_action(self) -> np.ndarray:
         env = self.env.unwrapped
+        if getattr(self.planner, "layout", None) is not env.layout:  # Euclidean progress: planned on first use
+            self.planner.reset(env.layout)
         return self.planner.act(None, env.pose, env.goal_position())
 
 
@@ -527,14 +530,14 @@ def train_sac(args: Args, run_dir: Path) -> None:
                 "state_layout": state_layout_signature(), "args": dataclasses.asdict(args),
                 "action_limits": {"max_linear_speed": MAX_LINEAR_SPEED, "max_angular_speed": MAX_ANGULAR_SPEED,
                                   "control_hz": CONTROL_HZ}, "status": status,
-                "env_steps": global_step, "updates": num_updates, "train_minutes": (time.time() - started) / 60,
+                "env_steps": global_step, "updates": sac.updates, "train_minutes": (time.time() - started) / 60,
                 "selected": best[2], "learning_curve": curve}
         save_checkpoint(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), ckpt)
 
     started = time.time()
     obs = np.stack([env.reset()[0] for env in envs])
     outcomes, curve, best = [], [], (-1.0, None)
-    update_credit, num_updates = 0.0, 0
+    update_credit = 0.0
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
     bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
     while global_step < args.total_env_steps:
@@ -570,7 +573,6 @@ def train_sac(args: Args, run_dir: Path) -> None:
             update_credit += args.updates_per_step * args.num_envs
             while update_credit >= 1:
                 update_credit -= 1
-                num_updates += 1
                 sac.update(*sample_mixed(rb, demos, args.batch_size, args.demo_fraction))
 
         if global_step % args.validation_interval < args.num_envs and global_step >= args.learning_starts:
@@ -578,7 +580,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
                        for i in range(args.validation_episodes)]
             val = summarize(results)
             recent = outcomes[-200:]
-            row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": num_updates,
+            row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": sac.updates,
                    "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
                    "val_success_static": val["goal_static"]["success_rate"],
                    "val_success_circle": val["goal_circle"]["success_rate"],
@@ -600,7 +602,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
         writer.writerows(curve)
         atomic_write_bytes(run_dir / "expert_learning_curve.csv", text.getvalue().encode())
     (run_dir / "expert_training.pt").unlink(missing_ok=True)
-    print(f"[sac] wrote {run_dir / 'expert.pt'} after {global_step} env steps, {num_updates} updates, "
+    print(f"[sac] wrote {run_dir / 'expert.pt'} after {global_step} env steps, {sac.updates} updates, "
           f"{(time.time() - started) / 60:.1f} min; selected {best[2]}")
 
 

@@ -88,6 +88,14 @@ def recorded(path: Path):
         return None
 
 
+def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> bool:
+    """Whether the train and test splits (their meta.json files) reached their budgets: meta.json is
+    written when recording starts, its counts (images = poses x appearances per pose) when it ends."""
+    counts = [(recorded(m) or {}).get("counts", {}) for m in metas]
+    counts = [c.get("images", c.get("tuples", 0)) for c in counts]
+    return counts[0] >= train_tuples and counts[1] >= test_tuples
+
+
 def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce") -> dict:
     """Run one stage under GNU time (wall time, peak RSS); its output goes to the terminal and a log."""
     log_dir.mkdir(parents=True, exist_ok=True)
@@ -197,13 +205,9 @@ def main(argv=None):
     metas = [run_dir / "data" / split / "meta.json" for split in ("train", "test")]
     collect_args = collect_expert.parse_args(collect_expert.Args, collect_expert.PRESETS, common + collect_flags)
 
-    def recorded_enough():  # meta.json is written when recording starts; its counts when it ends
-        counts = [(recorded(m) or {}).get("counts", {}) for m in metas]  # images = poses x appearances per pose
-        counts = [c.get("images", c.get("tuples", 0)) for c in counts]
-        return counts[0] >= collect_args.train_tuples and counts[1] >= collect_args.test_tuples
-
     stage("collect_expert", "collect_expert.py", collect_expert, collect_flags, [run_dir / "expert_eval.json", *metas],
-          run_dir / "config_collect_expert.json", run_dir, complete=recorded_enough)
+          run_dir / "config_collect_expert.json", run_dir,
+          complete=lambda: recorded_enough(metas, collect_args.train_tuples, collect_args.test_tuples))
 
     # Stages 2-3 on every seed: the teacher and the key pair; the other rows on the first seed.
     seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}

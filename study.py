@@ -46,7 +46,7 @@ from common.figures import save_figure
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, VALIDATION_APPEARANCE_START
 from common.stats import paired_effect
-from reproduce import StageRunner, recorded
+from reproduce import StageRunner, recorded, recorded_enough
 
 STUDENTS = {"rgb_single_infonce": [], "rgb_single_none": ["--kd", "none"]}  # ours, imitation only (same data, recipe)
 OURS, BASELINE = STUDENTS
@@ -281,12 +281,9 @@ def main(argv=None):
         flags = ["--expert", "planner", "--phases", "record", "--train-appearances", pool_spec(a),
                  "--appearances-per-episode", str(min(opts.pairs, a)), "--train-tuples", str(sizes["train_tuples"]),
                  "--test-tuples", str(sizes["test_tuples"])]
-
-        def recorded_enough(m=metas[a]):  # meta.json is written when recording starts; its counts when it ends
-            counts = [(recorded(p) or {}).get("counts", {}) for p in m]
-            return counts[0].get("images", 0) >= sizes["train_tuples"] and counts[1].get("images", 0) >= sizes["test_tuples"]
         runner.stage(f"collect_A{a}", "collect_expert.py", collect_expert, flags, metas[a],
-                     point / "config_collect_expert.json", point, complete=recorded_enough)
+                     point / "config_collect_expert.json", point,
+                     complete=lambda m=metas[a]: recorded_enough(m, sizes["train_tuples"], sizes["test_tuples"]))
 
     # 2. One teacher, on the depth of the first recording with K = --pairs (the same depth in each).
     reference = next((a for a in appearances if a >= opts.pairs), appearances[0])

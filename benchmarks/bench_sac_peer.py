@@ -13,6 +13,7 @@ its budget, as ours is. Prints one JSON line: for each, the held-out success (st
 collision rate, env steps, updates, and the learning curve (validation success against minutes);
 and ours minus SB3 in held-out success points.
 """
+import csv
 import json
 import os
 import shlex
@@ -110,9 +111,8 @@ def run_ours(flags: list[str], minutes: float, seed: int) -> dict:
 def _curve(path: str) -> list[dict]:
     if not os.path.isfile(path):
         return []
-    lines = open(path).read().split()
-    keys = lines[0].split(",")
-    return [dict(zip(keys, (float(v) for v in line.split(",")))) for line in lines[1:]]
+    with open(path, newline="") as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def headline(r: dict) -> dict:
