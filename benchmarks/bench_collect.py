@@ -80,6 +80,8 @@ def update_rates(args: Args, rb: ReplayBuffer, seconds: float) -> dict:
     qf1, qf2, qf1_t, qf2_t = (SoftQNetwork(STATE_DIM, 3, args.hidden) for _ in range(4))
     q_opt = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=args.q_lr)
     a_opt = torch.optim.Adam(actor.parameters(), lr=args.policy_lr)
+    log_alpha = torch.zeros((), requires_grad=True)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.q_lr)
     counter = [0]
 
     def separate_update():
@@ -99,6 +101,10 @@ def update_rates(args: Args, rb: ReplayBuffer, seconds: float) -> dict:
                 a_opt.zero_grad()
                 a_loss.backward()
                 a_opt.step()
+                alpha_loss = (-log_alpha.exp() * (logp.detach() - 3.0)).mean()  # the temperature, as SACLearner
+                alpha_opt.zero_grad()
+                alpha_loss.backward()
+                alpha_opt.step()
         soft_update(qf1_t, qf1, args.tau)
         soft_update(qf2_t, qf2, args.tau)
     separate = timed(separate_update, seconds)
