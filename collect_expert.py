@@ -106,6 +106,16 @@ class Args:
     demo_fraction: float = 0.0
     """fraction of every batch drawn from the prefill planner's transitions, kept in a buffer of their own
     (RLPD's symmetric sampling: 0.5); 0: the prefill transitions are mixed into the one replay buffer"""
+    bc_weight: float = 0.0
+    """behaviour cloning in the actor's loss: + bc_weight * mean|Q| * MSE(tanh(mean), the planner's clean action)
+    on the batch's transitions that carry one (the planner prefill's; every one with --planner-labels). Scaled by
+    the critic's magnitude as TD3+BC does, so the weight is unit-free (TD3+BC's alpha = 2.5 is 0.4 here); 0: off"""
+    bc_pretrain_steps: int = 0
+    """actor steps of behaviour cloning alone on the prefill's planner actions when learning starts (0: none)"""
+    planner_labels: bool = False
+    """also label every online transition with the planner's action at its state (free here: the planner
+    already runs for the geodesic reward), so the behaviour-cloning term covers the states the policy
+    visits, DAgger's relabelling"""
     alpha: float = 0.2
     """initial entropy coefficient"""
     autotune: bool = True
@@ -242,7 +252,8 @@ class CriticEnsemble(nn.Module):
 class SACLearner:
     """SAC's update (CleanRL's sac_continuous_action): the critic ensemble and its target, the actor,
     the entropy temperature. One call of `update` is one critic step, plus policy_frequency actor
-    steps every policy_frequency-th call (TD3-style delay, compensated), plus the target update."""
+    steps every policy_frequency-th call (TD3-style delay, compensated), plus the target update. With
+    bc_weight > 0 the actor's loss also pulls its deterministic action towards the batch's labels."""
 
     def __init__(self, args: Args, state_dim: int = STATE_DIM, action_dim: int = 3):
         self.args, self.updates = args, 0
@@ -263,7 +274,27 @@ class SACLearner:
             q = q[torch.randperm(self.args.critics)[:2]]
         return q.min(dim=0).values
 
-    def update(self, obs, actions, next_obs, rewards, dones) -> None:
+    def behaviour_cloning(self, obs, labels, deterministic) -> torch.Tensor:
+        """MSE between the actor's deterministic action (B, 3) and the labels on the rows that have one
+        (labels NaN elsewhere); 0 when none has."""
+        labelled = ~torch.isnan(labels[:, 0])
+        if not labelled.any():
+            return deterministic.sum() * 0.0
+        return F.mse_loss(deterministic[labelled], labels[labelled])
+
+    def pretrain_actor(self, sample, steps: int) -> float:
+        """`steps` actor steps of behaviour cloning alone on batches from sample() (obs, ..., labels);
+        returns the last loss."""
+        loss = torch.tensor(float("nan"))
+        for _ in range(steps):
+            obs, *_, labels = sample()
+            loss = self.behaviour_cloning(obs, labels, torch.tanh(self.actor(obs)[0]))
+            self.actor_optimizer.zero_grad()
+            loss.backward()
+            self.actor_optimizer.step()
+        return loss.item()
+
+    def update(self, obs, actions, next_obs, rewards, dones, labels=None) -> None:
         args = self.args
         self.updates += 1
         with torch.no_grad():
@@ -277,10 +308,13 @@ class SACLearner:
         self.q_optimizer.step()
         if self.updates % args.policy_frequency == 0:
             for _ in range(args.policy_frequency):
-                pi, log_pi, _ = self.actor.get_action(obs)
+                pi, log_pi, deterministic = self.actor.get_action(obs)
                 q_pi = self.critic(obs, pi)
                 q_pi = q_pi.min(dim=0).values if args.critics == 2 else q_pi.mean(dim=0)
                 actor_loss = (self.alpha * log_pi - q_pi).mean()
+                if args.bc_weight > 0 and labels is not None:  # TD3+BC's form: the critic's scale, detached
+                    bc = self.behaviour_cloning(obs, labels, deterministic)
+                    actor_loss = actor_loss + args.bc_weight * q_pi.abs().mean().detach() * bc
                 self.actor_optimizer.zero_grad()
                 actor_loss.backward()
                 self.actor_optimizer.step()
@@ -294,7 +328,8 @@ class SACLearner:
 
 
 class ReplayBuffer:
-    """A ring buffer of transitions in preallocated numpy arrays."""
+    """A ring buffer of transitions in preallocated numpy arrays; each may carry a label, the planner's
+    clean action at its state (NaN where it has none)."""
 
     def __init__(self, size: int, state_dim: int, action_dim: int, rng: np.random.Generator):
         self.obs = np.zeros((size, state_dim), np.float32)
@@ -302,12 +337,14 @@ class ReplayBuffer:
         self.actions = np.zeros((size, action_dim), np.float32)
         self.rewards = np.zeros((size, 1), np.float32)
         self.dones = np.zeros((size, 1), np.float32)  # terminations only: truncations bootstrap
+        self.labels = np.full((size, action_dim), np.nan, np.float32)
         self.size, self.pos, self.full, self.rng = size, 0, False, rng
 
-    def add(self, obs, next_obs, actions, rewards, dones):
+    def add(self, obs, next_obs, actions, rewards, dones, labels=None):
         for i in range(len(obs)):
             self.obs[self.pos], self.next_obs[self.pos], self.actions[self.pos] = obs[i], next_obs[i], actions[i]
             self.rewards[self.pos], self.dones[self.pos] = rewards[i], dones[i]
+            self.labels[self.pos] = np.nan if labels is None else labels[i]
             self.pos = (self.pos + 1) % self.size
             self.full = self.full or self.pos == 0
 
@@ -316,13 +353,14 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int):
         idx = self.rng.integers(0, len(self), batch_size)
-        return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones)]
+        return [torch.from_numpy(a[idx]) for a in (self.obs, self.actions, self.next_obs, self.rewards, self.dones,
+                                                   self.labels)]
 
 
 def sample_mixed(online: ReplayBuffer, demos: ReplayBuffer | None, batch_size: int, demo_fraction: float):
     """A batch with round(demo_fraction * batch_size) transitions from `demos` and the rest from `online`
     (all from online while there are no demos, all from demos while there is nothing online yet):
-    obs, actions, next_obs, rewards, dones."""
+    obs, actions, next_obs, rewards, dones, labels."""
     k = int(round(demo_fraction * batch_size)) if demos is not None and len(demos) else 0
     k = batch_size if k and not len(online) else k
     parts = [online.sample(batch_size - k)] + ([demos.sample(k)] if k else [])
@@ -537,7 +575,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
     started = time.time()
     obs = np.stack([env.reset()[0] for env in envs])
     outcomes, curve, best = [], [], (-1.0, None)
-    update_credit = 0.0
+    update_credit, cloned = 0.0, False
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
     bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
     while global_step < args.total_env_steps:
@@ -546,12 +584,16 @@ def train_sac(args: Args, run_dir: Path) -> None:
             print(f"[sac] time budget of {args.time_budget_minutes} min reached at {global_step} steps")
             break
         # ALGO LOGIC: put action logic here
-        if global_step < args.learning_starts and args.prefill == "planner":
-            clean = np.stack([env.planner_action() for env in envs])
-            actions = np.clip(clean + args.prefill_noise * rng.standard_normal(clean.shape), -1, 1).astype(np.float32)
-        elif global_step < args.learning_starts:
+        prefilling = global_step < args.learning_starts
+        labels = None  # the planner's clean actions at obs, where this step records them
+        if prefilling and args.prefill == "planner":
+            labels = np.stack([env.planner_action() for env in envs])
+            actions = np.clip(labels + args.prefill_noise * rng.standard_normal(labels.shape), -1, 1).astype(np.float32)
+        elif prefilling:
             actions = rng.uniform(-1, 1, (args.num_envs, 3)).astype(np.float32)
         else:
+            if args.planner_labels:
+                labels = np.stack([env.planner_action() for env in envs])
             with torch.no_grad():
                 actions = actor.get_action(torch.from_numpy(obs))[0].numpy()
         next_obs, real_next_obs = np.empty_like(obs), np.empty_like(obs)
@@ -562,20 +604,26 @@ def train_sac(args: Args, run_dir: Path) -> None:
             if terminated or truncated:  # auto-reset; the buffer keeps the true final observation
                 outcomes.append(info["event"])
                 next_obs[i] = env.reset()[0]
-        prefilling = global_step < args.learning_starts
-        (demos if prefilling and demos is not None else rb).add(obs, real_next_obs, actions, rewards, dones)
+        (demos if prefilling and demos is not None else rb).add(obs, real_next_obs, actions, rewards, dones, labels)
         obs = next_obs
         global_step += args.num_envs
         bar.update(args.num_envs)
 
         # ALGO LOGIC: training.
-        if global_step >= args.learning_starts:
+        validate = global_step % args.validation_interval < args.num_envs and global_step >= args.learning_starts
+        if global_step >= args.learning_starts and args.bc_pretrain_steps and not cloned:
+            # Once, on the prefill's planner actions, then validated before any SAC update (the curve's first
+            # row is the cloned actor: what SAC's fine-tuning starts from)
+            cloned, validate, prefill = True, True, demos if demos is not None else rb
+            loss = sac.pretrain_actor(lambda: prefill.sample(args.batch_size), args.bc_pretrain_steps)
+            bar.write(f"[sac] behaviour cloning: {args.bc_pretrain_steps} actor steps on the prefill, MSE {loss:.4f}")
+        elif global_step >= args.learning_starts:
             update_credit += args.updates_per_step * args.num_envs
             while update_credit >= 1:
                 update_credit -= 1
                 sac.update(*sample_mixed(rb, demos, args.batch_size, args.demo_fraction))
 
-        if global_step % args.validation_interval < args.num_envs and global_step >= args.learning_starts:
+        if validate:
             results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
                        for i in range(args.validation_episodes)]
             val = summarize(results)
@@ -724,6 +772,14 @@ def check_args(args: Args) -> None:
         user_error(f"--critics {args.critics}: at least 2 (the target is a minimum over two)")
     if not 0.0 <= args.demo_fraction < 1.0:
         user_error(f"--demo-fraction {args.demo_fraction}: must be in [0, 1) (a batch keeps online transitions)")
+    if args.bc_weight < 0 or args.bc_pretrain_steps < 0:
+        user_error(f"--bc-weight {args.bc_weight} / --bc-pretrain-steps {args.bc_pretrain_steps}: must be >= 0")
+    if args.bc_pretrain_steps > 0 and (args.prefill != "planner" or args.learning_starts < 1):
+        user_error(f"--bc-pretrain-steps {args.bc_pretrain_steps} clones the planner prefill: it needs --prefill planner "
+                   f"(not {args.prefill!r}) and --learning-starts >= 1 (not {args.learning_starts})")
+    if args.bc_weight > 0 and args.prefill != "planner" and not args.planner_labels:
+        user_error(f"--bc-weight {args.bc_weight} needs the planner's actions: --prefill planner (not {args.prefill!r}) "
+                   f"or --planner-labels")
     parts = args.shard.split("/")
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
         user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")

@@ -85,7 +85,7 @@ def update_rates(args: Args, rb: ReplayBuffer, seconds: float) -> dict:
     counter = [0]
 
     def separate_update():
-        o, a, o2, r, d = rb.sample(args.batch_size)
+        o, a, o2, r, d, _ = rb.sample(args.batch_size)
         counter[0] += 1
         with torch.no_grad():
             a2, logp2, _ = actor.get_action(o2)

@@ -126,14 +126,48 @@ def test_sac_learner_fits_terminal_rewards_and_polyak_averages_its_target():
     assert not torch.equal(sac.critic_target.weights[0], sac.critic.weights[0])
 
 
+def test_behaviour_cloning_counts_only_the_labelled_rows():
+    torch.manual_seed(0)
+    sac = SACLearner(Args(hidden=16), state_dim=5)
+    deterministic, labels = torch.rand(8, 3) * 2 - 1, torch.rand(8, 3) * 2 - 1
+    labels[::2] = float("nan")  # rows without a planner action
+    expected = F.mse_loss(deterministic[1::2], labels[1::2])
+    torch.testing.assert_close(sac.behaviour_cloning(torch.zeros(8, 5), labels, deterministic), expected)
+    assert sac.behaviour_cloning(torch.zeros(8, 5), torch.full((8, 3), float("nan")), deterministic) == 0
+
+
+def test_cloning_pretraining_and_the_bc_term_pull_the_actor_to_the_planners_actions():
+    torch.manual_seed(0)
+    obs = torch.randn(128, 7)
+    labels = torch.tanh(obs[:, :3])  # a planner the actor can represent
+    mse = lambda sac: float(F.mse_loss(sac.actor.get_action(obs)[2], labels))  # noqa: E731
+    cloned = SACLearner(Args(hidden=32), state_dim=7)
+    before = mse(cloned)
+    cloned.pretrain_actor(lambda: (obs, None, None, None, None, labels), 300)
+    assert mse(cloned) < 0.2 * before
+    # In SAC's update: the same batch, with and without the term (terminal transitions, random rewards).
+    batch = [obs, torch.rand(128, 3) * 2 - 1, obs, torch.randn(128, 1), torch.ones(128, 1), labels]
+    final = {}
+    for weight in (0.0, 10.0):
+        torch.manual_seed(1)
+        sac = SACLearner(Args(hidden=32, bc_weight=weight), state_dim=7)
+        for _ in range(200):
+            sac.update(*batch)
+        final[weight] = mse(sac)
+    assert final[10.0] < 0.5 * final[0.0], final
+
+
 def test_replay_buffer_keeps_the_newest_transitions():
     rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
     for k in range(7):
         rb.add(np.full((1, 2), k), np.full((1, 2), k + 1), np.zeros((1, 3)), np.array([k]), np.array([0]))
     assert rb.full and sorted(rb.obs[:, 0]) == [2, 3, 4, 5, 6]
-    obs, _, next_obs, rewards, _ = rb.sample(50)
+    obs, _, next_obs, rewards, _, labels = rb.sample(50)
+    assert torch.isnan(labels).all()  # added without labels
     torch.testing.assert_close(next_obs[:, 0], obs[:, 0] + 1)
     torch.testing.assert_close(rewards[:, 0], obs[:, 0])
+    rb.add(np.full((5, 2), 9), np.full((5, 2), 10), np.zeros((5, 3)), np.zeros(5), np.zeros(5), labels=np.full((5, 3), 0.5))
+    assert (rb.sample(20)[5] == 0.5).all()  # every row replaced, each with its label
 
 
 def test_reward_never_makes_crashing_attractive():
@@ -194,10 +228,15 @@ def test_smoke_run_end_to_end(tmp_path):
 def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "--critics", "3",
                     "--critic-layer-norm", "--demo-fraction", "0.5", "--updates-per-step", "1.0",
+                    "--bc-weight", "0.4", "--bc-pretrain-steps", "20", "--planner-labels",
                     "--total-env-steps", "600", "--validation-interval", "600")  # half the smoke run: one validation
     assert out.returncode == 0, out.stderr[-3000:]
+    assert "behaviour cloning: 20 actor steps" in out.stdout + out.stderr
     ckpt = torch.load(tmp_path / "run" / "expert.pt", weights_only=True)
     assert ckpt["args"]["critics"] == 3 and ckpt["args"]["demo_fraction"] == 0.5 and ckpt["updates"] > 0
+    assert ckpt["args"]["bc_weight"] == 0.4 and ckpt["args"]["planner_labels"]
+    curve = ckpt["learning_curve"]  # the cloned actor is validated before SAC's first update, then again at 600
+    assert [row["updates"] == 0 for row in curve] == [True, False] and curve[0]["env_steps"] == 400
     assert isinstance(load_expert(tmp_path / "run" / "expert.pt"), SACActor)
 
 
