@@ -28,9 +28,12 @@ import contextlib
 import copy
 import dataclasses
 import importlib.util
+import json
 import logging
 import os
 import platform
+import shutil
+import subprocess
 import time
 import warnings
 from dataclasses import dataclass
@@ -172,9 +175,45 @@ def timing(fn, runs: int, warmup: int) -> dict:
         t0 = time.perf_counter()
         fn()
         times[i] = time.perf_counter() - t0
-    ms = 1000 * times
+    return latency_stats(1000 * times)
+
+
+def latency_stats(ms: np.ndarray) -> dict:
+    """Milliseconds per run (runs,) -> the statistics every latency row carries."""
     return {"mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "runs": runs}
+            "runs": len(ms)}
+
+
+def trtexec_trace_stats(trace: list[dict]) -> dict:
+    """A trtexec --exportTimes trace (one entry per inference; 'latencyMs' is its host latency: input copy,
+    compute and output copy) -> the same statistics as `timing`'s."""
+    if not trace or any("latencyMs" not in entry for entry in trace):
+        raise ValueError("a trtexec --exportTimes trace is a non-empty list of entries with 'latencyMs'")
+    return latency_stats(np.array([entry["latencyMs"] for entry in trace], dtype=np.float64))
+
+
+TRTEXEC_WARMUP_MS = 500  # trtexec counts its warm-up in milliseconds, not runs
+
+
+def trtexec_fp16(onnx_path: Path, runs: int) -> dict | None:
+    """With NVIDIA's trtexec on PATH: build an FP16 engine from `onnx_path` (saved beside it as .engine,
+    written to a temporary name first) and time `runs` batch-1 inferences after TRTEXEC_WARMUP_MS of
+    warm-up; None where trtexec is absent."""
+    exe = shutil.which("trtexec")
+    if exe is None:
+        return None
+    engine = onnx_path.with_suffix(".engine")
+    tmp_engine, trace = engine.with_name(f".{engine.name}.{os.getpid()}.tmp"), onnx_path.with_suffix(".trtexec.json")
+    try:
+        subprocess.run([exe, f"--onnx={onnx_path}", "--fp16", f"--saveEngine={tmp_engine}", f"--iterations={runs}",
+                        "--duration=0", f"--warmUp={TRTEXEC_WARMUP_MS}", f"--exportTimes={trace}"],
+                       check=True, capture_output=True, text=True, timeout=1800)
+        stats = trtexec_trace_stats(json.loads(trace.read_text()))
+        os.replace(tmp_engine, engine)
+        return stats
+    finally:
+        tmp_engine.unlink(missing_ok=True)
+        trace.unlink(missing_ok=True)
 
 
 def gpu_providers() -> list[str]:
@@ -281,8 +320,18 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                 latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
                                      "precision": precision, "threads": threads,
                                      **timing(fn, args.latency_runs, args.warmup_runs)})
+    for form in ("window", "encoder"):
+        trt_rows(latency_rows, name, form, out_dir / f"{name}_{form}_fp16.onnx", args.latency_runs)
     return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
             "files": sorted(p.name for p in tmp)}
+
+
+def trt_rows(latency_rows: list, policy: str, form: str, fp16_file: Path, runs: int) -> None:
+    """A latency row for the FP16 file's TensorRT engine built by trtexec, where trtexec is installed."""
+    stats = trtexec_fp16(fp16_file, runs)
+    if stats is not None:
+        latency_rows.append({"policy": policy, "form": form, "backend": "TensorRT (trtexec)", "precision": "fp16",
+                             **stats})
 
 
 def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, max_depth: float, latency_rows: list) -> dict:
@@ -314,16 +363,23 @@ def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, 
             latency_rows.append({"policy": "teacher", "form": "window", "backend": f"onnxruntime {provider}",
                                  "precision": precision, **timing(lambda: session.run(None, feeds), args.latency_runs,
                                                                   args.warmup_runs)})
+    trt_rows(latency_rows, "teacher", "window", out_dir / "teacher_fp16.onnx", args.latency_runs)
     return {"checkpoint": str(path), "parity": parity, "files": sorted(p.name for p in tmp)}
 
 
 def tensorrt_note() -> str:
+    """One line: which TensorRT paths built and timed engines here (trtexec, onnxruntime's provider), or none."""
+    trtexec = shutil.which("trtexec")
+    by_trtexec = f"FP16 engines built and timed by trtexec ({trtexec})" if trtexec else ""
     if importlib.util.find_spec("tensorrt") is None or not torch.cuda.is_available():
-        return "TensorRT: not available here (no tensorrt package or no CUDA GPU): no engine built, CPU timings only."
+        return (f"TensorRT: {by_trtexec}; no execution provider (no tensorrt package or no CUDA GPU)." if trtexec else
+                "TensorRT: not available here (no trtexec on PATH, no tensorrt package or no CUDA GPU): no engine built, "
+                "CPU timings only.")
     if "TensorrtExecutionProvider" not in gpu_providers():
-        return ("TensorRT: the tensorrt package and a GPU are present, but onnxruntime has no TensorRT execution "
-                "provider (install onnxruntime-gpu): no engine built.")
-    return "TensorRT: FP16 engines built and timed through onnxruntime's TensorRT execution provider."
+        return (f"TensorRT: {by_trtexec or 'no trtexec on PATH'}; the tensorrt package and a GPU are present, but "
+                "onnxruntime has no TensorRT execution provider (install onnxruntime-gpu).")
+    return (f"TensorRT: {by_trtexec or 'no trtexec on PATH'}; FP16 engines built and timed through onnxruntime's "
+            "TensorRT execution provider.")
 
 
 def write_report(results: dict, path: Path) -> str:

@@ -118,3 +118,20 @@ def test_failed_exports_leave_nothing_behind(run_dir):
     out = run("export_onnx.py", run_dir, "--policies", "nobody")
     assert out.returncode != 0 and "nobody.pt does not exist" in out.stderr
     (run_dir / "other.pt").unlink()
+
+
+def test_trtexec_traces_give_the_same_statistics_as_our_timing(tmp_path, monkeypatch):
+    from export_onnx import tensorrt_note, trtexec_fp16, trtexec_trace_stats
+    latencies = np.random.default_rng(0).gamma(4.0, 0.2, size=500)  # ms, a right tail like a real trace
+    trace = [{"startComputeMs": 0.3 * i, "computeMs": 0.9 * x, "latencyMs": float(x)} for i, x in enumerate(latencies)]
+    stats = trtexec_trace_stats(trace)
+    assert stats["runs"] == 500
+    np.testing.assert_allclose([stats["mean_ms"], stats["p50_ms"], stats["p99_ms"]],
+                               [latencies.mean(), np.median(latencies), np.percentile(latencies, 99)])
+    for bad in ([], [{"computeMs": 1.0}]):
+        with pytest.raises(ValueError, match="latencyMs"):
+            trtexec_trace_stats(bad)
+    monkeypatch.setenv("PATH", str(tmp_path))  # no trtexec: nothing is built or written, and the note says so
+    onnx_file = tmp_path / "model.onnx"
+    assert trtexec_fp16(onnx_file, 10) is None and not list(tmp_path.iterdir())
+    assert "no trtexec on PATH" in tensorrt_note()
