@@ -41,7 +41,8 @@ from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_epis
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
 from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
                            state_layout_signature)
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, obstacle_clearance, spread_density, wall_clearance
+from common.geometry import (DENSITY_RANGE, LAYOUT_SEED_SPLITS, Layout, obstacle_clearance, spread_density,
+                             wall_clearance)
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene
 from common.workers import worker_pool, worker_state
@@ -503,10 +504,22 @@ def _setup_worker(expert_kind: str, expert_path: str, env_kwargs: dict) -> dict:
             "env": NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)}
 
 
+DETOUR_THRESHOLD = 1.2  # geodesic / straight-line start distance above which the goal is "behind obstacles"
+
+
+def detour_ratio(layout: Layout, planner: PlannerExpert) -> float:
+    """How far around obstacles the goal is from the start: the geodesic distance on the planner's grid over
+    the straight-line distance, both at t = 0 (inf where the grid has no path)."""
+    planner.reset(layout)
+    start, goal = layout.start[:2], layout.goal.position(0.0)
+    return planner.geodesic_distance(start, goal) / max(float(np.linalg.norm(goal - start)), 1e-6)
+
+
 def _eval_job(job):
     worker = worker_state()
     options, noise_seed = job
-    return rollout(worker["env"], worker["expert"], options, noise_seed=noise_seed)[0]
+    result = rollout(worker["env"], worker["expert"], options, noise_seed=noise_seed)[0]
+    return {**result, "detour": detour_ratio(worker["env"].layout, worker.setdefault("planner", PlannerExpert()))}
 
 
 def _record_job(job):
@@ -540,6 +553,11 @@ def summarize(results: list[dict]) -> dict:
         out[f"goal_{mode}"] = rates([r for r in results if r["goal_mode"] == mode])
     for lo, hi in bands:
         out[f"density_{lo:.2f}-{min(hi, 0.2):.2f}"] = rates([r for r in results if lo <= r["density"] < hi])
+    if all("detour" in r for r in results):  # evaluation episodes: goals behind obstacles apart
+        for mode in ("static", "circle"):
+            for label, behind in ((f"detour_at_most_{DETOUR_THRESHOLD}", False), (f"detour_over_{DETOUR_THRESHOLD}", True)):
+                out[f"goal_{mode}_{label}"] = rates([r for r in results if r["goal_mode"] == mode
+                                                     and (r["detour"] > DETOUR_THRESHOLD) == behind])
     return out
 
 
@@ -571,6 +589,25 @@ def train_sac(args: Args, run_dir: Path) -> None:
                 "env_steps": global_step, "updates": sac.updates, "train_minutes": (time.time() - started) / 60,
                 "selected": best[2], "learning_curve": curve}
         save_checkpoint(run_dir / ("expert.pt" if status == "finished" else "expert_training.pt"), ckpt)
+
+    def validate_actor():
+        """Score the actor on the validation layouts (a row of the learning curve); keep it if it is the best."""
+        nonlocal best
+        results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
+                   for i in range(args.validation_episodes)]
+        val = summarize(results)
+        recent = outcomes[-200:]
+        row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": sac.updates,
+               "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
+               "val_success_static": val["goal_static"]["success_rate"],
+               "val_success_circle": val["goal_circle"]["success_rate"],
+               "val_collision": val["all"]["collision_rate"], "alpha": round(sac.alpha, 4)}
+        curve.append(row)
+        bar.write(f"[sac] {row}")
+        score = val["all"]["success_rate"]
+        if score >= best[0]:
+            best = (score, {k: v.clone() for k, v in actor.state_dict().items()}, row)
+            save(best, "training")  # atomically, so an interrupted run keeps its best actor
 
     started = time.time()
     obs = np.stack([env.reset()[0] for env in envs])
@@ -624,21 +661,9 @@ def train_sac(args: Args, run_dir: Path) -> None:
                 sac.update(*sample_mixed(rb, demos, args.batch_size, args.demo_fraction))
 
         if validate:
-            results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
-                       for i in range(args.validation_episodes)]
-            val = summarize(results)
-            recent = outcomes[-200:]
-            row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": sac.updates,
-                   "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
-                   "val_success_static": val["goal_static"]["success_rate"],
-                   "val_success_circle": val["goal_circle"]["success_rate"],
-                   "val_collision": val["all"]["collision_rate"], "alpha": round(sac.alpha, 4)}
-            curve.append(row)
-            bar.write(f"[sac] {row}")
-            score = val["all"]["success_rate"]
-            if score >= best[0]:
-                best = (score, {k: v.clone() for k, v in actor.state_dict().items()}, row)
-                save(best, "training")  # atomically, so an interrupted run keeps its best actor
+            validate_actor()
+    if global_step >= args.learning_starts and (not curve or curve[-1]["env_steps"] != global_step):
+        validate_actor()  # the actor at the end of the budget is a candidate too
     bar.close()
     if best[1] is None:  # never validated (a tiny run): keep the last actor
         best = (None, actor.state_dict(), "last")

@@ -17,7 +17,7 @@ import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
 from common.env import MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
-from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell
+from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell, points_to_cells
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -165,8 +165,10 @@ class PlannerExpert:
         """The segment a -> b crosses only free cells (ignoring the cell the robot stands in)."""
         n = max(int(np.linalg.norm(b - a) / (GRID_RESOLUTION / 2)), 1)
         points = a + np.linspace(0, 1, n + 1)[:, None] * (b - a)
+        ix, iy = points_to_cells(points)
         start = point_to_cell(a)
-        return all(free[c] for c in map(point_to_cell, points) if c != start)
+        away = (ix != start[0]) | (iy != start[1])
+        return bool(free[ix[away], iy[away]].all())
 
     def _cell_xy(self, cell) -> np.ndarray:
         return np.array([self.centers[cell[0]], self.centers[cell[1]]])

@@ -252,10 +252,17 @@ def free_grid(layout: Layout, clearance: float, resolution: float = GRID_RESOLUT
     return ok.reshape(len(c), len(c))
 
 
-def point_to_cell(xy, resolution: float = GRID_RESOLUTION) -> tuple[int, int]:
+def points_to_cells(xy: np.ndarray, resolution: float = GRID_RESOLUTION) -> tuple[np.ndarray, np.ndarray]:
+    """The grid cells (ix (N,), iy (N,)) holding points xy (N, 2), clipped to the arena's grid."""
     n = int(round(2 * ARENA_HALF / resolution))
-    ix, iy = (np.floor((np.asarray(xy[:2]) + ARENA_HALF) / resolution)).astype(int)
-    return int(np.clip(ix, 0, n - 1)), int(np.clip(iy, 0, n - 1))
+    cells = np.clip(np.floor((np.asarray(xy, dtype=np.float64)[:, :2] + ARENA_HALF) / resolution).astype(int), 0, n - 1)
+    return cells[:, 0], cells[:, 1]
+
+
+def point_to_cell(xy, resolution: float = GRID_RESOLUTION) -> tuple[int, int]:
+    """The grid cell (ix, iy) holding point xy, clipped to the arena's grid (points_to_cells for one point)."""
+    ix, iy = points_to_cells(np.asarray(xy, dtype=np.float64)[None, :2], resolution)
+    return int(ix[0]), int(iy[0])
 
 
 def grid_path(free: np.ndarray, start_xy, goal_xy, resolution: float = GRID_RESOLUTION):

@@ -157,6 +157,19 @@ def test_cloning_pretraining_and_the_bc_term_pull_the_actor_to_the_planners_acti
     assert final[10.0] < 0.5 * final[0.0], final
 
 
+def test_detour_ratio_is_one_in_the_open_and_bounded_below_by_geometry_behind_a_wall():
+    from collect_expert import detour_ratio
+    from common.geometry import GoalMotion, Layout
+    open_arena = Layout(seed=0, density=0.0, cylinders=np.zeros((0, 4)), boxes=np.zeros((0, 6)),
+                        start=np.array([-1.0, -1.0, 0.0]), goal=GoalMotion(center=(1.2, 0.8)))
+    assert 0.9 < detour_ratio(open_arena, PlannerExpert()) < 1.1  # the grid's metric is within ~8% of Euclidean
+    # A wall x in [-0.1, 0.1], y in [-1.5, 1.5] between start (-1, 0) and goal (1, 0): any path passes
+    # y >= 1.5 or <= -1.5, so it is at least 2 * hypot(1, 1.5) = 3.6 m long against 2 m straight.
+    wall = Layout(seed=0, density=0.0, cylinders=np.zeros((0, 4)), boxes=np.array([[0.0, 0.0, 0.1, 1.5, 0.0, 0.5]]),
+                  start=np.array([-1.0, 0.0, 0.0]), goal=GoalMotion(center=(1.0, 0.0)))
+    assert detour_ratio(wall, PlannerExpert()) > 0.92 * 3.6 / 2  # less the grid's slack
+
+
 def test_replay_buffer_keeps_the_newest_transitions():
     rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
     for k in range(7):
@@ -211,6 +224,9 @@ def test_smoke_run_end_to_end(tmp_path):
         assert s["all"]["episodes"] == 4
         assert s["all"]["success_rate"] + s["all"]["collision_rate"] + s["all"]["timeout_rate"] == pytest.approx(1)
         assert {"goal_static", "goal_circle", "density_0.05-0.10"} <= set(s)
+        for mode in ("static", "circle"):  # goals behind obstacles apart: the two groups partition the mode
+            parts = [s[f"goal_{mode}_detour_{side}_1.2"]["episodes"] for side in ("at_most", "over")]
+            assert sum(parts) == s[f"goal_{mode}"]["episodes"]
     for split, minimum in (("train", 60), ("test", 30)):
         data = EpisodeDataset(run / "data" / split)
         assert len(data) >= minimum and data.meta["counts"]["tuples"] == len(data)

@@ -173,3 +173,25 @@ def test_bad_inputs_name_the_value():
         check_in_arena((2.5, 0.0))
     with pytest.raises(ValueError, match="nan"):
         check_in_arena((float("nan"), 0.0))
+
+
+def test_vectorized_cells_and_line_of_sight_match_the_point_by_point_reference():
+    from common.expert import PlannerExpert
+    from common.geometry import ARENA_HALF, GRID_RESOLUTION, free_grid, make_layout, point_to_cell, points_to_cells
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-ARENA_HALF - 0.3, ARENA_HALF + 0.3, (500, 2))  # some outside: clipped to the grid
+    n = int(round(2 * ARENA_HALF / GRID_RESOLUTION))
+    reference = [(min(max(int(np.floor((x + ARENA_HALF) / GRID_RESOLUTION)), 0), n - 1),
+                  min(max(int(np.floor((y + ARENA_HALF) / GRID_RESOLUTION)), 0), n - 1)) for x, y in xy]
+    ix, iy = points_to_cells(xy)
+    assert list(zip(ix.tolist(), iy.tolist())) == reference == [point_to_cell(p) for p in xy]
+    planner, layout = PlannerExpert(), make_layout(5, 0.2, "static")
+    free = free_grid(layout, 0.2)
+    verdicts = []
+    for a, b in rng.uniform(-ARENA_HALF, ARENA_HALF, (300, 2, 2)):
+        steps = max(int(np.linalg.norm(b - a) / (GRID_RESOLUTION / 2)), 1)
+        cells = [point_to_cell(a + t * (b - a)) for t in np.linspace(0, 1, steps + 1)]
+        expected = all(free[c] for c in cells if c != point_to_cell(a))  # the segment's cells, one by one
+        verdicts.append(expected)
+        assert planner._line_of_sight(free, a, b) == expected
+    assert 0 < sum(verdicts) < len(verdicts)  # both answers occur
