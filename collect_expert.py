@@ -67,15 +67,16 @@ class Args:
     torch_threads: int = 2
     """torch intra-op threads for SAC updates (measured here: 2 threads take about 25% less time
     per update than 1 at width 128, batch 256)"""
-    # --- SAC (CleanRL's sac_continuous_action, adapted) ---
+    # --- SAC (CleanRL's sac_continuous_action, adapted); the defaults are the measured recipe S4 (README: Stage 1):
+    # the planner's prefill cloned, then SAC with its demonstrations in every batch and its actions as a BC term ---
     total_env_steps: int = 160_000
     """environment transitions to collect"""
-    time_budget_minutes: float = 14.0
+    time_budget_minutes: float = 15.0
     """stop SAC training early when this much wall time has passed"""
     num_envs: int = 8
     """environments stepped together; each step adds num_envs transitions"""
-    learning_starts: int = 10_000
-    """transitions collected by the prefill policy before learning starts"""
+    learning_starts: int = 50_000
+    """transitions collected by the prefill policy before learning starts (the planner's demonstrations)"""
     prefill: str = "planner"
     """who acts before learning starts: 'planner' (the grid planner, with prefill_noise added:
     seeds the buffer with transitions that reach goals) or 'random' (uniform actions, CleanRL's)"""
@@ -95,25 +96,25 @@ class Args:
     """learning rate of the twin Q networks"""
     policy_lr: float = 3e-4
     """learning rate of the actor and the entropy temperature"""
-    updates_per_step: float = 0.5
+    updates_per_step: float = 1.0
     """gradient updates per collected transition"""
     policy_frequency: int = 2
     """delayed actor updates, as CleanRL (twice every second critic update)"""
     critics: int = 2
     """Q networks in the critic ensemble (batched as one network): 2 is SAC's clipped double Q; more is
     REDQ's rule (the target is the minimum of a random pair, the actor maximizes the ensemble mean)"""
-    critic_layer_norm: bool = False
+    critic_layer_norm: bool = True
     """LayerNorm after each hidden layer of the critics, before the ReLU (as RLPD's critics)"""
-    demo_fraction: float = 0.0
+    demo_fraction: float = 0.5
     """fraction of every batch drawn from the prefill planner's transitions, kept in a buffer of their own
     (RLPD's symmetric sampling: 0.5); 0: the prefill transitions are mixed into the one replay buffer"""
-    bc_weight: float = 0.0
+    bc_weight: float = 0.4
     """behaviour cloning in the actor's loss: + bc_weight * mean|Q| * MSE(tanh(mean), the planner's clean action)
     on the batch's transitions that carry one (the planner prefill's; every one with --planner-labels). Scaled by
     the critic's magnitude as TD3+BC does, so the weight is unit-free (TD3+BC's alpha = 2.5 is 0.4 here); 0: off"""
-    bc_pretrain_steps: int = 0
+    bc_pretrain_steps: int = 5_000
     """actor steps of behaviour cloning alone on the prefill's planner actions when learning starts (0: none)"""
-    planner_labels: bool = False
+    planner_labels: bool = True
     """also label every online transition with the planner's action at its state (free here: the planner
     already runs for the geodesic reward), so the behaviour-cloning term covers the states the policy
     visits, DAgger's relabelling"""
@@ -187,7 +188,7 @@ PRESETS = {
     "smoke": dict(total_env_steps=1_200, num_envs=2, learning_starts=400, buffer_size=5_000, batch_size=32,
                   hidden=32, validation_episodes=2, validation_interval=600, eval_episodes=4,
                   eval_max_steps=40, max_episode_steps=40, image_width=32, image_height=16,
-                  train_tuples=60, test_tuples=30, workers=2, eval_planner=True),
+                  train_tuples=60, test_tuples=30, workers=2, eval_planner=True, bc_pretrain_steps=50),
     "cpu": dict(appearances_per_episode=2),  # paired looks: chosen on validation layouts (README: Stage 3)
     "paper": dict(total_env_steps=5_000_000, hidden=256, time_budget_minutes=600.0, num_envs=16, buffer_size=1_000_000,
                   updates_per_step=1.0, eval_episodes=400, image_width=360, image_height=180,
@@ -801,10 +802,10 @@ def check_args(args: Args) -> None:
         user_error(f"--bc-weight {args.bc_weight} / --bc-pretrain-steps {args.bc_pretrain_steps}: must be >= 0")
     if args.bc_pretrain_steps > 0 and (args.prefill != "planner" or args.learning_starts < 1):
         user_error(f"--bc-pretrain-steps {args.bc_pretrain_steps} clones the planner prefill: it needs --prefill planner "
-                   f"(not {args.prefill!r}) and --learning-starts >= 1 (not {args.learning_starts})")
+                   f"(not {args.prefill!r}) and --learning-starts >= 1 (not {args.learning_starts}); or --bc-pretrain-steps 0")
     if args.bc_weight > 0 and args.prefill != "planner" and not args.planner_labels:
         user_error(f"--bc-weight {args.bc_weight} needs the planner's actions: --prefill planner (not {args.prefill!r}) "
-                   f"or --planner-labels")
+                   f"or --planner-labels; or --bc-weight 0")
     parts = args.shard.split("/")
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
         user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")
