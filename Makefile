@@ -17,10 +17,8 @@ $(VENV)/.installed: requirements.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
 	touch $@
 
-# Two pytest workers, one test file each at a time (module fixtures are built once): the suite's
-# subprocess-heavy tests leave a core idle when run one by one.
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q
 
 # The paper preset's shapes end to end on the CPU (tests/test_paper_shapes.py; minutes): before a GPU run.
 test-paper: $(VENV)/.installed

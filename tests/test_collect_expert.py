@@ -140,7 +140,9 @@ def test_cloning_pretraining_and_the_bc_term_pull_the_actor_to_the_planners_acti
     torch.manual_seed(0)
     obs = torch.randn(128, 7)
     labels = torch.tanh(obs[:, :3])  # a planner the actor can represent
-    mse = lambda sac: float(F.mse_loss(sac.actor.get_action(obs)[2], labels))  # noqa: E731
+    def mse(sac):
+        with torch.no_grad():
+            return float(F.mse_loss(sac.actor.get_action(obs)[2], labels))
     cloned = SACLearner(Args(hidden=32), state_dim=7)
     before = mse(cloned)
     cloned.pretrain_actor(lambda: (obs, None, None, None, None, labels), 300)
