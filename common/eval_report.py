@@ -22,6 +22,19 @@ def effect_text(e: dict) -> str:
     return f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"
 
 
+MAX_SCENE_COLUMNS = 12  # beyond it (the appearance study's 64 + 4 scenes) the table has a row per scene
+
+
+def appearance_table(policies: dict, scenes: list[str]) -> list[str]:
+    """Markdown rows of the SR by scene: a column per scene, or a row per scene when there are many."""
+    cell = lambda p, s: sr_text(p["closed_loop"]["by_scene"][s])  # noqa: E731
+    if len(scenes) <= MAX_SCENE_COLUMNS:
+        return ["| method | " + " | ".join(scenes) + " |", "|-|" + "-|" * len(scenes)] + [
+            f"| {p['method']} | " + " | ".join(cell(p, s) for s in scenes) + " |" for p in policies.values()]
+    return ["| scene | " + " | ".join(p["method"] for p in policies.values()) + " |", "|-|" + "-|" * len(policies)] + [
+        f"| {s} | " + " | ".join(cell(p, s) for p in policies.values()) + " |" for s in scenes]
+
+
 PAPER_CORRESPONDENCE = {
     "ours": "Ours-Rnet18 (Table III), the same recipe with a small CNN from scratch",
     "teacher": "no row: the paper's teacher (omni depth, no LSTM) is not in its tables",
@@ -107,10 +120,7 @@ def write_report(results: dict, path: Path) -> str:
         for name, c in results["paired"].items():
             lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
                          f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
-    lines += ["", "## By appearance (SR %, Wilson 95% interval)", "",
-              "| method | " + " | ".join(sc["all"]) + " |", "|-|" + "-|" * len(sc["all"])]
-    for name, p in pol.items():
-        lines.append(f"| {p['method']} | " + " | ".join(sr_text(p["closed_loop"]["by_scene"][s]) for s in sc["all"]) + " |")
+    lines += ["", "## By appearance (SR %, Wilson 95% interval)", ""] + appearance_table(pol, sc["all"])
     lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
               "held-out, circling |", "|-|-|-|-|-|"]
     for name, p in pol.items():

@@ -292,3 +292,22 @@ def test_bad_inputs_are_named(run_dir, tmp_path):
     assert out.returncode == 2 and "wrong_size.pt is not a readable torch checkpoint" in out.stderr
     assert "Traceback" not in out.stderr
     (run_dir / "wrong_size.pt").unlink()
+
+
+def test_the_appearance_table_turns_a_row_per_scene_when_scenes_are_many():
+    from common.eval_report import MAX_SCENE_COLUMNS, appearance_table, sr_text
+
+    def table(n_scenes):
+        scenes = [f"s{i}" for i in range(n_scenes)]
+        policies = {m: {"method": m, "closed_loop": {"by_scene": {s: {"success_rate": (i + k) / 100, "success_ci95": [0, 1]}
+                                                                  for i, s in enumerate(scenes)}}}
+                    for k, m in enumerate(("ours", "imitation", "teacher"))}
+        rows = [[c.strip() for c in row.strip("|").split("|")] for row in appearance_table(policies, scenes)]
+        return rows, policies, scenes
+    wide, policies, scenes = table(MAX_SCENE_COLUMNS)  # a column per scene
+    assert wide[0] == ["method", *scenes] and len(wide) == 2 + 3
+    assert wide[2] == ["ours"] + [sr_text(policies["ours"]["closed_loop"]["by_scene"][s]) for s in scenes]
+    tall, policies, scenes = table(MAX_SCENE_COLUMNS + 1)  # a row per scene, the same cells
+    assert tall[0] == ["scene", "ours", "imitation", "teacher"] and len(tall) == 2 + len(scenes)
+    for row, s in zip(tall[2:], scenes):
+        assert row == [s] + [sr_text(p["closed_loop"]["by_scene"][s]) for p in policies.values()]
