@@ -198,16 +198,20 @@ TRTEXEC_WARMUP_MS = 500  # trtexec counts its warm-up in milliseconds, not runs
 def trtexec_fp16(onnx_path: Path, runs: int) -> dict | None:
     """With NVIDIA's trtexec on PATH: build an FP16 engine from `onnx_path` (saved beside it as .engine,
     written to a temporary name first) and time `runs` batch-1 inferences after TRTEXEC_WARMUP_MS of
-    warm-up; None where trtexec is absent."""
+    warm-up; None where trtexec is absent or fails (said in one line)."""
     exe = shutil.which("trtexec")
     if exe is None:
         return None
     engine = onnx_path.with_suffix(".engine")
     tmp_engine, trace = engine.with_name(f".{engine.name}.{os.getpid()}.tmp"), onnx_path.with_suffix(".trtexec.json")
     try:
-        subprocess.run([exe, f"--onnx={onnx_path}", "--fp16", f"--saveEngine={tmp_engine}", f"--iterations={runs}",
-                        "--duration=0", f"--warmUp={TRTEXEC_WARMUP_MS}", f"--exportTimes={trace}"],
-                       check=True, capture_output=True, text=True, timeout=1800)
+        out = subprocess.run([exe, f"--onnx={onnx_path}", "--fp16", f"--saveEngine={tmp_engine}", f"--iterations={runs}",
+                              "--duration=0", f"--warmUp={TRTEXEC_WARMUP_MS}", f"--exportTimes={trace}"],
+                             capture_output=True, text=True, timeout=1800)
+        if out.returncode != 0:  # the other rows stand; this one is reported missing, with trtexec's last word
+            last = (out.stderr or out.stdout).strip().splitlines()[-1:] or ["no output"]
+            print(f"[export] trtexec failed on {onnx_path} (exit {out.returncode}: {last[0]}): no TensorRT row for it")
+            return None
         stats = trtexec_trace_stats(json.loads(trace.read_text()))
         os.replace(tmp_engine, engine)
         return stats
