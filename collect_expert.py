@@ -652,8 +652,8 @@ def train_sac(args: Args, run_dir: Path) -> None:
         if global_step >= args.learning_starts and args.bc_pretrain_steps and not cloned:
             # Once, on the prefill's planner actions, then validated before any SAC update (the curve's first
             # row is the cloned actor: what SAC's fine-tuning starts from)
-            cloned, validate, prefill = True, True, demos if demos is not None else rb
-            loss = sac.pretrain_actor(lambda: prefill.sample(args.batch_size), args.bc_pretrain_steps)
+            cloned, validate, prefill_buffer = True, True, demos if demos is not None else rb
+            loss = sac.pretrain_actor(lambda: prefill_buffer.sample(args.batch_size), args.bc_pretrain_steps)
             bar.write(f"[sac] behaviour cloning: {args.bc_pretrain_steps} actor steps on the prefill, MSE {loss:.4f}")
         elif global_step >= args.learning_starts:
             update_credit += args.updates_per_step * args.num_envs
