@@ -38,9 +38,9 @@ from common.checkpoint import load_checkpoint, save_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
                             read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
-from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
-from common.expert import (EXPERT_KINDS, PlannerExpert, SACActor, StateEncoder, load_expert, make_expert,
-                           state_layout_signature)
+from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_BOUND, STATE_DIM, NavEnv
+from common.expert import (EXPERT_KINDS, PATH_STATE_DIM, PlannerExpert, SACActor, SACExpert, StateEncoder,
+                           load_expert, make_expert, path_features, state_layout_signature)
 from common.geometry import (DENSITY_RANGE, LAYOUT_SEED_SPLITS, Layout, obstacle_clearance, spread_density,
                              wall_clearance)
 from common.io import atomic_write_bytes, atomic_write_json, provenance
@@ -118,6 +118,10 @@ class Args:
     """also label every online transition with the planner's action at its state (free here: the planner
     already runs for the geodesic reward), so the behaviour-cloning term covers the states the policy
     visits, DAgger's relabelling"""
+    path_state: bool = False
+    """extend the actor's and critics' state by the map's shortest way round the obstacles (common.expert.path_features:
+    the robot-frame direction 0.5 m along the planner's geodesic path, and the geodesic's excess over the straight
+    distance): privileged map knowledge, as the planner has; the checkpoint records it and SACExpert computes it"""
     alpha: float = 0.2
     """initial entropy coefficient"""
     autotune: bool = True
@@ -402,7 +406,8 @@ class TrainingEnv(gym.Wrapper):
     shaped_reward (the paper's terms plus the shaping), the progress measured as the geodesic distance
     by `planner` (reset on every layout; it also acts during the planner prefill, planning a layout on
     its first action there when the progress is Euclidean). `fraction_done`
-    () -> [0, 1] is the training progress that raises the curriculum's density ceiling."""
+    () -> [0, 1] is the training progress that raises the curriculum's density ceiling. With args.path_state
+    each observation is extended by path_features (the state is then STATE_DIM + PATH_STATE_DIM)."""
 
     def __init__(self, args: Args, rng: np.random.Generator, fraction_done=lambda: 0.0):
         super().__init__(NavEnv(obs_mode="state", max_steps=args.max_episode_steps,
@@ -410,16 +415,24 @@ class TrainingEnv(gym.Wrapper):
                                 distance_reward_scale=args.distance_reward_scale, collision_penalty=args.collision_penalty))
         self.args, self.rng, self.fraction_done = args, rng, fraction_done
         self.planner = PlannerExpert()
+        if args.path_state:
+            self.observation_space = gym.spaces.Box(-STATE_BOUND, STATE_BOUND, (STATE_DIM + PATH_STATE_DIM,), np.float32)
+
+    def observe(self, obs, info):
+        """The environment's state, followed by path_features where args.path_state."""
+        if not self.args.path_state:
+            return obs
+        return np.concatenate([obs, path_features(self.planner, info["pose"], info["goal"])])
 
     def reset(self, *, seed=None, options=None):
         args, rng = self.args, self.rng
         mode = "circle" if rng.random() < args.moving_goal_fraction else "static"
         obs, info = self.env.reset(seed=int(rng.integers(2 ** 31)), options={
             "goal_mode": mode, "density": curriculum_density(self.fraction_done(), args, rng)})
-        if args.progress_distance == "geodesic":
+        if args.progress_distance == "geodesic" or args.path_state:
             self.planner.reset(self.env.unwrapped.layout)
         self.previous = self.goal_distance(info)
-        return obs, info
+        return self.observe(obs, info), info
 
     def goal_distance(self, info) -> np.ndarray:
         """(euclidean, geodesic) distance to the goal, for the progress reward."""
@@ -436,7 +449,7 @@ class TrainingEnv(gym.Wrapper):
         use = 1 if np.isfinite(distance[1]) and np.isfinite(self.previous[1]) else 0  # geodesic where both have one
         reward = shaped_reward(reward, self.previous[use] - distance[use], info, clearance, self.args)
         self.previous = distance
-        return obs, reward, terminated, truncated, info
+        return self.observe(obs, info), reward, terminated, truncated, info
 
     def planner_action(self) -> np.ndarray:
         env = self.env.unwrapped
@@ -576,15 +589,16 @@ def train_sac(args: Args, run_dir: Path) -> None:
     torch.set_num_threads(args.torch_threads)
     global_step = 0
     envs = [TrainingEnv(args, rng, lambda: global_step / args.total_env_steps) for _ in range(args.num_envs)]
-    sac = SACLearner(args)
+    state_dim = STATE_DIM + (PATH_STATE_DIM if args.path_state else 0)
+    sac = SACLearner(args, state_dim)
     actor = sac.actor
-    rb = ReplayBuffer(args.buffer_size, STATE_DIM, 3, rng)
-    demos = ReplayBuffer(max(args.learning_starts, 1), STATE_DIM, 3, rng) if args.demo_fraction > 0 else None
+    rb = ReplayBuffer(args.buffer_size, state_dim, 3, rng)
+    demos = ReplayBuffer(max(args.learning_starts, 1), state_dim, 3, rng) if args.demo_fraction > 0 else None
     val_env = NavEnv(obs_mode="state", max_steps=args.eval_max_steps)
 
     def save(best, status):
-        ckpt = {"actor": best[1], "model_args": {"state_dim": STATE_DIM, "action_dim": 3, "hidden": args.hidden},
-                "state_layout": state_layout_signature(), "args": dataclasses.asdict(args),
+        ckpt = {"actor": best[1], "model_args": {"state_dim": state_dim, "action_dim": 3, "hidden": args.hidden},
+                "state_layout": state_layout_signature(args.path_state), "args": dataclasses.asdict(args),
                 "action_limits": {"max_linear_speed": MAX_LINEAR_SPEED, "max_angular_speed": MAX_ANGULAR_SPEED,
                                   "control_hz": CONTROL_HZ}, "status": status,
                 "env_steps": global_step, "updates": sac.updates, "train_minutes": (time.time() - started) / 60,
@@ -594,7 +608,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
     def validate_actor():
         """Score the actor on the validation layouts (a row of the learning curve); keep it if it is the best."""
         nonlocal best
-        results = [rollout(val_env, _ActorExpert(actor), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
+        results = [rollout(val_env, SACExpert(actor, args.path_state), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
                    for i in range(args.validation_episodes)]
         val = summarize(results)
         recent = outcomes[-200:]
@@ -678,20 +692,6 @@ def train_sac(args: Args, run_dir: Path) -> None:
     (run_dir / "expert_training.pt").unlink(missing_ok=True)
     print(f"[sac] wrote {run_dir / 'expert.pt'} after {global_step} env steps, {sac.updates} updates, "
           f"{(time.time() - started) / 60:.1f} min; selected {best[2]}")
-
-
-class _ActorExpert:
-    """The actor being trained, used deterministically for validation."""
-
-    def __init__(self, actor):
-        self.actor = actor
-
-    def reset(self, layout):
-        pass
-
-    @torch.no_grad()
-    def act(self, state, pose=None, goal_xy=None):
-        return self.actor.get_action(torch.as_tensor(state)[None])[2][0].numpy()
 
 
 # ----------------------------------------------------------------------------------------------

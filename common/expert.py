@@ -3,7 +3,9 @@
 Both map the world's state to a normalized action a = [vx, vy, omega] in [-1, 1]^3:
 - `SACActor` (paper III-F): the raw state is encoded by a two-layer MLP, then a tanh-squashed
   Gaussian head; the expert's action is the deterministic tanh(mean). It is trained by
-  `collect_expert.py` and saved as a self-describing `expert.pt` (`load_expert`).
+  `collect_expert.py` and saved as a self-describing `expert.pt` (`load_expert`). An actor trained
+  with `--path-state` also reads `path_features` (the way around obstacles, from the map), which
+  `SACExpert` computes from the layout, the pose and the goal.
 - `PlannerExpert`: a geodesic distance field on the inflated obstacle grid (recomputed when the
   goal moves) and a controller that drives towards the farthest path point in line of sight,
   facing it, within the same action limits. A classical reference for what the task allows.
@@ -16,7 +18,7 @@ import torch
 import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
-from common.env import MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
+from common.env import ARENA_SCALE, MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
 from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell, points_to_cells
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
@@ -61,34 +63,52 @@ class SACActor(nn.Module):
         return action, log_prob.sum(1, keepdim=True), torch.tanh(mean)
 
 
-def state_layout_signature() -> list:
+PATH_STATE_FIELDS = (
+    ("path_direction", 2),  # unit vector, robot frame, towards the point PATH_LOOKAHEAD_CELLS down the geodesic field
+    ("path_excess", 1),  # (geodesic - straight-line goal distance) / ARENA_SCALE: how far around obstacles the goal is
+)
+PATH_STATE_DIM = sum(size for _, size in PATH_STATE_FIELDS)
+PATH_LOOKAHEAD_CELLS = 10  # 0.5 m of path at the grid's 5 cm
+
+
+def state_layout_signature(path_state: bool = False) -> list:
     """What an expert checkpoint records of the state it was trained on, to refuse a mismatch."""
-    return [[name, size] for name, size in STATE_FIELDS]
+    return [[name, size] for name, size in STATE_FIELDS + (PATH_STATE_FIELDS if path_state else ())]
 
 
 def load_expert(path) -> SACActor:
-    """Rebuild the SAC actor from a self-describing expert.pt (weights only, no code)."""
+    """Rebuild the SAC actor from a self-describing expert.pt (weights only, no code); its `path_state`
+    attribute says whether it reads path_features after the world's state."""
     ckpt = load_checkpoint(path, "expert", "collect_expert.py")
-    if ckpt.get("state_layout") != state_layout_signature():
-        raise ValueError(f"expert checkpoint {path} was trained on state layout {ckpt.get('state_layout')}, "
-                         f"but this world's expert state is {state_layout_signature()}")
+    layout = ckpt.get("state_layout")
+    if layout not in (state_layout_signature(False), state_layout_signature(True)):
+        raise ValueError(f"expert checkpoint {path} was trained on state layout {layout}, "
+                         f"but this world's expert state is {state_layout_signature()}"
+                         f" (optionally followed by {[list(f) for f in PATH_STATE_FIELDS]})")
     actor = SACActor(**ckpt["model_args"])
     actor.load_state_dict(ckpt["actor"])
+    actor.path_state = layout == state_layout_signature(True)
     return actor.eval()
 
 
 class SACExpert:
-    """The trained SAC actor as a deterministic expert: state (STATE_DIM,) -> action (3,)."""
+    """The SAC actor as a deterministic expert: state (STATE_DIM,) -> action (3,). With path_state
+    (an actor trained with --path-state) the state is extended by path_features on the layout."""
     name = "sac"
 
-    def __init__(self, actor: SACActor):
+    def __init__(self, actor: SACActor, path_state: bool | None = None):
         self.actor = actor
+        self.path_state = getattr(actor, "path_state", False) if path_state is None else path_state
+        self.planner = PlannerExpert() if self.path_state else None
 
     def reset(self, layout: Layout) -> None:
-        pass
+        if self.planner is not None:
+            self.planner.reset(layout)
 
     @torch.no_grad()
     def act(self, state, pose=None, goal_xy=None) -> np.ndarray:
+        if self.planner is not None:
+            state = np.concatenate([state, path_features(self.planner, pose, goal_xy)])
         _, _, action = self.actor.get_action(torch.as_tensor(state, dtype=torch.float32)[None])
         return action[0].numpy().astype(np.float32)
 
@@ -173,10 +193,10 @@ class PlannerExpert:
     def _cell_xy(self, cell) -> np.ndarray:
         return np.array([self.centers[cell[0]], self.centers[cell[1]]])
 
-    def act(self, state=None, pose=None, goal_xy=None) -> np.ndarray:
-        pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
-        robot_cell, goal_cell = point_to_cell(pose[:2]), point_to_cell(goal_xy)
-        target = goal_xy
+    def _plan(self, xy, goal_xy):
+        """(free grid, distance field, robot cell) on the widest-margin grid that connects robot and goal;
+        if none does, the narrowest grid and its reachable cell nearest the robot."""
+        robot_cell, goal_cell = point_to_cell(xy), point_to_cell(goal_xy)
         for i, free in enumerate(self.grids):
             if not free[goal_cell]:
                 continue
@@ -186,13 +206,35 @@ class PlannerExpert:
         else:  # the robot is squeezed off every grid: head for the nearest reachable cell
             reachable = np.argwhere(np.isfinite(field))
             robot_cell = tuple(reachable[np.argmin(np.abs(reachable - robot_cell).sum(1))])
+        return free, field, robot_cell
+
+    @staticmethod
+    def _downhill(field, cell):
+        """The neighbour of cell (or cell itself) with the lowest field value, the first in scan order on ties."""
+        return min(((cell[0] + dx, cell[1] + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)
+                    if 0 <= cell[0] + dx < field.shape[0] and 0 <= cell[1] + dy < field.shape[1]),
+                   key=lambda c: field[c])
+
+    def path_point(self, xy, goal_xy, cells: int) -> np.ndarray:
+        """The world point `cells` steps down the distance field from xy's cell (fewer where the descent ends
+        at the goal's cell): where the shortest way around the obstacles leads."""
+        _, field, cell = self._plan(xy, goal_xy)
+        for _ in range(cells):
+            best = self._downhill(field, cell)
+            if field[best] >= field[cell]:
+                break
+            cell = best
+        return self._cell_xy(cell)
+
+    def act(self, state=None, pose=None, goal_xy=None) -> np.ndarray:
+        pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
+        free, field, robot_cell = self._plan(pose[:2], goal_xy)
+        target = goal_xy
         if not self._line_of_sight(free, pose[:2], goal_xy):
             cell = robot_cell
             target = self._cell_xy(cell)
             for step in range(int(2 * self.lookahead / GRID_RESOLUTION)):
-                best = min(((cell[0] + dx, cell[1] + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)
-                            if 0 <= cell[0] + dx < field.shape[0] and 0 <= cell[1] + dy < field.shape[1]),
-                           key=lambda c: field[c])
+                best = self._downhill(field, cell)
                 if field[best] >= field[cell]:
                     break
                 cell = best
@@ -210,6 +252,24 @@ class PlannerExpert:
         action = np.array([direction[0] * speed, direction[1] * speed,
                            np.clip(heading_error * 2.5 / MAX_ANGULAR_SPEED, -1, 1)])
         return np.clip(action, -1, 1).astype(np.float32)
+
+
+def path_features(planner: PlannerExpert, pose, goal_xy) -> np.ndarray:
+    """The map summarised for the SAC expert's state (PATH_STATE_FIELDS, (3,) float32): the unit vector in the
+    robot frame towards planner.path_point (0.5 m along the shortest way round the obstacles; towards the goal
+    once within that cell) and the geodesic distance's excess over the straight one / ARENA_SCALE (0 where the
+    margin-0.05 grid has no path; the grid's octagonal metric runs up to ~8% short on diagonals, so it can be
+    slightly negative). `planner` must be reset on the episode's layout."""
+    pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
+    point = planner.path_point(pose[:2], goal_xy, PATH_LOOKAHEAD_CELLS)
+    if point_to_cell(point) == point_to_cell(goal_xy) or np.linalg.norm(point - pose[:2]) < 1e-6:
+        point = goal_xy
+    local = to_robot_frame(pose, point - pose[:2])
+    direction = local / max(float(np.linalg.norm(local)), 1e-9)
+    straight = float(np.linalg.norm(goal_xy - pose[:2]))
+    geodesic = planner.geodesic_distance(pose[:2], goal_xy)
+    excess = (geodesic - straight) / ARENA_SCALE if np.isfinite(geodesic) else 0.0
+    return np.array([direction[0], direction[1], excess], dtype=np.float32)
 
 
 EXPERT_KINDS = ("sac", "planner")
