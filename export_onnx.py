@@ -27,6 +27,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import gc
 import importlib.util
 import json
 import logging
@@ -167,14 +168,23 @@ def staged(files: dict):
         os.replace(tmp, final)
 
 
-def timing(fn, runs: int, warmup: int) -> dict:
+def timing(fn, runs: int, warmup: int, gc_off: bool = True) -> dict:
+    """fn()'s latency over `runs` calls after `warmup`; Python's garbage collector is off while timing (as
+    timeit does), so that a collection of the caller's garbage is not charged to the model."""
     for _ in range(warmup):
         fn()
     times = np.empty(runs)
-    for i in range(runs):
-        t0 = time.perf_counter()
-        fn()
-        times[i] = time.perf_counter() - t0
+    was_on = gc.isenabled()
+    if gc_off:
+        gc.disable()
+    try:
+        for i in range(runs):
+            t0 = time.perf_counter()
+            fn()
+            times[i] = time.perf_counter() - t0
+    finally:
+        if was_on:
+            gc.enable()
     return latency_stats(1000 * times)
 
 

@@ -13,7 +13,16 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
   head-1        the encoder as `spinning`, the head on the caller's thread alone (1 thread)
   head-1 no-spin  the encoder as `no-spin`, the head on the caller's thread alone
   single        both sessions on the caller's thread (1 intra-op thread, no pool)
-The window model runs with the `spinning` configuration, as export_onnx.py timed it before.
+  head-1 gc-on  `head-1` with Python's garbage collector left on while timing (timing() turns it off, as
+                timeit does: a collection inside a timed run is the benchmark's own allocation, not the model's)
+  fused         one session for the whole step: a graph of encoder + head (the newest frame, the T - 1
+                cached embeddings and the goals -> action, z and the new embedding), --threads threads
+  fused-1       the same graph on the caller's thread alone
+  fused iobind  `fused-1` with its inputs and outputs bound once (IOBinding: no allocation per run)
+The window model runs with the `spinning` configuration, as export_onnx.py timed it before. The
+bare baseline of the machine's own jitter: `fixed python work`, a pure-Python loop of fixed work
+(no threads, no ONNX) sized to the streaming step's mean: its p99 / mean is what this machine does
+to any half-millisecond of work.
 
 Prints one JSON line: per variant mean, p50, p99 (ms, medians over rounds) and p99 / mean; the
 window model's the same. A student at the cpu preset's shapes (small CNN, z = 256, T = 5, 64 x 32),
@@ -34,6 +43,40 @@ from common.cli import OneLineParser, positive  # noqa: E402
 from common.onnx_policy import ort_session  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
 from export_onnx import FrameEncoder, WindowHead, export, timing  # noqa: E402
+
+
+class FusedStep(torch.nn.Module):
+    """The streaming step as one graph: (1, C, H, V*W) newest frame, (1, T-1, V*D) cached embeddings,
+    (1, T, 2) goals -> action (1, 3), z (1, z), the newest frame's embedding (1, V*D)."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, frame, cached_embeddings, goals):
+        embedding = self.student.encode_frames(frame)  # (1, V*D)
+        action, z = self.student.head(torch.cat([cached_embeddings, embedding[:, None]], 1), goals)
+        return action, z, embedding
+
+
+def fixed_work(n: int) -> int:
+    """The bare baseline: a fixed amount of pure-Python arithmetic (one thread, no allocation to speak of)."""
+    total = 0
+    for i in range(n):
+        total += i * i
+    return total
+
+
+def iobound(session, feeds: dict):
+    """fn() running `session` on `feeds` bound once, outputs into buffers allocated once (IOBinding)."""
+    import onnxruntime as ort
+    binding = session.io_binding()
+    for name, array in feeds.items():
+        binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(array))
+    for out in session.get_outputs():
+        binding.bind_ortvalue_output(out.name, ort.OrtValue.ortvalue_from_shape_and_type(
+            [d if isinstance(d, int) else 1 for d in out.shape], np.float32))
+    return lambda: session.run_with_iobinding(binding)
 from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
 
 
@@ -64,7 +107,9 @@ def main():
         for form, module, inputs, names, outputs in (
                 ("window", model, (frames, goals), ["frames", "goals"], ["action", "z"]),
                 ("encoder", FrameEncoder(model), (frames[:, 0],), ["frame"], ["embedding"]),
-                ("head", WindowHead(model), (embeddings, goals), ["frame_embeddings", "goals"], ["action", "z"])):
+                ("head", WindowHead(model), (embeddings, goals), ["frame_embeddings", "goals"], ["action", "z"]),
+                ("fused", FusedStep(model), (frames[:, -1], embeddings[:, :-1], goals),
+                 ["frame", "cached_embeddings", "goals"], ["action", "z", "embedding"])):
             final = Path(tmp) / f"{form}.onnx"
             os.replace(export(module, inputs, names, outputs, final, 18), final)
             paths[form] = final
@@ -76,19 +121,32 @@ def main():
             encoder = ort_session(paths["encoder"], **encoder_kwargs)
             head = ort_session(paths["head"], **head_kwargs)
             calls[variant] = (lambda e=encoder, hd=head: (e.run(None, f_frame), hd.run(None, f_head)))
+        gc_on = {"head-1 gc-on"}
+        calls["head-1 gc-on"] = calls["head-1"]
+        f_fused = {"frame": frames[:, -1].numpy(), "cached_embeddings": embeddings[:, :-1].numpy(), "goals": goals.numpy()}
+        fused, fused_1 = ort_session(paths["fused"], args.threads), ort_session(paths["fused"], 1)
+        np.testing.assert_allclose(fused.run(["action"], f_fused)[0], calls["head-1"]()[1][0], atol=1e-5)  # one step, two forms
+        calls["fused"] = lambda: fused.run(None, f_fused)
+        calls["fused-1"] = lambda: fused_1.run(None, f_fused)
+        calls["fused iobind"] = iobound(ort_session(paths["fused"], 1), f_fused)
         window = ort_session(paths["window"], **variants["spinning"][0])
         calls["window model"] = lambda: window.run(None, f_window)
+        step_ms = timing(calls["head-1"], args.runs, warmup=200)["mean_ms"]
+        per_unit = timing(lambda: fixed_work(10_000), 200, warmup=20)["mean_ms"] / 10_000
+        work = max(int(step_ms / per_unit), 1)
+        calls["fixed python work"] = lambda: fixed_work(work)
         rounds = {name: [] for name in calls}
         for _ in range(args.rounds):  # interleaved, so that a noisy moment touches every variant
             for name, fn in calls.items():
-                rounds[name].append(timing(fn, args.runs, warmup=200))
+                rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
     result = {}
     for name, rs in rounds.items():
         med = {k: float(np.median([r[k] for r in rs])) for k in ("mean_ms", "p50_ms", "p99_ms")}
         result[name] = {**{k: round(v, 4) for k, v in med.items()}, "p99_over_mean": round(med["p99_ms"] / med["mean_ms"], 2)}
     window_mean = result["window model"]["mean_ms"]
-    for name in variants:
-        result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
+    for name in result:
+        if name not in ("window model", "fixed python work"):
+            result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
     print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
                       "rounds": args.rounds, "cpu_count": os.cpu_count(), "variants": result}))
 
