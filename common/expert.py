@@ -64,11 +64,10 @@ class SACActor(nn.Module):
 
 
 PATH_STATE_FIELDS = (
-    ("path_direction", 2),  # unit vector, robot frame, towards the point PATH_LOOKAHEAD_CELLS down the geodesic field
+    ("path_direction", 2),  # unit vector, robot frame, towards the planner's target: the way round the obstacles
     ("path_excess", 1),  # (geodesic - straight-line goal distance) / ARENA_SCALE: how far around obstacles the goal is
 )
 PATH_STATE_DIM = sum(size for _, size in PATH_STATE_FIELDS)
-PATH_LOOKAHEAD_CELLS = 10  # 0.5 m of path at the grid's 5 cm
 
 
 def state_layout_signature(path_state: bool = False) -> list:
@@ -134,6 +133,7 @@ class PlannerExpert:
         self.grids = [free_grid(layout, self.robot_radius + m) for m in self.MARGINS]
         self.centers = grid_centers()
         self._fields = {}
+        self._last_target = (None, None)
 
     def _distance_field(self, grid_index: int, goal_cell):
         """Cells-to-goal over free cells (inf where unreachable), by a vectorized wavefront."""
@@ -215,19 +215,13 @@ class PlannerExpert:
                     if 0 <= cell[0] + dx < field.shape[0] and 0 <= cell[1] + dy < field.shape[1]),
                    key=lambda c: field[c])
 
-    def path_point(self, xy, goal_xy, cells: int) -> np.ndarray:
-        """The world point `cells` steps down the distance field from xy's cell (fewer where the descent ends
-        at the goal's cell): where the shortest way around the obstacles leads."""
-        _, field, cell = self._plan(xy, goal_xy)
-        for _ in range(cells):
-            best = self._downhill(field, cell)
-            if field[best] >= field[cell]:
-                break
-            cell = best
-        return self._cell_xy(cell)
-
-    def act(self, state=None, pose=None, goal_xy=None) -> np.ndarray:
-        pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
+    def target(self, pose, goal_xy) -> np.ndarray:
+        """Where the controller heads (world xy): the goal when in line of sight, else the farthest point of the
+        shortest path within `lookahead` that is in line of sight (at least the first downhill cell). The last
+        answer is kept, so that asking again at the same pose and goal costs nothing."""
+        key = (pose[0], pose[1], goal_xy[0], goal_xy[1])
+        if self._last_target[0] == key:
+            return self._last_target[1]
         free, field, robot_cell = self._plan(pose[:2], goal_xy)
         target = goal_xy
         if not self._line_of_sight(free, pose[:2], goal_xy):
@@ -244,6 +238,12 @@ class PlannerExpert:
                                   or not self._line_of_sight(free, pose[:2], point)):
                     break
                 target = point
+        self._last_target = (key, target)
+        return target
+
+    def act(self, state=None, pose=None, goal_xy=None) -> np.ndarray:
+        pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
+        target = self.target(pose, goal_xy)
         local = to_robot_frame(pose, target - pose[:2])
         heading_error = float(np.arctan2(local[1], local[0]))
         near_goal = np.linalg.norm(goal_xy - pose[:2])
@@ -256,15 +256,12 @@ class PlannerExpert:
 
 def path_features(planner: PlannerExpert, pose, goal_xy) -> np.ndarray:
     """The map summarised for the SAC expert's state (PATH_STATE_FIELDS, (3,) float32): the unit vector in the
-    robot frame towards planner.path_point (0.5 m along the shortest way round the obstacles; towards the goal
-    once within that cell) and the geodesic distance's excess over the straight one / ARENA_SCALE (0 where the
-    margin-0.05 grid has no path; the grid's octagonal metric runs up to ~8% short on diagonals, so it can be
-    slightly negative). `planner` must be reset on the episode's layout."""
+    robot frame towards planner.target (the goal when in line of sight, else the farthest point of the shortest
+    way round the obstacles within 0.8 m that is in sight) and the geodesic distance's excess over the straight
+    one / ARENA_SCALE (0 where the margin-0.05 grid has no path; the grid's octagonal metric runs up to ~8% short
+    on diagonals, so it can be slightly negative). `planner` must be reset on the episode's layout."""
     pose, goal_xy = np.asarray(pose, float), np.asarray(goal_xy, float)
-    point = planner.path_point(pose[:2], goal_xy, PATH_LOOKAHEAD_CELLS)
-    if point_to_cell(point) == point_to_cell(goal_xy) or np.linalg.norm(point - pose[:2]) < 1e-6:
-        point = goal_xy
-    local = to_robot_frame(pose, point - pose[:2])
+    local = to_robot_frame(pose, planner.target(pose, goal_xy) - pose[:2])
     direction = local / max(float(np.linalg.norm(local)), 1e-9)
     straight = float(np.linalg.norm(goal_xy - pose[:2]))
     geodesic = planner.geodesic_distance(pose[:2], goal_xy)

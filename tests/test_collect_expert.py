@@ -172,6 +172,32 @@ def test_detour_ratio_is_one_in_the_open_and_bounded_below_by_geometry_behind_a_
     assert detour_ratio(wall, PlannerExpert()) > 0.92 * 3.6 / 2  # less the grid's slack
 
 
+def test_path_features_point_at_the_goal_in_the_open_and_round_a_wall_behind_it():
+    from common.env import ARENA_SCALE, to_robot_frame
+    from common.expert import path_features
+    from common.geometry import GoalMotion, Layout
+    open_arena = Layout(seed=0, density=0.0, cylinders=np.zeros((0, 4)), boxes=np.zeros((0, 6)),
+                        start=np.array([-1.0, -1.0, 0.0]), goal=GoalMotion(center=(1.2, 0.8)))
+    planner = PlannerExpert()
+    planner.reset(open_arena)
+    for yaw in (0.0, 1.0, -2.5):  # the robot frame turns with the robot
+        pose, goal = np.array([-1.0, -1.0, yaw]), np.array([1.2, 0.8])
+        f = path_features(planner, pose, goal)
+        bearing = to_robot_frame(pose, goal - pose[:2])
+        bearing /= np.linalg.norm(bearing)
+        np.testing.assert_allclose(f[:2], bearing, atol=1e-5)  # the goal in sight: the target is the goal
+        assert abs(f[2]) < 0.09 * np.hypot(2.2, 1.8) / ARENA_SCALE  # the grid's metric is within ~8% of Euclidean
+    # A wall x in [-0.1, 0.1], y in [-2, 1.2] from the arena's lower edge between start (-1, 0.6) and goal
+    # (1, 0.6): the only way is above y = 1.2, to the robot's left, and at least 2 hypot(1, 0.6) long.
+    wall = Layout(seed=0, density=0.0, cylinders=np.zeros((0, 4)), boxes=np.array([[0.0, -0.4, 0.1, 1.6, 0.0, 0.5]]),
+                  start=np.array([-1.0, 0.6, 0.0]), goal=GoalMotion(center=(1.0, 0.6)))
+    planner.reset(wall)
+    pose, goal = np.array([-1.0, 0.6, 0.0]), np.array([1.0, 0.6])  # facing the goal: x forward, y left (+y world)
+    f = path_features(planner, pose, goal)
+    assert f[1] > 0.5  # the way round is to the left (up), where the straight line points dead ahead (y = 0)
+    assert f[2] > (0.92 * 2 * np.hypot(1.0, 0.6) - 2.0) / ARENA_SCALE  # less the grid's slack
+
+
 def test_replay_buffer_keeps_the_newest_transitions():
     rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
     for k in range(7):
@@ -256,6 +282,32 @@ def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     curve = ckpt["learning_curve"]  # the cloned actor is validated before SAC's first update, then again at 600
     assert [row["updates"] == 0 for row in curve] == [True, False] and curve[0]["env_steps"] == 400
     assert isinstance(load_expert(tmp_path / "run" / "expert.pt"), SACActor)
+
+
+def test_path_state_expert_records_its_layout_and_acts_on_the_extended_state(tmp_path):
+    from common.env import STATE_DIM
+    from common.expert import PATH_STATE_DIM, SACExpert, make_expert, path_features
+    out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "eval", "--path-state",
+                    "--total-env-steps", "600", "--validation-interval", "600", "--eval-episodes", "2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "run" / "expert.pt", weights_only=True)
+    assert ckpt["model_args"]["state_dim"] == STATE_DIM + PATH_STATE_DIM and ckpt["args"]["path_state"]
+    assert ckpt["state_layout"][-2:] == [["path_direction", 2], ["path_excess", 1]]
+    assert json.loads((tmp_path / "run" / "expert_eval.json").read_text())["sac"]["all"]["episodes"] == 2
+    expert = make_expert("sac", tmp_path / "run" / "expert.pt")
+    assert isinstance(expert, SACExpert) and expert.path_state
+    env, reference = NavEnv(obs_mode="state"), PlannerExpert()  # a planner of its own computes the features
+    obs, info = env.reset(options={"layout_seed": 7, "goal_mode": "circle", "density": 0.15})
+    expert.reset(env.layout), reference.reset(env.layout)
+    for _ in range(5):
+        state = np.concatenate([obs, path_features(reference, info["pose"], info["goal"])])
+        with torch.no_grad():
+            expected = expert.actor.get_action(torch.as_tensor(state)[None])[2][0].numpy()
+        action = expert.act(obs, info["pose"], info["goal"])
+        np.testing.assert_allclose(action, expected, atol=1e-6)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
 
 
 def _episode_arrays(split_dir):
