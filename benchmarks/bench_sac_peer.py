@@ -1,7 +1,8 @@
 """Benchmark our SAC expert against a peer: Stable-Baselines3's SAC with its default settings, on the
 same NavEnv, the same shaped reward and curriculum (collect_expert.TrainingEnv), the same wall-clock
 budget, each keeping the actor that scored best on the same 60 validation layouts, then both
-evaluated on the same 200 held-out layouts (collect_expert.py's evaluation).
+evaluated on the same 200 held-out layouts (collect_expert.py's evaluation). SB3 sees the state of
+collect_expert.py's defaults (with path_features where --path-state is the default).
 
     pip install -r benchmarks/requirements-peer.txt     # SB3: a benchmark dependency only
     python benchmarks/bench_sac_peer.py [--minutes 15] [--ours "--demo-fraction 0.5 ..."]
@@ -29,6 +30,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import (Args, TrainingEnv, eval_episode_options, rollout, summarize)  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
+from common.expert import PlannerExpert, path_features  # noqa: E402
 from common.geometry import LAYOUT_SEED_SPLITS  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -37,15 +39,20 @@ HELD_OUT_BASE = LAYOUT_SEED_SPLITS["expert_eval"][0]
 
 
 class ModelExpert:
-    """An SB3 model as collect_expert's rollout drives an expert: deterministic actions."""
+    """An SB3 model as collect_expert's rollout drives an expert: deterministic actions, on the state
+    extended by path_features where the model was trained with path_state (as SACExpert does)."""
 
-    def __init__(self, model):
+    def __init__(self, model, path_state: bool = False):
         self.model = model
+        self.planner = PlannerExpert() if path_state else None
 
     def reset(self, layout):
-        pass
+        if self.planner is not None:
+            self.planner.reset(layout)
 
     def act(self, state, pose=None, goal_xy=None):
+        if self.planner is not None:
+            state = np.concatenate([state, path_features(self.planner, pose, goal_xy)])
         return self.model.predict(state, deterministic=True)[0]
 
 
@@ -71,7 +78,7 @@ def run_sb3(args: Args, minutes: float, validation_episodes: int, validation_ste
         def _on_step(self) -> bool:
             steps[0] = self.num_timesteps
             if self.num_timesteps % validation_steps == 0:
-                v = success(eval_env, ModelExpert(model), validation_episodes, VALIDATION_BASE)
+                v = success(eval_env, ModelExpert(model, args.path_state), validation_episodes, VALIDATION_BASE)
                 row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": self.num_timesteps,
                        "updates": int(model._n_updates), "val_success_static": v["goal_static"]["success_rate"],
                        "val_success_circle": v["goal_circle"]["success_rate"]}
@@ -85,7 +92,7 @@ def run_sb3(args: Args, minutes: float, validation_episodes: int, validation_ste
     trained_s = time.time() - started
     if best[1] is not None:
         model.policy.load_state_dict(best[1])
-    held_out = success(eval_env, ModelExpert(model), args.eval_episodes, HELD_OUT_BASE, args.seed)
+    held_out = success(eval_env, ModelExpert(model, args.path_state), args.eval_episodes, HELD_OUT_BASE, args.seed)
     return {"held_out": held_out, "env_steps": steps[0], "updates": int(model._n_updates),
             "train_minutes": round(trained_s / 60, 2), "curve": curve}
 
