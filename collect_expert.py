@@ -67,8 +67,9 @@ class Args:
     torch_threads: int = 2
     """torch intra-op threads for SAC updates (measured here: 2 threads take about 25% less time
     per update than 1 at width 128, batch 256)"""
-    # --- SAC (CleanRL's sac_continuous_action, adapted); the defaults are the measured recipe S4 (README: Stage 1):
-    # the planner's prefill cloned, then SAC with its demonstrations in every batch and its actions as a BC term ---
+    # --- SAC (CleanRL's sac_continuous_action, adapted); the defaults are the measured recipe S5 (README: Stage 1):
+    # the planner's prefill cloned, then SAC with its demonstrations in every batch and its actions as a BC term,
+    # on the state extended by the map's way round the obstacles ---
     total_env_steps: int = 160_000
     """environment transitions to collect"""
     time_budget_minutes: float = 15.0
@@ -118,7 +119,7 @@ class Args:
     """also label every online transition with the planner's action at its state (free here: the planner
     already runs for the geodesic reward), so the behaviour-cloning term covers the states the policy
     visits, DAgger's relabelling"""
-    path_state: bool = False
+    path_state: bool = True
     """extend the actor's and critics' state by the map's shortest way round the obstacles (common.expert.path_features:
     the robot-frame direction 0.5 m along the planner's geodesic path, and the geodesic's excess over the straight
     distance): privileged map knowledge, as the planner has; the checkpoint records it and SACExpert computes it"""

@@ -16,7 +16,7 @@ from collect_expert import (Args, CriticEnsemble, ReplayBuffer, SACLearner, Soft
                             soft_update)
 from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
-from common.env import NavEnv
+from common.env import STATE_DIM, NavEnv
 from common.world import to_omni
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -282,12 +282,16 @@ def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     curve = ckpt["learning_curve"]  # the cloned actor is validated before SAC's first update, then again at 600
     assert [row["updates"] == 0 for row in curve] == [True, False] and curve[0]["env_steps"] == 400
     assert isinstance(load_expert(tmp_path / "run" / "expert.pt"), SACActor)
+    out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "plain"), "--phases", "sac", "--no-path-state",
+                    "--total-env-steps", "500", "--validation-interval", "500")  # the world's state alone, as S1-S4
+    assert out.returncode == 0, out.stderr[-3000:]
+    plain = load_expert(tmp_path / "plain" / "expert.pt")
+    assert not plain.path_state and plain.encoder.net[0].in_features == STATE_DIM
 
 
 def test_path_state_expert_records_its_layout_and_acts_on_the_extended_state(tmp_path):
-    from common.env import STATE_DIM
     from common.expert import PATH_STATE_DIM, SACExpert, make_expert, path_features
-    out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "eval", "--path-state",
+    out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "eval",  # the default
                     "--total-env-steps", "600", "--validation-interval", "600", "--eval-episodes", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     ckpt = torch.load(tmp_path / "run" / "expert.pt", weights_only=True)
