@@ -1,7 +1,7 @@
 """Estimate the time of each stage at the paper preset's sizes from per-sample costs measured here,
 for a user planning a GPU run. An estimate, not a measurement of a GPU run: no GPU has run it.
 
-    python benchmarks/bench_paper_scale.py [--gpu-tflops 100 400] [--workers 16] [--episode-steps 45]
+    python benchmarks/bench_paper_scale.py [--gpu-tflops 30 100] [--workers 16] [--episode-steps 45]
 
 What is measured on this machine (one process, medians of --repeats):
   - the world's CPU work: one control step with the four cameras at 360 x 180 (TinyRenderer RGB and
@@ -14,10 +14,12 @@ What is measured on this machine (one process, medians of --repeats):
   - the bare baseline in the same run: a 2048 x 2048 fp32 matmul's FLOP/s on this CPU, against which each
     network step's achieved FLOP/s here is reported (its efficiency relative to a plain GEMM).
 The GPU-bound steps are then counted FLOPs / an assumed sustained rate (--gpu-tflops, a low and a high
-value: bf16 training of a ResNet-18 at batch 32-64 sustains a fraction of a GPU's dense peak; 100-400
-TFLOP/s spans about 10-40% of an H100's). The CPU-bound steps (rendering, SAC) are measured here and
-divided by --workers processes where the stage runs that many (assumed linear). Counts come from the
-paper presets of the stages and reproduce.py (which students, how many episodes).
+value; 30-100 TFLOP/s is about 3-10% of an H100's dense bf16 peak, the order that convolutional training
+at batch 32-64 with small images sustains: an assumption, to be replaced by a measured step). The
+training stages' reads are reported in bytes (the tuples they stream from disk) beside an assumed
+--read-gbps. The CPU-bound steps (rendering, SAC) are measured here and divided by --workers processes
+where the stage runs that many (assumed linear). Counts come from the paper presets of the stages and
+reproduce.py (which students, how many seeds, how many episodes).
 
 Prints one JSON line: the measured unit costs, and per stage the work, the CPU hours and the GPU hours
 (low, high) of the estimate.
@@ -81,12 +83,15 @@ def training_step(model, inputs):
 
 def main():
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
-    parser.add_argument("--gpu-tflops", type=positive(float), nargs=2, default=[100.0, 400.0],
+    parser.add_argument("--gpu-tflops", type=positive(float), nargs=2, default=[30.0, 100.0],
                         help="assumed sustained GPU training rate, low and high (TFLOP/s)")
     parser.add_argument("--workers", type=positive(int), default=16,
                         help="rendering / rollout processes on the GPU machine (the paper preset uses os.cpu_count())")
     parser.add_argument("--episode-steps", type=positive(float), default=45.0,
                         help="mean control steps of a closed-loop episode (the cpu reproduction's mean over 2,520)")
+    parser.add_argument("--read-gbps", type=positive(float), default=2.0,
+                        help="assumed sequential read rate of the dataset's disk (GB/s)")
+    parser.add_argument("--seeds", type=positive(int), default=3, help="training seeds of the reproduction")
     parser.add_argument("--repeats", type=positive(int), default=5, help="timed repetitions per unit (medians)")
     parser.add_argument("--threads", type=positive(int), default=2, help="torch threads here")
     opts = parser.parse_args()
@@ -145,6 +150,11 @@ def main():
     def cpu_hours(ms_total, parallel=1):
         return round(ms_total / parallel / 3.6e6, 2)
 
+    tuple_bytes = NUM_CAMERAS * w * h * (3 + 2)  # four RGB views (uint8) and four depth maps (uint16 mm)
+
+    def read_hours(total_bytes):
+        return round(total_bytes / (opts.read_gbps * 1e9) / 3600, 2)
+
     stages = {}
     sac_steps_in_budget = min(collect.total_env_steps, collect.time_budget_minutes * 60e3 /
                               (sac_env_ms + collect.updates_per_step * sac_update_ms))
@@ -158,7 +168,9 @@ def main():
     n_train = collect.train_tuples
     teacher_samples = teacher_args.epochs * n_train
     stages["teacher"] = {"work": f"{teacher_args.epochs} epochs x {n_train:,} samples",
-                         "gpu_hours": gpu_hours(teacher_samples * units["teacher_train"]["gflop_per_sample"])}
+                         "gpu_hours": gpu_hours(teacher_samples * units["teacher_train"]["gflop_per_sample"]),
+                         "read_tb": round(teacher_samples * tuple_bytes / 1e12, 2),
+                         "read_hours": read_hours(teacher_samples * tuple_bytes)}
     rounds, dagger_steps = student_args.dagger_rounds, student_args.dagger_steps
     student_samples = student_args.epochs * n_train + rounds * dagger_steps * student_args.batch_size
     rollout_steps = rounds * student_args.dagger_episodes * opts.episode_steps
@@ -170,6 +182,7 @@ def main():
         "work": f"{student_args.epochs} epochs x {n_train:,} + {rounds} DAgger rounds x {dagger_steps} steps x "
                 f"batch {student_args.batch_size}; {rollout_steps:,.0f} rollout steps rendered",
         "gpu_hours": gpu_hours(per_student), "cpu_hours": cpu_hours(rollout_steps * render_ms, student_args.workers),
+        "front_frames_in_memory_gb": round(n_train * w * h * 3 / 1e9, 1),
         "students": f"{first_seed} on the first seed, {other_seeds} on each further seed (reproduce.py)"}
     scenes = len(TRAIN_SCENES) + len(TEST_SCENES) + eval_args.held_out_appearances
     episodes = scenes * eval_args.episodes_per_scene
@@ -178,8 +191,19 @@ def main():
         "work": f"{episodes} episodes x {opts.episode_steps:.0f} steps",
         "cpu_hours": cpu_hours(eval_steps * render_ms, opts.workers),
         "gpu_hours": gpu_hours(eval_steps * units["student_step"]["gflop_per_sample"])}
+    students = first_seed + (opts.seeds - 1) * other_seeds
+    policies_evaluated = first_seed + 1 + (opts.seeds - 1) * other_seeds  # and the teacher on the first seed
+    total = {"gpu_hours": [round(opts.seeds * stages["teacher"]["gpu_hours"][i] + students * stages["students (each)"]
+                                 ["gpu_hours"][i] + policies_evaluated * stages["evaluate (each policy)"]["gpu_hours"][i], 2)
+                           for i in range(2)],
+             "cpu_hours_with_sac": round(sum(stages[k]["cpu_hours"] for k in ("collect: SAC (expert sac)", "collect: recording"))
+                                         + students * stages["students (each)"]["cpu_hours"]
+                                         + policies_evaluated * stages["evaluate (each policy)"]["cpu_hours"], 2),
+             "work": f"{opts.seeds} seeds: {opts.seeds} teachers, {students} students, {policies_evaluated} policies evaluated"}
+    stages["reproduce (total, serial)"] = total
     print(json.dumps({"benchmark": "paper_scale_estimate", "image": [w, h], "threads": opts.threads,
                       "cpu_count": os.cpu_count(), "gpu_tflops_assumed": opts.gpu_tflops, "workers": opts.workers,
+                      "read_gbps_assumed": opts.read_gbps, "tuple_mb": round(tuple_bytes / 1e6, 3),
                       "measured": {"render_4_views_ms": round(render_ms, 2), "sac_env_step_ms": round(sac_env_ms, 3),
                                    "sac_update_ms": round(sac_update_ms, 2), "gemm_gflops": round(gemm_gflops, 1),
                                    **units},

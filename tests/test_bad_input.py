@@ -148,6 +148,7 @@ CASES = [
     ("bench-export-runs-0", "benchmarks/bench_export.py", ["--runs", "0"], None, "--runs: 0"),
     ("bench-sac-peer-minutes-0", "benchmarks/bench_sac_peer.py", ["--minutes", "0"], None, "--minutes: 0"),
     ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
+    ("bench-paper-scale-workers-0", "benchmarks/bench_paper_scale.py", ["--workers", "0"], None, "--workers: 0"),
 ]
 
 
