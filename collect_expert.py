@@ -120,9 +120,10 @@ class Args:
     already runs for the geodesic reward), so the behaviour-cloning term covers the states the policy
     visits, DAgger's relabelling"""
     path_state: bool = True
-    """extend the actor's and critics' state by the map's shortest way round the obstacles (common.expert.path_features:
-    the robot-frame direction 0.5 m along the planner's geodesic path, and the geodesic's excess over the straight
-    distance): privileged map knowledge, as the planner has; the checkpoint records it and SACExpert computes it"""
+    """extend the actor's and critics' state by the map's way round the obstacles (common.expert.path_features: the
+    robot-frame direction to the planner's target, the goal when in sight, else the farthest point of its shortest
+    path within 0.8 m in sight; and the geodesic's excess over the straight distance): privileged map knowledge, as
+    the planner has; the checkpoint records it and SACExpert computes it wherever the expert acts"""
     alpha: float = 0.2
     """initial entropy coefficient"""
     autotune: bool = True
