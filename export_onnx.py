@@ -9,6 +9,9 @@ Writes: runs/NAME/export/<name>_window[_fp16].onnx   the whole policy: frames (1
                                                      goals (1, T, 2) -> action (1, 3), z (1, z_dim)
         export/<name>_encoder[_fp16].onnx  the streaming form's per-step part: frame (1, C, H, V*W) -> (1, V*D)
         export/<name>_head[_fp16].onnx     its LSTM + MLPs: frame_embeddings (1, T, V*D), goals (1, T, 2)
+        export/<name>_step[_fp16].onnx     both as one graph, what a robot runs per control step (one session):
+                                           frame, cached_embeddings (1, T-1, V*D), goals (1, T, 2) -> action,
+                                           z, embedding (the frame's, cached by the caller)
         export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goals (1, K, 2) -> action, z1
         export/latency.json, export/REPORT.md (parity and latency tables)
 Next:   python evaluate.py --run-dir runs/NAME --backend onnx   (the closed loop through ONNX Runtime)
@@ -105,6 +108,21 @@ class WindowHead(nn.Module):
 
     def forward(self, frame_embeddings, goals):  # (1, T, V*D), (1, T, 2) -> (1, 3), (1, z)
         return self.student.head(frame_embeddings, goals)
+
+
+class StreamingStep(nn.Module):
+    """The streaming form's control step as one graph (one ONNX Runtime session per step: two sessions one
+    after the other cost a longer tail, benchmarks/bench_export.py): the newest frame, the cached embeddings
+    of the T - 1 steps before and the last T goals -> action, z and the newest frame's embedding."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, frame, cached_embeddings, goals):  # (1, C, H, V*W), (1, T-1, V*D), (1, T, 2)
+        embedding = self.student.encode_frames(frame)  # (1, V*D)
+        action, z = self.student.head(torch.cat([cached_embeddings, embedding[:, None]], 1), goals)
+        return action, z, embedding  # (1, 3), (1, z), (1, V*D)
 
 
 class HalfPrecision(nn.Module):
@@ -276,15 +294,18 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
         embeddings = model.encode_frames(frames.reshape(n * t, *frames.shape[2:])).reshape(n, t, -1)  # (N, T, V*D)
     window_in, frame_in = (frames[:1], goals[:1]), (frames[:1, 0],)
     head_in = (embeddings[:1], goals[:1])
+    step_in = (frames[:1, -1], embeddings[:1, :-1], goals[:1])
     forms = {  # form: (module, example inputs, input names)
         "window": (model, window_in, ["frames", "goals"]),
         "encoder": (FrameEncoder(model), frame_in, ["frame"]),
         "head": (WindowHead(model), head_in, ["frame_embeddings", "goals"]),
+        "step": (StreamingStep(model), step_in, ["frame", "cached_embeddings", "goals"]),
     }
+    outputs_of = {"encoder": ["embedding"], "step": ["action", "z", "embedding"]}
     parity = {}
     with staged({}) as tmp:
         for form, (module, inputs, names) in forms.items():
-            outputs = ["embedding"] if form == "encoder" else ["action", "z"]
+            outputs = outputs_of.get(form, ["action", "z"])
             for precision in ("fp32", "fp16"):
                 final = out_dir / f"{name}_{form}{'' if precision == 'fp32' else '_fp16'}.onnx"
                 tmp[final] = export(module if precision == "fp32" else HalfPrecision(module), inputs, names, outputs,
@@ -303,11 +324,22 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             streamed = np.concatenate(streamed)
             parity[f"streaming_{precision}"] = check_parity(f"{name} streaming {precision}", streamed, torch_action, bound)
             parity[f"streaming_vs_window_{precision}"] = float(np.abs(streamed - window_action).max())
+            step, stepped = sessions[f"{name}_step{sfx}.onnx"], []  # the robot's loop: one step run per frame
+            for i in range(n):
+                cached = np.zeros((1, t - 1, embeddings.shape[2]), np.float32)  # only the embeddings matter until T
+                for k in range(t):
+                    action, embedding = step.run(["action", "embedding"], {
+                        "frame": frames[i, k:k + 1].numpy(), "cached_embeddings": cached, "goals": goals[i:i + 1].numpy()})
+                    cached = np.concatenate([cached, embedding[:, None]], 1)[:, 1:]
+                stepped.append(action)
+            stepped = np.concatenate(stepped)
+            parity[f"step_{precision}"] = check_parity(f"{name} step {precision}", stepped, torch_action, bound)
+            parity[f"step_vs_window_{precision}"] = float(np.abs(stepped - window_action).max())
 
     # Latency, batch 1: the window model, one streaming control step, and the encoder alone.
     f_window = {"frames": frames[:1].numpy(), "goals": goals[:1].numpy()}
     f_frame = {"frame": frames[:1, -1].numpy()}
-    f_head = {"frame_embeddings": embeddings[:1].numpy(), "goals": goals[:1].numpy()}
+    f_step = {"frame": frames[:1, -1].numpy(), "cached_embeddings": embeddings[:1, :-1].numpy(), "goals": goals[:1].numpy()}
     torch.set_num_threads(args.threads)
     with torch.no_grad():
         torch_forms = {"window": lambda: model(*window_in),
@@ -322,13 +354,12 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             if provider == "TensorrtExecutionProvider":  # TensorRT builds its engine, in FP16 for the FP16 file
                 options = [(provider, {"trt_fp16_enable": precision == "fp16"})]
             mk = lambda f, n: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", n, options or [provider])  # noqa: E731
-            # The streaming step's head runs on the caller's thread: two pooled sessions one after the other
-            # left the encoder's spinning threads competing with the head's, a p99 of 11x the median
+            # The streaming step is the one-session step file: two sessions one after the other (encoder, then
+            # head) left one's spinning pool threads competing with the other's, a longer tail
             # (benchmarks/bench_export.py measures each arrangement).
-            window, encoder, head = mk("window", args.threads), mk("encoder", args.threads), mk("head", 1)
+            window, encoder, step = mk("window", args.threads), mk("encoder", args.threads), mk("step", args.threads)
             forms_ort = {"window": (lambda: window.run(None, f_window), args.threads),
-                         "streaming step": (lambda: (encoder.run(None, f_frame), head.run(None, f_head)),
-                                            f"encoder {args.threads}, head 1"),
+                         "streaming step": (lambda: step.run(None, f_step), args.threads),
                          "encoder": (lambda: encoder.run(None, f_frame), args.threads)}
             for form, (fn, threads) in forms_ort.items():
                 latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",

@@ -24,8 +24,9 @@ git commit are written to run_dir/reproduce.json (a skipped stage keeps what it 
 so `pipeline_wall_s` is the whole pipeline's cost) and appended to the first seed's eval/REPORT.md.
 
 The expert: the reproduction uses the grid planner (`--expert planner`, 98-100% success on held-out
-layouts) rather than SAC, whose cpu-budget training reaches about 80% (README); SAC, the paper's
-expert, is one flag away (`--expert sac`, or `make reproduce EXPERT=sac`).
+layouts), the expert of every result in the README; SAC, the paper's expert (recipe S5: 99.7 / 100%
+on the held-out layouts over 3 seeds, after 15 minutes of training), is the paper-faithful variant,
+one flag away (`--expert sac`, or `make reproduce EXPERT=sac`).
 """
 from __future__ import annotations
 

@@ -42,21 +42,7 @@ from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.onnx_policy import ort_session  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
-from export_onnx import FrameEncoder, WindowHead, export, timing  # noqa: E402
-
-
-class FusedStep(torch.nn.Module):
-    """The streaming step as one graph: (1, C, H, V*W) newest frame, (1, T-1, V*D) cached embeddings,
-    (1, T, 2) goals -> action (1, 3), z (1, z), the newest frame's embedding (1, V*D)."""
-
-    def __init__(self, student):
-        super().__init__()
-        self.student = student
-
-    def forward(self, frame, cached_embeddings, goals):
-        embedding = self.student.encode_frames(frame)  # (1, V*D)
-        action, z = self.student.head(torch.cat([cached_embeddings, embedding[:, None]], 1), goals)
-        return action, z, embedding
+from export_onnx import FrameEncoder, StreamingStep, WindowHead, export, timing  # noqa: E402
 
 
 def fixed_work(n: int) -> int:
@@ -108,7 +94,7 @@ def main():
                 ("window", model, (frames, goals), ["frames", "goals"], ["action", "z"]),
                 ("encoder", FrameEncoder(model), (frames[:, 0],), ["frame"], ["embedding"]),
                 ("head", WindowHead(model), (embeddings, goals), ["frame_embeddings", "goals"], ["action", "z"]),
-                ("fused", FusedStep(model), (frames[:, -1], embeddings[:, :-1], goals),
+                ("fused", StreamingStep(model), (frames[:, -1], embeddings[:, :-1], goals),
                  ["frame", "cached_embeddings", "goals"], ["action", "z", "embedding"])):
             final = Path(tmp) / f"{form}.onnx"
             os.replace(export(module, inputs, names, outputs, final, 18), final)

@@ -1,9 +1,11 @@
 """Exported policies driven through ONNX Runtime, as a robot would run them (export_onnx.py writes
 the files; evaluate.py --backend onnx and the export's closed-loop check drive them).
 
-The student runs in its streaming form: per control step one pass of `<name>_encoder[_fp16].onnx`
-on the newest preprocessed frame (1, C, H, V*W) -> (1, V*D), then `<name>_head[_fp16].onnx` on the
-cached embeddings and goals of the last T steps (1, T, V*D), (1, T, 2) -> action (1, 3), z2. The
+The student runs in its streaming form, one session run per control step: `<name>_step[_fp16].onnx`
+takes the newest preprocessed frame (1, C, H, V*W), the cached embeddings of the T - 1 steps before
+(1, T-1, V*D) and the last T goals (1, T, 2) -> action (1, 3), z2 and the frame's embedding (1, V*D),
+which the caller caches for the next steps (an episode's first step runs it twice: once for the
+embedding that pads the window). The
 teacher is one model, `teacher[_fp16].onnx`: omni depth (1, 1, H, 4W), its last K goals (1, K, 2) ->
 action, z1, driven by `common.teacher.TeacherStream`, which keeps the goal history.
 Inputs and outputs are float32 in every precision; preprocessing is `common.student` /
@@ -42,20 +44,24 @@ def suffix(precision: str) -> str:
 
 class OnnxStudentPolicy(StreamingWindow):
     """The exported streaming student, same interface as common.student.WindowPolicy:
-    reset(); act(rgb, depth, goal_local) -> (3,)."""
+    reset(); act(rgb, depth, goal_local) -> (3,). One session, the step file."""
 
     def __init__(self, export_dir, name: str, modality: str, view: str, window: int, max_depth: float,
                  precision: str = "fp32", threads: int = 1):
-        export_dir = Path(export_dir)
-        self.encoder_session = ort_session(export_dir / f"{name}_encoder{suffix(precision)}.onnx", threads)
-        self.head_session = ort_session(export_dir / f"{name}_head{suffix(precision)}.onnx", threads)
+        self.session = ort_session(Path(export_dir) / f"{name}_step{suffix(precision)}.onnx", threads)
+        shapes = {i.name: i.shape for i in self.session.get_inputs()}
+        self.embedding_dim = shapes["cached_embeddings"][2]
         super().__init__(modality, view, window, max_depth)
 
-    def encode(self, frame: np.ndarray) -> np.ndarray:
-        return self.encoder_session.run(None, {"frame": frame})[0]  # (1, V*D)
+    def step(self, frame: np.ndarray, cached: list, goals: np.ndarray):
+        cached = np.stack(cached, 1) if cached else np.zeros((1, 0, self.embedding_dim), np.float32)
+        action, embedding = self.session.run(["action", "embedding"], {"frame": frame, "cached_embeddings": cached,
+                                                                       "goals": goals})
+        return action, embedding
 
-    def head(self, frame_embeddings: np.ndarray, goals: np.ndarray) -> np.ndarray:
-        return self.head_session.run(["action"], {"frame_embeddings": frame_embeddings, "goals": goals})[0]
+    def encode(self, frame: np.ndarray) -> np.ndarray:  # an episode's first step: the embedding that pads the window
+        padding = [np.zeros((1, self.embedding_dim), np.float32)] * (self.window - 1)
+        return self.step(frame, padding, np.zeros((1, self.window, 2), np.float32))[1]
 
 
 class OnnxTeacherPolicy(TeacherStream):

@@ -149,10 +149,10 @@ def dataset_windows(data, picks, modality: str, view: str, window: int, max_dept
 
 class StreamingWindow:
     """Drives a student as on a robot: one encoder pass per control step on the newest frame, the
-    embeddings and goals of the last T steps cached, padded at the episode start by repeating the
-    first step (as the dataset's windows are). In eval mode this equals running the whole window.
-    Subclasses supply `encode` (1, C, H, V*W) -> (1, V*D) and `head` (1, T, V*D), (1, T, 2) -> (1, 3),
-    as float32 numpy arrays.
+    embeddings of the last T - 1 steps and the goals of the last T cached, padded at the episode
+    start by repeating the first step (as the dataset's windows are). In eval mode this equals
+    running the whole window. Subclasses supply `encode` (1, C, H, V*W) -> (1, V*D), and either
+    `head` (1, T, V*D), (1, T, 2) -> (1, 3) or a whole `step`, as float32 numpy arrays.
 
         policy.reset(); action = policy.act(rgb (4, H, W, 3) uint8, depth (4, H, W) m, goal_local (2,) m)
     """
@@ -164,14 +164,22 @@ class StreamingWindow:
     def reset(self) -> None:
         self.embeddings, self.goals = [], []
 
+    def step(self, frame: np.ndarray, cached: list, goals: np.ndarray):
+        """One control step: the newest frame (1, C, H, V*W), the T - 1 cached embeddings [(1, V*D)] and the
+        last T goals (1, T, 2) -> action (1, 3), the frame's embedding (1, V*D)."""
+        embedding = self.encode(frame)
+        return self.head(np.stack(cached + [embedding], 1), goals), embedding
+
     def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
         views = select_views(rgb if self.modality == "rgb" else depth, self.modality, self.view)  # (V, H, W[, 3])
         frame = preprocess_frames(views[None, None], self.modality, self.max_depth)[:, 0].numpy()  # (1, C, H, V*W)
-        embedding, goal = self.encode(frame), preprocess_goal(goal_local).numpy()  # (1, V*D), (1, 2)
-        if not self.embeddings:
-            self.embeddings, self.goals = [embedding] * self.window, [goal] * self.window
-        self.embeddings, self.goals = self.embeddings[1:] + [embedding], self.goals[1:] + [goal]
-        action = self.head(np.stack(self.embeddings, 1), np.stack(self.goals, 1))  # (1, 3)
+        goal = preprocess_goal(goal_local).numpy()  # (1, 2)
+        if not self.goals:  # the episode's first step pads the window with itself
+            self.embeddings = [self.encode(frame)] * (self.window - 1) if self.window > 1 else []
+            self.goals = [goal] * self.window
+        self.goals = self.goals[1:] + [goal]
+        action, embedding = self.step(frame, self.embeddings, np.stack(self.goals, 1))
+        self.embeddings = (self.embeddings + [embedding])[1:] if self.window > 1 else []
         return action[0].astype(np.float32)
 
 

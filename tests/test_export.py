@@ -44,7 +44,8 @@ def run_dir(tmp_path_factory):
 
 def test_files_pass_the_checker_with_named_inputs(run_dir):
     expected = {f"{NAME}_{form}{p}.onnx": names for form, names in
-                (("window", ["frames", "goals"]), ("encoder", ["frame"]), ("head", ["frame_embeddings", "goals"]))
+                (("window", ["frames", "goals"]), ("encoder", ["frame"]), ("head", ["frame_embeddings", "goals"]),
+                 ("step", ["frame", "cached_embeddings", "goals"]))
                 for p in ("", "_fp16")}
     expected.update({f"teacher{p}.onnx": ["omni_depth", "goals"] for p in ("", "_fp16")})
     for file, inputs in expected.items():
@@ -84,6 +85,7 @@ def test_parity_against_torch_on_real_samples(run_dir):
     parity = report["policies"][NAME]["parity"]
     assert parity["window_fp32"]["max_abs_diff"] <= 1e-4 and parity["window_fp16"]["max_abs_diff"] <= 1e-2
     assert parity["streaming_vs_window_fp32"] <= 1e-5  # the streaming form equals the window model
+    assert parity["step_fp32"]["max_abs_diff"] <= 1e-4 and parity["step_vs_window_fp32"] <= 1e-5  # so does the step file
     rows = {(r["policy"], r["form"], r["backend"], r["precision"]) for r in report["latency"]}
     for form in ("window", "streaming step", "encoder"):
         for backend, precision in (("torch eager", "fp32"), ("onnxruntime CPUExecutionProvider", "fp32"),
@@ -94,6 +96,8 @@ def test_parity_against_torch_on_real_samples(run_dir):
 
 
 def test_onnx_closed_loop_takes_the_torch_actions(run_dir):
+    """The step file driven as on a robot (one session run per step, the embeddings cached, the episode's
+    first step padding the window) against the torch student's streaming form."""
     model, _ = load_student(run_dir / f"{NAME}.pt")
     torch_policy = WindowPolicy(model, 6.0)
     onnx_policy = OnnxStudentPolicy(run_dir / "export", NAME, "rgb", "single", model.window, 6.0)
