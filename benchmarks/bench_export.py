@@ -15,8 +15,9 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
   single        both sessions on the caller's thread (1 intra-op thread, no pool)
   head-1 gc-on  `head-1` with Python's garbage collector left on while timing (timing() turns it off, as
                 timeit does: a collection inside a timed run is the benchmark's own allocation, not the model's)
-  fused         one session for the whole step: a graph of encoder + head (the newest frame, the T - 1
-                cached embeddings and the goals -> action, z and the new embedding), --threads threads
+  fused         one session for the whole step: a graph of encoder + head (export_onnx.StreamingStep, the
+                export's step file: the newest frame, the T - 1 cached embeddings and the goals -> action,
+                z and the new embedding), --threads threads
   fused-1       the same graph on the caller's thread alone
   fused iobind  `fused-1` with its inputs and outputs bound once (IOBinding: no allocation per run)
 The window model runs with the `spinning` configuration, as export_onnx.py timed it before. The
