@@ -20,6 +20,9 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
                 z and the new embedding), --threads threads
   fused-1       the same graph on the caller's thread alone
   fused iobind  `fused-1` with its inputs and outputs bound once (IOBinding: no allocation per run)
+  fused pinned  `fused` with each thread on a core of its own: the caller's thread on the first CPU this
+                process may use (os.sched_setaffinity, while it is timed), the pool's thread on the second
+                (ONNX Runtime's session.intra_op_thread_affinities), so the scheduler never moves either
 The window model runs with the `spinning` configuration, as export_onnx.py timed it before. The
 bare baseline of the machine's own jitter: `fixed python work`, a pure-Python loop of fixed work
 (no threads, no ONNX) sized to the streaming step's mean: its p99 / mean is what this machine does
@@ -116,6 +119,11 @@ def main():
         calls["fused"] = lambda: fused.run(None, f_fused)
         calls["fused-1"] = lambda: fused_1.run(None, f_fused)
         calls["fused iobind"] = iobound(ort_session(paths["fused"], 1), f_fused)
+        allowed = sorted(os.sched_getaffinity(0))
+        pinned = {}  # variant -> the CPU the caller's thread is pinned to while it is timed
+        if args.threads == 2 and len(allowed) >= 2:
+            fused_pinned = ort_session(paths["fused"], 2, pool_cpus=str(allowed[1] + 1))  # 1-based
+            calls["fused pinned"], pinned["fused pinned"] = (lambda: fused_pinned.run(None, f_fused)), allowed[0]
         window = ort_session(paths["window"], **variants["spinning"][0])
         calls["window model"] = lambda: window.run(None, f_window)
         step_ms = timing(calls["head-1"], args.runs, warmup=200)["mean_ms"]
@@ -125,7 +133,12 @@ def main():
         rounds = {name: [] for name in calls}
         for _ in range(args.rounds):  # interleaved, so that a noisy moment touches every variant
             for name, fn in calls.items():
-                rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
+                if name in pinned:
+                    os.sched_setaffinity(0, {pinned[name]})  # this thread only (Linux: 0 = the caller)
+                try:
+                    rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
+                finally:
+                    os.sched_setaffinity(0, allowed)
     result = {}
     for name, rs in rounds.items():
         med = {k: float(np.median([r[k] for r in rs])) for k in ("mean_ms", "p50_ms", "p99_ms")}
@@ -135,6 +148,7 @@ def main():
         if name not in ("window model", "fixed python work"):
             result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
     print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
+                      "pinned_cpus": {name: [cpu, allowed[1]] for name, cpu in pinned.items()},
                       "rounds": args.rounds, "cpu_count": os.cpu_count(), "variants": result}))
 
 

@@ -21,10 +21,12 @@ from common.student import StreamingWindow
 from common.teacher import TeacherStream
 
 
-def ort_session(path, threads: int = 1, providers=None, spinning: bool = True):
+def ort_session(path, threads: int = 1, providers=None, spinning: bool = True, pool_cpus: str = ""):
     """An ONNX Runtime session with `threads` intra-op threads (1: the caller's thread alone, no pool);
     spinning=False makes the pool's threads sleep as soon as a run ends instead of spinning for more
-    work (ONNX Runtime's default), which matters when two sessions run one after the other."""
+    work (ONNX Runtime's default), which matters when two sessions run one after the other.
+    pool_cpus pins the pool's threads (threads - 1 of them; the caller's thread is the caller's to pin):
+    ONNX Runtime's session.intra_op_thread_affinities, e.g. "2" = the second logical CPU (1-based)."""
     import onnxruntime as ort
     path = Path(path)
     if not path.is_file():
@@ -33,6 +35,8 @@ def ort_session(path, threads: int = 1, providers=None, spinning: bool = True):
     options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
     if not spinning:
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    if pool_cpus:
+        options.add_session_config_entry("session.intra_op_thread_affinities", pool_cpus)
     return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
 
 

@@ -2,6 +2,7 @@
 the streaming form equals the window model, the ONNX closed loop takes torch's actions, and a failed
 export leaves no .onnx behind."""
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -69,6 +70,12 @@ def test_parity_against_torch_on_real_samples(run_dir):
         actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
                                                            "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
         assert np.abs(actions - reference).max() <= bound, file
+    allowed = sorted(os.sched_getaffinity(0))
+    if len(allowed) >= 2:  # a pool thread pinned to a CPU of its own (bench_export's `fused pinned`) computes the same
+        pinned = ort_session(run_dir / "export" / f"{NAME}_window.onnx", 2, pool_cpus=str(allowed[1] + 1))
+        actions = np.concatenate([pinned.run(["action"], {"frames": frames[i:i + 1].numpy(),
+                                                          "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
+        assert np.abs(actions - reference).max() <= 1e-4
     teacher = load_teacher(run_dir / "teacher.pt")
     for precision, bound in (("fp32", 1e-4), ("fp16", 1e-2)):
         onnx_teacher = OnnxTeacherPolicy(run_dir / "export", 6.0, teacher.goal_history, precision)
