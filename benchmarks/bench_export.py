@@ -119,7 +119,7 @@ def main():
         calls["fused"] = lambda: fused.run(None, f_fused)
         calls["fused-1"] = lambda: fused_1.run(None, f_fused)
         calls["fused iobind"] = iobound(ort_session(paths["fused"], 1), f_fused)
-        allowed = sorted(os.sched_getaffinity(0))
+        allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []  # Linux only
         pinned = {}  # variant -> the CPU the caller's thread is pinned to while it is timed
         if args.threads == 2 and len(allowed) >= 2:
             fused_pinned = ort_session(paths["fused"], 2, pool_cpus=str(allowed[1] + 1))  # 1-based
@@ -138,7 +138,8 @@ def main():
                 try:
                     rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
                 finally:
-                    os.sched_setaffinity(0, allowed)
+                    if name in pinned:
+                        os.sched_setaffinity(0, allowed)
     result = {}
     for name, rs in rounds.items():
         med = {k: float(np.median([r[k] for r in rs])) for k in ("mean_ms", "p50_ms", "p99_ms")}

@@ -70,7 +70,7 @@ def test_parity_against_torch_on_real_samples(run_dir):
         actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
                                                            "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
         assert np.abs(actions - reference).max() <= bound, file
-    allowed = sorted(os.sched_getaffinity(0))
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []  # Linux only
     if len(allowed) >= 2:  # a pool thread pinned to a CPU of its own (bench_export's `fused pinned`) computes the same
         pinned = ort_session(run_dir / "export" / f"{NAME}_window.onnx", 2, pool_cpus=str(allowed[1] + 1))
         actions = np.concatenate([pinned.run(["action"], {"frames": frames[i:i + 1].numpy(),
