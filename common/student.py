@@ -179,7 +179,7 @@ class StreamingWindow:
             self.goals = [goal] * self.window
         self.goals = self.goals[1:] + [goal]
         action, embedding = self.step(frame, self.embeddings, np.stack(self.goals, 1))
-        self.embeddings = (self.embeddings + [embedding])[1:] if self.window > 1 else []
+        self.embeddings = (self.embeddings + [embedding])[1:]  # the last T - 1 ([] when T = 1)
         return action[0].astype(np.float32)
 
 

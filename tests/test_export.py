@@ -65,17 +65,15 @@ def test_parity_against_torch_on_real_samples(run_dir):
     frames, goals = student_samples(test, model, 12, 6.0)
     with torch.no_grad():
         reference = model(frames, goals)[0].numpy()
-    for file, bound in ((f"{NAME}_window.onnx", 1e-4), (f"{NAME}_window_fp16.onnx", 1e-2)):
-        session = ort_session(run_dir / "export" / file)
-        actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
-                                                           "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
-        assert np.abs(actions - reference).max() <= bound, file
+    checks = [(file, bound, {}) for file, bound in ((f"{NAME}_window.onnx", 1e-4), (f"{NAME}_window_fp16.onnx", 1e-2))]
     allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []  # Linux only
     if len(allowed) >= 2:  # a pool thread pinned to a CPU of its own (bench_export's `fused pinned`) computes the same
-        pinned = ort_session(run_dir / "export" / f"{NAME}_window.onnx", 2, pool_cpus=str(allowed[1] + 1))
-        actions = np.concatenate([pinned.run(["action"], {"frames": frames[i:i + 1].numpy(),
-                                                          "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
-        assert np.abs(actions - reference).max() <= 1e-4
+        checks.append((f"{NAME}_window.onnx", 1e-4, {"threads": 2, "pool_cpus": str(allowed[1] + 1)}))
+    for file, bound, options in checks:
+        session = ort_session(run_dir / "export" / file, **options)
+        actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
+                                                           "goals": goals[i:i + 1].numpy()})[0] for i in range(12)])
+        assert np.abs(actions - reference).max() <= bound, (file, options)
     teacher = load_teacher(run_dir / "teacher.pt")
     for precision, bound in (("fp32", 1e-4), ("fp16", 1e-2)):
         onnx_teacher = OnnxTeacherPolicy(run_dir / "export", 6.0, teacher.goal_history, precision)
