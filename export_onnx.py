@@ -186,11 +186,17 @@ def staged(files: dict):
         os.replace(tmp, final)
 
 
-def timing(fn, runs: int, warmup: int, gc_off: bool = True) -> dict:
+def timing(fn, runs: int, warmup: int, gc_off: bool = True, period_s: float = 0.0) -> dict:
     """fn()'s latency over `runs` calls after `warmup`; Python's garbage collector is off while timing (as
-    timeit does), so that a collection of the caller's garbage is not charged to the model."""
+    timeit does), so that a collection of the caller's garbage is not charged to the model. period_s > 0
+    paces the calls as a control loop does: after each call, sleep to the end of its period (0: back to back)."""
+    def pace(t0: float) -> None:
+        if period_s > 0:
+            time.sleep(max(0.0, t0 + period_s - time.perf_counter()))
     for _ in range(warmup):
+        t0 = time.perf_counter()
         fn()
+        pace(t0)
     times = np.empty(runs)
     was_on = gc.isenabled()
     if gc_off:
@@ -200,6 +206,7 @@ def timing(fn, runs: int, warmup: int, gc_off: bool = True) -> dict:
             t0 = time.perf_counter()
             fn()
             times[i] = time.perf_counter() - t0
+            pace(t0)
     finally:
         if was_on:
             gc.enable()

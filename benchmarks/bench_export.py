@@ -1,7 +1,7 @@
 """Benchmark the exported student's streaming control step through ONNX Runtime, by how its two
 sessions use threads, against the window model (the bare baseline) in the same run.
 
-    python benchmarks/bench_export.py [--runs 2000] [--rounds 3] [--threads 2]
+    python benchmarks/bench_export.py [--runs 2000] [--rounds 3] [--threads 2] [--paced-runs 1000] [--period-ms 10]
 
 The streaming step is two session runs: the frame encoder on the newest frame, then the LSTM head
 on the cached embeddings. Each ONNX Runtime session owns an intra-op thread pool whose threads
@@ -23,10 +23,15 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
   fused pinned  `fused` with each thread on a core of its own: the caller's thread on the first CPU this
                 process may use (os.sched_setaffinity, while it is timed), the pool's thread on the second
                 (ONNX Runtime's session.intra_op_thread_affinities), so the scheduler never moves either
+  fused no-spin `fused` with its pool thread sleeping as soon as a run ends
+  ... paced     the same, called as a control loop calls it: each call followed by a sleep to the end of a
+                --period-ms period (back to back, a pool thread is always spinning when the next call comes; at a
+                control rate it has gone to sleep, and the step may pay its wake-up): fused, fused-1, fused iobind,
+                fused no-spin, the window model and the fixed python work, --paced-runs calls each
 The window model runs with the `spinning` configuration, as export_onnx.py timed it before. The
 bare baseline of the machine's own jitter: `fixed python work`, a pure-Python loop of fixed work
 (no threads, no ONNX) sized to the streaming step's mean: its p99 / mean is what this machine does
-to any half-millisecond of work.
+to any half-millisecond of work; `fixed python work @ fused` the same sized to the fused step's mean.
 
 Prints one JSON line: per variant mean, p50, p99 (ms, medians over rounds) and p99 / mean; the
 window model's the same. A student at the cpu preset's shapes (small CNN, z = 256, T = 5, 64 x 32),
@@ -82,6 +87,9 @@ def main():
     parser.add_argument("--runs", type=positive(int), default=2000, help="timed calls per variant and round")
     parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (medians reported)")
     parser.add_argument("--threads", type=positive(int), default=2, help="intra-op threads of a pooled session")
+    parser.add_argument("--paced-runs", type=positive(int), default=1000, help="timed calls per paced variant and round")
+    parser.add_argument("--period-ms", type=positive(float), default=10.0,
+                        help="a paced variant's control period (each call, then a sleep to its end)")
     args = parser.parse_args()
     cpu = {**{f: getattr(StudentArgs, f) for f in ("encoder", "goal_dim", "hidden", "window")},
            **{k: v for k, v in STUDENT_PRESETS["cpu"].items() if k == "z_dim"}}
@@ -119,6 +127,8 @@ def main():
         calls["fused"] = lambda: fused.run(None, f_fused)
         calls["fused-1"] = lambda: fused_1.run(None, f_fused)
         calls["fused iobind"] = iobound(ort_session(paths["fused"], 1), f_fused)
+        fused_quiet = ort_session(paths["fused"], args.threads, spinning=False)
+        calls["fused no-spin"] = lambda: fused_quiet.run(None, f_fused)
         allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []  # Linux only
         pinned = {}  # variant -> the CPU the caller's thread is pinned to while it is timed
         if args.threads == 2 and len(allowed) >= 2:
@@ -126,17 +136,23 @@ def main():
             calls["fused pinned"], pinned["fused pinned"] = (lambda: fused_pinned.run(None, f_fused)), allowed[0]
         window = ort_session(paths["window"], **variants["spinning"][0])
         calls["window model"] = lambda: window.run(None, f_window)
-        step_ms = timing(calls["head-1"], args.runs, warmup=200)["mean_ms"]
         per_unit = timing(lambda: fixed_work(10_000), 200, warmup=20)["mean_ms"] / 10_000
-        work = max(int(step_ms / per_unit), 1)
-        calls["fixed python work"] = lambda: fixed_work(work)
+        for baseline, sized_to in (("fixed python work", "head-1"), ("fixed python work @ fused", "fused")):
+            work = max(int(timing(calls[sized_to], args.runs, warmup=200)["mean_ms"] / per_unit), 1)
+            calls[baseline] = lambda n=work: fixed_work(n)
+        paced = [f"{name} paced" for name in ("fused", "fused-1", "fused iobind", "fused no-spin", "window model",
+                                              "fixed python work")]
+        calls.update({name: calls[name.removesuffix(" paced")] for name in paced})
         rounds = {name: [] for name in calls}
         for _ in range(args.rounds):  # interleaved, so that a noisy moment touches every variant
             for name, fn in calls.items():
                 if name in pinned:
                     os.sched_setaffinity(0, {pinned[name]})  # this thread only (Linux: 0 = the caller)
                 try:
-                    rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
+                    if name in paced:
+                        rounds[name].append(timing(fn, args.paced_runs, warmup=20, period_s=args.period_ms / 1000))
+                    else:
+                        rounds[name].append(timing(fn, args.runs, warmup=200, gc_off=name not in gc_on))
                 finally:
                     if name in pinned:
                         os.sched_setaffinity(0, allowed)
@@ -146,11 +162,11 @@ def main():
         result[name] = {**{k: round(v, 4) for k, v in med.items()}, "p99_over_mean": round(med["p99_ms"] / med["mean_ms"], 2)}
     window_mean = result["window model"]["mean_ms"]
     for name in result:
-        if name not in ("window model", "fixed python work"):
+        if not name.startswith(("window model", "fixed python work")):
             result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
     print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
                       "pinned_cpus": {name: [cpu, allowed[1]] for name, cpu in pinned.items()},
-                      "rounds": args.rounds, "cpu_count": os.cpu_count(), "variants": result}))
+                      "rounds": args.rounds, "paced_runs": args.paced_runs, "period_ms": args.period_ms, "cpu_count": os.cpu_count(), "variants": result}))
 
 
 if __name__ == "__main__":

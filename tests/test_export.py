@@ -144,3 +144,20 @@ def test_trtexec_traces_give_the_same_statistics_as_our_timing(tmp_path, monkeyp
     onnx_file = tmp_path / "model.onnx"
     assert trtexec_fp16(onnx_file, 10) is None and not list(tmp_path.iterdir())
     assert "no trtexec on PATH" in tensorrt_note()
+
+
+def test_paced_timing_spaces_the_calls_and_times_only_the_call():
+    import time
+    from export_onnx import timing
+    starts = []
+
+    def call():  # 2 ms of work, its start time recorded
+        starts.append(time.perf_counter())
+        time.sleep(0.002)
+    stats = timing(call, runs=8, warmup=2, period_s=0.02)
+    gaps = np.diff(starts)  # a control loop's period between the starts of consecutive calls
+    assert len(starts) == 10 and gaps.min() >= 0.02 - 1e-4, gaps
+    assert 2.0 <= stats["mean_ms"] < 10.0, stats  # the call's time, not the period's sleep
+    starts.clear()
+    timing(call, runs=8, warmup=2)  # back to back: the next call starts as soon as one ends
+    assert np.diff(starts).min() < 0.02
