@@ -83,6 +83,10 @@ class Args:
     """untimed runs before the latency measurement"""
     threads: int = 2
     """intra-op threads for torch and ONNX Runtime (recorded)"""
+    paced_period_ms: float = 10.0
+    """the ONNX streaming step is also timed paced, as a control loop calls it: each call, then a sleep to
+    the end of this period (longer than a pool thread spins, so the same as the robot's 100 ms as far as
+    the pool is concerned; README, 'a fourth look'); 0: no paced rows"""
 
 
 PRESETS = {"smoke": dict(parity_samples=8, latency_runs=30, warmup_runs=5), "cpu": dict(), "paper": dict()}
@@ -365,13 +369,18 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             # head) left one's spinning pool threads competing with the other's, a longer tail
             # (benchmarks/bench_export.py measures each arrangement).
             window, encoder, step = mk("window", args.threads), mk("encoder", args.threads), mk("step", args.threads)
-            forms_ort = {"window": (lambda: window.run(None, f_window), args.threads),
-                         "streaming step": (lambda: step.run(None, f_step), args.threads),
-                         "encoder": (lambda: encoder.run(None, f_frame), args.threads)}
-            for form, (fn, threads) in forms_ort.items():
+            # Back to back a pool thread is always spinning when the next call comes; at a control rate it has
+            # gone to sleep and the step pays its wake-up and cold caches: the paced row is what a robot pays.
+            paced = f"streaming step, paced {args.paced_period_ms:g} ms"
+            forms_ort = {"window": (lambda: window.run(None, f_window), 0.0),
+                         "streaming step": (lambda: step.run(None, f_step), 0.0),
+                         **({paced: (lambda: step.run(None, f_step), args.paced_period_ms / 1000)}
+                            if args.paced_period_ms > 0 else {}),
+                         "encoder": (lambda: encoder.run(None, f_frame), 0.0)}
+            for form, (fn, period_s) in forms_ort.items():
                 latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
-                                     "precision": precision, "threads": threads,
-                                     **timing(fn, args.latency_runs, args.warmup_runs)})
+                                     "precision": precision, "threads": args.threads,
+                                     **timing(fn, args.latency_runs, args.warmup_runs, period_s=period_s)})
     for form in ("window", "encoder"):
         trt_rows(latency_rows, name, form, out_dir / f"{name}_{form}_fp16.onnx", args.latency_runs)
     return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
@@ -452,7 +461,9 @@ def write_report(results: dict, path: Path) -> str:
         lines.append(f"| {r['policy']} | {r['form']} | {r['backend']} | {r['precision']} | "
                      f"{r['mean_ms']:.2f} ({r['p99_ms']:.2f}) | {r['p50_ms']:.2f} |")
     lines += ["", "The paper's encoder times (Jetson, TensorRT FP16) are 16.85 (26.61) ms for Ours-Rnet18 and "
-              "16.51 (26.64) ms for the RGB ResNet-18; 'streaming step' is what a robot pays per control step here."]
+              "16.51 (26.64) ms for the RGB ResNet-18; 'streaming step' is one control step timed back to back, "
+              "'streaming step, paced' the same called once per period as a control loop calls it (each call "
+              "after an idle gap): what a robot pays per control step here."]
     text = "\n".join(lines) + "\n"
     atomic_write_bytes(path, text.encode())
     return text
@@ -467,6 +478,10 @@ if __name__ == "__main__":
     if not MIN_OPSET <= args.opset <= onnx.defs.onnx_opset_version():
         user_error(f"--opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
                          f"{onnx.defs.onnx_opset_version()} (the newest this onnx {onnx.__version__} knows)")
+    for flag, value, least in (("--latency-runs", args.latency_runs, 1), ("--warmup-runs", args.warmup_runs, 0),
+                               ("--paced-period-ms", args.paced_period_ms, 0)):
+        if value < least:
+            user_error(f"{flag} {value} is below {least}: it must be {least} or more")
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
     with user_errors():  # a missing or damaged dataset: one line naming the file
