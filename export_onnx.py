@@ -51,7 +51,7 @@ from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
-from common.onnx_policy import ort_session
+from common.onnx_policy import BoundRun, ort_session
 from common.student import dataset_windows, load_student
 from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 
@@ -83,13 +83,17 @@ class Args:
     """untimed runs before the latency measurement"""
     threads: int = 2
     """intra-op threads for torch and ONNX Runtime (recorded)"""
-    paced_period_ms: float = 10.0
-    """the ONNX streaming step is also timed paced, as a control loop calls it: each call, then a sleep to
-    the end of this period (longer than a pool thread spins, so the same as the robot's 100 ms as far as
-    the pool is concerned; README, 'a fourth look'); 0: no paced rows"""
+    paced_period_ms: float = 100.0
+    """the ONNX streaming step is also timed as a control loop calls it: each call, then a sleep to the end
+    of this period (the robot's 10 Hz; after an idle gap the step pays cold caches and wake-ups, README,
+    'a fifth look'), on the caller's thread with inputs and outputs bound once, as the robot-side
+    OnnxStudentPolicy runs it; 0: no paced rows"""
+    paced_runs: int = 300
+    """timed calls of the paced row (300 x 100 ms = 30 s a row), after 5 paced warm-up calls"""
 
 
-PRESETS = {"smoke": dict(parity_samples=8, latency_runs=30, warmup_runs=5), "cpu": dict(), "paper": dict()}
+PRESETS = {"smoke": dict(parity_samples=8, latency_runs=30, warmup_runs=5, paced_period_ms=10.0, paced_runs=10),
+           "cpu": dict(), "paper": dict()}
 
 
 class FrameEncoder(nn.Module):
@@ -369,18 +373,22 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             # head) left one's spinning pool threads competing with the other's, a longer tail
             # (benchmarks/bench_export.py measures each arrangement).
             window, encoder, step = mk("window", args.threads), mk("encoder", args.threads), mk("step", args.threads)
-            # Back to back a pool thread is always spinning when the next call comes; at a control rate it has
-            # gone to sleep and the step pays its wake-up and cold caches: the paced row is what a robot pays.
-            paced = f"streaming step, paced {args.paced_period_ms:g} ms"
-            forms_ort = {"window": (lambda: window.run(None, f_window), 0.0),
-                         "streaming step": (lambda: step.run(None, f_step), 0.0),
-                         **({paced: (lambda: step.run(None, f_step), args.paced_period_ms / 1000)}
-                            if args.paced_period_ms > 0 else {}),
-                         "encoder": (lambda: encoder.run(None, f_frame), 0.0)}
-            for form, (fn, period_s) in forms_ort.items():
+            forms_ort = {"window": lambda: window.run(None, f_window), "streaming step": lambda: step.run(None, f_step),
+                         "encoder": lambda: encoder.run(None, f_frame)}
+            for form, fn in forms_ort.items():
                 latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
                                      "precision": precision, "threads": args.threads,
-                                     **timing(fn, args.latency_runs, args.warmup_runs, period_s=period_s)})
+                                     **timing(fn, args.latency_runs, args.warmup_runs)})
+            if args.paced_period_ms > 0:
+                # Back to back, a pool thread is always spinning when the next call comes; at a control period
+                # the step pays cold caches and wake-ups, least on the caller's thread with bound buffers
+                # (benchmarks/bench_export.py): what a robot pays per step.
+                bound = BoundRun(ort_session(out_dir / f"{name}_step{sfx}.onnx", 1, options or [provider]), f_step)
+                latency_rows.append({"policy": name, "form": f"streaming step, paced {args.paced_period_ms:g} ms, "
+                                     "1 thread, bound", "backend": f"onnxruntime {provider}", "precision": precision,
+                                     "threads": 1, "period_ms": args.paced_period_ms,
+                                     **timing(lambda: bound.run(f_step), args.paced_runs, 5,
+                                              period_s=args.paced_period_ms / 1000)})
     for form in ("window", "encoder"):
         trt_rows(latency_rows, name, form, out_dir / f"{name}_{form}_fp16.onnx", args.latency_runs)
     return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
@@ -462,8 +470,8 @@ def write_report(results: dict, path: Path) -> str:
                      f"{r['mean_ms']:.2f} ({r['p99_ms']:.2f}) | {r['p50_ms']:.2f} |")
     lines += ["", "The paper's encoder times (Jetson, TensorRT FP16) are 16.85 (26.61) ms for Ours-Rnet18 and "
               "16.51 (26.64) ms for the RGB ResNet-18; 'streaming step' is one control step timed back to back, "
-              "'streaming step, paced' the same called once per period as a control loop calls it (each call "
-              "after an idle gap): what a robot pays per control step here."]
+              "'streaming step, paced' the same called once per control period on the caller's thread with bound "
+              "buffers, as a robot's loop calls it (each call after an idle gap): what a robot pays per step here."]
     text = "\n".join(lines) + "\n"
     atomic_write_bytes(path, text.encode())
     return text
@@ -479,7 +487,7 @@ if __name__ == "__main__":
         user_error(f"--opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
                          f"{onnx.defs.onnx_opset_version()} (the newest this onnx {onnx.__version__} knows)")
     for flag, value, least in (("--latency-runs", args.latency_runs, 1), ("--warmup-runs", args.warmup_runs, 0),
-                               ("--paced-period-ms", args.paced_period_ms, 0)):
+                               ("--paced-period-ms", args.paced_period_ms, 0), ("--paced-runs", args.paced_runs, 1)):
         if value < least:
             user_error(f"{flag} {value} is below {least}: it must be {least} or more")
     run_dir = Path(args.run_dir)

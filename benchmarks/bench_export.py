@@ -2,6 +2,7 @@
 sessions use threads, against the window model (the bare baseline) in the same run.
 
     python benchmarks/bench_export.py [--runs 2000] [--rounds 3] [--threads 2] [--paced-runs 1000] [--period-ms 10]
+    python benchmarks/bench_export.py --runs 2000 --rounds 3 --paced-runs 500 --period-ms 100   # the robot's period
 
 The streaming step is two session runs: the frame encoder on the newest frame, then the LSTM head
 on the cached embeddings. Each ONNX Runtime session owns an intra-op thread pool whose threads
@@ -19,7 +20,8 @@ tail. Variants (each a pair of session configurations, timed interleaved in roun
                 export's step file: the newest frame, the T - 1 cached embeddings and the goals -> action,
                 z and the new embedding), --threads threads
   fused-1       the same graph on the caller's thread alone
-  fused iobind  `fused-1` with its inputs and outputs bound once (IOBinding: no allocation per run)
+  fused iobind  `fused-1` with its inputs and outputs bound once (common.onnx_policy.BoundRun, IOBinding: no
+                allocation per run; each run copies the feeds in and the outputs out, as a robot's loop must)
   fused pinned  `fused` with each thread on a core of its own: the caller's thread on the first CPU this
                 process may use (os.sched_setaffinity, while it is timed), the pool's thread on the second
                 (ONNX Runtime's session.intra_op_thread_affinities), so the scheduler never moves either
@@ -49,9 +51,10 @@ import torch
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
-from common.onnx_policy import ort_session  # noqa: E402
+from common.onnx_policy import BoundRun, ort_session  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
 from export_onnx import FrameEncoder, StreamingStep, WindowHead, export, timing  # noqa: E402
+from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
 
 
 def fixed_work(n: int) -> int:
@@ -60,19 +63,6 @@ def fixed_work(n: int) -> int:
     for i in range(n):
         total += i * i
     return total
-
-
-def iobound(session, feeds: dict):
-    """fn() running `session` on `feeds` bound once, outputs into buffers allocated once (IOBinding)."""
-    import onnxruntime as ort
-    binding = session.io_binding()
-    for name, array in feeds.items():
-        binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(array))
-    for out in session.get_outputs():
-        binding.bind_ortvalue_output(out.name, ort.OrtValue.ortvalue_from_shape_and_type(
-            [d if isinstance(d, int) else 1 for d in out.shape], np.float32))
-    return lambda: session.run_with_iobinding(binding)
-from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
 
 
 def streaming_variants(n: int) -> dict:
@@ -126,7 +116,8 @@ def main():
         np.testing.assert_allclose(fused.run(["action"], f_fused)[0], calls["head-1"]()[1][0], atol=1e-5)  # one step, two forms
         calls["fused"] = lambda: fused.run(None, f_fused)
         calls["fused-1"] = lambda: fused_1.run(None, f_fused)
-        calls["fused iobind"] = iobound(ort_session(paths["fused"], 1), f_fused)
+        bound = BoundRun(ort_session(paths["fused"], 1), f_fused)
+        calls["fused iobind"] = lambda: bound.run(f_fused)
         fused_quiet = ort_session(paths["fused"], args.threads, spinning=False)
         calls["fused no-spin"] = lambda: fused_quiet.run(None, f_fused)
         allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []  # Linux only

@@ -40,6 +40,30 @@ def ort_session(path, threads: int = 1, providers=None, spinning: bool = True, p
     return ort.InferenceSession(str(path), options, providers=providers or ["CPUExecutionProvider"])
 
 
+class BoundRun:
+    """A session run with its inputs and outputs bound once (ONNX Runtime's IOBinding): no allocation per
+    run. run(feeds) copies each input into its bound buffer and returns copies of the outputs, in the
+    session's output order. At a robot's control period this is the lowest-tail way to run the step on
+    the caller's thread (README, the export's fifth look). Fixed shapes: the first feeds' shapes."""
+
+    def __init__(self, session, feeds: dict):
+        import onnxruntime as ort
+        self.session, self.binding = session, session.io_binding()
+        self.inputs = {name: np.array(array, np.float32) for name, array in feeds.items()}  # the bound buffers
+        for name, buffer in self.inputs.items():
+            self.binding.bind_ortvalue_input(name, ort.OrtValue.ortvalue_from_numpy(buffer))
+        result = session.run(None, self.inputs)  # the outputs' shapes for these inputs
+        self.outputs = [np.empty_like(r) for r in result]
+        for out, buffer in zip(session.get_outputs(), self.outputs):
+            self.binding.bind_ortvalue_output(out.name, ort.OrtValue.ortvalue_from_numpy(buffer))
+
+    def run(self, feeds: dict) -> list[np.ndarray]:
+        for name, array in feeds.items():
+            np.copyto(self.inputs[name], array)
+        self.session.run_with_iobinding(self.binding)
+        return [buffer.copy() for buffer in self.outputs]
+
+
 def suffix(precision: str) -> str:
     if precision not in ("fp32", "fp16"):
         raise ValueError(f"precision {precision!r} is not one of ('fp32', 'fp16')")
@@ -48,20 +72,25 @@ def suffix(precision: str) -> str:
 
 class OnnxStudentPolicy(StreamingWindow):
     """The exported streaming student, same interface as common.student.WindowPolicy:
-    reset(); act(rgb, depth, goal_local) -> (3,). One session, the step file."""
+    reset(); act(rgb, depth, goal_local) -> (3,). One session, the step file, on the caller's thread
+    (threads = 1) with its inputs and outputs bound once (BoundRun) after the first step."""
 
     def __init__(self, export_dir, name: str, modality: str, view: str, window: int, max_depth: float,
                  precision: str = "fp32", threads: int = 1):
         self.session = ort_session(Path(export_dir) / f"{name}_step{suffix(precision)}.onnx", threads)
         shapes = {i.name: i.shape for i in self.session.get_inputs()}
         self.embedding_dim = shapes["cached_embeddings"][2]
+        self.outputs = [o.name for o in self.session.get_outputs()]
+        self.bound = None  # BoundRun, bound on the first step's shapes
         super().__init__(modality, view, window, max_depth)
 
     def step(self, frame: np.ndarray, cached: list, goals: np.ndarray):
         cached = np.stack(cached, 1) if cached else np.zeros((1, 0, self.embedding_dim), np.float32)
-        action, embedding = self.session.run(["action", "embedding"], {"frame": frame, "cached_embeddings": cached,
-                                                                       "goals": goals})
-        return action, embedding
+        feeds = {"frame": frame, "cached_embeddings": cached, "goals": goals}
+        if self.bound is None:
+            self.bound = BoundRun(self.session, feeds)
+        result = dict(zip(self.outputs, self.bound.run(feeds)))
+        return result["action"], result["embedding"]
 
     def encode(self, frame: np.ndarray) -> np.ndarray:  # an episode's first step: the embedding that pads the window
         padding = [np.zeros((1, self.embedding_dim), np.float32)] * (self.window - 1)

@@ -96,9 +96,9 @@ def test_parity_against_torch_on_real_samples(run_dir):
         for backend, precision in (("torch eager", "fp32"), ("onnxruntime CPUExecutionProvider", "fp32"),
                                    ("onnxruntime CPUExecutionProvider", "fp16")):
             assert (NAME, form, backend, precision) in rows
-    for precision in ("fp32", "fp16"):  # the step as a control loop calls it, once per 10 ms
-        assert (NAME, "streaming step, paced 10 ms", "onnxruntime CPUExecutionProvider", precision) in rows
-    assert all(r["runs"] == 30 and r["p99_ms"] >= r["p50_ms"] > 0 for r in report["latency"])
+    for precision in ("fp32", "fp16"):  # the step as a control loop calls it, once per period (smoke: 10 ms)
+        assert (NAME, "streaming step, paced 10 ms, 1 thread, bound", "onnxruntime CPUExecutionProvider", precision) in rows
+    assert all(r["runs"] == (10 if "paced" in r["form"] else 30) and r["p99_ms"] >= r["p50_ms"] > 0 for r in report["latency"])
     assert "## Latency" in (run_dir / "export" / "REPORT.md").read_text()
 
 
