@@ -157,7 +157,8 @@ def main():
             result[name]["below_window_mean"] = result[name]["p99_ms"] < window_mean
     print(json.dumps({"benchmark": "export_streaming_step", "threads": args.threads, "runs": args.runs,
                       "pinned_cpus": {name: [cpu, allowed[1]] for name, cpu in pinned.items()},
-                      "rounds": args.rounds, "paced_runs": args.paced_runs, "period_ms": args.period_ms, "cpu_count": os.cpu_count(), "variants": result}))
+                      "rounds": args.rounds, "paced_runs": args.paced_runs, "period_ms": args.period_ms,
+                      "cpu_count": os.cpu_count(), "variants": result}))
 
 
 if __name__ == "__main__":

@@ -21,11 +21,10 @@ STAGES = ("collect_expert.py", "train_teacher.py", "train_student.py", "evaluate
 
 
 @pytest.fixture(scope="module")
-def base_run(tmp_path_factory):
-    """A whole smoke run: planner demonstrations, a teacher, a distilled student."""
-    run = tmp_path_factory.mktemp("bad_input") / "run"
-    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]),
-                          ("train_teacher.py", ["--probe-tuples", "0"]), ("train_student.py", ["--dagger-rounds", "0"])):
+def base_run(recorded_run):
+    """A whole smoke run: planner demonstrations (conftest's shared recording), a teacher, a distilled student."""
+    run = recorded_run
+    for script, extra in (("train_teacher.py", ["--probe-tuples", "0"]), ("train_student.py", ["--dagger-rounds", "0"])):
         out = subprocess.run([sys.executable, script, "--preset", "smoke", "--run-dir", str(run), *extra], cwd=ROOT,
                              capture_output=True, text=True, timeout=600)
         assert out.returncode == 0, out.stderr[-3000:]

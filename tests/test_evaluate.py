@@ -144,10 +144,9 @@ def test_similarity_summary_against_a_direct_computation():
 
 # ------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("evaluate") / "run"
-    stages = [("collect_expert.py", ["--expert", "planner", "--phases", "record"]),
-              ("train_teacher.py", ["--validation-episodes", "2"]),
+def run_dir(recorded_run):
+    run = recorded_run  # conftest's shared planner recording, copied
+    stages = [("train_teacher.py", ["--validation-episodes", "2"]),
               ("train_student.py", ["--dagger-rounds", "0"]),
               ("train_student.py", ["--dagger-rounds", "0", "--kd", "none"]),
               ("train_student.py", ["--dagger-rounds", "0", "--kd", "none", "--encoder", "none", "--name", "blind"])]

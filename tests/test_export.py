@@ -31,10 +31,10 @@ def run(script, run_dir, *extra):
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("export") / "run"
-    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]),
-                          ("train_teacher.py", ["--goal-history", "3"]), ("train_student.py", ["--dagger-rounds", "0"]), ("export_onnx.py", ["--policies", NAME, "teacher"])):
+def run_dir(recorded_run):
+    run_dir = recorded_run  # conftest's shared planner recording, copied
+    for script, extra in (("train_teacher.py", ["--goal-history", "3"]), ("train_student.py", ["--dagger-rounds", "0"]),
+                          ("export_onnx.py", ["--policies", NAME, "teacher"])):
         out = run(script, run_dir, *extra)
         assert out.returncode == 0, out.stderr[-3000:]
     # the exporter's known notices are silenced; nothing else is (see known_exporter_notices_silenced)
@@ -97,8 +97,10 @@ def test_parity_against_torch_on_real_samples(run_dir):
                                    ("onnxruntime CPUExecutionProvider", "fp16")):
             assert (NAME, form, backend, precision) in rows
     for precision in ("fp32", "fp16"):  # the step as a control loop calls it, once per period (smoke: 10 ms)
-        assert (NAME, "streaming step, paced 10 ms, 1 thread, bound", "onnxruntime CPUExecutionProvider", precision) in rows
-    assert all(r["runs"] == (10 if "paced" in r["form"] else 30) and r["p99_ms"] >= r["p50_ms"] > 0 for r in report["latency"])
+        paced = (NAME, "streaming step, paced 10 ms, 1 thread, bound", "onnxruntime CPUExecutionProvider", precision)
+        assert paced in rows
+    assert all(r["runs"] == (10 if "paced" in r["form"] else 30) and r["p99_ms"] >= r["p50_ms"] > 0
+               for r in report["latency"])
     assert "## Latency" in (run_dir / "export" / "REPORT.md").read_text()
 
 

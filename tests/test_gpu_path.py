@@ -2,9 +2,6 @@
 same batches as the single-process reader, bf16 autocast gives the fp32 step's loss to bf16's
 precision, channels-last convolutions give the same outputs, and the CLI flags run end to end
 (tests/test_paired.py). CUDA itself, pinned memory and fp16 loss scaling need a GPU."""
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,17 +14,12 @@ from common.loader import autocast, batch_loader
 from common.student import StudentPolicy
 from common.teacher import TeacherPolicy
 
-ROOT = Path(__file__).resolve().parents[1]
 MAX_DEPTH = 6.0
 
 
 @pytest.fixture(scope="module")
-def train_split(tmp_path_factory):
-    run = tmp_path_factory.mktemp("gpu_path") / "run"
-    out = subprocess.run([sys.executable, "collect_expert.py", "--preset", "smoke", "--run-dir", str(run), "--expert",
-                          "planner", "--phases", "record"], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return EpisodeDataset(run / "data" / "train")
+def train_split(recorded_run):
+    return EpisodeDataset(recorded_run / "data" / "train")  # conftest's shared recording, copied
 
 
 def test_teacher_loader_workers_give_the_single_process_batches(train_split):

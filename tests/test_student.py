@@ -161,12 +161,11 @@ def test_dagger_labels_are_the_experts_actions_at_the_visited_states():
 # The CLI on the smoke preset.
 # ------------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("student") / "run"
-    for script, extra in (("collect_expert.py", ["--expert", "planner", "--phases", "record"]), ("train_teacher.py", [])):
-        out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
-                             cwd=ROOT, capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr[-2000:]
+def run_dir(recorded_run):
+    run = recorded_run  # conftest's shared planner recording, copied
+    out = subprocess.run([sys.executable, str(ROOT / "train_teacher.py"), "--preset", "smoke", "--run-dir", str(run)],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-2000:]
     return run
 
 

@@ -118,12 +118,8 @@ def test_teacher_overfits_a_tiny_batch():
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
-    run = tmp_path_factory.mktemp("teacher") / "run"
-    out = subprocess.run([sys.executable, str(ROOT / "collect_expert.py"), "--preset", "smoke", "--expert", "planner",
-                          "--phases", "record", "--run-dir", str(run)], cwd=ROOT, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-2000:]
-    return run
+def run_dir(recorded_run):
+    return recorded_run  # conftest's shared planner recording, copied: the teacher tests train here
 
 
 def train(run, *extra):
