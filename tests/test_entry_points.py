@@ -24,17 +24,20 @@ def test_help_exits_zero_with_a_usage_line(entry):
 
 
 @pytest.mark.parametrize("stage", ["collect_expert", "train_teacher", "train_student", "evaluate", "export_onnx"])
-def test_every_flag_of_a_stage_has_help_with_its_default(stage):
+def test_every_flag_of_a_stage_has_help_with_its_default(stage, capsys):
     import dataclasses
     import importlib
-    from common.cli import field_docs
+    from common.cli import field_docs, parse_args
     module = importlib.import_module(stage)
     fields = [f.name for f in dataclasses.fields(module.Args) if f.name != "preset"]
     assert set(fields) <= set(field_docs(module.Args)), sorted(set(fields) - set(field_docs(module.Args)))
-    out = subprocess.run([sys.executable, f"{stage}.py", "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    with pytest.raises(SystemExit) as exit_:  # the stage's own parser, in this process (the script's: the test above)
+        parse_args(module.Args, module.PRESETS, ["--help"])
+    out = capsys.readouterr().out
+    assert exit_.value.code == 0 and out.startswith("usage:")
     for name in fields:
-        assert "--" + name.replace("_", "-") in out.stdout, name
-    assert out.stdout.count("(default:") >= len(fields) + 1  # every field and --preset
+        assert "--" + name.replace("_", "-") in out, name
+    assert out.count("(default:") >= len(fields) + 1  # every field and --preset
 
 
 def one_error_line(out) -> str:
