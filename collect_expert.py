@@ -35,7 +35,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
                             read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_BOUND, STATE_DIM, NavEnv
@@ -811,11 +811,9 @@ def check_args(args: Args) -> None:
     parts = args.shard.split("/")
     if len(parts) != 2 or not all(p.isdigit() for p in parts) or not int(parts[0]) < int(parts[1]):
         user_error(f"--shard {args.shard!r} must be 'i/N' with integers 0 <= i < N")
-    for flag, value in (("--image-width", args.image_width), ("--image-height", args.image_height),
-                        ("--train-tuples", args.train_tuples), ("--test-tuples", args.test_tuples),
-                        ("--workers", args.workers)):
-        if value < 1:
-            user_error(f"{flag} {value}: must be a positive integer")
+    check_at_least([(flag, value, 1) for flag, value in (
+        ("--image-width", args.image_width), ("--image-height", args.image_height), ("--train-tuples", args.train_tuples),
+        ("--test-tuples", args.test_tuples), ("--workers", args.workers))])
     try:
         pool = appearance_pool(args.train_appearances)
     except ValueError as exc:

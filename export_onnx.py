@@ -48,7 +48,7 @@ import torch
 import torch.nn as nn
 
 from common.checkpoint import check_trained_on, load_checkpoint
-from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import BoundRun, ort_session
@@ -383,7 +383,7 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                 # Back to back, a pool thread is always spinning when the next call comes; at a control period
                 # the step pays cold caches and wake-ups, least on the caller's thread with bound buffers
                 # (benchmarks/bench_export.py): what a robot pays per step.
-                bound = BoundRun(ort_session(out_dir / f"{name}_step{sfx}.onnx", 1, options or [provider]), f_step)
+                bound = BoundRun(mk("step", 1), f_step)
                 latency_rows.append({"policy": name, "form": f"streaming step, paced {args.paced_period_ms:g} ms, "
                                      "1 thread, bound", "backend": f"onnxruntime {provider}", "precision": precision,
                                      "threads": 1, "period_ms": args.paced_period_ms,
@@ -486,10 +486,8 @@ if __name__ == "__main__":
     if not MIN_OPSET <= args.opset <= onnx.defs.onnx_opset_version():
         user_error(f"--opset {args.opset} is unsupported: this export needs {MIN_OPSET} <= opset <= "
                          f"{onnx.defs.onnx_opset_version()} (the newest this onnx {onnx.__version__} knows)")
-    for flag, value, least in (("--latency-runs", args.latency_runs, 1), ("--warmup-runs", args.warmup_runs, 0),
-                               ("--paced-period-ms", args.paced_period_ms, 0), ("--paced-runs", args.paced_runs, 1)):
-        if value < least:
-            user_error(f"{flag} {value} is below {least}: it must be {least} or more")
+    check_at_least((("--latency-runs", args.latency_runs, 1), ("--warmup-runs", args.warmup_runs, 0),
+                    ("--paced-period-ms", args.paced_period_ms, 0), ("--paced-runs", args.paced_runs, 1)))
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
     with user_errors():  # a missing or damaged dataset: one line naming the file

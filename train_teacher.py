@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
@@ -197,13 +197,11 @@ def save_teacher(path: Path, model, optimizer, args: Args, dataset_fields: dict,
 
 
 def check_args(args: Args) -> None:
-    for flag, value, low in (("goal-history", args.goal_history, 1), ("epochs", args.epochs, 0),
-                             ("dagger-rounds", args.dagger_rounds, 0), ("dagger-episodes", args.dagger_episodes, 1),
-                             ("validation-episodes", args.validation_episodes, 0), ("probe-tuples", args.probe_tuples, 0),
-                             ("batch-size", args.batch_size, 1), ("workers", args.workers, 1),
-                             ("loader-workers", args.loader_workers, 0)):
-        if value < low:
-            user_error(f"--{flag} {value}: must be >= {low}")
+    check_at_least((("--goal-history", args.goal_history, 1), ("--epochs", args.epochs, 0),
+                    ("--dagger-rounds", args.dagger_rounds, 0), ("--dagger-episodes", args.dagger_episodes, 1),
+                    ("--validation-episodes", args.validation_episodes, 0), ("--probe-tuples", args.probe_tuples, 0),
+                    ("--batch-size", args.batch_size, 1), ("--workers", args.workers, 1),
+                    ("--loader-workers", args.loader_workers, 0)))
     if not 0 <= args.dagger_beta <= 1 or not 0 <= args.dagger_beta_decay <= 1:
         user_error(f"--dagger-beta {args.dagger_beta} / --dagger-beta-decay {args.dagger_beta_decay}: each in [0, 1]")
     if args.action_loss not in ACTION_LOSSES:

@@ -112,6 +112,13 @@ def user_error(message: str):
     raise SystemExit(2)
 
 
+def check_at_least(bounds) -> None:
+    """Each (flag, value, least) whose value is below its least is a user error: '--flag value: must be >= least'."""
+    for flag, value, least in bounds:
+        if value < least:
+            user_error(f"{flag} {value}: must be >= {least}")
+
+
 @contextlib.contextmanager
 def user_errors():
     """Inside: a missing, truncated or mismatched input file (FileNotFoundError, NotADirectoryError,
