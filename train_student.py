@@ -163,8 +163,9 @@ class Args:
     validation_episodes: int = 0
     """after training, closed-loop episodes on validation layouts in the training scenes and as many in
     validation appearances (procedural, from the training range, never in a pool): for choosing recipes"""
-    validation_appearances: int = 8
-    """how many validation appearances those episodes cycle through"""
+    validation_appearances: int = 24
+    """how many validation appearances those episodes cycle through (the look is the unit: many looks,
+    few layouts each; README: Evaluation protocol)"""
 
 
 PRESETS = {
