@@ -17,6 +17,17 @@ estimate's true spread (tests/test_stats.py measures it), so the intervals err o
 paired permutation test at the layout level: under "no difference", the two policies' labels can
 be swapped within a layout (for all its seeds at once), i.e. each layout's mean difference changes
 sign. Exact enumeration where the layouts that differ are few, Monte Carlo otherwise.
+
+Held-out appearances add a level (README: Evaluation protocol). The claim there is about a new
+look drawn from the procedural generator, so the look is the unit: many looks, a few layouts each,
+and a matrix diff[s, g, l] (seed, look, layout within the look). `look_bootstrap` resamples seeds
+and looks independently (crossed, as above), each drawn look with all of its layouts; resampling
+the layouts again inside each drawn look (the two-stage bootstrap) counts the layout-to-layout
+variance twice (Davison and Hinkley 1997, section 3.8; Field and Welsh 2007): a drawn look's mean
+already carries it. Both are here (`resample_layouts`), and tests/test_stats.py measures each one's
+coverage with a look-level random effect; the rule that chose the default is in
+docs/experiments/unit_of_appearance.md. The permutation test flips the sign of each look's mean
+difference: under "no effect on average over looks", a look is as likely to favour either policy.
 """
 from __future__ import annotations
 
@@ -63,9 +74,15 @@ def pigeonhole_bootstrap(diff: np.ndarray, draws: int = 4000, seed: int = 0) -> 
 def layout_permutation_p(diff: np.ndarray, draws: int = 20000, seed: int = 0) -> float:
     """Two-sided paired permutation test at the layout level on diff (S, L): the p-value of the mean
     difference under random sign flips of each layout's mean over seeds."""
-    per_layout = np.asarray(diff, dtype=np.float64).mean(axis=0)  # (L,)
+    return sign_flip_p(np.asarray(diff, dtype=np.float64).mean(axis=0), draws, seed)
+
+
+def sign_flip_p(unit_means: np.ndarray, draws: int = 20000, seed: int = 0) -> float:
+    """Two-sided sign-flip test of mean(unit_means) = 0, unit_means (U,) one mean difference per unit
+    the design randomises (a layout, or a look): exact below EXACT_MAX_LAYOUTS units that differ."""
+    per_layout = np.asarray(unit_means, dtype=np.float64)  # (U,)
     observed = abs(per_layout.mean())
-    nonzero = per_layout[np.abs(per_layout) > 1e-12]  # layouts with no difference cannot move the statistic
+    nonzero = per_layout[np.abs(per_layout) > 1e-12]  # units with no difference cannot move the statistic
     if len(nonzero) == 0:
         return 1.0
     total = len(per_layout)
@@ -98,3 +115,66 @@ def paired_effect(diff: np.ndarray, draws: int = 4000, seed: int = 0) -> dict:
             "min_detectable_effect_pts": 100 * (Z95 + Z80) * se,
             "discordant_fraction": float(np.mean(diff != 0)),
             "episodes": int(diff.size), "layouts": int(diff.shape[1]), "seeds": int(diff.shape[0])}
+
+
+def look_bootstrap(diff: np.ndarray, draws: int = 4000, seed: int = 0, resample_layouts: bool = False) -> np.ndarray:
+    """Bootstrap means of diff (S, G, L) = (seeds, looks, layouts within a look) -> (draws,): seeds and
+    looks resampled independently with replacement, each drawn look with all its layouts, or with its
+    layouts resampled again (resample_layouts: the two-stage bootstrap, which counts them twice)."""
+    diff = np.asarray(diff, dtype=np.float64)
+    s, g, l = diff.shape
+    rng = np.random.default_rng(seed)
+    out = np.empty(draws)
+    chunk = max(1, 2_000_000 // diff.size)  # chunks keep memory at about 2e6 cells
+    for start in range(0, draws, chunk):
+        n = min(chunk, draws - start)
+        rows = rng.integers(0, s, (n, s))  # (n, S)
+        looks = rng.integers(0, g, (n, g))  # (n, G)
+        layouts = rng.integers(0, l, (n, g, l)) if resample_layouts else np.broadcast_to(np.arange(l), (n, g, l))
+        cells = diff[rows[:, :, None, None], looks[:, None, :, None], layouts[:, None, :, :]]  # (n, S, G, L)
+        out[start:start + n] = cells.mean(axis=(1, 2, 3))
+    return out
+
+
+def look_effect(diff: np.ndarray, draws: int = 4000, seed: int = 0, resample_layouts: bool = False) -> dict:
+    """paired_effect's fields for diff (S, G, L) with the look as the unit: the mean paired difference
+    in points, its 95% look_bootstrap interval, the sign-flip p over looks, the MDE from the bootstrap
+    SE; and each look's effect (pooled over its seeds and layouts) and their spread."""
+    diff = np.asarray(diff, dtype=np.float64)
+    if diff.ndim != 3 or diff.shape[1] < 2:
+        raise ValueError(f"a look-level effect needs a (seeds, looks, layouts) array with >= 2 looks, got shape {diff.shape}")
+    boot = look_bootstrap(diff, draws, seed, resample_layouts)
+    se = float(boot.std(ddof=1))
+    per_look = diff.mean(axis=(0, 2))  # (G,)
+    return {"effect_pts": 100 * float(diff.mean()),
+            "ci95": [100 * float(np.quantile(boot, 0.025)), 100 * float(np.quantile(boot, 0.975))],
+            "p_value": sign_flip_p(per_look, seed=seed), "standard_error_pts": 100 * se,
+            "min_detectable_effect_pts": 100 * (Z95 + Z80) * se,
+            "discordant_fraction": float(np.mean(diff != 0)),
+            "episodes": int(diff.size), "layouts": int(diff.shape[1] * diff.shape[2]), "seeds": int(diff.shape[0]),
+            "looks": int(diff.shape[1]), "layouts_per_look": int(diff.shape[2]), "unit": "look",
+            "per_look_pts": [100 * float(x) for x in per_look], "look_sd_pts": 100 * float(per_look.std(ddof=1))}
+
+
+def ranks(x: np.ndarray) -> np.ndarray:
+    """1-based ranks of x (N,), ties sharing the mean of their ranks."""
+    x = np.asarray(x, dtype=np.float64)
+    order = np.argsort(x, kind="mergesort")
+    out = np.empty(len(x))
+    sorted_x = x[order]
+    start = 0
+    while start < len(x):
+        stop = start + 1
+        while stop < len(x) and sorted_x[stop] == sorted_x[start]:
+            stop += 1
+        out[order[start:stop]] = (start + stop + 1) / 2  # the mean of ranks start+1 ... stop
+        start = stop
+    return out
+
+
+def spearman(x: np.ndarray, y: np.ndarray) -> float | None:
+    """Spearman's rank correlation (Pearson's on tie-averaged ranks); None when either is constant."""
+    rx, ry = ranks(x), ranks(y)
+    if rx.std() == 0 or ry.std() == 0:
+        return None
+    return float(np.corrcoef(rx, ry)[0, 1])

@@ -99,3 +99,110 @@ def test_paired_effect_fields_and_bad_input():
     assert e["min_detectable_effect_pts"] == pytest.approx((stats.Z95 + stats.Z80) * e["standard_error_pts"])
     with pytest.raises(ValueError, match="2 layouts"):
         paired_effect(np.ones((3, 1)))
+
+
+# ----------------------------------------------------------------------------------------------
+# The look as the unit (docs/experiments/unit_of_appearance.md): diff (seeds, looks, layouts)
+# ----------------------------------------------------------------------------------------------
+def simulated_looks(rng, seeds: int, looks: int, layouts: int, effect: float, look_sd: float, look_difficulty: bool):
+    """One simulated paired evaluation (S, G, L): look difficulty q_g ~ U(0.2, 0.7) (or 0.45 for every
+    look), a look's own effect ~ N(effect, look_sd^2), layouts q_g + N(0, 0.1), a seed's luck shifting
+    every episode by N(0, 0.05) and its effect by N(0, 0.05)."""
+    q = rng.uniform(0.2, 0.7, looks) if look_difficulty else np.full(looks, 0.45)  # (G,)
+    look_effect = effect + look_sd * rng.normal(size=looks)  # (G,)
+    p_layout = q[:, None] + 0.1 * rng.normal(size=(looks, layouts))  # (G, L)
+    p_base = p_layout[None] + 0.05 * rng.normal(size=(seeds, 1, 1))  # (S, G, L)
+    p_ours = p_base + look_effect[None, :, None] + 0.05 * rng.normal(size=(seeds, 1, 1))
+    base = rng.random(p_base.shape) < np.clip(p_base, 0, 1)
+    ours = rng.random(p_ours.shape) < np.clip(p_ours, 0, 1)
+    return ours.astype(float) - base.astype(float)
+
+
+def look_coverage(look_sd: float, look_difficulty: bool, datasets: int = 200, seeds: int = 3, looks: int = 48,
+                  layouts: int = 4, effect: float = 0.10, draws: int = 300) -> dict:
+    """For both look bootstraps and the two-level pigeonhole (seeds x all layouts) on the same data:
+    coverage of the true effect by the 95% percentile interval, the mean bootstrap SE over the SD of
+    the estimate across datasets, and the mean ratio of each SE to the two-level one."""
+    rng = np.random.default_rng(17 + int(100 * look_sd) + looks)
+    boots = {"looks": lambda d, s: stats.look_bootstrap(d, draws, s),
+             "two-stage": lambda d, s: stats.look_bootstrap(d, draws, s, resample_layouts=True),
+             "two-level": lambda d, s: pigeonhole_bootstrap(d.reshape(d.shape[0], -1), draws, s)}
+    covered, errors, estimates = {n: 0 for n in boots}, {n: [] for n in boots}, []
+    for _ in range(datasets):
+        diff = simulated_looks(rng, seeds, looks, layouts, effect, look_sd, look_difficulty)
+        seed = int(rng.integers(1 << 30))
+        for name, bootstrap in boots.items():
+            b = bootstrap(diff, seed)
+            covered[name] += np.quantile(b, 0.025) <= effect <= np.quantile(b, 0.975)
+            errors[name].append(b.std(ddof=1))
+        estimates.append(diff.mean())
+    sd = np.std(estimates)
+    return {n: {"coverage": covered[n] / datasets, "se_ratio": float(np.mean(errors[n]) / sd),
+                "se_vs_two_level": float(np.mean(np.array(errors[n]) / np.array(errors["two-level"])))} for n in boots}
+
+
+def test_the_look_interval_covers_a_known_effect_that_varies_by_look():
+    # 3 seeds x 48 looks x 4 layouts, each look with its own effect (SD 15 points): the look bootstrap
+    # covers the mean effect over looks at least nominally, conservative by about 1.15x in SE.
+    r = look_coverage(look_sd=0.15, look_difficulty=True)
+    assert r["looks"]["coverage"] >= 0.92 and 0.95 <= r["looks"]["se_ratio"] <= 1.45, r
+    # The two-stage bootstrap (layouts resampled again inside each drawn look) is wider still.
+    assert r["two-stage"]["se_vs_two_level"] > r["looks"]["se_vs_two_level"] + 0.1, r
+
+
+def test_without_look_variance_the_look_interval_is_the_two_level_one():
+    r = look_coverage(look_sd=0.0, look_difficulty=False)
+    assert 0.93 <= r["looks"]["se_vs_two_level"] <= 1.07, r  # the same SE on the same data, to sampling
+    assert r["looks"]["coverage"] >= 0.93 and r["two-level"]["coverage"] >= 0.93, r
+    # The two-stage one counts the layouts' variance twice: about 1.2x the two-level SE (the rule in
+    # docs/experiments/unit_of_appearance.md excludes it as the default for this).
+    assert r["two-stage"]["se_vs_two_level"] >= 1.12, r
+
+
+def test_the_two_level_interval_misses_with_few_looks_and_a_look_effect():
+    # The old protocol's shape, 8 looks x 30 layouts: treating the looks as fixed undercovers badly
+    # (about 0.75); resampling the looks restores it.
+    r = look_coverage(look_sd=0.15, look_difficulty=True, looks=8, layouts=30)
+    assert r["two-level"]["coverage"] <= 0.85 and r["two-level"]["se_ratio"] <= 0.8, r
+    assert r["looks"]["coverage"] >= 0.88 and r["looks"]["se_ratio"] >= 0.85, r
+
+
+def test_look_bootstrap_keeps_a_drawn_looks_layouts_together():
+    diff = np.array([[[1.0, -1.0], [1.0, 1.0], [0.0, 0.0]]])  # (S=1, G=3, L=2); look means 0, 1, 0
+    kept = stats.look_bootstrap(diff, draws=3000, seed=1)
+    assert set(np.round(kept * 3, 9)) <= {0.0, 1.0, 2.0, 3.0}  # means of three whole looks' means
+    resampled = stats.look_bootstrap(diff, draws=3000, seed=1, resample_layouts=True)
+    assert set(np.round(resampled * 6).astype(int)) - set(np.round(kept * 6).astype(int))  # e.g. look 0 as (1, 1)
+    assert kept.mean() == pytest.approx(diff.mean(), abs=0.03)
+    assert np.all(stats.look_bootstrap(np.full((2, 4, 3), 0.25), draws=40) == 0.25)
+
+
+def brute_force_look_p(diff: np.ndarray) -> float:
+    """Swap the two policies in every subset of looks (all seeds and layouts of a look at once)."""
+    observed = abs(diff.mean())
+    hits = [abs((diff * np.array(flip)[None, :, None]).mean()) >= observed - 1e-12
+            for flip in itertools.product((1.0, -1.0), repeat=diff.shape[1])]
+    return float(np.mean(hits))
+
+
+def test_look_effect_against_definitions():
+    rng = np.random.default_rng(8)
+    diff = (rng.random((3, 7, 4)) < 0.6).astype(float) - (rng.random((3, 7, 4)) < 0.45)
+    e = stats.look_effect(diff, draws=500)
+    assert e["effect_pts"] == pytest.approx(100 * diff.mean()) and e["ci95"][0] <= e["effect_pts"] <= e["ci95"][1]
+    assert e["p_value"] == pytest.approx(brute_force_look_p(diff))
+    assert e["per_look_pts"] == pytest.approx([100 * diff[:, g].mean() for g in range(7)])
+    assert (e["looks"], e["layouts_per_look"], e["layouts"], e["seeds"], e["episodes"]) == (7, 4, 28, 3, 84)
+    assert e["min_detectable_effect_pts"] == pytest.approx((stats.Z95 + stats.Z80) * e["standard_error_pts"])
+    with pytest.raises(ValueError, match="2 looks"):
+        stats.look_effect(np.ones((3, 1, 4)))
+
+
+def test_spearman_against_scipy():
+    from scipy.stats import spearmanr
+    rng = np.random.default_rng(2)
+    for trial in range(5):
+        x, y = rng.integers(0, 4 + trial, 40), rng.normal(size=40) + 0.1 * trial * np.arange(40)
+        assert stats.spearman(x, y) == pytest.approx(spearmanr(x, y).statistic, abs=1e-12)
+    assert stats.ranks(np.array([3.0, 1.0, 3.0, 2.0])) == pytest.approx([3.5, 1.0, 3.5, 2.0])
+    assert stats.spearman(np.ones(5), np.arange(5)) is None
