@@ -14,28 +14,35 @@ Writes: runs/NAME/eval/results.json (every number, `distillation_effect` among t
         eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention).
 Next:   python export_onnx.py --run-dir runs/NAME
 
-The protocol. Appearances: the training appearances (the data's pool, meta.json "scenes": the four
-named training scenes by default; a larger pool is cycled through four blocks of layouts, the same
-layouts whatever the pool: evaluation_keys), and the held-out ones: the two named test
-scenes plus `held_out_appearances` procedural scenes from the reserved evaluation appearance-seed
-range (common/scenes.py; no training stage may draw from it) plus the user's own
-`--test-appearance-seeds`. Layouts: every (scene, episode) has a layout of its own, from the
-evaluation layout-seed range (disjoint from every layout used in training), so N episodes are N
-layouts; every policy, and every seed's policies, drive exactly the same episodes (pairing).
-Static and circling goals alternate, densities spread over the training range. Each policy drives
-as on a robot: the expert from its state, the teacher from the omni depth, a student from its own
-window of the last T frames (one encoder pass per step); the world renders only the cameras the
-policy uses. Success: within 0.3 m of the goal without a collision. MD: the path length driven
-until the episode ended. SR intervals are Wilson 95% intervals over layouts.
+The protocol (docs/experiments/unit_of_appearance.md). The held-out claim is about a new look
+drawn from the procedural generator, a new layout, a new training seed, so the look is the unit:
+the verdict's group ('test') is `--held-out-looks` (60) procedural looks proc-600000 ... from the
+reserved evaluation appearance range (common/scenes.py; no training stage may draw from it),
+`--layouts-per-look` (4) layouts each. Beside it, never pooled into it: the named test scenes
+`night` and `desert` (hand-designed, not a sample: a row each), the user's own
+`--test-appearance-seeds` (a group of their own), and the training appearances on new layouts (the
+data's pool, meta.json "scenes"; a larger pool is cycled through four blocks of layouts, the same
+layouts whatever the pool: evaluation_keys). Layouts: every (scene, episode) has a layout of its
+own, from the evaluation layout-seed range (disjoint from every layout used in training), so N
+episodes are N layouts; every policy, and every seed's policies, drive exactly the same episodes
+(pairing). Static and circling goals alternate, densities spread over the training range. Each
+policy drives as on a robot: the expert from its state, the teacher from the omni depth, a student
+from its own window of the last T frames (one encoder pass per step); the world renders only the
+cameras the policy uses. Success: within 0.3 m of the goal without a collision. MD: the path
+length driven until the episode ended. SR intervals are Wilson 95% intervals over layouts, and for
+the held-out looks also with the look as the unit.
 
 The distillation effect (`distillation_effect` in results.json): ours (RGB single view + InfoNCE)
 minus the RGB single-view student trained alike without distillation, in success-rate points,
-over every (seed, layout) pair; 95% interval from the pigeonhole bootstrap over seeds and layouts,
-p from a paired permutation test at the layout level (common/stats.py), and the smallest effect
-the design could detect. Separately for the held-out appearances and the training scenes.
+over every (seed, look, layout); for the held-out looks the 95% interval resamples seeds and looks
+(each drawn look with its layouts) and the permutation test flips looks; for each named test scene,
+the user's looks and the training scenes, seeds and layouts (common/stats.py); and the smallest
+effect the design could detect. `by_look`: each look's SR and effect, the looks where each policy
+fails most, and rank correlations with the looks' properties (figure effect_by_look.png).
 
 Embeddings (common/embeddings.py): the cross-scene similarity and t-SNE use a few expert
-trajectories on shared layouts rendered under every scene (the paper's IV-B); cross-appearance
+trajectories on shared layouts rendered under the training scenes, the named test scenes and the
+first six held-out looks (the paper's IV-B); cross-appearance
 retrieval asks whether a pose's nearest image features in another scene are the same pose's;
 the z2-vs-z1 alignment is measured in random groups of 32 tuples from 32 distinct episodes in
 three splits: recorded training tuples, new layouts in the training appearances, new layouts in
@@ -47,6 +54,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,13 +71,14 @@ from common.expert import make_expert
 from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
-from common.figures import plot_effect, plot_similarity, plot_trajectories, plot_tsne
+from common.figures import plot_effect, plot_look_effects, plot_similarity, plot_trajectories, plot_tsne
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
 from common.probe import probe_embeddings, probe_picks, student_features, teacher_features
-from common.scenes import APPEARANCE_SEED_RANGES, TEST_SCENES, TRAIN_SCENES, held_out_appearances
-from common.stats import paired_effect, sign_test, wilson_interval
+from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_properties,
+                            get_scene, held_out_appearances, held_out_looks)
+from common.stats import Z95, look_bootstrap, look_effect, paired_effect, sign_test, spearman, wilson_interval
 from common.student import WindowPolicy, load_student
 from common.teacher import TorchTeacherStream, load_teacher, teacher_goal_history
 from common.workers import worker_pool, worker_state
@@ -86,11 +95,16 @@ class Args:
     policies: tuple[str, ...] = ()
     """policies to evaluate: 'expert', 'teacher' and student names (<name>.pt); empty: all in the run"""
     episodes_per_scene: int = 30
-    """closed-loop episodes per scene, each on a layout of its own (the paper: 20 per scene)"""
-    held_out_appearances: int = 6
-    """procedural held-out appearances from the reserved evaluation range, beside the named test scenes"""
+    """closed-loop episodes per training scene, named test scene and look of your own, each on a layout
+    of its own (the paper: 20 per scene)"""
+    held_out_looks: int = 60
+    """the held-out verdict's sample: procedural looks proc-600000 ... from the reserved evaluation range
+    (the look is the unit of 'unseen appearance')"""
+    layouts_per_look: int = 4
+    """layouts of each of those looks"""
     test_appearance_seeds: tuple[int, ...] = ()
-    """more held-out appearances 'proc-<seed>' of your own (not in the reserved training range)"""
+    """looks 'proc-<seed>' of your own (not in the reserved training range), a group of their own beside
+    the verdict (500000 ... 500005: the six looks of the protocol before the look became the unit)"""
     pool_seed_dirs: tuple[str, ...] = ()
     """other seeds' run directories (evaluated with this protocol) whose episodes of ours and the
     imitation-only RGB single student are pooled with this run's for the distillation effect"""
@@ -122,14 +136,21 @@ class Args:
 
 
 PRESETS = {
-    "smoke": dict(episodes_per_scene=2, held_out_appearances=1, max_steps=30, similarity_trajectories=2,
+    "smoke": dict(episodes_per_scene=2, held_out_looks=2, layouts_per_look=2, max_steps=30, similarity_trajectories=2,
                   similarity_steps=12, attention_samples=2, alignment_episodes=2, alignment_groups=2, probe_tuples=40,
                   bootstrap_draws=500, workers=2),
     "cpu": dict(),
     "paper": dict(similarity_trajectories=8),
 }
 EVAL_SEED_BASE = LAYOUT_SEED_SPLITS["eval_closed_loop"][0]
-EPISODES_PER_SCENE_MAX = 1000  # scene k's layouts are EVAL_SEED_BASE + 1000 k + i
+EPISODES_PER_SCENE_MAX = 1000  # block k's layouts are EVAL_SEED_BASE + 1000 k + i (blocks 0-19)
+LOOK_BLOCK = 100  # look j of the verdict's sample is block LOOK_BLOCK + j ...
+LOOK_LAYOUT_OFFSET, LAYOUTS_PER_LOOK_MAX = 20_000, 50  # ... and its layouts EVAL_SEED_BASE + 20000 + 50 j + i
+LOOKS_MAX = (90_000 - LOOK_LAYOUT_OFFSET) // LAYOUTS_PER_LOOK_MAX  # up to the embedding analyses' layouts
+OWN_LOOKS_MAX = LOOK_LAYOUT_OFFSET // EPISODES_PER_SCENE_MAX - len(TRAIN_SCENES) - len(TEST_SCENES)  # blocks 6-19
+EMBEDDING_LOOKS = 6  # the embedding analyses render the training scenes, the named test scenes and this many looks
+GROUPS = {"train": "training scenes, new layouts", "test": "held-out looks (the verdict)",
+          "named": "named test scenes", "extra": "your own looks (--test-appearance-seeds)"}
 SHARED_LAYOUT_BASE = EVAL_SEED_BASE + 90_000  # the embedding analyses' shared layouts (scene-independent)
 ALIGNMENT_LAYOUT_BASE = SHARED_LAYOUT_BASE + 5_000  # the alignment splits' new layouts
 CHECKED_FIELDS = ("image_width", "image_height", "num_cameras", "camera")
@@ -286,23 +307,36 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
 # ----------------------------------------------------------------------------------------------
 # Closed-loop rollouts in worker processes
 # ----------------------------------------------------------------------------------------------
-def evaluation_keys(pool: list[str], held_out: list[str], episodes_per_scene: int) -> dict:
-    """The episodes (block, scene, i) of each group: 'train', len(TRAIN_SCENES) blocks of layouts in the
-    data's training appearance pool, block k's episode i rendered in pool[(k + 4 i) % len(pool)] (for
-    the named pool: block k is scene k, the original protocol); 'test', one block per held-out
-    appearance, numbered after the training blocks. Layouts follow the block, never the pool: runs
-    trained on any pool drive the same layouts, and the same held-out episodes exactly."""
+def evaluation_keys(pool: list[str], looks: list[str], layouts_per_look: int, episodes_per_scene: int,
+                    own_looks: list[str] = ()) -> dict:
+    """The episodes (block, scene, i) of each group (GROUPS): 'train', len(TRAIN_SCENES) blocks of layouts
+    in the data's training appearance pool, block k's episode i rendered in pool[(k + 4 i) % len(pool)]
+    (for the named pool: block k is scene k, the original protocol); 'test', the verdict's sample,
+    look j's layouts in block LOOK_BLOCK + j, look by look; 'named', one block per named test scene
+    (blocks 4, 5: the episodes of every earlier protocol); 'extra', one block per look of the user's
+    own. Layouts follow the block, never the pool: runs trained on any pool drive the same layouts,
+    and the same held-out episodes exactly."""
     blocks = len(TRAIN_SCENES)
     return {"train": [(k, pool[(k + blocks * i) % len(pool)], i) for k in range(blocks) for i in range(episodes_per_scene)],
-            "test": [(blocks + j, s, i) for j, s in enumerate(held_out) for i in range(episodes_per_scene)]}
+            "test": [(LOOK_BLOCK + j, s, i) for j, s in enumerate(looks) for i in range(layouts_per_look)],
+            "named": [(blocks + j, s, i) for j, s in enumerate(TEST_SCENES) for i in range(episodes_per_scene)],
+            "extra": [(blocks + len(TEST_SCENES) + j, s, i) for j, s in enumerate(own_looks)
+                      for i in range(episodes_per_scene)]}
 
 
 def episode_options(scene_index: int, scene: str, index: int) -> dict:
     """Episode `index` of block `scene_index` (evaluation_keys), rendered in `scene`: a layout of its
     own (no two episodes share a layout), the same for every policy and every seed."""
-    if not 0 <= index < EPISODES_PER_SCENE_MAX:
-        raise ValueError(f"episode index {index} outside [0, {EPISODES_PER_SCENE_MAX})")
-    k = EPISODES_PER_SCENE_MAX * scene_index + index
+    if scene_index >= LOOK_BLOCK:  # a look of the verdict's sample: few layouts each, packed
+        if not 0 <= index < LAYOUTS_PER_LOOK_MAX or scene_index - LOOK_BLOCK >= LOOKS_MAX:
+            raise ValueError(f"look {scene_index - LOOK_BLOCK}, layout {index}: at most {LOOKS_MAX} looks of "
+                             f"{LAYOUTS_PER_LOOK_MAX} layouts")
+        k = LOOK_LAYOUT_OFFSET + LAYOUTS_PER_LOOK_MAX * (scene_index - LOOK_BLOCK) + index
+    elif not 0 <= index < EPISODES_PER_SCENE_MAX or EPISODES_PER_SCENE_MAX * scene_index >= LOOK_LAYOUT_OFFSET:
+        raise ValueError(f"episode index {index} outside [0, {EPISODES_PER_SCENE_MAX}) or block {scene_index} "
+                         f"past the looks' layouts")
+    else:
+        k = EPISODES_PER_SCENE_MAX * scene_index + index
     return {"layout_seed": EVAL_SEED_BASE + k, "scene": scene, "goal_mode": ("static", "circle")[index % 2],
             "density": spread_density(k)}
 
@@ -372,18 +406,30 @@ def summarize(results: list[dict]) -> dict:
             "policy_ms_p99": float(np.percentile(policy_ms, 99)) if len(policy_ms) else None}
 
 
-def paired_comparison(ours: list[dict], baseline: list[dict], draws: int = 4000) -> dict:
+def paired_comparison(ours: list[dict], baseline: list[dict], draws: int = 4000, layouts_per_look: int = 0) -> dict:
     """Success on the same episodes (one seed, one layout each): the discordant pairs, the exact sign
-    test, and the effect with its layout-bootstrap interval and permutation p (common/stats.py)."""
+    test, and the effect with its layout-bootstrap interval and permutation p (common/stats.py); with
+    layouts_per_look, the episodes are looks of that many layouts each, look by look, and the look is
+    the unit of the interval and the test."""
     a = np.array([r["event"] == "success" for r in ours])
     b = np.array([r["event"] == "success" for r in baseline])
     only_ours, only_base = int((a & ~b).sum()), int((~a & b).sum())
     out = {"episodes": len(a), "both": int((a & b).sum()), "only_ours": only_ours, "only_baseline": only_base,
            "neither": int((~a & ~b).sum()), "success_difference": float(a.mean() - b.mean()),
            "sign_test_p": sign_test(only_ours, only_base)}
-    if len(a) >= 2:
-        out["effect"] = paired_effect((a.astype(float) - b.astype(float))[None], draws)
+    diff = a.astype(float) - b.astype(float)
+    if layouts_per_look and len(a) >= 2 * layouts_per_look:
+        out["effect"] = look_effect(diff.reshape(1, -1, layouts_per_look), draws)
+    elif len(a) >= 2:
+        out["effect"] = paired_effect(diff[None], draws)
     return out
+
+
+def look_sr_interval(results: list[dict], layouts_per_look: int, draws: int) -> list[float]:
+    """A success rate's 95% interval with the look as the unit (looks resampled, each with its layouts)."""
+    success = np.array([r["event"] == "success" for r in results], dtype=np.float64).reshape(1, -1, layouts_per_look)
+    boot = look_bootstrap(success, draws)
+    return [float(np.quantile(boot, 0.025)), float(np.quantile(boot, 0.975))]
 
 
 def success_matrix(episodes: dict, name: str, keys: list[tuple]) -> np.ndarray:
@@ -424,9 +470,12 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
     return out
 
 
-def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path) -> dict | None:
+def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path,
+                        layouts_per_look: int) -> dict | None:
     """The key comparison (ours vs RGB single imitation-only, both with the paper's recipe) over this
-    run's episodes and those of every pooled seed directory, for each group of scenes."""
+    run's episodes and those of every pooled seed directory, for each group of scenes: the held-out
+    looks with the look as the unit (common.stats.look_effect), each named test scene on its own, the
+    user's looks and the training scenes with the layout as the unit (common.stats.paired_effect)."""
     by_method = {p["method"]: n for n, p in described.items()}
     if not all(m in by_method for m in KEY_PAIR):
         if pool_seed_dirs:
@@ -435,14 +484,58 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
         return None
     names = tuple(by_method[m] for m in KEY_PAIR)
     out = {"ours": names[0], "baseline": names[1], "seed_dirs": [str(run_dir)] + [str(d) for d in pool_seed_dirs]}
-    for group, label in (("test", "held_out"), ("train", "training_scenes")):
-        mine = np.stack([success_matrix(episodes, n, keys[group]) for n in names])  # (2, L)
-        per_seed = [mine] + pooled_seed_episodes(pool_seed_dirs, names, keys[group])  # each (2, L)
-        diff = np.stack([m[0] - m[1] for m in per_seed])  # (S, L)
-        out[label] = {**paired_effect(diff, draws), "per_seed_pts": [100 * float(d.mean()) for d in diff],
-                      "sr_ours": 100 * float(np.mean([m[0].mean() for m in per_seed])),
-                      "sr_baseline": 100 * float(np.mean([m[1].mean() for m in per_seed]))}
+
+    def pooled(group_keys):  # (S, 2, L) successes of (ours, baseline) over this run and every pooled seed
+        mine = np.stack([success_matrix(episodes, n, group_keys) for n in names])  # (2, L)
+        return np.stack([mine] + pooled_seed_episodes(pool_seed_dirs, names, group_keys))
+
+    def summary(success, effect):
+        return {**effect, "per_seed_pts": [100 * float(d.mean()) for d in success[:, 0] - success[:, 1]],
+                "sr_ours": 100 * float(success[:, 0].mean()), "sr_baseline": 100 * float(success[:, 1].mean())}
+
+    success = pooled(keys["test"])  # (S, 2, G * Lg), look by look
+    by_look = success.reshape(len(success), 2, -1, layouts_per_look)  # (S, 2, G, Lg)
+    out["held_out"] = summary(success, look_effect(by_look[:, 0] - by_look[:, 1], draws))
+    out["held_out"]["per_look"] = [{"scene": s, "sr_ours": 100 * float(by_look[:, 0, j].mean()),
+                                    "sr_baseline": 100 * float(by_look[:, 1, j].mean()),
+                                    "effect_pts": 100 * float((by_look[:, 0, j] - by_look[:, 1, j]).mean())}
+                                   for j, s in enumerate(dict.fromkeys(s for _, s, _ in keys["test"]))]
+    success = pooled(keys["train"])
+    out["training_scenes"] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
+    out["named_test_scenes"] = {}
+    for scene in TEST_SCENES:
+        success = pooled([k for k in keys["named"] if k[1] == scene])
+        out["named_test_scenes"][scene] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
+    if keys.get("extra"):
+        success = pooled(keys["extra"])
+        out["own_looks"] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
     return out
+
+
+def looks_analysis(described: dict, episodes: dict, keys: dict, effect: dict | None) -> dict:
+    """What varies by look (the verdict's sample): each policy's SR per look (this seed), the five looks
+    where each fails most, and Spearman's rho over looks between each appearance property and each
+    policy's per-look SR (the key pair pooled over the seeds) and the per-look effect. The teacher sees
+    depth only: its correlations are a negative control (layout noise)."""
+    looks = list(dict.fromkeys(s for _, s, _ in keys["test"]))
+    properties = {s: appearance_properties(get_scene(s)) for s in looks}
+    per_look = {p["method"]: [100 * success_matrix(episodes, n, [k for k in keys["test"] if k[1] == s]).mean()
+                              for s in looks] for n, p in described.items()}
+    if effect:  # the key pair over every seed
+        per_look["ours"] = [r["sr_ours"] for r in effect["held_out"]["per_look"]]
+        per_look["RGB single, imitation only"] = [r["sr_baseline"] for r in effect["held_out"]["per_look"]]
+    # The outcomes correlated with the properties: the key pair (over every seed), its effect, and the
+    # teacher, which sees depth only: whatever it shows is layout noise (a negative control).
+    outcomes = {f"SR {m}": per_look[m] for m in ("ours", "RGB single, imitation only") if m in per_look}
+    if effect:
+        outcomes["effect"] = [r["effect_pts"] for r in effect["held_out"]["per_look"]]
+    outcomes.update({"SR teacher (depth: a control)": per_look[p["method"]] for p in described.values()
+                     if p["kind"] == "teacher"})
+    correlations = {prop: {o: spearman([properties[s][prop] for s in looks], v) for o, v in outcomes.items()}
+                    for prop in next(iter(properties.values()))}
+    hardest = {m: [{"scene": looks[i], "sr": v[i]} for i in np.argsort(v, kind="stable")[:5]] for m, v in per_look.items()}
+    return {"looks": looks, "properties": properties, "sr_per_look": per_look, "hardest": hardest,
+            "correlations": correlations, "chance_rho_5pct": Z95 / math.sqrt(max(len(looks) - 1, 1))}
 
 
 if __name__ == "__main__":
@@ -454,10 +547,17 @@ if __name__ == "__main__":
     if not 2 <= args.episodes_per_scene <= EPISODES_PER_SCENE_MAX:
         user_error(f"--episodes-per-scene {args.episodes_per_scene}: at least 2 layouts per scene (the "
                    f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
+    if not 2 <= args.held_out_looks <= LOOKS_MAX or not 1 <= args.layouts_per_look <= LAYOUTS_PER_LOOK_MAX:
+        user_error(f"--held-out-looks {args.held_out_looks} / --layouts-per-look {args.layouts_per_look}: at least 2 "
+                   f"looks (the interval resamples them) and at most {LOOKS_MAX}, 1 to {LAYOUTS_PER_LOOK_MAX} layouts each")
+    looks = held_out_looks(args.held_out_looks)
     try:
-        appearances = held_out_appearances(args.held_out_appearances, args.test_appearance_seeds)
+        own_looks = held_out_appearances(0, args.test_appearance_seeds)
     except ValueError as exc:
         user_error(f"--test-appearance-seeds: {exc}")
+    if set(own_looks) & set(looks) or len(own_looks) > OWN_LOOKS_MAX:
+        user_error(f"--test-appearance-seeds {list(args.test_appearance_seeds)}: at most {OWN_LOOKS_MAX} looks, none "
+                   f"of the verdict's sample [{HELD_OUT_LOOK_START}, {HELD_OUT_LOOK_START + args.held_out_looks})")
     run_dir = Path(args.run_dir)
     check_run_dir(run_dir)
     eval_dir = run_dir / ("eval" if args.backend == "torch" else "eval_onnx")
@@ -482,13 +582,17 @@ if __name__ == "__main__":
                            f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
     print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
     # The training group: new layouts in the appearances the data was recorded in (meta "scenes").
-    keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), list(TEST_SCENES) + appearances, args.episodes_per_scene)
+    keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), looks, args.layouts_per_look, args.episodes_per_scene,
+                           own_looks)
+    keys = {g: k for g, k in keys.items() if k}  # 'extra' only with looks of your own
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
-    all_scenes = scenes["train"] + scenes["test"]
+    all_scenes = [s for g in keys for s in scenes[g]]
+    # The embedding analyses render every pose under each of these (their cost grows with the count).
+    embedding_scenes = scenes["train"] + scenes["named"] + scenes["test"][:EMBEDDING_LOOKS]
 
     # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers.
     t0 = time.time()
-    jobs = [(name, *key) for name in files for g in ("train", "test") for key in keys[g]]
+    jobs = [(name, *key) for name in files for g in keys for key in keys[g]]
     episodes = {}
     with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
                      args.max_steps, args.backend, args.onnx_precision) as pool:
@@ -500,15 +604,20 @@ if __name__ == "__main__":
     for name, p in described.items():
         mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}
         p["closed_loop"] = {f"{g}_scenes": summarize(rs) for g, rs in mine.items()}
+        p["closed_loop"]["test_scenes"]["success_ci95_looks"] = look_sr_interval(mine["test"], args.layouts_per_look,
+                                                                                  args.bootstrap_draws)
         p["closed_loop"]["by_scene"] = {s: summarize([episodes[(name, *k)] for g in keys for k in keys[g] if k[1] == s])
                                         for s in all_scenes}
         p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
                                                                       if episode_options(*k)["goal_mode"] == mode])
                                             for g in scenes for mode in ("static", "circle")}
-    effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir)
+    effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
+                                 args.layouts_per_look)
+    by_look = looks_analysis(described, episodes, keys, effect)
     ours = next((n for n, p in described.items() if p["method"] == "ours"), None)
     paired = {name: paired_comparison([episodes[(ours, *k)] for k in keys["test"]],
-                                      [episodes[(name, *k)] for k in keys["test"]], args.bootstrap_draws)
+                                      [episodes[(name, *k)] for k in keys["test"]], args.bootstrap_draws,
+                                      args.layouts_per_look)
               for name in described if ours and name != ours}
     # Each distilled RGB single-view student against the imitation-only one trained the same way.
     matched = {}
@@ -520,13 +629,18 @@ if __name__ == "__main__":
                     ("student", "rgb", "single", "none", p["augment"], p["encoder_training"]):
                 matched[f"{name} vs {base}"] = {
                     g: paired_comparison([episodes[(name, *k)] for k in keys[g]], [episodes[(base, *k)] for k in keys[g]],
-                                         args.bootstrap_draws) for g in ("train", "test")}
+                                         args.bootstrap_draws, args.layouts_per_look if g == "test" else 0)
+                    for g in ("train", "test")}
     eval_dir.mkdir(parents=True, exist_ok=True)
     figures = {}
     if effect:
-        plot_effect({"held-out appearances": effect["held_out"], "training scenes, new layouts": effect["training_scenes"]},
-                    eval_dir / "distillation_effect.png")
+        plot_effect({f"held-out looks ({effect['held_out']['looks']})": effect["held_out"],
+                     **{s: e for s, e in effect["named_test_scenes"].items()},
+                     **({"your own looks": effect["own_looks"]} if "own_looks" in effect else {}),
+                     "training scenes, new layouts": effect["training_scenes"]}, eval_dir / "distillation_effect.png")
         figures["The distillation effect (ours minus imitation only), pooled over seeds"] = "distillation_effect.png"
+        plot_look_effects(effect["held_out"], effect["named_test_scenes"], eval_dir / "effect_by_look.png")
+        figures["The effect look by look (held-out looks, sorted; the named test scenes beside them)"] = "effect_by_look.png"
 
     # Trajectories of every policy on one static and one circling episode of the first held-out scene.
     shown = []
@@ -547,16 +661,16 @@ if __name__ == "__main__":
                                                                          range(args.similarity_trajectories)],
                                            args.similarity_steps, args.max_steps)
         print(f"[eval] embedding {len(models)} policies at {sum(len(t['pose']) for t in trajectories)} poses under "
-              f"{len(all_scenes)} scenes ...", flush=True)
-        embeddings, image_features = scene_embeddings(models, trajectories, all_scenes, CameraModel(**camera))
+              f"{len(embedding_scenes)} scenes ...", flush=True)
+        embeddings, image_features = scene_embeddings(models, trajectories, embedding_scenes, CameraModel(**camera))
         trajectory_of = np.concatenate([np.full(len(t["pose"]), k) for k, t in enumerate(trajectories)])
         step_of = np.concatenate([np.arange(len(t["pose"])) for t in trajectories])
-        similarity = {n: similarity_summary(e, all_scenes, scenes["train"]) for n, e in embeddings.items()}
-        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, all_scenes, scenes["train"])
+        similarity = {n: similarity_summary(e, embedding_scenes, scenes["train"]) for n, e in embeddings.items()}
+        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, embedding_scenes, scenes["train"])
                      for n, f in image_features.items()}
         print(f"[eval] embeddings in {time.time() - t0:.0f} s; t-SNE ...", flush=True)
         plot_similarity(similarity, eval_dir / "embedding_similarity.png")
-        plot_tsne(embeddings, all_scenes, args.seed, eval_dir / "tsne.png")
+        plot_tsne(embeddings, embedding_scenes, args.seed, eval_dir / "tsne.png")
         print(f"[eval] similarity and t-SNE figures: {time.time() - t0:.0f} s")
         figures["Embedding similarity across scenes"] = "embedding_similarity.png"
         figures["t-SNE of embeddings, coloured by scene"] = "tsne.png"
@@ -597,7 +711,10 @@ if __name__ == "__main__":
     results = {"run_dir": str(run_dir), "command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args),
                "provenance": provenance(), "camera": camera, "expert": meta["expert"],
                "episodes_per_scene": args.episodes_per_scene, "appearance_seed_ranges": APPEARANCE_SEED_RANGES,
-               "scenes": {**scenes, "all": all_scenes}, "policies": described, "distillation_effect": effect,
+               "looks": {"count": len(looks), "layouts_per_look": args.layouts_per_look, "first": looks[0],
+                         "last": looks[-1]},
+               "scenes": {**scenes, "all": all_scenes, "embedding": embedding_scenes}, "policies": described,
+               "distillation_effect": effect, "by_look": by_look,
                "paired": paired, "paired_with_without_kd": matched, "embedding_similarity": similarity,
                "retrieval": retrieval, "alignment_with_teacher": alignment, "probe": probe, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
@@ -621,6 +738,6 @@ if __name__ == "__main__":
     print(table[:table.index("\n\n", table.index("|-|"))])
     if effect:
         e = effect["held_out"]
-        print(f"[eval] distillation effect, held-out: {effect_text(e)} pts (p = {e['p_value']:.3f}, {e['layouts']} layouts "
-              f"x {e['seeds']} seeds)")
+        print(f"[eval] distillation effect, held-out looks: {effect_text(e)} pts (p = {e['p_value']:.3f}, {e['looks']} "
+              f"looks x {e['layouts_per_look']} layouts x {e['seeds']} seeds)")
     print(f"[eval] {eval_dir / 'REPORT.md'}")

@@ -45,7 +45,7 @@ from common.encoders import resolve_pretrained
 from common.figures import save_figure
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, VALIDATION_APPEARANCE_START
-from common.stats import paired_effect
+from common.stats import look_effect, paired_effect
 from reproduce import StageRunner, recorded, recorded_enough
 
 STUDENTS = {"rgb_single_infonce": [], "rgb_single_none": ["--kd", "none"]}  # ours, imitation only (same data, recipe)
@@ -83,10 +83,12 @@ def outcomes(run_dir: Path, policy: str, scenes: set) -> tuple[list[int], np.nda
     return [int(r["layout_seed"]) for r in rows], np.array([r["event"] == "success" for r in rows], dtype=np.float64)
 
 
-def clustered(matrix: np.ndarray, draws: int) -> dict:
-    """A success rate (or a difference of two) over (seeds, layouts) with its pigeonhole-bootstrap
-    95% interval (layouts are the unit, seeds replicates: common/stats.py), in points."""
-    e = paired_effect(matrix, draws)
+def clustered(matrix: np.ndarray, draws: int, layouts_per_look: int = 0) -> dict:
+    """A success rate (or a difference of two) over (seeds, layouts) with its 95% interval, in points:
+    the pigeonhole bootstrap (layouts the unit, seeds replicates: common/stats.py), or, with
+    layouts_per_look (the held-out looks, ordered look by look), the look as the unit."""
+    e = paired_effect(matrix, draws) if not layouts_per_look else \
+        look_effect(matrix.reshape(len(matrix), -1, layouts_per_look), draws)
     return {"pts": e["effect_pts"], "ci95": e["ci95"], "p_value": e["p_value"],
             "min_detectable_effect_pts": e["min_detectable_effect_pts"], "layouts": e["layouts"], "seeds": e["seeds"],
             "per_seed_pts": [100 * float(row.mean()) for row in matrix]}
@@ -119,6 +121,8 @@ def study_table(run_dir: Path, appearances: list[int], seeds: list[int], draws: 
     in the README before the study ran."""
     table = {"appearances": appearances, "seeds": seeds, "points": {}, "teacher": {}, "contrasts": {}}
     matrices = {}
+    looks = json.loads((run_dir / "teacher" / "eval" / "results.json").read_text())["looks"]
+    unit = {"held_out": looks["layouts_per_look"], "training": 0}  # the held-out looks: the look is the unit
     for a in appearances:
         meta = json.loads((run_dir / f"A{a}" / "data" / "train" / "meta.json").read_text())
         runs = [run_dir / f"A{a}" / f"s{s}" for s in seeds]
@@ -127,22 +131,24 @@ def study_table(run_dir: Path, appearances: list[int], seeds: list[int], draws: 
                  "episodes": meta["counts"]["episodes"]}
         for label, (group, _) in GROUPS.items():
             m = matrices[(a, label)] = point_matrices(runs, group)
-            point[label] = {"sr_ours": clustered(m[OURS], draws), "sr_imitation": clustered(m[BASELINE], draws),
-                            "effect": clustered(m[OURS] - m[BASELINE], draws)}
+            point[label] = {"sr_ours": clustered(m[OURS], draws, unit[label]),
+                            "sr_imitation": clustered(m[BASELINE], draws, unit[label]),
+                            "effect": clustered(m[OURS] - m[BASELINE], draws, unit[label])}
         table["points"][str(a)] = point
     teacher_run = run_dir / "teacher"
     results = json.loads((teacher_run / "eval" / "results.json").read_text())
     for label, (group, _) in GROUPS.items():
         _, success = outcomes(teacher_run, "teacher", set(results["scenes"][group]))
-        table["teacher"][label] = clustered(success[None], draws)
+        table["teacher"][label] = clustered(success[None], draws, unit[label])
     # Fixed before the study ran (README): the effect's change from the paper's four appearances to
     # the most, and "just randomize the textures": imitation only at the most appearances minus ours at four.
     ref, top = (4 if 4 in appearances else appearances[0]), max(appearances)
     for label in GROUPS:
         lo, hi = matrices[(ref, label)], matrices[(top, label)]
         table["contrasts"][label] = {
-            f"effect_change_A{ref}_to_A{top}": clustered((hi[OURS] - hi[BASELINE]) - (lo[OURS] - lo[BASELINE]), draws),
-            f"imitation_A{top}_minus_ours_A{ref}": clustered(hi[BASELINE] - lo[OURS], draws)}
+            f"effect_change_A{ref}_to_A{top}": clustered((hi[OURS] - hi[BASELINE]) - (lo[OURS] - lo[BASELINE]), draws,
+                                                         unit[label]),
+            f"imitation_A{top}_minus_ours_A{ref}": clustered(hi[BASELINE] - lo[OURS], draws, unit[label])}
     return table
 
 
@@ -163,9 +169,11 @@ def study_report(table: dict, cost: dict, command: str) -> str:
              f"measurement, study_cost.json). Preset {cost['preset']}: {sizes['train_tuples']} images per recording at "
              f"every A, {sizes['episodes_per_scene']} evaluation episodes per scene. Seeds "
              f"{', '.join(map(str, table['seeds']))}; one teacher (seed 1, omni depth: the same depth in every pool) "
-             "distils every student. SR and effects in points with 95% pigeonhole-bootstrap intervals over seeds and layouts "
-             "(layouts are the unit; every A drives the same held-out episodes); p: the paired permutation test at "
-             "the layout level; MDE: the smallest effect detectable with 80% power at 5%.", ""]
+             "distils every student. SR and effects in points with 95% bootstrap intervals: over seeds and looks "
+             "(each with its layouts) in the held-out looks, the look being the unit, and over seeds and layouts in "
+             "the training appearances; every A drives the same held-out episodes; p: the paired permutation test "
+             "flipping looks (held-out) or layouts (training); MDE: the smallest effect detectable with 80% power "
+             "at 5%.", ""]
     for label, (_, title) in GROUPS.items():
         t = table["teacher"][label]
         lines += [f"## {title[0].upper() + title[1:]}", "",

@@ -184,8 +184,8 @@ def main():
         "gpu_hours": gpu_hours(per_student), "cpu_hours": cpu_hours(rollout_steps * render_ms, student_args.workers),
         "front_frames_in_memory_gb": round(n_train * w * h * 3 / 1e9, 1),
         "students": f"{first_seed} on the first seed, {other_seeds} on each further seed (reproduce.py)"}
-    scenes = len(TRAIN_SCENES) + len(TEST_SCENES) + eval_args.held_out_appearances
-    episodes = scenes * eval_args.episodes_per_scene
+    episodes = (len(TRAIN_SCENES) + len(TEST_SCENES)) * eval_args.episodes_per_scene + \
+        eval_args.held_out_looks * eval_args.layouts_per_look
     eval_steps = episodes * opts.episode_steps
     stages["evaluate (each policy)"] = {
         "work": f"{episodes} episodes x {opts.episode_steps:.0f} steps",

@@ -50,17 +50,52 @@ PAPER_CORRESPONDENCE = {
 }
 
 
+def look_section(results: dict) -> list[str]:
+    """What varies by look: the per-look effect's spread, the hardest looks, the property correlations."""
+    by_look, effect = results.get("by_look"), results.get("distillation_effect")
+    if not by_look:
+        return []
+    lines = ["", "## What varies by look (the held-out looks)", ""]
+    if effect:
+        e = effect["held_out"]
+        effects = sorted(r["effect_pts"] for r in e["per_look"])
+        lines += [f"Each look's effect (ours minus imitation only, {e['seeds']} seeds x {e['layouts_per_look']} layouts "
+                  f"each): from {effects[0]:+.0f} to {effects[-1]:+.0f} points, SD {e['look_sd_pts']:.1f} across looks "
+                  f"(part of it layout noise: {e['seeds'] * e['layouts_per_look']} episode pairs per look); "
+                  f"{sum(x > 0 for x in effects)} looks favour ours, {sum(x < 0 for x in effects)} the imitation-only "
+                  "student. Figure: effect_by_look.png.", ""]
+    lines += ["The five looks where each policy fails most (SR % over the look's episodes; the key pair over every "
+              "seed, the others this seed):", "", "| policy | looks (SR %) |", "|-|-|"]
+    for method, worst in by_look["hardest"].items():
+        lines.append(f"| {method} | " + ", ".join(f"{w['scene']} ({w['sr']:.0f})" for w in worst) + " |")
+    outcomes = list(next(iter(by_look["correlations"].values())))
+    lines += ["", f"Spearman's rho over the {len(by_look['looks'])} looks between each property of a look "
+              f"(common.scenes.appearance_properties) and each outcome; |rho| > {by_look['chance_rho_5pct']:.2f} "
+              f"happens by chance at 5% for any one cell, so among this many cells some will; the teacher sees depth "
+              "only (a negative control).", "",
+              "| property | " + " | ".join(outcomes) + " |", "|-|" + "-|" * len(outcomes)]
+    for prop, row in by_look["correlations"].items():
+        lines.append(f"| {prop} | " + " | ".join(fmt(row[o], 2) for o in outcomes) + " |")
+    return lines
+
+
 def write_report(results: dict, path: Path) -> str:
-    pol, sc = results["policies"], results["scenes"]
+    pol, sc, lk = results["policies"], results["scenes"], results["looks"]
     prov = results["provenance"]
     lines = [f"# Evaluation of `{results['run_dir']}`", "",
              f"Command: `{results['command']}`; code: commit `{prov['commit']}`"
              + (" with uncommitted changes" if prov["uncommitted_changes"] else "") + ".", "",
-             f"Protocol: {results['episodes_per_scene']} episodes per scene, each on a layout of its own (evaluation "
-             f"layout range), the same for every policy and every seed; static and circling goals alternate. "
-             f"Training scenes ({len(sc['train'])}, new layouts): {', '.join(sc['train'])}. Held-out appearances "
-             f"({len(sc['test'])}): {', '.join(sc['test'])} (procedural ones from the reserved evaluation range "
-             f"[{results['appearance_seed_ranges']['eval'][0]}, {results['appearance_seed_ranges']['eval'][1]})). SR: success rate in % [Wilson 95% interval over layouts]; "
+             f"Protocol: every episode on a layout of its own (evaluation layout range), the same for every policy "
+             f"and every seed; static and circling goals alternate. **Held-out looks** (the verdict; the look is the "
+             f"unit): {lk['count']} procedural looks `{lk['first']}` ... `{lk['last']}` from the reserved evaluation "
+             f"range [{results['appearance_seed_ranges']['eval'][0]}, {results['appearance_seed_ranges']['eval'][1]}), "
+             f"{lk['layouts_per_look']} layouts each: the estimand is a new look drawn from the procedural generator, "
+             f"a new layout, a new training seed. **Named test scenes** ({results['episodes_per_scene']} layouts "
+             f"each, a row each, not part of the verdict): {', '.join(sc['named'])}. "
+             + (f"**Your own looks** ({results['episodes_per_scene']} layouts each): {', '.join(sc['extra'])}. "
+                if sc.get("extra") else "") +
+             f"**Training scenes** ({len(sc['train'])}, {results['episodes_per_scene']} new layouts each): "
+             f"{', '.join(sc['train'])}. SR: success rate in % [Wilson 95% interval over layouts]; "
              "MD: moving distance (m) until the episode ended, mean ± std; AE: the project's action error (MSE of "
              "normalized actions) on the recorded train / test splits. The paper's numbers are its own (its robot, "
              "arena, action scale): compare directions, not values.", ""]
@@ -68,17 +103,24 @@ def write_report(results: dict, path: Path) -> str:
     if effect:
         lines += ["## The distillation effect", "",
                   f"`{effect['ours']}` (ours) minus `{effect['baseline']}` (RGB single view, imitation only, trained "
-                  "alike), success rate in points over every (seed, layout) pair: 95% interval from the pigeonhole "
-                  "bootstrap over seeds and layouts, p from a paired permutation test at the layout level; MDE is the "
-                  "smallest effect this design detects with 80% power at 5% (2.80 x the bootstrap SE).", "",
-                  "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | layouts | seeds | "
+                  "alike), success rate in points over every (seed, look, layout). Held-out looks (the verdict): 95% "
+                  "interval from the bootstrap over seeds and looks (each drawn look with all its layouts), p from "
+                  "flipping the sign of each look's mean difference. The other rows: the pigeonhole bootstrap over "
+                  "seeds and layouts and the layout-level permutation test (their looks are fixed, not a sample). "
+                  "The interval decides; MDE is the smallest effect this design detects with 80% power at 5% (2.80 x "
+                  "the bootstrap SE).", "",
+                  "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | unit | seeds | "
                   "discordant pairs | MDE (pts) |", "|-|-|-|-|-|-|-|-|-|-|"]
-        for group, label in (("held_out", "held-out appearances"), ("training_scenes", "training scenes, new layouts")):
-            e = effect[group]
+        rows = [("held_out", f"**held-out looks** (the verdict)", effect["held_out"])] + \
+            [(s, f"{s} (named test scene)", e) for s, e in effect["named_test_scenes"].items()] + \
+            ([("own", "your own looks", effect["own_looks"])] if "own_looks" in effect else []) + \
+            [("training_scenes", "training scenes, new layouts", effect["training_scenes"])]
+        for _, label, e in rows:
+            unit = f"{e['looks']} looks x {e['layouts_per_look']}" if e.get("unit") == "look" else f"{e['layouts']} layouts"
             lines.append(f"| {label} | {effect_text(e)} | {e['p_value']:.3f} | {e['sr_ours']:.1f} | "
-                         f"{e['sr_baseline']:.1f} | {e['episodes']} | {e['layouts']} | {e['seeds']} | "
+                         f"{e['sr_baseline']:.1f} | {e['episodes']} | {unit} | {e['seeds']} | "
                          f"{100 * e['discordant_fraction']:.0f}% | {e['min_detectable_effect_pts']:.1f} |")
-        lines += ["", "Per seed (held-out / training scenes, points): " + "; ".join(
+        lines += ["", "Per seed (held-out looks / training scenes, points): " + "; ".join(
             f"seed dir `{d}`: {h:+.1f} / {t:+.1f}" for d, h, t in zip(effect["seed_dirs"], effect["held_out"]["per_seed_pts"],
                                                                     effect["training_scenes"]["per_seed_pts"])) + ".", ""]
     if results["paired_with_without_kd"]:
@@ -97,14 +139,20 @@ def write_report(results: dict, path: Path) -> str:
         lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {p['kd']} | {fmt(p['ae_train'], 4)} | "
                      f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
     lines += ["", f"## Table III: navigation (seed {results['config']['seed']}, this run directory)", "",
-              "| method | modality | view | SR training scenes | SR held-out | MD held-out (m) | collisions held-out | "
+              "SR held-out looks: [the interval with the look as the unit]; MD, collisions and policy time on the "
+              "held-out looks.", "",
+              "| method | modality | view | SR training scenes | SR held-out looks | " + " | ".join(
+                  f"SR {s}" for s in sc["named"]) + " | MD held-out (m) | collisions held-out | "
               "#params | policy time ms mean (p99) | paper row | paper SR | paper MD |",
-              "|-|-|-|-|-|-|-|-|-|-|-|-|"]
+              "|-|-|-|-|-|" + "-|" * len(sc["named"]) + "-|-|-|-|-|-|-|"]
     for name, p in pol.items():
         tr, te = p["closed_loop"]["train_scenes"], p["closed_loop"]["test_scenes"]
         paper = p.get("paper_row") or {}
         params = "-" if p["parameters"] is None else f"{p['parameters'] / 1e6:.2f}M"
-        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | {sr_text(te)} | "
+        lo, hi = te["success_ci95_looks"]
+        named = " | ".join(sr_text(p["closed_loop"]["by_scene"][s]) for s in sc["named"])
+        lines.append(f"| {p['method']} | {p['modality']} | {p['view']} | {sr_text(tr)} | "
+                     f"{100 * te['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {named} | "
                      f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
                      f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | "
                      f"{paper.get('method', '-')} | {paper.get('sr', '-')} | {paper.get('md', '-')} |")
@@ -120,6 +168,7 @@ def write_report(results: dict, path: Path) -> str:
         for name, c in results["paired"].items():
             lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
                          f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
+    lines += look_section(results)
     lines += ["", "## By appearance (SR %, Wilson 95% interval)", ""] + appearance_table(pol, sc["all"])
     lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
               "held-out, circling |", "|-|-|-|-|-|"]

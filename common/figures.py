@@ -1,5 +1,6 @@
 """The evaluation's figures, each written atomically as PNG: trajectories, embedding similarity
-across scenes, t-SNE of the embeddings, and the distillation effect with its interval.
+across scenes, t-SNE of the embeddings, the distillation effect with its interval, and the effect
+look by look.
 
 Every figure says what it shows: titles name the quantity, colour bars carry their scale (chosen
 from the data, the range printed), legends sit outside the axes.
@@ -123,8 +124,39 @@ def plot_effect(effects: dict, path: Path) -> None:
         ax.plot(e["ci95"], [y, y], color="C0", lw=3)
         ax.plot([e["effect_pts"]], [y], "o", color="C3", ms=7)
     ax.axvline(0.0, color="k", lw=1, ls="--")
-    ax.set_yticks(range(len(labels)), [f"{k}\n({effects[k]['layouts']} layouts x {effects[k]['seeds']} seeds)"
+    unit = lambda e: (f"{e['looks']} looks x {e['layouts_per_look']} layouts" if e.get("unit") == "look"  # noqa: E731
+                      else f"{e['layouts']} layouts")
+    ax.set_yticks(range(len(labels)), [f"{k}\n({unit(effects[k])} x {effects[k]['seeds']} seeds)"
                                        for k in labels], fontsize=7)
     ax.set_xlabel("success rate, distilled minus imitation-only (points), 95% interval")
     ax.invert_yaxis()
+    save_figure(fig, path)
+
+
+def plot_look_effects(held_out: dict, named: dict, path: Path) -> None:
+    """held_out: distillation_effect's 'held_out' (per_look, effect_pts, ci95); named: {scene: effect}.
+    One point per held-out look, its effect pooled over seeds and layouts, sorted; the pooled effect
+    and its 95% look-level interval as a line and a band; the named test scenes to the right."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    looks = sorted(held_out["per_look"], key=lambda r: r["effect_pts"])
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.12 * len(looks) + 2.5), 4.2))
+    x = np.arange(len(looks))
+    ax.axhspan(*held_out["ci95"], color="C0", alpha=0.15, label=f"95% interval (looks resampled) "
+               f"[{held_out['ci95'][0]:+.1f}, {held_out['ci95'][1]:+.1f}]")
+    ax.axhline(held_out["effect_pts"], color="C0", lw=1.5, label=f"pooled effect {held_out['effect_pts']:+.1f} pts")
+    ax.axhline(0.0, color="k", lw=1, ls="--")
+    ax.plot(x, [r["effect_pts"] for r in looks], "o", color="C3", ms=4, label="one held-out look (seeds x layouts)")
+    for j, (scene, e) in enumerate(named.items()):
+        ax.errorbar([len(looks) + 2 + 3 * j], [e["effect_pts"]], yerr=[[e["effect_pts"] - e["ci95"][0]],
+                    [e["ci95"][1] - e["effect_pts"]]], fmt="D", color="C2", ms=6, capsize=3,
+                    label="named test scene, 95% interval" if j == 0 else None)
+    ax.set_xticks(list(x[::max(1, len(looks) // 12)]) + [len(looks) + 2 + 3 * j for j in range(len(named))],
+                  [looks[i]["scene"].replace("proc-", "") for i in x[::max(1, len(looks) // 12)]] + list(named),
+                  rotation=60, fontsize=7)
+    ax.set_xlabel(f"held-out look (sorted by effect; {held_out['seeds']} seeds x {held_out['layouts_per_look']} layouts each)")
+    ax.set_ylabel("success rate, distilled minus imitation only (points)")
+    ax.set_title("The distillation effect look by look")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     save_figure(fig, path)

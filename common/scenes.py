@@ -188,6 +188,48 @@ def held_out_appearances(count: int, extra_seeds=()) -> list[str]:
     return [f"{PROCEDURAL_PREFIX}{s}" for s in seeds]
 
 
+# The held-out verdict's sample of looks (evaluate.py --held-out-looks): procedural seeds from here on,
+# a part of the evaluation range that no evaluation drew from before the look became the unit
+# (every earlier comparison saw proc-500000 ... proc-500005; docs/experiments/unit_of_appearance.md).
+HELD_OUT_LOOK_START = 600_000
+
+
+def held_out_looks(count: int) -> list[str]:
+    """The first `count` looks of the verdict's sample: proc-600000, proc-600001, ..."""
+    hi = APPEARANCE_SEED_RANGES["eval"][1]
+    if not 0 <= count <= hi - HELD_OUT_LOOK_START:
+        raise ValueError(f"{count} held-out looks: the sample holds at most {hi - HELD_OUT_LOOK_START} "
+                         f"(seeds [{HELD_OUT_LOOK_START}, {hi}))")
+    return [f"{PROCEDURAL_PREFIX}{HELD_OUT_LOOK_START + i}" for i in range(count)]
+
+
+def _luminance(rgb: np.ndarray) -> np.ndarray:
+    """Rec. 601 luma of RGB values in [0, 255] (..., 3) -> (...) in [0, 1]."""
+    return (np.asarray(rgb, np.float64) @ np.array([0.299, 0.587, 0.114])) / 255
+
+
+def appearance_properties(scene: Scene, size: int = 64) -> dict:
+    """What a look is made of, from its textures and light (not from renders): brightness of the floor,
+    the obstacles and the wall (mean luma, 0-1), the floor-obstacle brightness contrast and colour
+    distance, the floor pattern's own contrast (luma SD), the floor colour's saturation, and the light
+    on the floor (ambient + diffuse x the sun's elevation). Hue is left out: it is circular, and a rank
+    correlation with it would depend on where the circle is cut."""
+    floor, wall = scene.floor.image(size), scene.wall.image(size)
+    obstacles = [t.image(size) for t in scene.obstacles]
+    floor_rgb = floor.reshape(-1, 3).mean(axis=0)
+    obstacle_rgb = np.array([o.reshape(-1, 3).mean(axis=0) for o in obstacles])  # (O, 3)
+    light = np.asarray(scene.light_direction, np.float64)
+    sun = max(0.0, light[2] / np.linalg.norm(light))
+    return {"floor_brightness": float(_luminance(floor_rgb)),
+            "obstacle_brightness": float(_luminance(obstacle_rgb).mean()),
+            "wall_brightness": float(_luminance(wall.reshape(-1, 3).mean(axis=0))),
+            "floor_obstacle_contrast": float(np.abs(_luminance(obstacle_rgb) - _luminance(floor_rgb)).mean()),
+            "floor_obstacle_colour_distance": float(np.linalg.norm(obstacle_rgb - floor_rgb, axis=1).mean() / 255),
+            "floor_pattern_contrast": float(_luminance(floor.reshape(-1, 3).astype(np.float64)).std()),
+            "floor_saturation": float((floor_rgb.max() - floor_rgb.min()) / max(floor_rgb.max(), 1e-9)),
+            "light_on_floor": float((scene.ambient + scene.diffuse * sun) * np.mean(scene.light_color))}
+
+
 # ----------------------------------------------------------------------------------------------
 # Training appearance pools and paired rendering (collect_expert.py --train-appearances,
 # --appearances-per-episode; the student's DAgger rounds render the same way).

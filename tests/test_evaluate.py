@@ -14,9 +14,12 @@ import torch
 from common.env import NavEnv
 from common.geometry import GoalMotion, Layout, make_layout
 from common.embeddings import cross_appearance_retrieval, similarity_summary
-from common.scenes import TRAIN_SCENES, appearance_pool
-from common.stats import wilson_interval
-from evaluate import episode_options, evaluation_keys, paired_comparison, run_episode, shared_layout_options, summarize
+from common.geometry import LAYOUT_SEED_SPLITS
+from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TRAIN_SCENES, appearance_pool, appearance_seed,
+                           check_training_scene, held_out_appearances, held_out_looks, validation_appearances)
+from common.stats import spearman, wilson_interval
+from evaluate import (SHARED_LAYOUT_BASE, episode_options, evaluation_keys, paired_comparison, run_episode,
+                      shared_layout_options, summarize)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -98,18 +101,46 @@ def test_every_scene_has_layouts_of_its_own():
 
 
 def test_the_training_group_follows_the_data_pool_on_the_same_layouts():
-    held_out = ["desert", "proc-500000"]
-    named = evaluation_keys(list(TRAIN_SCENES), held_out, 5)
+    held_out = held_out_looks(3)
+    named = evaluation_keys(list(TRAIN_SCENES), held_out, 2, 5)
     # The named pool is the original protocol: block k is training scene k.
     assert named["train"] == [(k, s, i) for k, s in enumerate(TRAIN_SCENES) for i in range(5)]
     layouts = lambda keys: [episode_options(*k)["layout_seed"] for k in keys]
     for pool in (["lab"], appearance_pool("named+proc:12"), appearance_pool("named+proc:60")):
-        keys = evaluation_keys(pool, held_out, 5)
-        assert keys["test"] == named["test"]  # the held-out episodes do not depend on the pool
+        keys = evaluation_keys(pool, held_out, 2, 5)
+        assert keys["test"] == named["test"] and keys["named"] == named["named"]  # held-out episodes: pool-free
         assert layouts(keys["train"]) == layouts(named["train"])  # nor the training group's layouts
         shown = [s for _, s, _ in keys["train"]]
         assert set(shown) <= set(pool) and len(set(shown)) == min(len(pool), len(shown))  # cycles through the pool
-    assert len(set(layouts(named["train"] + named["test"]))) == 4 * 5 + 2 * 5  # a layout per episode
+    assert len(set(layouts(named["train"] + named["test"] + named["named"]))) == 4 * 5 + 3 * 2 + 2 * 5  # one each
+
+
+def test_held_out_looks_are_disjoint_from_training_and_validation_and_the_same_for_everyone():
+    # At the cpu preset's sizes: 60 looks x 4 layouts, 30 per training and named scene, six looks of one's own.
+    looks = held_out_looks(60)
+    own = held_out_appearances(0, (500_000, 500_001, 500_002, 500_003, 500_004, 500_005))
+    keys = evaluation_keys(appearance_pool("named+proc:60"), looks, 4, 30, own)
+    assert [s for _, s, _ in keys["test"]] == [s for s in looks for _ in range(4)]  # look by look, 4 layouts each
+    low, high = APPEARANCE_SEED_RANGES["eval"]
+    training_looks = set(appearance_pool("named+proc:400000"))  # every look any pool may hold
+    for look in looks:
+        assert low <= appearance_seed(look) < high and look not in training_looks
+        with pytest.raises(ValueError, match="held out"):
+            check_training_scene(look)  # no training stage may render it
+    assert not set(looks) & set(validation_appearances(400)) and not set(looks) & set(own)
+    assert not set(looks) & set(held_out_appearances(6))  # none of the looks every earlier comparison saw
+    # A layout per episode across every group, none shared with the embedding analyses or any training range.
+    seeds = [episode_options(*k)["layout_seed"] for g in keys for k in keys[g]]
+    assert len(set(seeds)) == len(seeds) == 4 * 30 + 60 * 4 + 2 * 30 + 6 * 30
+    eval_lo, eval_hi = LAYOUT_SEED_SPLITS["eval_closed_loop"]
+    assert all(eval_lo <= x < SHARED_LAYOUT_BASE for x in seeds)
+    # The named test scenes keep the episodes of every earlier protocol (blocks 4 and 5).
+    assert [episode_options(*k)["layout_seed"] for k in keys["named"][:2]] == [eval_lo + 4000, eval_lo + 4001]
+    # The looks' layouts lie where no earlier evaluation drew (blocks 0-19 hold every earlier episode).
+    assert min(episode_options(*k)["layout_seed"] for k in keys["test"]) >= eval_lo + 20_000
+    # Two static and two circling goals in every look.
+    modes = [episode_options(*k)["goal_mode"] for k in keys["test"]]
+    assert all(sorted(modes[4 * j:4 * j + 4]) == ["circle", "circle", "static", "static"] for j in range(60))
 
 
 def test_cross_appearance_retrieval_against_a_direct_computation():
@@ -193,30 +224,34 @@ def test_cli_writes_the_report_with_every_table_and_figure(evaluated):
     assert set(results["paired"]) == names - {"rgb_single_infonce"}
     matched = results["paired_with_without_kd"]["rgb_single_infonce vs rgb_single_none"]
     per_scene = results["episodes_per_scene"]
-    assert matched["train"]["episodes"] == 4 * per_scene and matched["test"]["episodes"] == len(results["scenes"]["test"]) * per_scene
+    looks = results["looks"]
+    assert matched["train"]["episodes"] == 4 * per_scene and matched["test"]["episodes"] == looks["count"] * looks["layouts_per_look"]
     assert set(results["embedding_similarity"]) == names - {"expert"}
     assert results["retrieval"]["blind"] is None and results["retrieval"]["teacher"]["top1"] == 1.0  # depth: invariant
     assert results["provenance"]["commit"] and isinstance(results["provenance"]["uncommitted_changes"], bool)
-    # Held-out appearances: the named test scenes and procedural ones from the evaluation range.
-    low, high = results["appearance_seed_ranges"]["eval"]
-    procedural = [s for s in results["scenes"]["test"] if s.startswith("proc-")]
-    assert len(procedural) == 1 and all(low <= int(s[5:]) < high for s in procedural)
+    # The held-out verdict: the smoke preset's 2 looks from the sample's start; the named test scenes apart.
+    assert results["scenes"]["test"] == [f"proc-{HELD_OUT_LOOK_START + j}" for j in range(2)] == held_out_looks(2)
+    assert results["scenes"]["named"] == ["night", "desert"] and "extra" not in results["scenes"]
     report = (eval_dir / "REPORT.md").read_text()
     for heading in ("## The distillation effect", "## Table II", "## Table III", "## Ours against each policy",
                     "## Each distilled RGB student", "## By appearance", "## By goal motion",
                     "## Embeddings across appearances", "## Student embedding z2", "## The teacher on validation layouts",
-                    "## What each embedding knows", results["provenance"]["commit"]):
+                    "## What each embedding knows", "## What varies by look", results["provenance"]["commit"]):
         assert heading in report
     probed = {f"{n} z2" for n in names - {"expert", "teacher"}} | {"teacher z1", "goal only"}
     assert set(results["probe"]) == probed and all(len(p["r2"]) == 7 for p in results["probe"].values())
-    for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png", "distillation_effect.png"):
+    for figure in ("trajectories.png", "embedding_similarity.png", "tsne.png", "attention.png", "distillation_effect.png",
+                   "effect_by_look.png"):
         assert f"]({figure})" in report and (eval_dir / figure).stat().st_size > 1000
 
 
 def test_layouts_are_distinct_across_scenes_and_identical_across_policies(evaluated):
     eval_dir, results = evaluated
     rows = read_episodes(eval_dir / "episodes.csv")
-    assert len(rows) == len(results["policies"]) * len(results["scenes"]["all"]) * results["episodes_per_scene"]
+    looks = results["looks"]
+    per_policy = (len(results["scenes"]["train"]) + len(results["scenes"]["named"])) * results["episodes_per_scene"] + \
+        looks["count"] * looks["layouts_per_look"]
+    assert len(rows) == len(results["policies"]) * per_policy
     by_episode = defaultdict(set)
     for r in rows:  # every policy got the same layout, start and goal as the environment reported them
         by_episode[(r["scene"], r["episode"])].add((r["layout_seed"], r["goal_mode"], r["start_x"], r["start_y"],
@@ -231,13 +266,33 @@ def test_distillation_effect_matches_episodes_csv(evaluated):
     effect = results["distillation_effect"]
     assert (effect["ours"], effect["baseline"]) == ("rgb_single_infonce", "rgb_single_none")
     rows = read_episodes(eval_dir / "episodes.csv")
-    for key, group in (("held_out", "test"), ("training_scenes", "train")):
-        e = effect[key]
-        for field in ("effect_pts", "ci95", "p_value", "episodes", "layouts", "seeds"):
+    groups = [(effect["held_out"], results["scenes"]["test"]), (effect["training_scenes"], results["scenes"]["train"])] + \
+        [(e, [s]) for s, e in effect["named_test_scenes"].items()]
+    assert list(effect["named_test_scenes"]) == ["night", "desert"]
+    for e, scenes in groups:
+        for field in ("effect_pts", "ci95", "p_value", "episodes", "layouts", "seeds", "min_detectable_effect_pts"):
             assert field in e
-        value, n = recomputed_effect([rows], "rgb_single_infonce", "rgb_single_none", results["scenes"][group])
+        value, n = recomputed_effect([rows], "rgb_single_infonce", "rgb_single_none", scenes)
         assert e["effect_pts"] == pytest.approx(value) and e["episodes"] == e["layouts"] == n and e["seeds"] == 1
         assert e["ci95"][0] <= e["effect_pts"] <= e["ci95"][1] and 0 < e["p_value"] <= 1
+    held_out = effect["held_out"]
+    assert (held_out["unit"], held_out["looks"], held_out["layouts_per_look"]) == ("look", 2, 2)
+    for r, scene in zip(held_out["per_look"], results["scenes"]["test"]):  # each look's numbers from the csv
+        assert r["scene"] == scene
+        assert r["effect_pts"] == pytest.approx(recomputed_effect([rows], "rgb_single_infonce", "rgb_single_none", [scene])[0])
+        won = [x["event"] == "success" for x in rows if x["policy"] == "rgb_single_infonce" and x["scene"] == scene]
+        assert r["sr_ours"] == pytest.approx(100 * np.mean(won))
+    # What varies by look: the teacher's per-look SR from the csv, and each correlation Spearman's on them.
+    by_look = results["by_look"]
+    teacher = results["policies"]["teacher"]["method"]
+    sr = [100 * np.mean([x["event"] == "success" for x in rows if x["policy"] == "teacher" and x["scene"] == s])
+          for s in by_look["looks"]]
+    assert by_look["sr_per_look"][teacher] == pytest.approx(sr)
+    brightness = [by_look["properties"][s]["floor_brightness"] for s in by_look["looks"]]
+    assert by_look["correlations"]["floor_brightness"]["SR teacher (depth: a control)"] == spearman(brightness, sr)
+    assert set(by_look["correlations"]["light_on_floor"]) == {"SR ours", "SR RGB single, imitation only", "effect",
+                                                              "SR teacher (depth: a control)"}
+    assert [w["sr"] for w in by_look["hardest"][teacher]] == sorted(sr)[:5]
 
 
 def test_alignment_groups_hold_as_many_episodes_in_every_split(evaluated):
@@ -261,10 +316,11 @@ def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
                    "--attention-samples", "0")
     assert out.returncode == 0, out.stderr[-3000:]
     pooled = json.loads((run_dir / "eval" / "results.json").read_text())["distillation_effect"]
-    for key, group in (("held_out", "test"), ("training_scenes", "train")):
-        value, n = recomputed_effect([rows, other], "rgb_single_infonce", "rgb_single_none", results["scenes"][group])
-        assert pooled[key]["effect_pts"] == pytest.approx(value) and pooled[key]["seeds"] == 2
-        assert pooled[key]["episodes"] == n == 2 * pooled[key]["layouts"]
+    for e, scenes in ((pooled["held_out"], results["scenes"]["test"]), (pooled["training_scenes"], results["scenes"]["train"]),
+                      (pooled["named_test_scenes"]["desert"], ["desert"])):
+        value, n = recomputed_effect([rows, other], "rgb_single_infonce", "rgb_single_none", scenes)
+        assert e["effect_pts"] == pytest.approx(value) and e["seeds"] == 2
+        assert e["episodes"] == n == 2 * e["layouts"]
     # A seed directory without one of the pair is refused in one line, exit 2.
     with open(seed_dir / "eval" / "episodes.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -278,6 +334,9 @@ def test_bad_inputs_are_named(run_dir, tmp_path):
     out = evaluate(run_dir, "--policies", "nobody")
     assert out.returncode != 0 and "nobody" in out.stderr and "rgb_single_none" in out.stderr
     for flags, needle in ((["--test-appearance-seeds", "17"], "17 lies in the reserved training range"),
+                          (["--test-appearance-seeds", "600001"], "none of the verdict's sample"),
+                          (["--held-out-looks", "1"], "--held-out-looks 1"),
+                          (["--layouts-per-look", "0"], "--layouts-per-look 0"),
                           (["--episodes-per-scene", "1"], "--episodes-per-scene 1")):
         out = evaluate(run_dir, *flags)
         assert out.returncode == 2 and needle in out.stderr and "Traceback" not in out.stderr, out.stderr[-500:]

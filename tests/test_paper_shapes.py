@@ -28,7 +28,7 @@ TINY = {  # the paper preset's networks and images; only the counts are cut
     "train_student.py": ["--epochs", "1", "--max-train-samples", "8", "--batch-size", "4", "--dagger-rounds", "1",
                          "--dagger-episodes", "1", "--dagger-steps", "2", "--dagger-max-steps", "4", "--workers", "1",
                          "--loader-workers", "2", "--torch-threads", "2"],
-    "evaluate.py": ["--episodes-per-scene", "2", "--held-out-appearances", "1", "--max-steps", "4",
+    "evaluate.py": ["--episodes-per-scene", "2", "--held-out-looks", "2", "--layouts-per-look", "1", "--max-steps", "4",
                     "--similarity-trajectories", "2", "--similarity-steps", "4", "--attention-samples", "1",
                     "--alignment-episodes", "2", "--alignment-groups", "1", "--probe-tuples", "8",
                     "--bootstrap-draws", "100", "--workers", "2"],
