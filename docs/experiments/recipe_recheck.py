@@ -45,7 +45,8 @@ def run(cmd: list[str], log: Path) -> None:
 
 
 def link(path: Path, target: Path) -> None:
-    if not path.exists():
+    """path -> target (relative), once; nothing where the target does not exist (the planner has no expert.pt)."""
+    if target.exists() and not os.path.lexists(path):
         path.symlink_to(os.path.relpath(target, path.parent))
 
 
