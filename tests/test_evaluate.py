@@ -268,7 +268,7 @@ def test_distillation_effect_matches_episodes_csv(evaluated):
     rows = read_episodes(eval_dir / "episodes.csv")
     groups = [(effect["held_out"], results["scenes"]["test"]), (effect["training_scenes"], results["scenes"]["train"])] + \
         [(e, [s]) for s, e in effect["named_test_scenes"].items()]
-    assert list(effect["named_test_scenes"]) == ["night", "desert"]
+    assert set(effect["named_test_scenes"]) == {"night", "desert"}  # results.json sorts keys
     for e, scenes in groups:
         for field in ("effect_pts", "ci95", "p_value", "episodes", "layouts", "seeds", "min_detectable_effect_pts"):
             assert field in e
