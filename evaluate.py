@@ -146,12 +146,10 @@ EVAL_SEED_BASE = LAYOUT_SEED_SPLITS["eval_closed_loop"][0]
 EPISODES_PER_SCENE_MAX = 1000  # block k's layouts are EVAL_SEED_BASE + 1000 k + i (blocks 0-19)
 LOOK_BLOCK = 100  # look j of the verdict's sample is block LOOK_BLOCK + j ...
 LOOK_LAYOUT_OFFSET, LAYOUTS_PER_LOOK_MAX = 20_000, 50  # ... and its layouts EVAL_SEED_BASE + 20000 + 50 j + i
-LOOKS_MAX = (90_000 - LOOK_LAYOUT_OFFSET) // LAYOUTS_PER_LOOK_MAX  # up to the embedding analyses' layouts
+SHARED_LAYOUT_BASE = EVAL_SEED_BASE + 90_000  # the embedding analyses' shared layouts (scene-independent)
+LOOKS_MAX = (SHARED_LAYOUT_BASE - EVAL_SEED_BASE - LOOK_LAYOUT_OFFSET) // LAYOUTS_PER_LOOK_MAX  # up to those
 OWN_LOOKS_MAX = LOOK_LAYOUT_OFFSET // EPISODES_PER_SCENE_MAX - len(TRAIN_SCENES) - len(TEST_SCENES)  # blocks 6-19
 EMBEDDING_LOOKS = 6  # the embedding analyses render the training scenes, the named test scenes and this many looks
-GROUPS = {"train": "training scenes, new layouts", "test": "held-out looks (the verdict)",
-          "named": "named test scenes", "extra": "your own looks (--test-appearance-seeds)"}
-SHARED_LAYOUT_BASE = EVAL_SEED_BASE + 90_000  # the embedding analyses' shared layouts (scene-independent)
 ALIGNMENT_LAYOUT_BASE = SHARED_LAYOUT_BASE + 5_000  # the alignment splits' new layouts
 CHECKED_FIELDS = ("image_width", "image_height", "num_cameras", "camera")
 # The paper's ResNet-18 rows (Tables II and III) that correspond to ours by modality, view, KD and
@@ -309,7 +307,7 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
 # ----------------------------------------------------------------------------------------------
 def evaluation_keys(pool: list[str], looks: list[str], layouts_per_look: int, episodes_per_scene: int,
                     own_looks: list[str] = ()) -> dict:
-    """The episodes (block, scene, i) of each group (GROUPS): 'train', len(TRAIN_SCENES) blocks of layouts
+    """The episodes (block, scene, i) of each group: 'train', len(TRAIN_SCENES) blocks of layouts
     in the data's training appearance pool, block k's episode i rendered in pool[(k + 4 i) % len(pool)]
     (for the named pool: block k is scene k, the original protocol); 'test', the verdict's sample,
     look j's layouts in block LOOK_BLOCK + j, look by look; 'named', one block per named test scene
