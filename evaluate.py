@@ -498,15 +498,14 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
                                     "sr_baseline": 100 * float(by_look[:, 1, j].mean()),
                                     "effect_pts": 100 * float((by_look[:, 0, j] - by_look[:, 1, j]).mean())}
                                    for j, s in enumerate(dict.fromkeys(s for _, s, _ in keys["test"]))]
-    success = pooled(keys["train"])
-    out["training_scenes"] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
-    out["named_test_scenes"] = {}
-    for scene in TEST_SCENES:
-        success = pooled([k for k in keys["named"] if k[1] == scene])
-        out["named_test_scenes"][scene] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
+    def by_layout(group_keys):  # a group whose looks are fixed: the layout is the unit
+        success = pooled(group_keys)
+        return summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
+
+    out["training_scenes"] = by_layout(keys["train"])
+    out["named_test_scenes"] = {scene: by_layout([k for k in keys["named"] if k[1] == scene]) for scene in TEST_SCENES}
     if keys.get("extra"):
-        success = pooled(keys["extra"])
-        out["own_looks"] = summary(success, paired_effect(success[:, 0] - success[:, 1], draws))
+        out["own_looks"] = by_layout(keys["extra"])
     return out
 
 
@@ -517,8 +516,8 @@ def looks_analysis(described: dict, episodes: dict, keys: dict, effect: dict | N
     depth only: its correlations are a negative control (layout noise)."""
     looks = list(dict.fromkeys(s for _, s, _ in keys["test"]))
     properties = {s: appearance_properties(get_scene(s)) for s in looks}
-    per_look = {p["method"]: [100 * success_matrix(episodes, n, [k for k in keys["test"] if k[1] == s]).mean()
-                              for s in looks] for n, p in described.items()}
+    per_look = {p["method"]: list(100 * success_matrix(episodes, n, keys["test"]).reshape(len(looks), -1).mean(axis=1))
+                for n, p in described.items()}  # keys["test"] holds the looks one after another
     if effect:  # the key pair over every seed
         per_look["ours"] = [r["sr_ours"] for r in effect["held_out"]["per_look"]]
         per_look["RGB single, imitation only"] = [r["sr_baseline"] for r in effect["held_out"]["per_look"]]

@@ -121,8 +121,9 @@ def study_table(run_dir: Path, appearances: list[int], seeds: list[int], draws: 
     in the README before the study ran."""
     table = {"appearances": appearances, "seeds": seeds, "points": {}, "teacher": {}, "contrasts": {}}
     matrices = {}
-    looks = json.loads((run_dir / "teacher" / "eval" / "results.json").read_text())["looks"]
-    unit = {"held_out": looks["layouts_per_look"], "training": 0}  # the held-out looks: the look is the unit
+    teacher_run = run_dir / "teacher"
+    results = json.loads((teacher_run / "eval" / "results.json").read_text())  # the protocol every run shares
+    unit = {"held_out": results["looks"]["layouts_per_look"], "training": 0}  # held out: the look is the unit
     for a in appearances:
         meta = json.loads((run_dir / f"A{a}" / "data" / "train" / "meta.json").read_text())
         runs = [run_dir / f"A{a}" / f"s{s}" for s in seeds]
@@ -135,8 +136,6 @@ def study_table(run_dir: Path, appearances: list[int], seeds: list[int], draws: 
                             "sr_imitation": clustered(m[BASELINE], draws, unit[label]),
                             "effect": clustered(m[OURS] - m[BASELINE], draws, unit[label])}
         table["points"][str(a)] = point
-    teacher_run = run_dir / "teacher"
-    results = json.loads((teacher_run / "eval" / "results.json").read_text())
     for label, (group, _) in GROUPS.items():
         _, success = outcomes(teacher_run, "teacher", set(results["scenes"][group]))
         table["teacher"][label] = clustered(success[None], draws, unit[label])

@@ -111,11 +111,11 @@ def write_report(results: dict, path: Path) -> str:
                   "the bootstrap SE).", "",
                   "| scenes | effect (pts) [95% CI] | p | SR ours | SR imitation only | episodes | unit | seeds | "
                   "discordant pairs | MDE (pts) |", "|-|-|-|-|-|-|-|-|-|-|"]
-        rows = [("held_out", f"**held-out looks** (the verdict)", effect["held_out"])] + \
-            [(s, f"{s} (named test scene)", e) for s, e in effect["named_test_scenes"].items()] + \
-            ([("own", "your own looks", effect["own_looks"])] if "own_looks" in effect else []) + \
-            [("training_scenes", "training scenes, new layouts", effect["training_scenes"])]
-        for _, label, e in rows:
+        rows = [("**held-out looks** (the verdict)", effect["held_out"])] + \
+            [(f"{s} (named test scene)", e) for s, e in effect["named_test_scenes"].items()] + \
+            ([("your own looks", effect["own_looks"])] if "own_looks" in effect else []) + \
+            [("training scenes, new layouts", effect["training_scenes"])]
+        for label, e in rows:
             unit = f"{e['looks']} looks x {e['layouts_per_look']}" if e.get("unit") == "look" else f"{e['layouts']} layouts"
             lines.append(f"| {label} | {effect_text(e)} | {e['p_value']:.3f} | {e['sr_ours']:.1f} | "
                          f"{e['sr_baseline']:.1f} | {e['episodes']} | {unit} | {e['seeds']} | "

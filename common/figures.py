@@ -148,12 +148,12 @@ def plot_look_effects(held_out: dict, named: dict, path: Path) -> None:
     ax.axhline(held_out["effect_pts"], color="C0", lw=1.5, label=f"pooled effect {held_out['effect_pts']:+.1f} pts")
     ax.axhline(0.0, color="k", lw=1, ls="--")
     ax.plot(x, [r["effect_pts"] for r in looks], "o", color="C3", ms=4, label="one held-out look (seeds x layouts)")
-    for j, (scene, e) in enumerate(named.items()):
-        ax.errorbar([len(looks) + 2 + 3 * j], [e["effect_pts"]], yerr=[[e["effect_pts"] - e["ci95"][0]],
-                    [e["ci95"][1] - e["effect_pts"]]], fmt="D", color="C2", ms=6, capsize=3,
-                    label="named test scene, 95% interval" if j == 0 else None)
-    ax.set_xticks(list(x[::max(1, len(looks) // 12)]) + [len(looks) + 2 + 3 * j for j in range(len(named))],
-                  [looks[i]["scene"].replace("proc-", "") for i in x[::max(1, len(looks) // 12)]] + list(named),
+    named_x = [len(looks) + 2 + 3 * j for j in range(len(named))]  # to the right of the sorted looks
+    for j, (xj, e) in enumerate(zip(named_x, named.values())):
+        ax.errorbar([xj], [e["effect_pts"]], yerr=[[e["effect_pts"] - e["ci95"][0]], [e["ci95"][1] - e["effect_pts"]]],
+                    fmt="D", color="C2", ms=6, capsize=3, label="named test scene, 95% interval" if j == 0 else None)
+    ticks = x[::max(1, len(looks) // 12)]  # about a dozen look labels
+    ax.set_xticks(list(ticks) + named_x, [looks[i]["scene"].replace("proc-", "") for i in ticks] + list(named),
                   rotation=60, fontsize=7)
     ax.set_xlabel(f"held-out look (sorted by effect; {held_out['seeds']} seeds x {held_out['layouts_per_look']} layouts each)")
     ax.set_ylabel("success rate, distilled minus imitation only (points)")
