@@ -69,9 +69,10 @@ def main() -> None:
         link(run_dir / k / "teacher.pt", reproduction / "teacher.pt")
         link(run_dir / k / "expert.pt", reproduction / "expert.pt")
     link(run_dir / "K2" / "data", reproduction / "data")
-    if not (run_dir / "K1" / "data" / "train" / "meta.json").is_file():
-        run([python, "collect_expert.py", "--preset", "cpu", "--run-dir", str(run_dir / "K1"), "--expert", "planner",
-             "--phases", "record", "--appearances-per-episode", "1"], logs / "collect_K1.log")
+    # Always called: the recording resumes where an interrupted one stopped (a meta.json alone does
+    # not say a split is complete) and checks the episodes it keeps.
+    run([python, "collect_expert.py", "--preset", "cpu", "--run-dir", str(run_dir / "K1"), "--expert", "planner",
+         "--phases", "record", "--appearances-per-episode", "1"], logs / "collect_K1.log")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds, "variants": {}}
     for variant, (data, flags) in VARIANTS.items():
         outcomes = {}
