@@ -27,14 +27,12 @@ import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
 from common.dataset import window_indices
-from common.encoders import make_encoder
+from common.encoders import IMAGENET_MEAN, IMAGENET_STD, make_encoder
 from common.teacher import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS
 
 MODALITIES = ("rgb", "depth")
 VIEWS = ("single", "omni")
-IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406])
-IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225])
 
 
 def num_views(view: str) -> int:

@@ -224,6 +224,42 @@ def test_cli_trains_the_controls(run_dir):
     assert out.returncode != 0 and "--encoder none" in out.stderr
 
 
+def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
+    """--encoder efficientnet-lite0 starts from the packaged ImageNet weights. --freeze-encoder keeps them
+    bit-identical (BatchNorm statistics too) while the LSTM trains; distilled and fine-tuned, the
+    encoder moves; --pretrained none starts from the seeded random initialization. The fine-tuned student exports to ONNX and
+    matches torch there (export_onnx.py's own parity check)."""
+    from common.encoders import EfficientNetLite0, efficientnet_lite0_weights, load_efficientnet_lite0
+    packaged = EfficientNetLite0()
+    load_efficientnet_lite0(packaged, efficientnet_lite0_weights())
+    packaged = packaged.state_dict()
+    lite = ["--encoder", "efficientnet-lite0", "--dagger-rounds", "0", "--validation-episodes", "0"]
+    out = train(run_dir, *lite, "--kd", "none", "--freeze-encoder", "--name", "lite_frozen")
+    assert out.returncode == 0, out.stderr[-2000:]
+    frozen, ckpt = load_student(run_dir / "lite_frozen.pt")
+    torch.manual_seed(ckpt["args"]["seed"])  # the stage's initialization, rebuilt independently
+    initial = StudentPolicy(**ckpt["model_args"]).state_dict()
+    encoder = {k.removeprefix("encoder."): v for k, v in frozen.state_dict().items() if k.startswith("encoder.")}
+    assert encoder.keys() == packaged.keys()
+    for key, value in encoder.items():
+        assert torch.equal(value, packaged[key]), key
+    assert any(not torch.equal(v, initial[k]) for k, v in frozen.state_dict().items() if k.startswith("lstm."))
+    out = train(run_dir, *lite, "--kd", "infonce", "--name", "lite_tuned")
+    assert out.returncode == 0, out.stderr[-2000:]
+    tuned, _ = load_student(run_dir / "lite_tuned.pt")
+    changed = [k for k, v in tuned.encoder.state_dict().items() if not torch.equal(v, packaged[k])]
+    assert "_conv_stem.weight" in changed and "_blocks.15._project_conv.weight" in changed
+    out = train(run_dir, *lite, "--kd", "none", "--pretrained", "none", "--freeze-encoder", "--name", "lite_scratch")
+    assert out.returncode == 0, out.stderr[-2000:]
+    scratch, _ = load_student(run_dir / "lite_scratch.pt")  # frozen at the seeded random initialization
+    assert torch.equal(scratch.encoder._conv_stem.weight, initial["encoder._conv_stem.weight"])
+    assert not torch.allclose(scratch.encoder._conv_stem.weight, packaged["_conv_stem.weight"])
+    out = subprocess.run([sys.executable, str(ROOT / "export_onnx.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+                          "--policies", "lite_tuned", "--latency-runs", "5"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+
+
 def test_cli_resume_continues_the_schedule(run_dir):
     out = train(run_dir, "--name", "resumed", "--dagger-rounds", "0", "--epochs", "1")
     assert out.returncode == 0, out.stderr[-2000:]

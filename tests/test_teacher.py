@@ -10,11 +10,13 @@ import torch
 
 from common.dagger import TEACHER_SEED_BASE, dagger_episode_options, dagger_rollout
 from common.dataset import EpisodeDataset
-from common.encoders import ENCODERS, make_encoder, resnet18, resnet50
+from common.encoders import (ENCODERS, IMAGENET_MEAN, IMAGENET_STD, EfficientNetLite0, efficientnet_lite0_weights,
+                             load_efficientnet_lite0, make_encoder, resnet18, resnet50)
 from common.env import NavEnv, step_pose
 from common.expert import PlannerExpert
 from common.geometry import GoalMotion, Layout
 from common.probe import TARGETS, probe_targets, r2_scores, ridge_fit
+from common.student import preprocess_frames
 from common.teacher import (TeacherPolicy, TeacherStream, TorchTeacherStream, join_quads, load_teacher, preprocess_goal,
                             preprocess_omni_depth, split_quads, teacher_goals)
 from common.world import CameraModel, split_omni
@@ -67,6 +69,58 @@ def test_pretrained_rgb_weights_load_into_a_depth_encoder(tmp_path):
         make_encoder("resnet18", 1, pretrained=tmp_path / "nothing.pth")
     with pytest.raises(ValueError, match="'vit'"):
         make_encoder("vit", 1)
+
+
+def photograph(name: str) -> np.ndarray:
+    """A CC0 photograph from scikit-image's sample data (tests/data), 224x224 RGB uint8."""
+    import cv2
+    return np.ascontiguousarray(cv2.imread(str(ROOT / "tests" / "data" / f"{name}.jpg"))[:, :, ::-1])
+
+
+def test_packaged_efficientnet_lite0_weights_are_imagenets():
+    """The wheel's weights, through the pipeline's own RGB preprocessing, classify two photographs as
+    their ImageNet classes (285 Egyptian cat, 967 espresso)."""
+    torch.set_num_threads(2)
+    model = EfficientNetLite0(num_classes=1000)
+    load_efficientnet_lite0(model, efficientnet_lite0_weights())
+    frames = np.stack([photograph("chelsea"), photograph("coffee")])[:, None, None]  # (B, T=1, V=1, 224, 224, 3)
+    with torch.no_grad():
+        probabilities = model.eval()(preprocess_frames(frames, "rgb", 6.0)[:, 0]).softmax(dim=1)  # (B, 1000)
+    assert probabilities.argmax(dim=1).tolist() == [285, 967]
+    assert (probabilities.max(dim=1).values > 0.5).all(), probabilities.max(dim=1).values
+
+
+@pytest.mark.parametrize("height, width", [(224, 224), (32, 64), (17, 30)])
+def test_efficientnet_lite0_equals_the_reference_implementation(height, width):
+    """Against efficientnet_lite_pytorch (the package whose parameter names ours keeps) on the same
+    weights: the same keys and logits, at ImageNet's size and at the small views (its SAME padding
+    computed for that size, ours from the input), odd sizes included."""
+    from efficientnet_lite_pytorch import EfficientNet
+    torch.set_num_threads(2)
+    reference = EfficientNet.from_pretrained("efficientnet-lite0", weights_path=str(efficientnet_lite0_weights()),
+                                             image_size=(height, width)).eval()
+    ours = EfficientNetLite0(num_classes=1000)
+    load_efficientnet_lite0(ours, efficientnet_lite0_weights())
+    assert list(ours.state_dict()) == list(reference.state_dict())
+    pixels = torch.rand(2, 3, height, width)  # [0, 1]
+    imagenet = (pixels - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]  # what the pipeline feeds ours
+    with torch.no_grad():
+        torch.testing.assert_close(ours.eval()(imagenet), reference((255 * pixels - 127) / 128), atol=1e-4, rtol=1e-4)
+
+
+def test_efficientnet_lite0_depth_stem_sees_a_depth_image_as_a_grey_photograph():
+    """The 1-channel stem (RGB filters summed): a depth image d in [0, 1] gives the features the RGB
+    network gives the grey image of brightness d; every other weight is the packaged one."""
+    torch.set_num_threads(2)
+    depth = make_encoder("efficientnet-lite0", 1, pretrained=efficientnet_lite0_weights()).eval()
+    rgb = make_encoder("efficientnet-lite0", 3, pretrained=efficientnet_lite0_weights()).eval()
+    packaged = torch.load(efficientnet_lite0_weights(), weights_only=True)
+    torch.testing.assert_close(depth._conv_stem.weight, packaged["_conv_stem.weight"].sum(1, keepdim=True))
+    assert torch.equal(depth._blocks[9]._depthwise_conv.weight, packaged["_blocks.9._depthwise_conv.weight"])
+    d = torch.rand(2, 1, 32, 64)
+    grey = (d.expand(-1, 3, -1, -1) - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None]
+    with torch.no_grad():
+        torch.testing.assert_close(depth(d), rgb(grey), atol=1e-4, rtol=1e-4)
 
 
 def test_quad_split_and_join_are_exact_and_follow_camera_order():
@@ -139,6 +193,21 @@ def test_cli_trains_resumes_and_round_trips(run_dir):
     assert out.returncode == 0, out.stderr[-2000:]
     history = json.loads((run_dir / "teacher_metrics.json").read_text())["history"]
     assert [row["phase"] for row in history] == ["epoch 0", "epoch 1", "epoch 2"]
+
+
+def test_cli_trains_an_imagenet_initialized_depth_teacher(run_dir, tmp_path):
+    """--encoder efficientnet-lite0 for the teacher: the packaged weights, the stem summed to one channel."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "data").symlink_to(run_dir / "data")
+    out = train(run, "--encoder", "efficientnet-lite0", "--epochs", "1", "--dagger-rounds", "0", "--probe-tuples", "0")
+    assert out.returncode == 0, out.stderr[-2000:]
+    teacher = load_teacher(run / "teacher.pt")
+    packaged = torch.load(efficientnet_lite0_weights(), weights_only=True)
+    assert teacher.encoder._conv_stem.weight.shape == (32, 1, 3, 3)
+    # one epoch at lr 1e-3 moves the filters, but they stay the packaged ones' neighbours, not a random start's
+    trained, start = teacher.encoder._conv_stem.weight.detach(), packaged["_conv_stem.weight"].sum(1, keepdim=True)
+    assert torch.nn.functional.cosine_similarity(trained.flatten(), start.flatten(), dim=0) > 0.9
 
 
 def test_cli_goal_history_dagger_validation_and_probe(run_dir, tmp_path):
