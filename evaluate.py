@@ -68,6 +68,7 @@ from common.cli import args_summary, check_run_dir, parse_args, user_error, user
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.env import NavEnv
 from common.expert import make_expert
+from common.encoders import starts_from_imagenet
 from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
@@ -248,8 +249,10 @@ def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backe
                          model.cameras())
 
 
-def student_method(modality: str, view: str, kd: str, encoder: str, encoder_training: str, augment: str) -> str:
-    """The row label of a student: what it sees, how it was trained."""
+def student_method(modality: str, view: str, kd: str, encoder: str, encoder_training: str, augment: str,
+                   imagenet: bool = False) -> str:
+    """The row label of a student: what it sees, how it was trained (EfficientNet-Lite0 named, so that
+    its rows stand beside the small CNN's or the ResNet's)."""
     if encoder == "none":
         return "blind (goal history only)"
     what = f"{modality.upper() if modality == 'rgb' else modality} {view}"
@@ -261,6 +264,9 @@ def student_method(modality: str, view: str, kd: str, encoder: str, encoder_trai
         label = f"{what}, imitation only"
     if encoder_training != "trained":
         label += ", encoder frozen at " + ("ImageNet weights" if encoder_training == "frozen-imagenet" else "random init")
+    if encoder == "efficientnet-lite0":
+        label += " (EfficientNet-Lite0" + ("" if encoder_training != "trained" else ", from ImageNet" if imagenet
+                                           else ", from scratch") + ")"
     return label if augment == "none" else f"{label}, {augment} jitter"
 
 
@@ -291,11 +297,12 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
                 "encoder_parameters": enc_params, "paper_row": None}
     a = ckpt["args"]
     kd, augment = a["kd"], a.get("augment", "none")
-    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if a.get("pretrained") not in (None, "", "none") else "frozen-random"
+    imagenet = starts_from_imagenet(margs["encoder"], a.get("pretrained"))
+    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if imagenet else "frozen-random"
     row = PAPER_ROWS.get((margs["modality"], margs["view"], kd, encoder_training)) if augment == "none" and \
         margs["encoder"] != "none" else None
     return {"kind": "student", "method": student_method(margs["modality"], margs["view"], kd, margs["encoder"],
-                                                        encoder_training, augment),
+                                                        encoder_training, augment, imagenet),
             "modality": margs["modality"] if margs["encoder"] != "none" else "-", "view": margs["view"]
             if margs["encoder"] != "none" else "-", "kd": kd, "augment": augment, "encoder_training": encoder_training,
             "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],

@@ -297,6 +297,14 @@ def resolve_pretrained(value: str, encoder: str, preset: str) -> str | None:
     return value
 
 
+def starts_from_imagenet(encoder: str, pretrained: str | None) -> bool:
+    """Whether a stage run with these flags started its encoder from ImageNet weights: a --pretrained
+    file (the ResNets take a torchvision ImageNet file), or EfficientNet-Lite0 unless --pretrained none."""
+    if encoder == "none" or pretrained == "none":
+        return False
+    return bool(pretrained) or encoder == "efficientnet-lite0"
+
+
 def check_encoder_input(encoder: str, width: int, height: int, source) -> None:
     """EfficientNet-Lite0 halves a view five times; SAME padding runs any size, and the rule here keeps
     the first three halvings on real pixels (at least 16 px on a side: 8, 4, 2 px after them; the

@@ -46,6 +46,15 @@ PAPER_CORRESPONDENCE = {
     "RGB single, imitation only, encoder frozen at random init": "closest to Resnet18 RGB single (frozen), but frozen "
                                                                  "at random weights, not ImageNet's",
     "RGB single, imitation only, encoder frozen at ImageNet weights": "Resnet18 RGB single (frozen)",
+    "RGB omni, imitation only, encoder frozen at ImageNet weights": "Resnet18 RGB omni (frozen)",
+    "RGB single, imitation only, encoder frozen at ImageNet weights (EfficientNet-Lite0)":
+        "Resnet18 RGB single (frozen): the paper's frozen ImageNet row, EfficientNet-Lite0 in place of ResNet-18",
+    "RGB omni, imitation only, encoder frozen at ImageNet weights (EfficientNet-Lite0)":
+        "Resnet18 RGB omni (frozen): the paper's frozen ImageNet row, EfficientNet-Lite0 in place of ResNet-18",
+    "ours (EfficientNet-Lite0, from ImageNet)": "Ours-Rnet18 (Table III): ImageNet-initialized and fine-tuned with "
+                                                "distillation, as the paper's; EfficientNet-Lite0, not ResNet-18",
+    "RGB single, imitation only (EfficientNet-Lite0, from ImageNet)": "no row: the fine-tuned imitation-only twin of "
+                                                                      "ours (the paper's RGB baselines are all frozen)",
     "blind (goal history only)": "no row: a control (how far the goal alone gets)",
 }
 

@@ -254,6 +254,17 @@ def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
     scratch, _ = load_student(run_dir / "lite_scratch.pt")  # frozen at the seeded random initialization
     assert torch.equal(scratch.encoder._conv_stem.weight, initial["encoder._conv_stem.weight"])
     assert not torch.allclose(scratch.encoder._conv_stem.weight, packaged["_conv_stem.weight"])
+    # The report's labels and the paper rows they stand beside (evaluate.py reads the checkpoints' own flags).
+    from common.dataset import load_meta
+    from evaluate import describe_policy
+    meta = load_meta(run_dir / "data" / "train")
+    for name, method, paper_row in (
+            ("lite_frozen", "RGB single, imitation only, encoder frozen at ImageNet weights (EfficientNet-Lite0)",
+             "Resnet18 RGB single (frozen)"),
+            ("lite_tuned", "ours (EfficientNet-Lite0, from ImageNet)", "Ours-Rnet18"),
+            ("lite_scratch", "RGB single, imitation only, encoder frozen at random init (EfficientNet-Lite0)", None)):
+        described = describe_policy(name, run_dir / f"{name}.pt", "planner", meta, run_dir / "data" / "train" / "meta.json")
+        assert described["method"] == method and (described["paper_row"] or {}).get("method") == paper_row, described
     out = subprocess.run([sys.executable, str(ROOT / "export_onnx.py"), "--preset", "smoke", "--run-dir", str(run_dir),
                           "--policies", "lite_tuned", "--latency-runs", "5"], cwd=ROOT, capture_output=True, text=True,
                          timeout=600)
