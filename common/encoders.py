@@ -166,6 +166,9 @@ class SameConv2d(nn.Conv2d):
         return super().forward(nn.functional.pad(x, pads))
 
 
+LITE_BATCH_NORM = dict(eps=1e-3, momentum=0.01)  # TensorFlow's epsilon and 0.99 decay, in torch's convention
+
+
 class MBConvBlock(nn.Module):
     """EfficientNet-Lite's inverted residual: 1x1 expansion (absent at ratio 1), k x k depthwise,
     1x1 projection, BatchNorm after each, ReLU6 after the first two (Lite has no squeeze-and-excitation
@@ -173,8 +176,7 @@ class MBConvBlock(nn.Module):
 
     def __init__(self, cin: int, cout: int, kernel: int, stride: int, expand: int):
         super().__init__()
-        mid = cin * expand
-        bn = dict(eps=1e-3, momentum=0.01)  # TensorFlow's 0.99 decay in torch's convention
+        mid, bn = cin * expand, LITE_BATCH_NORM
         if expand != 1:
             self._expand_conv, self._bn0 = nn.Conv2d(cin, mid, 1, bias=False), nn.BatchNorm2d(mid, **bn)
         self._depthwise_conv = SameConv2d(mid, mid, kernel, stride=stride, groups=mid, bias=False)
@@ -212,7 +214,7 @@ class EfficientNetLite0(nn.Module):
 
     def __init__(self, in_channels: int = 3, num_classes: int | None = None):
         super().__init__()
-        bn = dict(eps=1e-3, momentum=0.01)
+        bn = LITE_BATCH_NORM
         self._conv_stem = SameConv2d(in_channels, 32, 3, stride=2, bias=False)
         self._bn0 = nn.BatchNorm2d(32, **bn)
         blocks, cin = [], 32
