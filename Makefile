@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test test-paper reproduce study smoke bench preview clean
+.PHONY: test test-paper reproduce results study smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ test-paper: $(VENV)/.installed
 # On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).
 reproduce: $(VENV)/.installed
 	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+
+# After make reproduce: its summary into results/$(PRESET).json (committed), and README.md's results block and
+# docs/results.md rendered from it (summarize.py; `python summarize.py --check` says whether they are current).
+results: $(VENV)/.installed
+	$(PY) summarize.py --run-dir runs/$(PRESET) --preset $(PRESET)
 
 # The appearance study (README: The appearance study): A in 1 4 16 64 training appearances, 3 seeds, in runs/study.
 study: $(VENV)/.installed

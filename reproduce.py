@@ -125,15 +125,50 @@ def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce"
 
 
 def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
-    if seed == 1:
+    seed_dir = seed_dir_of(run_dir, seed)
+    if seed_dir == run_dir:
         return run_dir
-    seed_dir = run_dir / f"seed_{seed}"
     seed_dir.mkdir(parents=True, exist_ok=True)
     for shared in ("data", "expert.pt"):
         link = seed_dir / shared
         if (run_dir / shared).exists() and not link.exists():
             link.symlink_to(Path("..") / shared)
     return seed_dir
+
+
+def seed_dir_of(run_dir: Path, seed: int) -> Path:
+    """Seed 1 trains in the run directory itself, seed s in run_dir/seed_s."""
+    return run_dir if seed == 1 else run_dir / f"seed_{seed}"
+
+
+def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, extra_rows: bool = False,
+                    pretrained: str = "") -> list[dict]:
+    """Every stage before the evaluation, in the order reproduce.py runs them, as StageRunner.stage's
+    arguments: collect_expert (shared by all seeds), then on every seed the teacher and the key pair,
+    on the first seed the other rows. summarize.py asks it what each stage would record now."""
+    common, weights = ["--preset", preset], (["--pretrained", pretrained] if pretrained else [])
+    collect_flags = ["--expert", expert] + (["--phases", "eval", "record"] if expert == "planner" else [])
+    metas = [run_dir / "data" / split / "meta.json" for split in ("train", "test")]
+    collect_args = collect_expert.parse_args(collect_expert.Args, collect_expert.PRESETS, common + collect_flags)
+    stages = [dict(label="collect_expert", script="collect_expert.py", module=collect_expert, flags=collect_flags,
+                   outputs=[run_dir / "expert_eval.json", *metas], config_path=run_dir / "config_collect_expert.json",
+                   stage_dir=run_dir,
+                   complete=lambda: recorded_enough(metas, collect_args.train_tuples, collect_args.test_tuples))]
+    for seed in seeds:
+        seed_dir, seed_flags = seed_dir_of(run_dir, seed), ["--seed", str(seed)]
+        stages.append(dict(label=f"train_teacher_seed{seed}", script="train_teacher.py", module=train_teacher,
+                           flags=seed_flags + weights, outputs=[seed_dir / "teacher.pt"],
+                           config_path=seed_dir / "config_train_teacher.json", stage_dir=seed_dir, inputs=metas))
+        students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == seeds[0] else {}),
+                    **(EXTRA_STUDENTS if seed == seeds[0] and extra_rows else {})}
+        for name, flags in students.items():
+            row_weights = weights if "--encoder" not in flags else []  # the blind control has no encoder
+            stages.append(dict(label=f"{name}_seed{seed}", script="train_student.py", module=train_student,
+                               flags=seed_flags + ["--name", name] + flags + row_weights,
+                               outputs=[seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"],
+                               config_path=seed_dir / f"config_{name}.json", stage_dir=seed_dir,
+                               inputs=metas + ([seed_dir / "teacher.pt"] if "--kd" not in flags else [])))
+    return stages
 
 
 class StageRunner:
@@ -191,7 +226,6 @@ def main(argv=None):
     # Refused here, before the hours of collection, as the training stages would refuse it.
     resolve_pretrained(opts.pretrained, train_teacher.PRESETS[opts.preset].get("encoder", train_teacher.Args.encoder),
                        opts.preset)
-    pretrained = ["--pretrained", opts.pretrained] if opts.pretrained else []
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
@@ -201,29 +235,14 @@ def main(argv=None):
     runner = StageRunner(run_dir, common)
     stage, stages = runner.stage, runner.stages
 
-    # Stage 1 (shared by all seeds): the expert, its evaluation, the recorded dataset.
-    collect_flags = ["--expert", opts.expert] + (["--phases", "eval", "record"] if opts.expert == "planner" else [])
-    metas = [run_dir / "data" / split / "meta.json" for split in ("train", "test")]
-    collect_args = collect_expert.parse_args(collect_expert.Args, collect_expert.PRESETS, common + collect_flags)
-
-    stage("collect_expert", "collect_expert.py", collect_expert, collect_flags, [run_dir / "expert_eval.json", *metas],
-          run_dir / "config_collect_expert.json", run_dir,
-          complete=lambda: recorded_enough(metas, collect_args.train_tuples, collect_args.test_tuples))
-
-    # Stages 2-3 on every seed: the teacher and the key pair; the other rows on the first seed.
-    seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}
+    # Stages 1-3: the expert and the recording (shared by all seeds), then on every seed the teacher
+    # and the key pair, on the first seed the other rows (training_stages, below).
+    collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained)
+    stage(**collect)
+    seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}  # linking the shared data
     first = opts.seeds[0]
-    for seed, seed_dir in seed_dirs.items() if opts.until != "collect" else ():
-        seed_flags = ["--seed", str(seed)]
-        stage(f"train_teacher_seed{seed}", "train_teacher.py", train_teacher, seed_flags + pretrained,
-              [seed_dir / "teacher.pt"], seed_dir / "config_train_teacher.json", seed_dir, inputs=metas)
-        students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == first else {}),
-                    **(EXTRA_STUDENTS if seed == first and opts.extra_rows else {})}
-        for name, flags in students.items():
-            weights = pretrained if "--encoder" not in flags else []  # the blind control has no encoder
-            stage(f"{name}_seed{seed}", "train_student.py", train_student, seed_flags + ["--name", name] + flags + weights,
-                  [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json", seed_dir,
-                  inputs=metas + ([seed_dir / "teacher.pt"] if "--kd" not in flags else []))
+    for planned in training if opts.until != "collect" else ():
+        stage(**planned)
 
     # Stage 4: the other seeds' key pair first, then the first seed's every policy, pooling the
     # key pair's episodes over all seeds (evaluate.py --pool-seed-dirs). Reruns whenever a

@@ -1,6 +1,7 @@
 """The whole chain on the smoke preset over two seeds (`make smoke SEEDS="1 2"`), its skipping of
 finished stages, seed directories, the effect pooled over them, and the DistributedDataParallel
 path: two gloo processes under torchrun write the same kind of checkpoint as one process."""
+import csv
 import json
 import subprocess
 import sys
@@ -65,6 +66,57 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
         assert json.loads((run_dir / path).read_text())["provenance"]["commit"] == head, path
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
+
+
+def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smoke_run, tmp_path):
+    """summarize.py: results/<preset>.json holds the run's own numbers (checked against the episodes
+    and the metrics files), the README block is what it renders (a changed number fails --check),
+    and a recorded config that differs from what make reproduce would run now is named."""
+    run_dir, _ = smoke_run
+    (tmp_path / "docs").mkdir()
+    marker = "<!-- results:smoke begin (summarize.py renders this block; do not edit) -->"
+    (tmp_path / "README.md").write_text(f"# title\n\n{marker}\nstale text\n<!-- results:smoke end -->\n\nafter\n")
+
+    def summarize(*extra):
+        return subprocess.run([sys.executable, str(ROOT / "summarize.py"), "--preset", "smoke", "--root", str(tmp_path),
+                               *extra], cwd=ROOT, capture_output=True, text=True, timeout=120)
+
+    out = summarize("--run-dir", str(run_dir))
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "results" / "smoke.json").read_text())
+    results = json.loads((run_dir / "eval" / "results.json").read_text())
+    with open(run_dir / "eval" / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    for name, p in summary["policies"].items():
+        for group, scenes in (("training_scenes", results["scenes"]["train"]), ("held_out_looks", results["scenes"]["test"])):
+            events = [r["event"] for r in rows if r["policy"] == name and r["scene"] in scenes]
+            assert p[group]["episodes"] == len(events) > 0
+            assert p[group]["sr"] == pytest.approx(100 * events.count("success") / len(events)), (name, group)
+        if name != "expert":
+            metrics = run_dir / ("teacher_metrics.json" if name == "teacher" else f"{name}_metrics.json")
+            assert p["ae_test"] == json.loads(metrics.read_text())["ae_test"]
+    for seed, d in (("1", run_dir), ("2", run_dir / "seed_2")):
+        for name in KEY_STUDENTS:
+            assert summary["per_seed"][seed][name]["ae_test"] == json.loads((d / f"{name}_metrics.json").read_text())["ae_test"]
+    cost = json.loads((run_dir / "reproduce.json").read_text())
+    assert summary["pipeline_wall_s"] == cost["pipeline_wall_s"] and len(summary["stages"]) == len(cost["stages"])
+    assert summary["configs"]["train_teacher_seed1"] == json.loads((run_dir / "config_train_teacher.json").read_text())
+    readme = (tmp_path / "README.md").read_text()
+    assert "stale text" not in readme and readme.endswith("after\n") and "runs now." in readme
+    assert summarize("--check").returncode == 0
+    # A changed number in the summary: the README no longer matches its rendering.
+    changed = json.loads((tmp_path / "results" / "smoke.json").read_text())
+    changed["policies"]["rgb_single_infonce"]["ae_test"] += 0.001
+    (tmp_path / "results" / "smoke.json").write_text(json.dumps(changed))
+    out = summarize("--check")
+    assert out.returncode == 1 and "README.md differs" in out.stdout
+    # A recorded config differing from what the stage would record now is named in the block.
+    changed["configs"]["train_teacher_seed1"]["epochs"] += 1
+    (tmp_path / "results" / "smoke.json").write_text(json.dumps(changed))
+    assert summarize().returncode == 0
+    epochs = changed["configs"]["train_teacher_seed1"]["epochs"]
+    assert f"train_teacher_seed1: epochs {epochs} -> {epochs - 1}" in (tmp_path / "README.md").read_text()
+    assert summarize("--check").returncode == 0
 
 
 def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_run):

@@ -1,0 +1,267 @@
+"""Results generated from runs, never typed: the summary of a finished `make reproduce` and what is
+rendered from it.
+
+    python summarize.py --run-dir runs/cpu     # writes results/cpu.json, then renders README.md's block and docs/results.md
+    python summarize.py                        # renders both again from the committed results/cpu.json
+    python summarize.py --check                # exit 1 where README.md or docs/results.md differ from that rendering
+
+Reads (with --run-dir): the run's reproduce.json (what each stage cost and at which commit),
+eval/results.json of the first seed (every policy; the distillation effect pooled over seeds) and of
+the other seeds (their key pair), each seed's teacher_metrics.json (validation), export/latency.json,
+and every stage's recorded config (config_<stage>.json; the evaluation's in results.json).
+Writes: results/<preset>.json (committed: the numbers the README reports), the block of README.md
+between its `results:<preset>` markers, and docs/results.md (the full tables).
+
+Staleness: the rendering compares each stage's recorded config with the config that stage would
+record if `make reproduce` ran it now (reproduce.training_stages and the evaluation's flags, through
+the stages' own presets), and names every field that differs: a changed default shows in the
+README until a new reproduction replaces the summary. tests/test_reproduce.py checks the README's
+block against the rendering of results/cpu.json.
+"""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import evaluate
+import reproduce
+from common.cli import OneLineParser, user_error
+from common.eval_report import effect_text
+from common.io import atomic_write_bytes, atomic_write_json
+
+ROOT = Path(__file__).resolve().parent
+KEY_PAIR = tuple(reproduce.KEY_STUDENTS)  # (ours, its imitation-only twin)
+EFFECT_FIELDS = ("effect_pts", "ci95", "p_value", "min_detectable_effect_pts", "standard_error_pts", "episodes",
+                 "seeds", "per_seed_pts", "sr_ours", "sr_baseline")
+
+
+def read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        user_error(f"summarize: {path}: {exc.__class__.__name__} ({exc}); expected the files of a finished make reproduce run")
+
+
+def sr(s: dict) -> dict:
+    """A closed-loop group's success rate (%) with its Wilson interval over layouts (and over looks where measured)."""
+    out = {"sr": 100 * s["success_rate"], "ci95": [100 * x for x in s["success_ci95"]], "episodes": s["episodes"],
+           "collision_rate": 100 * s["collision_rate"], "moving_distance_m": s["moving_distance_mean"]}
+    if "success_ci95_looks" in s:
+        out["ci95_looks"] = [100 * x for x in s["success_ci95_looks"]]
+    return out
+
+
+def summarize_run(run_dir: Path) -> dict:
+    """Every number the README reports, from the files of one finished `make reproduce` run."""
+    cost = read_json(run_dir / "reproduce.json")
+    seeds = cost["seeds"]
+    seed_dirs = {s: reproduce.seed_dir_of(run_dir, s) for s in seeds}
+    first = seed_dirs[seeds[0]]
+    results = read_json(first / "eval" / "results.json")
+    effect = results["distillation_effect"]
+    named = results["scenes"]["named"]
+    policies = {}
+    order = [*KEY_PAIR, "teacher", "expert"]  # then the other rows as evaluated
+    for name, p in sorted(results["policies"].items(), key=lambda kv: order.index(kv[0]) if kv[0] in order else len(order)):
+        loop = p["closed_loop"]
+        policies[name] = {"method": p["method"], "modality": p["modality"], "view": p["view"], "kd": p["kd"],
+                          "encoder": p["encoder"], "parameters": p["parameters"], "ae_train": p["ae_train"],
+                          "ae_test": p["ae_test"], "training_scenes": sr(loop["train_scenes"]),
+                          "held_out_looks": sr(loop["test_scenes"]),
+                          **{scene: sr(loop["by_scene"][scene]) for scene in named},
+                          "probe_r2_mean": (results["probe"].get("teacher z1" if name == "teacher" else f"{name} z2")
+                                            or {}).get("r2_mean"),
+                          "retrieval_top1": (results["retrieval"].get(name) or {}).get("top1"),
+                          "alignment_top1_held_out": ((results["alignment_with_teacher"].get(name) or {})
+                                                      .get("held_out_appearances") or {}).get("top1")}
+    per_seed = {}
+    for seed, seed_dir in seed_dirs.items():
+        r = results if seed_dir == first else read_json(seed_dir / "eval" / "results.json")
+        teacher = read_json(seed_dir / "teacher_metrics.json")
+        per_seed[str(seed)] = {
+            **{n: {"ae_train": r["policies"][n]["ae_train"], "ae_test": r["policies"][n]["ae_test"],
+                   "sr_training_scenes": 100 * r["policies"][n]["closed_loop"]["train_scenes"]["success_rate"],
+                   "sr_held_out_looks": 100 * r["policies"][n]["closed_loop"]["test_scenes"]["success_rate"]}
+               for n in KEY_PAIR},
+            "teacher": {"ae_train": teacher["ae_train"], "ae_test": teacher["ae_test"],
+                        "validation_sr": 100 * teacher["validation"]["success_rate"] if teacher.get("validation") else None}}
+    configs = {}
+    for stage in reproduce.training_stages(run_dir, cost["preset"], seeds, cost["expert"]):
+        if stage["config_path"].is_file():
+            configs[stage["label"]] = read_json(stage["config_path"])
+    configs[f"evaluate_seed{seeds[0]}"] = results["config"]
+    latency = read_json(first / "export" / "latency.json") if (first / "export" / "latency.json").is_file() else {}
+    by_look = results["by_look"]
+    return {
+        "what": "the summary of one `make reproduce` run, written by summarize.py from its files; README.md's results "
+                "block and docs/results.md are rendered from it",
+        "run_dir": str(run_dir), "command": cost["command"], "preset": cost["preset"], "seeds": seeds,
+        "expert": cost["expert"], "commit": results["provenance"]["commit"],
+        "stage_commits": sorted({s["commit"] for s in cost["stages"] if s.get("commit")}),
+        "protocol": {"held_out_looks": results["looks"], "named_test_scenes": named,
+                     "training_scenes": results["scenes"]["train"], "layouts_per_training_scene": results["episodes_per_scene"]},
+        "distillation_effect": {"held_out_looks": {k: effect["held_out"][k] for k in EFFECT_FIELDS + ("looks", "look_sd_pts")},
+                                **{scene: {k: effect["named_test_scenes"][scene][k] for k in EFFECT_FIELDS} for scene in named},
+                                "training_scenes": {k: effect["training_scenes"][k] for k in EFFECT_FIELDS}},
+        "per_look_effect_pts": sorted(round(x["effect_pts"], 2) for x in effect["held_out"]["per_look"]),
+        "hardest_looks": {method: [x["scene"] for x in looks] for method, looks in by_look["hardest"].items()},
+        "look_correlations": {"chance_rho_5pct": by_look["chance_rho_5pct"], "rho": by_look["correlations"]},
+        "policies": policies, "per_seed": per_seed,
+        "latency_ms": [{k: x[k] for k in ("policy", "form", "backend", "precision", "p50_ms")} for x in latency.get("latency", [])],
+        "stages": [{k: s.get(k) for k in ("stage", "wall_s", "peak_rss_mb", "commit", "skipped")} for s in cost["stages"]],
+        "pipeline_wall_s": cost["pipeline_wall_s"],
+        "peak_rss_mb": max((s.get("peak_rss_mb") or 0) for s in cost["stages"]),
+        "configs": configs,
+    }
+
+
+def changed_defaults(summary: dict) -> list[str]:
+    """'stage: field recorded -> now' for every field a stage would record differently if make reproduce ran now."""
+    run_dir, preset, seeds = Path(summary["run_dir"]), summary["preset"], summary["seeds"]
+    planned = {s["label"]: (s["module"], ["--preset", preset, "--run-dir", str(s["stage_dir"])] + s["flags"])
+               for s in reproduce.training_stages(run_dir, preset, seeds, summary["expert"])}
+    others = [str(reproduce.seed_dir_of(run_dir, s)) for s in seeds[1:]]
+    planned[f"evaluate_seed{seeds[0]}"] = (evaluate, ["--preset", preset, "--run-dir", str(reproduce.seed_dir_of(
+        run_dir, seeds[0])), "--seed", str(seeds[0])] + (["--pool-seed-dirs", *others] if others else []))
+    changes = []
+    for label, recorded in summary["configs"].items():
+        if label not in planned:
+            changes.append(f"{label}: no longer run")
+            continue
+        now = reproduce.expected_config(*planned[label])
+        for field in sorted(set(recorded) | set(now)):
+            if recorded.get(field) != now.get(field):
+                changes.append(f"{label}: {field} {json.dumps(recorded.get(field))} -> {json.dumps(now.get(field))}")
+    return changes
+
+
+def pct(x: float) -> str:
+    return f"{x:.1f}%"
+
+
+def interval(ci: list[float]) -> str:
+    return f"[{ci[0]:.0f}, {ci[1]:.0f}]"
+
+
+def effect_row(label: str, e: dict, layouts: str) -> str:
+    return (f"| {label} | **{effect_text(e)}** | {pct(e['sr_ours'])} | {pct(e['sr_baseline'])} | "
+            f"{' / '.join(f'{x:+.1f}' for x in e['per_seed_pts'])} | {e['episodes']} ({layouts}) | "
+            f"{e['min_detectable_effect_pts']:.1f} |")
+
+
+def render_block(summary: dict) -> str:
+    """README.md's results block: the verdict, the rows, what it cost, what changed since."""
+    looks = summary["protocol"]["held_out_looks"]
+    effects, seeds = summary["distillation_effect"], len(summary["seeds"])
+    minutes = summary["pipeline_wall_s"] / 60
+    stale = changed_defaults(summary)
+    lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`, {seeds} seeds, on this "
+             f"project's 2-core machine: {minutes:.1f} minutes of stage time (each stage's own, `reproduce.json`), "
+             f"peak memory {summary['peak_rss_mb'] / 1024:.1f} GB. "
+             + ("The stage defaults are the ones `make reproduce` runs now." if not stale else
+                f"**Since then {len(stale)} recorded setting(s) differ from what `make reproduce` would run now** "
+                f"(docs/results.md lists them; first: `{stale[0]}`)."), "",
+             "| scenes | effect (points) [95% CI] | SR ours | SR imitation only | per seed | episodes | smallest "
+             "detectable effect |", "|-|-|-|-|-|-|-|",
+             effect_row(f"held-out looks ({looks['count']} x {looks['layouts_per_look']} layouts; the look the unit)",
+                        effects["held_out_looks"], f"{looks['count'] * looks['layouts_per_look']} x {seeds}")]
+    for scene in summary["protocol"]["named_test_scenes"]:
+        e = effects[scene]
+        lines.append(effect_row(f"{scene} (hand-designed)", e, f"{e['episodes'] // seeds} x {seeds}"))
+    e = effects["training_scenes"]
+    lines += [effect_row("training scenes, new layouts", e, f"{e['episodes'] // seeds} x {seeds}"), "",
+              f"Look by look (held-out, ours minus imitation only, pooled over seeds): from "
+              f"{summary['per_look_effect_pts'][0]:+.0f} to {summary['per_look_effect_pts'][-1]:+.0f} points, SD "
+              f"{effects['held_out_looks']['look_sd_pts']:.1f} across looks.", "",
+              f"| policy (seed {summary['seeds'][0]}) | SR training scenes [95%] | SR held-out looks [95%, looks] | "
+              + " | ".join(f"SR {s}" for s in summary["protocol"]["named_test_scenes"]) + " | AE test | parameters |",
+              "|-|-|-|" + "-|" * len(summary["protocol"]["named_test_scenes"]) + "-|-|"]
+    for p in summary["policies"].values():
+        h = p["held_out_looks"]
+        lines.append(f"| {p['method']} | {p['training_scenes']['sr']:.1f} {interval(p['training_scenes']['ci95'])} | "
+                     f"{h['sr']:.1f} {interval(h['ci95_looks'])} | "
+                     + " | ".join(f"{p[s]['sr']:.0f}" for s in summary["protocol"]["named_test_scenes"])
+                     + f" | {p['ae_test']:.3f} | {p['parameters'] or '-'} |")
+    per_seed = summary["per_seed"]
+    ours, base = KEY_PAIR
+    lines += ["", "Per seed (" + " / ".join(per_seed) + "): ours held-out "
+              + " / ".join(f"{v[ours]['sr_held_out_looks']:.1f}" for v in per_seed.values()) + "%, imitation only "
+              + " / ".join(f"{v[base]['sr_held_out_looks']:.1f}" for v in per_seed.values()) + "%; AE test ours "
+              + " / ".join(f"{v[ours]['ae_test']:.3f}" for v in per_seed.values()) + ", imitation only "
+              + " / ".join(f"{v[base]['ae_test']:.3f}" for v in per_seed.values()) + "; teacher validation SR "
+              + " / ".join("-" if v["teacher"]["validation_sr"] is None else f"{v['teacher']['validation_sr']:.1f}"
+                           for v in per_seed.values()) + "%."]
+    return "\n".join(lines) + "\n"
+
+
+def render_doc(summary: dict) -> str:
+    """docs/results.md: the block, then every stage's cost, the hardest looks, the look correlations, latency, staleness."""
+    stale = changed_defaults(summary)
+    lines = ["# Results of the last full reproduction", "",
+             f"Generated by `python summarize.py` from `results/{summary['preset']}.json` (written from "
+             f"`{summary['run_dir']}`); do not edit by hand. Stage commits: "
+             + ", ".join(f"`{c[:7]}`" for c in summary["stage_commits"]) + ".", "", render_block(summary),
+             "## What each stage cost", "", "| stage | wall s | peak RSS MB | commit |", "|-|-|-|-|"]
+    lines += [f"| {s['stage']} | {s['wall_s'] if s['wall_s'] is not None else '-'} | {s['peak_rss_mb'] or '-'} | "
+              f"`{(s['commit'] or '-')[:7]}` |" for s in summary["stages"]]
+    lines += ["", "## The looks where each policy fails most (held-out, seed 1)", ""]
+    lines += [f"- {method}: " + ", ".join(f"`{s}`" for s in looks) for method, looks in summary["hardest_looks"].items()]
+    corr = summary["look_correlations"]
+    lines += ["", f"## Spearman's rho between the looks' properties and SR / effect (|rho| > "
+              f"{corr['chance_rho_5pct']:.2f} is unlikely by chance at 5%, one test at a time)", "",
+              "| property | " + " | ".join(next(iter(corr["rho"].values()))) + " |",
+              "|-|" + "-|" * len(next(iter(corr["rho"].values())))]
+    lines += [f"| {prop} | " + " | ".join("-" if v is None else f"{v:+.2f}" for v in row.values()) + " |"
+              for prop, row in corr["rho"].items()]
+    lines += ["", "## Latency of the export (median ms, this machine)", "", "| policy | form | backend | precision | p50 ms |",
+              "|-|-|-|-|-|"]
+    lines += [f"| {x['policy']} | {x['form']} | {x['backend']} | {x['precision']} | {x['p50_ms']:.2f} |"
+              for x in summary["latency_ms"]]
+    lines += ["", "## Settings that differ from what `make reproduce` would run now", ""]
+    lines += [f"- `{c}`" for c in stale] or ["None: every stage's recorded config is what it would record now."]
+    return "\n".join(lines) + "\n"
+
+
+def replace_block(text: str, preset: str, block: str, path: Path) -> str:
+    begin, end = f"<!-- results:{preset} begin (summarize.py renders this block; do not edit) -->", f"<!-- results:{preset} end -->"
+    if begin not in text or end not in text:
+        user_error(f"summarize: {path} has no block between the markers '{begin}' and '{end}'")
+    head, rest = text.split(begin, 1)
+    return head + begin + "\n" + block + rest[rest.index(end):]
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    parser.add_argument("--run-dir", default=None, help="a finished make reproduce run: summarize it into results/<preset>.json first")
+    parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="which results/<preset>.json")
+    parser.add_argument("--check", action="store_true", help="render and compare, writing nothing: exit 1 where they differ")
+    parser.add_argument("--root", default=str(ROOT), help="the checkout whose results/, README.md and docs/ are used")
+    opts = parser.parse_args(argv)
+    root = Path(opts.root)
+    results_path = root / "results" / f"{opts.preset}.json"
+    if opts.run_dir:
+        summary = summarize_run(Path(opts.run_dir))
+        if summary["preset"] != opts.preset:
+            parser.error(f"--run-dir {opts.run_dir} ran the {summary['preset']} preset, not --preset {opts.preset}")
+        results_path.parent.mkdir(exist_ok=True)
+        atomic_write_json(results_path, summary)
+        print(f"[summarize] {results_path}")
+    elif not results_path.is_file():
+        parser.error(f"{results_path} missing: run python summarize.py --run-dir runs/{opts.preset} after make reproduce")
+    summary = read_json(results_path)
+    readme, doc = root / "README.md", root / "docs" / f"results{'' if opts.preset == 'cpu' else '_' + opts.preset}.md"
+    wanted = {readme: replace_block(readme.read_text(), opts.preset, render_block(summary), readme), doc: render_doc(summary)}
+    differ = [p for p, text in wanted.items() if not p.is_file() or p.read_text() != text]
+    if opts.check:
+        for p in differ:
+            print(f"[summarize] {p} differs from what {results_path} renders: run python summarize.py")
+        return 1 if differ else 0
+    for p in differ:
+        atomic_write_bytes(p, wanted[p].encode())
+        print(f"[summarize] {p} rendered")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
