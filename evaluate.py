@@ -249,6 +249,12 @@ def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backe
                          model.cameras())
 
 
+PUBLISHED_METHODS = {  # train_student.py --method: the rows of the paper's Table IV, on our data and protocol
+    "robosaga": "RoboSaGA (RGB single, saliency-guided augmentation)",
+    "cl4nav": "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)",
+}
+
+
 def student_method(modality: str, view: str, kd: str, encoder: str, encoder_training: str, augment: str,
                    imagenet: bool = False) -> str:
     """The row label of a student: what it sees, how it was trained (EfficientNet-Lite0 named, so that
@@ -299,10 +305,11 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
     kd, augment = a["kd"], a.get("augment", "none")
     imagenet = starts_from_imagenet(margs["encoder"], a.get("pretrained"))
     encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if imagenet else "frozen-random"
+    published = a.get("method", "none")  # a published alternative to distillation (Table IV), or none
     row = PAPER_ROWS.get((margs["modality"], margs["view"], kd, encoder_training)) if augment == "none" and \
-        margs["encoder"] != "none" else None
-    return {"kind": "student", "method": student_method(margs["modality"], margs["view"], kd, margs["encoder"],
-                                                        encoder_training, augment, imagenet),
+        margs["encoder"] != "none" and published == "none" else None
+    label = student_method(margs["modality"], margs["view"], kd, margs["encoder"], encoder_training, augment, imagenet)
+    return {"kind": "student", "method": PUBLISHED_METHODS.get(published, label), "published_method": published,
             "modality": margs["modality"] if margs["encoder"] != "none" else "-", "view": margs["view"]
             if margs["encoder"] != "none" else "-", "kd": kd, "augment": augment, "encoder_training": encoder_training,
             "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
@@ -629,8 +636,9 @@ if __name__ == "__main__":
         if (p["kind"], p["modality"], p["view"], p["kd"]) != ("student", "rgb", "single", "infonce"):
             continue
         for base, q in described.items():
-            if (q["kind"], q["modality"], q["view"], q["kd"], q.get("augment"), q.get("encoder_training")) == \
-                    ("student", "rgb", "single", "none", p["augment"], p["encoder_training"]):
+            if (q["kind"], q["modality"], q["view"], q["kd"], q.get("augment"), q.get("encoder_training"),
+                    q.get("published_method", "none")) == ("student", "rgb", "single", "none", p["augment"],
+                                                           p["encoder_training"], "none"):
                 matched[f"{name} vs {base}"] = {
                     g: paired_comparison([episodes[(name, *k)] for k in keys[g]], [episodes[(base, *k)] for k in keys[g]],
                                          args.bootstrap_draws, args.layouts_per_look if g == "test" else 0)

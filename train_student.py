@@ -56,10 +56,11 @@ from common.cli import args_summary, check_run_dir, parse_args, user_error, user
 from common.distributed import barrier, finish, init, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
-from common.encoders import check_encoder_input, resolve_pretrained
+from common.encoders import IMAGENET_MEAN, IMAGENET_STD, check_encoder_input, resolve_pretrained
 from common.io import atomic_write_json, provenance
 from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
+from common.saliency import background_pool, fullgrad_map, normalize_maps, random_backgrounds, saliency_mix
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
 from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
@@ -132,6 +133,24 @@ class Args:
     augment: str = "none"
     """none (the paper's recipe) or color: random brightness, contrast, saturation and per-channel gains
     per training window (the same for its T frames), RGB only; not in the paper (see README: Results)"""
+    method: str = "none"
+    """a published alternative to distillation, trained with the same data, LSTM, heads, DAgger and budget (paper
+    Table IV; README: The published comparisons): robosaga (saliency-guided augmentation), cl4nav (an encoder
+    pretrained by RGB-depth contrast, then frozen), or none (the student as --kd says); the others need --kd none"""
+    saga_share: float = 0.5
+    """robosaga: the share of each batch's frames replaced by frame * M + background * (1 - M) (RoboSaGA: 0.5)"""
+    saga_cap: float = 0.8
+    """robosaga: the saliency map M is rescaled to [0, 1] per frame and capped here (RoboSaGA: 0.8), in (0, 1]"""
+    saga_warmup: float = 0.02
+    """robosaga: the share of optimizer steps before augmentation starts (RoboSaGA: 10 of 600 epochs)"""
+    saga_backgrounds: int = 256
+    """robosaga: the procedural out-of-domain backgrounds drawn from (common/saliency.py)"""
+    cl4nav_steps: int = 2000
+    """cl4nav: optimizer steps of the encoder's RGB-depth NT-Xent pretraining before the policy stage"""
+    cl4nav_batch: int = 64
+    """cl4nav: RGB-depth pairs per pretraining step (CL4Nav: 64; the other 2B - 2 images are the negatives)"""
+    cl4nav_tau: float = 0.07
+    """cl4nav: the NT-Xent temperature (CL4Nav: 0.07)"""
     dagger_rounds: int = 2
     """DAgger rounds after the offline phase (0: none)"""
     dagger_episodes: int = 16
@@ -172,6 +191,7 @@ class Args:
 
 PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
+                  saga_backgrounds=8, cl4nav_steps=4, cl4nav_batch=8,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024); the
     # loss and batches chosen on validation layouts (README: Stage 3), on the cpu data's paired appearances
@@ -181,6 +201,7 @@ PRESETS = {
                   device="auto", action_loss="l2",
                   precision="bf16", channels_last=True, loader_workers=8),  # the GPU path (README: Paper scale)
 }
+METHODS = ("none", "robosaga", "cl4nav")
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
 
@@ -361,6 +382,100 @@ def action_error(model, tuples: dict, window: int, max_depth: float, batch_size:
 
 
 # ----------------------------------------------------------------------------------------------
+# The published comparisons (paper Table IV), each an RGB single-view student without distillation.
+# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.py). CL4Nav: the encoder
+# pretrained by NT-Xent between a frame's RGB and its depth, then frozen for the policy stage.
+# ----------------------------------------------------------------------------------------------
+def saliency_augment(encoder, frames: torch.Tensor, pool: torch.Tensor, share: float, cap: float,
+                     generator: torch.Generator) -> torch.Tensor:
+    """RoboSaGA on a batch of windows (B, T, 3, H, W) (ImageNet-normalized): the first `share` of its B*T
+    frames (the batch is in random order) become frame * M + background * (1 - M), M the encoder's FullGrad
+    map (eval mode) rescaled per frame and capped at `cap`, the background normalized as the frames are."""
+    b, t = frames.shape[:2]
+    flat = frames.reshape(b * t, *frames.shape[2:])  # (B*T, 3, H, W)
+    n = int(len(flat) * share)
+    if n == 0:
+        return frames
+    maps = normalize_maps(fullgrad_map(encoder, flat[:n]), cap)  # (n, 1, H, W)
+    mean, std = IMAGENET_MEAN.view(1, 3, 1, 1).to(flat.device), IMAGENET_STD.view(1, 3, 1, 1).to(flat.device)
+    backgrounds = (random_backgrounds(pool, n, generator).to(flat.device) - mean) / std
+    mixed = torch.cat([saliency_mix(flat[:n], maps, backgrounds), flat[n:]])
+    return mixed.reshape(frames.shape)
+
+
+def nt_xent(a: torch.Tensor, b: torch.Tensor, tau: float) -> torch.Tensor:
+    """CL4Nav's loss (SimCLR's NT-Xent): 2B embeddings, a_i and b_i a positive pair, every other of the
+    2B - 2 a negative; cross-entropy over cosine similarity / tau with the sample itself left out."""
+    z = F.normalize(torch.stack([a, b], dim=1).reshape(2 * len(a), -1), dim=1)  # (2B, D): a0, b0, a1, b1, ...
+    logits = (z @ z.T / tau).fill_diagonal_(float("-inf"))
+    partner = torch.arange(len(z), device=z.device) ^ 1  # 0 <-> 1, 2 <-> 3, ...
+    return F.cross_entropy(logits, partner)
+
+
+def paired_views(rgb: torch.Tensor, depth: torch.Tensor, generator: torch.Generator):
+    """CL4Nav's paired augmentation of (B, 3, H, W) RGB and depth: the same random resized crop (area
+    U(0.08, 1), aspect ratio in [3/4, 4/3]), horizontal flip (p 0.5) and Gaussian blur (sigma U(0.1, 2),
+    kernel 0.1 x the width, odd) on both images of a pair."""
+    n, _, h, w = rgb.shape
+    area = torch.empty(n).uniform_(0.08, 1.0, generator=generator)
+    ratio = torch.exp(torch.empty(n).uniform_(np.log(3 / 4), np.log(4 / 3), generator=generator))
+    crop_w = torch.sqrt(area * ratio).clamp(max=1.0)  # fractions of the width and height
+    crop_h = torch.sqrt(area / ratio).clamp(max=1.0)
+    cx = (torch.rand(n, generator=generator) * (1 - crop_w) + crop_w / 2) * 2 - 1  # centres in [-1, 1]
+    cy = (torch.rand(n, generator=generator) * (1 - crop_h) + crop_h / 2) * 2 - 1
+    flip = torch.where(torch.rand(n, generator=generator) < 0.5, -1.0, 1.0)
+    zero = torch.zeros(n)
+    theta = torch.stack([torch.stack([crop_w * flip, zero, cx], 1), torch.stack([zero, crop_h, cy], 1)], 1)
+    grid = F.affine_grid(theta.to(rgb.device), [n, 3, h, w], align_corners=False)
+    both = F.grid_sample(torch.cat([rgb, depth], 1), grid, mode="bilinear", padding_mode="border", align_corners=False)
+    size = int(0.1 * w) | 1
+    sigma = torch.empty(n).uniform_(0.1, 2.0, generator=generator)
+    x = torch.arange(size, dtype=torch.float32) - size // 2
+    kernel = torch.exp(-x[None] ** 2 / (2 * sigma[:, None] ** 2))
+    kernel = (kernel / kernel.sum(1, keepdim=True)).to(rgb.device)  # (n, size), one per pair
+    c = both.shape[1]
+    k_h = kernel.repeat_interleave(c, 0)[:, None, None, :]  # (n*c, 1, 1, size)
+    flat = both.reshape(1, n * c, h, w)
+    flat = F.conv2d(F.pad(flat, (size // 2, size // 2, 0, 0), mode="replicate"), k_h, groups=n * c)
+    flat = F.conv2d(F.pad(flat, (0, 0, size // 2, size // 2), mode="replicate"), k_h.transpose(2, 3), groups=n * c)
+    both = flat.reshape(n, c, h, w)
+    return both[:, :3], both[:, 3:]
+
+
+def cl4nav_pretrain(encoder, rgb: np.ndarray, depth_m: np.ndarray, max_depth: float, args: Args, device) -> dict:
+    """Stage one of CL4Nav: the shared encoder and a projection head (Linear-ReLU-Linear to 128, dropped
+    afterwards) trained by NT-Xent between each front RGB frame (N, H, W, 3) uint8 and its depth (N, H, W)
+    metres (made three channels and normalized as RGB is); Adam, lr 3e-4, weight decay 1e-4 (CL4Nav's)."""
+    head = torch.nn.Sequential(torch.nn.Linear(encoder.out_dim, encoder.out_dim), torch.nn.ReLU(),
+                               torch.nn.Linear(encoder.out_dim, 128)).to(device)
+    optimizer = torch.optim.Adam(list(encoder.parameters()) + list(head.parameters()), lr=3e-4, weight_decay=1e-4)
+    generator = torch.Generator().manual_seed(args.seed)
+    rng = np.random.default_rng([args.seed, 77])
+    mean, std = IMAGENET_MEAN.view(1, 3, 1, 1), IMAGENET_STD.view(1, 3, 1, 1)
+    encoder.train()
+    losses, top1 = [], []
+    for _ in tqdm(range(args.cl4nav_steps), desc="[student] cl4nav pretraining"):
+        idx = rng.choice(len(rgb), size=min(args.cl4nav_batch, len(rgb)), replace=False)
+        x_rgb = torch.from_numpy(rgb[idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W) in [0, 1]
+        x_depth = (torch.from_numpy(depth_m[idx]).float().clamp(0, max_depth) / max_depth)[:, None].repeat(1, 3, 1, 1)
+        x_rgb, x_depth = paired_views(x_rgb, x_depth, generator)
+        a = head(encoder(((x_rgb - mean) / std).to(device)))
+        b = head(encoder(((x_depth - mean) / std).to(device)))
+        loss = nt_xent(a, b, args.cl4nav_tau)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+        with torch.no_grad():  # does each RGB frame find its own depth among the batch's depth frames?
+            top1.append(float((F.normalize(a, dim=1) @ F.normalize(b, dim=1).T).argmax(1).eq(
+                torch.arange(len(a), device=a.device)).float().mean()))
+    tail = max(len(losses) // 10, 1)
+    return {"steps": args.cl4nav_steps, "batch": args.cl4nav_batch, "tau": args.cl4nav_tau,
+            "loss_first": losses[0], "loss_last_tenth": float(np.mean(losses[-tail:])),
+            "rgb_to_depth_top1_last_tenth": float(np.mean(top1[-tail:]))}
+
+
+# ----------------------------------------------------------------------------------------------
 # DAgger (common/dagger.py): the student drives, mixed with the expert, which labels every state.
 # ----------------------------------------------------------------------------------------------
 def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: float) -> dict | None:
@@ -405,6 +520,21 @@ def check_args(args: Args) -> None:
                                  ("action-loss", args.action_loss, ACTION_LOSSES)):
         if value not in allowed:
             user_error(f"--{name} {value!r} is not one of {allowed}")
+    if args.method not in METHODS:
+        user_error(f"--method {args.method!r} is not one of {METHODS}")
+    if args.method != "none" and (args.kd != "none" or args.modality != "rgb" or args.view != "single"
+                                  or args.encoder == "none"):
+        user_error(f"--method {args.method} is an RGB single-view student without distillation (its own row of Table "
+                   f"IV): it needs --kd none --modality rgb --view single and an encoder, got --kd {args.kd} --modality "
+                   f"{args.modality} --view {args.view} --encoder {args.encoder}")
+    if args.method == "robosaga" and not (0 < args.saga_share <= 1 and 0 < args.saga_cap <= 1
+                                          and 0 <= args.saga_warmup < 1 and args.saga_backgrounds >= 1):
+        user_error(f"--method robosaga needs --saga-share and --saga-cap in (0, 1], --saga-warmup in [0, 1) and "
+                   f"--saga-backgrounds >= 1, got {args.saga_share}, {args.saga_cap}, {args.saga_warmup}, "
+                   f"{args.saga_backgrounds}")
+    if args.method == "cl4nav" and (args.cl4nav_steps < 1 or args.cl4nav_batch < 2 or not args.cl4nav_tau > 0):
+        user_error(f"--method cl4nav needs --cl4nav-steps >= 1, --cl4nav-batch >= 2 and --cl4nav-tau > 0, got "
+                   f"{args.cl4nav_steps}, {args.cl4nav_batch}, {args.cl4nav_tau}")
     if args.positives == "pose" and not args.negative_radius > 0:
         user_error(f"--positives pose needs --negative-radius > 0 (the positives' radius, m), got {args.negative_radius}")
     if args.validation_episodes < 0 or args.validation_appearances < 1:
@@ -493,7 +623,17 @@ if __name__ == "__main__":
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
                           resolve_pretrained(args.pretrained, args.encoder, args.preset) if args.encoder != "none" else None)
-    if args.freeze_encoder:
+    cl4nav = None
+    if args.method == "cl4nav" and not args.resume:  # stage one: the encoder by RGB-depth contrast, then frozen
+        t0 = time.time()
+        front_depth = np.concatenate([np.asarray(e["depth_mm"])[:, 0] for e in train_data.episodes]).astype(
+            np.float32) / DEPTH_SCALE  # (N, H, W) metres, the front camera's
+        cl4nav = cl4nav_pretrain(model.encoder.to(dist.device), train["frames"][:, 0, 0], front_depth, max_depth,
+                                 args, dist.device)
+        cl4nav["seconds"] = time.time() - t0
+        print(f"[student] cl4nav pretraining: {cl4nav}")
+        model = model.cpu()
+    if args.freeze_encoder or args.method == "cl4nav":
         model.freeze_encoder()
     # Two learning rates (paper IV-A): one for the encoder, one for the goal MLP, LSTM and action MLP.
     head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
@@ -534,6 +674,9 @@ if __name__ == "__main__":
     if progress["step"] == 0:
         log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con", "weighted_con"])
 
+    saga_pool = background_pool(args.saga_backgrounds, train_data.meta["image_height"],
+                                train_data.meta["image_width"]) if args.method == "robosaga" else None
+
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
         losses = []
@@ -544,6 +687,9 @@ if __name__ == "__main__":
         bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=not dist.is_main)
         for (idx, slot), batch in bar:
             frames, goals, action, z_teacher = to_device(batch, dist.device)
+            if saga_pool is not None and progress["step"] >= args.saga_warmup * total_steps:
+                frames = saliency_augment(unwrap(model).encoder, frames, saga_pool, args.saga_share, args.saga_cap,
+                                          torch.Generator().manual_seed(args.seed * 1_000_003 + progress["step"]))
             with autocast(args.precision, dist.device):
                 action_pred, z_student = model(frames, goals)
             action_pred, z_student = action_pred.float(), z_student.float()  # the losses in fp32
@@ -629,7 +775,8 @@ if __name__ == "__main__":
     model = unwrap(model)
 
     final_lambda = lambda_con_at(progress["step"] - 1, total_steps, args.lambda_con_start, args.lambda_con_end)
-    metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd,
+    metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd, "method": args.method,
+               **({"cl4nav_pretraining": cl4nav} if cl4nav else {}),
                "ae_train": action_error(model, train, args.window, max_depth),
                "ae_test": action_error(model, test, args.window, max_depth),
                "final_lambda_con": final_lambda if args.kd == "infonce" else None,

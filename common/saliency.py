@@ -1,0 +1,158 @@
+"""Saliency for the published comparisons (paper Table IV) and the attention figure: FullGrad, and
+RoboSaGA's saliency-guided augmentation with its random backgrounds.
+
+FullGrad (Srinivas and Fleuret 2019), in the form RoboSaGA uses (its `fullgrad.py`): for a network
+f and an input x (B, C, H, W), the scalar is the sum of f's outputs (RoboSaGA: the visual encoder's
+features, the network in eval mode). Full-gradient completeness says
+
+    sum(f(x)) = sum(x * df/dx) + sum over layers l of sum(g_l * b_l)
+
+where b_l is layer l's bias (a BatchNorm's effective one: beta - mean * gamma / sqrt(var + eps))
+and g_l the gradient at that layer's output. The map is the input term plus every convolutional
+layer's bias term, each made absolute, min-max rescaled per image, summed over channels and
+(for the layers) bilinearly resized to H x W:
+
+    M = post(|x * df/dx|).sum(C) + sum_conv resize(post(|g_l * b_l|).sum(C_l))
+
+RoboSaGA (Zhuang et al. 2024): M rescaled to [0, 1] per image and capped at `cap` (0.8); a share
+(0.5) of each batch's frames is replaced by x * M + bg * (1 - M), bg a random background rotated by
+a random angle and shifted in brightness by up to +-0.1, after a warm-up share of training.
+"""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from common.scenes import TEXTURE_KINDS, Texture
+
+BIAS_LAYERS = (nn.Conv2d, nn.Linear, nn.BatchNorm2d)
+
+
+def effective_bias(module: nn.Module) -> torch.Tensor | None:
+    """The bias a layer adds to its output: a BatchNorm's in eval mode is beta - mean * gamma / sqrt(var + eps)."""
+    if isinstance(module, nn.BatchNorm2d):
+        scale = module.weight / torch.sqrt(module.running_var + module.eps)
+        return module.bias - module.running_mean * scale
+    return module.bias
+
+
+def full_gradients(model: nn.Module, x: torch.Tensor):
+    """(sum of the outputs (scalar), x * df/dx (B, C, H, W), [(g_l * b_l) per bias layer, in forward order])
+    with the model in eval mode. Each layer's output is caught by a forward hook (and passed on as a copy,
+    so that an in-place activation after it cannot change what the gradient is taken at)."""
+    was_training = model.training
+    model.eval()
+    caught: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def catch(module, _inputs, output):
+        bias = effective_bias(module)
+        if bias is None:
+            return None
+        caught.append((output, bias.detach()))
+        return output.clone()
+
+    handles = [m.register_forward_hook(catch) for m in model.modules() if isinstance(m, BIAS_LAYERS)]
+    try:
+        x = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            total = model(x).sum()
+            grads = torch.autograd.grad(total, [x] + [out for out, _ in caught])
+    finally:
+        for h in handles:
+            h.remove()
+        model.train(was_training)
+    bias_terms = []
+    for g, (_, b) in zip(grads[1:], caught):
+        shape = [1] * g.dim()
+        shape[1] = len(b)
+        bias_terms.append(g * b.view(shape))
+    return total.detach(), (grads[0] * x).detach(), [t.detach() for t in bias_terms]
+
+
+def _rescale(t: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """|t| min-max rescaled to [0, 1] over each sample's channels and pixels (RoboSaGA's _postProcess)."""
+    t = t.abs()
+    flat = t.reshape(len(t), -1)
+    lo = flat.min(1).values.view(-1, *[1] * (t.dim() - 1))
+    t = t - lo
+    hi = t.reshape(len(t), -1).max(1).values.view(-1, *[1] * (t.dim() - 1))
+    return t / (hi + eps)
+
+
+def fullgrad_map(model: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """FullGrad saliency (B, C, H, W) -> (B, 1, H, W), unnormalized (the input term plus the conv layers' terms)."""
+    _, input_term, bias_terms = full_gradients(model, x)
+    h, w = x.shape[-2:]
+    cam = _rescale(input_term).sum(1, keepdim=True)
+    for term in bias_terms:
+        if term.dim() == 4:  # convolutional layers (and BatchNorm2d) only, as RoboSaGA
+            cam = cam + F.interpolate(_rescale(term).sum(1, keepdim=True), size=(h, w), mode="bilinear",
+                                      align_corners=True)
+    return cam
+
+
+def normalize_maps(maps: torch.Tensor, cap: float = 1.0) -> torch.Tensor:
+    """(B, 1, H, W) -> min-max rescaled to [0, 1] per image, then clipped at `cap` (RoboSaGA: 0.8)."""
+    lo = maps.amin(dim=(1, 2, 3), keepdim=True)
+    hi = maps.amax(dim=(1, 2, 3), keepdim=True)
+    return ((maps - lo) / (hi - lo + 1e-6)).clamp(0, 1).clamp(max=cap)
+
+
+def saliency_mix(frames: torch.Tensor, maps: torch.Tensor, backgrounds: torch.Tensor) -> torch.Tensor:
+    """RoboSaGA's superimposition: frames * M + backgrounds * (1 - M); (N, C, H, W), maps (N, 1, H, W)."""
+    return frames * maps + backgrounds * (1 - maps)
+
+
+# ----------------------------------------------------------------------------------------------
+# RoboSaGA's out-of-domain backgrounds, made procedurally: RoboSaGA loads a folder of photographs;
+# here each background is a texture of this world's kinds with a second texture over it through a
+# smooth random mask, drawn from a random stream of its own (tag BACKGROUND_STREAM), so that no
+# background is any scene's floor, wall or obstacle (procedural scenes draw from [seed, 7919]).
+# ----------------------------------------------------------------------------------------------
+BACKGROUND_STREAM = 104_729
+
+
+def background_image(index: int, size: int = 128) -> np.ndarray:
+    """Background `index` (0, 1, ...): (size, size, 3) uint8 RGB."""
+    rng = np.random.default_rng([index, BACKGROUND_STREAM])
+
+    def texture() -> np.ndarray:
+        return Texture(str(rng.choice(TEXTURE_KINDS)), tuple(int(c) for c in rng.integers(0, 256, 3)),
+                       tuple(int(c) for c in rng.integers(0, 256, 3)), repeats=int(rng.integers(2, 13)),
+                       seed=int(rng.integers(1 << 31))).image(size).astype(np.float32)
+
+    base, over = texture(), texture()
+    mask = cv2.GaussianBlur(rng.random((size, size)).astype(np.float32), (0, 0), size / 8)
+    mask = ((mask - mask.min()) / (np.ptp(mask) + 1e-9) > rng.uniform(0.3, 0.7)).astype(np.float32)
+    mask = cv2.GaussianBlur(mask, (0, 0), 2.0)[..., None]
+    return np.clip(base * (1 - mask) + over * mask, 0, 255).astype(np.uint8)
+
+
+def background_pool(count: int, height: int, width: int) -> torch.Tensor:
+    """`count` backgrounds resized to the frames' size -> (count, 3, H, W) float in [0, 1]."""
+    if count < 1:
+        raise ValueError(f"RoboSaGA needs at least 1 background, got {count}")
+    images = [cv2.resize(background_image(i), (width, height), interpolation=cv2.INTER_AREA) for i in range(count)]
+    return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def random_backgrounds(pool: torch.Tensor, count: int, generator: torch.Generator) -> torch.Tensor:
+    """`count` backgrounds drawn from the pool (N, 3, H, W) in [0, 1], each rotated by a random angle in
+    [0, 360) degrees (border pixels repeated) and shifted in brightness by U(-0.1, 0.1): RoboSaGA's transform."""
+    picks = torch.randint(len(pool), (count,), generator=generator)
+    angles = torch.rand(count, generator=generator) * 2 * math.pi
+    shift = torch.rand(count, generator=generator) * 0.2 - 0.1
+    bg = pool[picks]
+    h, w = bg.shape[-2:]
+    cos, sin = torch.cos(angles), torch.sin(angles)
+    aspect = h / w  # rotate in pixel units on a non-square image
+    theta = torch.stack([torch.stack([cos, -sin * aspect, torch.zeros(count)], 1),
+                         torch.stack([sin / aspect, cos, torch.zeros(count)], 1)], 1)  # (count, 2, 3)
+    grid = F.affine_grid(theta, list(bg.shape), align_corners=False)
+    rotated = F.grid_sample(bg, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return (rotated + shift.view(-1, 1, 1, 1)).clamp(0, 1)

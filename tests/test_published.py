@@ -1,0 +1,229 @@
+"""The published comparisons of the paper's Table IV (train_student.py --method): FullGrad against its
+definition written out, RoboSaGA's mixing and backgrounds, CL4Nav's NT-Xent against a loop pair by
+pair and its paired augmentation, and each row end to end on the smoke preset through the CLI."""
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from common.saliency import (background_image, background_pool, full_gradients, fullgrad_map, normalize_maps,
+                             random_backgrounds, saliency_mix)
+from common.scenes import procedural_scene
+from common.student import StudentPolicy, load_student
+from train_student import nt_xent, paired_views, saliency_augment
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Tiny(nn.Module):
+    """conv (bias) -> BatchNorm -> in-place ReLU -> conv (no bias) -> BatchNorm -> ReLU -> pool -> linear."""
+
+    def __init__(self):
+        super().__init__()
+        self.conv1, self.bn1 = nn.Conv2d(3, 4, 3, padding=1), nn.BatchNorm2d(4)
+        self.conv2, self.bn2 = nn.Conv2d(4, 5, 3, stride=2, padding=1, bias=False), nn.BatchNorm2d(5)
+        self.fc = nn.Linear(5, 2)
+
+    def forward(self, x):
+        x = torch.relu_(self.bn1(self.conv1(x)))
+        x = torch.relu(self.bn2(self.conv2(x)))
+        return self.fc(x.mean(dim=(2, 3)))
+
+
+def tiny_with_statistics() -> Tiny:
+    torch.manual_seed(0)
+    net = Tiny()
+    with torch.no_grad():
+        for _ in range(3):  # BatchNorm running statistics away from (0, 1), so the effective biases matter
+            net(torch.randn(8, 3, 10, 12) * 2 + 1)
+    return net
+
+
+def test_fullgrad_is_its_definition_written_out_and_complete():
+    net = tiny_with_statistics()
+    x = torch.randn(3, 3, 10, 12)
+    cam = fullgrad_map(net, x)
+    assert net.training  # the mode it was in comes back
+    # The same network written out by hand in eval mode, every bias layer's output kept.
+    net.eval()
+    xg = x.clone().requires_grad_(True)
+    y1 = net.conv1(xg)
+    y2 = F.batch_norm(y1, net.bn1.running_mean, net.bn1.running_var, net.bn1.weight, net.bn1.bias, False, 0.0, net.bn1.eps)
+    y3 = net.conv2(torch.relu(y2))
+    y4 = F.batch_norm(y3, net.bn2.running_mean, net.bn2.running_var, net.bn2.weight, net.bn2.bias, False, 0.0, net.bn2.eps)
+    out = net.fc(torch.relu(y4).mean(dim=(2, 3)))
+    gx, g1, g2, g4, gout = torch.autograd.grad(out.sum(), [xg, y1, y2, y4, out])
+
+    def bn_bias(bn):
+        return bn.bias - bn.running_mean * bn.weight / torch.sqrt(bn.running_var + bn.eps)
+
+    terms = [g1 * net.conv1.bias.view(1, -1, 1, 1), g2 * bn_bias(net.bn1).view(1, -1, 1, 1),
+             g4 * bn_bias(net.bn2).view(1, -1, 1, 1), gout * net.fc.bias]
+    # Completeness: the output's sum is the input term plus every bias term (the network is piecewise linear).
+    total, input_term, bias_terms = full_gradients(net, x)
+    torch.testing.assert_close(total, out.sum().detach())
+    torch.testing.assert_close((xg * gx).sum() + sum(t.sum() for t in terms), out.sum().detach(), rtol=1e-5, atol=1e-5)
+    assert len(bias_terms) == 4  # conv1, bn1, bn2, fc: the bias-free conv2 has none
+    for mine, theirs in zip(bias_terms, terms):
+        torch.testing.assert_close(mine, theirs.detach())
+
+    def post(t):  # RoboSaGA's _postProcess: |t| min-max rescaled over each sample
+        t = t.abs()
+        lo = t.reshape(len(t), -1).min(1).values.view(-1, 1, 1, 1)
+        t = t - lo
+        return t / (t.reshape(len(t), -1).max(1).values.view(-1, 1, 1, 1) + 1e-6)
+
+    expected = post(gx * xg).sum(1, keepdim=True)
+    for t in terms[:3]:  # the 4-D (convolutional) terms only
+        expected = expected + F.interpolate(post(t).sum(1, keepdim=True), size=(10, 12), mode="bilinear",
+                                            align_corners=True)
+    torch.testing.assert_close(cam, expected.detach())
+    # An in-place activation right after a layer does not change its term (the hook passes a copy on).
+    assert (cam >= 0).all() and cam.shape == (3, 1, 10, 12)
+
+
+def test_fullgrad_follows_what_the_network_looks_at():
+    """A network that reads only the left half of the image: its map is larger there."""
+    torch.manual_seed(1)
+    net = nn.Sequential(nn.Conv2d(3, 4, 3, padding=1), nn.ReLU(), nn.Conv2d(4, 4, 3, padding=1), nn.ReLU())
+
+    class LeftColumns(nn.Module):
+        def forward(self, x):
+            return net(x)[..., :12]  # features of the first 12 columns only
+
+    cam = fullgrad_map(LeftColumns(), torch.rand(2, 3, 16, 32))
+    assert cam[..., :10].mean() > 0 and cam[..., 16:].abs().max() == 0  # nothing beyond the receptive field
+
+
+def test_saliency_mix_keeps_the_salient_pixels_and_replaces_the_rest():
+    frames, backgrounds = torch.rand(2, 3, 8, 16), torch.rand(2, 3, 8, 16)
+    raw = torch.zeros(2, 1, 8, 16)
+    raw[:, :, :, :4] = 5.0  # salient on the left
+    raw[:, :, :, 4:8] = 2.5
+    maps = normalize_maps(raw, cap=1.0)
+    mixed = saliency_mix(frames, maps, backgrounds)
+    torch.testing.assert_close(mixed[..., :4], frames[..., :4])  # salient: the frame
+    torch.testing.assert_close(mixed[..., 8:], backgrounds[..., 8:])  # not salient: the background
+    torch.testing.assert_close(mixed[..., 4:8], 0.5 * frames[..., 4:8] + 0.5 * backgrounds[..., 4:8], atol=1e-5, rtol=0)
+    capped = normalize_maps(raw, cap=0.8)
+    assert capped.max().item() == pytest.approx(0.8) and capped.min().item() == 0.0
+    torch.testing.assert_close(saliency_mix(frames, capped, backgrounds)[..., :4],
+                               0.8 * frames[..., :4] + 0.2 * backgrounds[..., :4])
+
+
+def test_backgrounds_are_fixed_per_index_distinct_and_never_a_scene_texture():
+    a, b = background_image(0), background_image(1)
+    assert np.array_equal(a, background_image(0)) and not np.array_equal(a, b)
+    for seed in (0, 1, 600000):  # the same integers as procedural scenes: other images
+        scene = procedural_scene(seed)
+        assert not any(np.array_equal(a, t.image(128)) for t in (scene.floor, scene.wall, *scene.obstacles))
+    pool = background_pool(4, 32, 64)
+    assert pool.shape == (4, 3, 32, 64) and 0 <= pool.min() and pool.max() <= 1
+    drawn = random_backgrounds(pool, 16, torch.Generator().manual_seed(0))
+    assert drawn.shape == (16, 3, 32, 64) and 0 <= drawn.min() and drawn.max() <= 1
+    # A plain grey background stays plain under any rotation (border pixels repeated), shifted by at most 0.1.
+    grey = torch.full((1, 3, 32, 64), 0.5)
+    shifted = random_backgrounds(grey, 32, torch.Generator().manual_seed(0))
+    spread = shifted.amax(dim=(1, 2, 3)) - shifted.amin(dim=(1, 2, 3))
+    assert spread.max() < 1e-5 and (shifted[:, 0, 0, 0] - 0.5).abs().max() <= 0.1 + 1e-6
+    assert (shifted[:, 0, 0, 0] - 0.5).abs().max() > 0.02  # and they do shift
+    # A rotation by a random angle moves a pattern: an image with a bright left half is not left alone.
+    half = torch.zeros(1, 3, 32, 64)
+    half[..., :32] = 1.0
+    turned = random_backgrounds(half, 8, torch.Generator().manual_seed(3))
+    assert (turned[..., :32].mean(dim=(1, 2, 3)) < 0.9).any()
+
+
+def test_saliency_augment_changes_only_the_first_share_of_frames():
+    torch.manual_seed(0)
+    encoder = StudentPolicy("rgb", "single", "small_cnn", 32, 8, 16, 5).encoder
+    frames = torch.randn(4, 5, 3, 32, 64)  # (B, T, 3, H, W)
+    out = saliency_augment(encoder, frames, background_pool(3, 32, 64), 0.5, 0.8, torch.Generator().manual_seed(1))
+    flat, flat_in = out.reshape(20, 3, 32, 64), frames.reshape(20, 3, 32, 64)
+    assert torch.equal(flat[10:], flat_in[10:]) and not torch.allclose(flat[:10], flat_in[:10])
+
+
+def test_nt_xent_equals_a_loop_written_out_pair_by_pair():
+    torch.manual_seed(0)
+    a, b = torch.randn(5, 8), torch.randn(5, 8)
+    z = [a[i // 2] if i % 2 == 0 else b[i // 2] for i in range(10)]  # a0, b0, a1, b1, ...
+    losses = []
+    for i in range(10):
+        partner = i + 1 if i % 2 == 0 else i - 1
+        others = [j for j in range(10) if j != i]
+        logits = torch.stack([F.cosine_similarity(z[i], z[j], dim=0) / 0.07 for j in others])
+        losses.append(-torch.log_softmax(logits, 0)[others.index(partner)])
+    torch.testing.assert_close(nt_xent(a, b, 0.07), torch.stack(losses).mean())
+    assert nt_xent(a, a * 2, 0.07) < nt_xent(a, b, 0.07)  # aligned pairs: a lower loss
+
+
+def test_paired_views_crop_flip_and_blur_both_images_alike():
+    rgb = torch.rand(6, 3, 32, 64)
+    depth = rgb[:, :1].repeat(1, 3, 1, 1)  # depth as its three-channel copy of rgb's first channel
+    out_rgb, out_depth = paired_views(rgb, depth, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out_rgb[:, 0], out_depth[:, 0])  # the same transform on both
+    assert out_rgb.shape == rgb.shape and not torch.allclose(out_rgb, rgb)
+    again, _ = paired_views(rgb, depth, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again, out_rgb)
+
+
+@pytest.fixture(scope="module")
+def run_dir(recorded_run):
+    return recorded_run  # conftest's shared planner recording, copied; --kd none needs no teacher
+
+
+def train(run, *extra):
+    return subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run),
+                           "--kd", "none", "--dagger-rounds", "1", *extra], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_robosaga_and_cl4nav_rows_end_to_end(run_dir):
+    """Both rows train through the CLI; CL4Nav's encoder is exactly its pretrained one after the policy
+    stage (frozen, BatchNorm statistics too) while the LSTM trains; the report labels each as its method."""
+    out = train(run_dir, "--method", "robosaga", "--saga-warmup", "0", "--name", "rgb_single_robosaga")
+    assert out.returncode == 0, out.stderr[-2000:]
+    out = train(run_dir, "--method", "cl4nav", "--name", "rgb_single_cl4nav", "--dagger-rounds", "0")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "cl4nav pretraining" in out.stdout
+    cl4nav, ckpt = load_student(run_dir / "rgb_single_cl4nav.pt")
+    assert ckpt["metrics"]["cl4nav_pretraining"]["steps"] == 4
+    torch.manual_seed(ckpt["args"]["seed"])
+    initial = StudentPolicy(**ckpt["model_args"]).state_dict()  # the stage's initialization, rebuilt
+    encoder = {k: v for k, v in cl4nav.state_dict().items() if k.startswith("encoder.")}
+    assert any(not torch.equal(v, initial[k]) for k, v in encoder.items())  # pretrained: moved from the init
+    # Frozen during the policy stage: the policy-stage run again from the same pretraining gives the same encoder,
+    # and a second run with DAgger trains the LSTM further on top of the bit-identical encoder.
+    out = train(run_dir, "--method", "cl4nav", "--name", "rgb_single_cl4nav_dagger")
+    assert out.returncode == 0, out.stderr[-2000:]
+    again, _ = load_student(run_dir / "rgb_single_cl4nav_dagger.pt")
+    for k, v in encoder.items():
+        assert torch.equal(again.state_dict()[k], v), k
+    assert any(not torch.equal(again.state_dict()[k], v) for k, v in cl4nav.state_dict().items() if k.startswith("lstm."))
+    from common.dataset import load_meta
+    from evaluate import describe_policy
+    meta = load_meta(run_dir / "data" / "train")
+    for name, method in (("rgb_single_robosaga", "RoboSaGA (RGB single, saliency-guided augmentation)"),
+                         ("rgb_single_cl4nav", "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)")):
+        described = describe_policy(name, run_dir / f"{name}.pt", "planner", meta, run_dir / "data" / "train" / "meta.json")
+        assert described["method"] == method and described["paper_row"] is None
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--method", "visarl2"], "--method 'visarl2'"),
+    (["--method", "robosaga", "--saga-backgrounds", "0"], "--saga-backgrounds"),
+    (["--method", "robosaga", "--saga-cap", "1.5"], "--saga-cap"),
+    (["--method", "robosaga", "--saga-cap", "0"], "--saga-cap"),
+    (["--method", "cl4nav", "--kd", "infonce"], "--kd none"),
+    (["--method", "cl4nav", "--cl4nav-steps", "0"], "--cl4nav-steps"),
+])
+def test_bad_method_flags_are_one_line_exit_2(run_dir, extra, named):
+    out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir",
+                          str(run_dir), *(["--kd", "none"] if "--kd" not in extra else []), *extra], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and named in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
