@@ -251,6 +251,7 @@ def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backe
 
 PUBLISHED_METHODS = {  # train_student.py --method: the rows of the paper's Table IV, on our data and protocol
     "robosaga": "RoboSaGA (RGB single, saliency-guided augmentation)",
+    "visarl": "ViSaRL (RGB single, predicted saliency as a fourth channel)",
     "cl4nav": "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)",
 }
 

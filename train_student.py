@@ -60,9 +60,13 @@ from common.encoders import IMAGENET_MEAN, IMAGENET_STD, check_encoder_input, re
 from common.io import atomic_write_json, provenance
 from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
-from common.saliency import background_pool, fullgrad_map, normalize_maps, random_backgrounds, saliency_mix
+from common.env import to_robot_frame
+from common.geometry import make_layout
+from common.saliency import (background_pool, fullgrad_map, normalize_maps, random_backgrounds, saliency_mix,
+                             visarl_loss)
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
+from common.world import CameraModel
 from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
                             teacher_goals)
 
@@ -135,8 +139,9 @@ class Args:
     per training window (the same for its T frames), RGB only; not in the paper (see README: Results)"""
     method: str = "none"
     """a published alternative to distillation, trained with the same data, LSTM, heads, DAgger and budget (paper
-    Table IV; README: The published comparisons): robosaga (saliency-guided augmentation), cl4nav (an encoder
-    pretrained by RGB-depth contrast, then frozen), or none (the student as --kd says); the others need --kd none"""
+    Table IV; README: The published comparisons): robosaga (saliency-guided augmentation), visarl (a saliency
+    predictor's map as a fourth input channel), cl4nav (an encoder pretrained by RGB-depth contrast, then frozen),
+    or none (the student as --kd says); the others need --kd none"""
     saga_share: float = 0.5
     """robosaga: the share of each batch's frames replaced by frame * M + background * (1 - M) (RoboSaGA: 0.5)"""
     saga_cap: float = 0.8
@@ -145,6 +150,11 @@ class Args:
     """robosaga: the share of optimizer steps before augmentation starts (RoboSaGA: 10 of 600 epochs)"""
     saga_backgrounds: int = 256
     """robosaga: the procedural out-of-domain backgrounds drawn from (common/saliency.py)"""
+    visarl_frames: int = 30
+    """visarl: annotated frames the saliency predictor is trained on (ViSaRL: about 30 clicked by a person; here
+    from the simulator's geometry, see saliency_annotation)"""
+    visarl_steps: int = 500
+    """visarl: optimizer steps of the saliency predictor (batches of 8 annotated frames, colour-jittered)"""
     cl4nav_steps: int = 2000
     """cl4nav: optimizer steps of the encoder's RGB-depth NT-Xent pretraining before the policy stage"""
     cl4nav_batch: int = 64
@@ -191,7 +201,7 @@ class Args:
 
 PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
-                  saga_backgrounds=8, cl4nav_steps=4, cl4nav_batch=8,
+                  saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024); the
     # loss and batches chosen on validation layouts (README: Stage 3), on the cpu data's paired appearances
@@ -201,7 +211,7 @@ PRESETS = {
                   device="auto", action_loss="l2",
                   precision="bf16", channels_last=True, loader_workers=8),  # the GPU path (README: Paper scale)
 }
-METHODS = ("none", "robosaga", "cl4nav")
+METHODS = ("none", "robosaga", "visarl", "cl4nav")
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
 
@@ -403,6 +413,91 @@ def saliency_augment(encoder, frames: torch.Tensor, pool: torch.Tensor, share: f
     return mixed.reshape(frames.shape)
 
 
+def annotation_clicks(data: EpisodeDataset, i: int, camera: CameraModel, nearest: int = 3) -> list[tuple]:
+    """ViSaRL's human clicks on tuple i's front frame, made from the simulator's geometry: (u, v, what) at the
+    `nearest` obstacles closest to the robot that are in view ('obstacle', half their height up), and at the
+    goal when in view ('goal', on the floor); a point hidden behind something nearer (the recorded depth at its
+    pixel is shorter) is not clicked."""
+    episode, step = data.episodes[data.episode_of[i]], int(data.step_of[i])
+    info, pose = episode["info"], data.pose[i]
+    layout = make_layout(info["layout_seed"], info["density"], info["goal_mode"])
+    depth = np.asarray(episode["depth_mm"][step, 0], np.float32) / DEPTH_SCALE  # (H, W) along the optical axis
+    centres = np.concatenate([layout.cylinders[:, :2], layout.boxes[:, :2]])  # (M, 2) world
+    extents = np.concatenate([layout.cylinders[:, 2], np.hypot(layout.boxes[:, 2], layout.boxes[:, 3])])
+    heights = np.concatenate([layout.cylinders[:, 3], layout.boxes[:, 5]])
+    local = to_robot_frame(pose, centres - pose[:2])  # (M, 2): forward, left
+
+    def pixel(forward, left, up):
+        u = camera.width / 2 - 0.5 - camera.focal_px * left / forward
+        v = camera.height / 2 - 0.5 - camera.focal_px * up / forward
+        return (u, v) if forward > 0.1 and 0 <= u < camera.width and 0 <= v < camera.height else None
+
+    clicks = []
+    for k in np.argsort(np.hypot(local[:, 0], local[:, 1])):
+        near_face = local[k, 0] - extents[k]
+        at = pixel(local[k, 0], local[k, 1], min(heights[k], camera.mount_height) / 2 - camera.mount_height)
+        if at is not None and near_face > 0 and depth[int(at[1]), int(at[0])] >= near_face - 0.1:
+            clicks.append((*at, "obstacle"))
+        if len(clicks) == nearest:
+            break
+    goal = data.goal_local[i]
+    at = pixel(goal[0], goal[1], -camera.mount_height)  # on the floor
+    if at is not None and depth[int(at[1]), int(at[0])] >= goal[0] - 0.15:
+        clicks.append((*at, "goal"))
+    return clicks
+
+
+def saliency_annotation(data: EpisodeDataset, i: int, camera: CameraModel, nearest: int = 3) -> np.ndarray:
+    """The annotated map of tuple i: a Gaussian blob at each of its clicks (ViSaRL's form, full width at half
+    maximum 1/16 of the image width: its 25 px of 400) -> (H, W) float32, maximum 1 (all zero: no clicks)."""
+    clicks = annotation_clicks(data, i, camera, nearest)
+    u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
+    fwhm = camera.width / 16
+    heat = np.zeros((camera.height, camera.width), np.float32)
+    for cu, cv, _ in clicks:
+        heat += np.exp(-4 * np.log(2) * ((u - cu) ** 2 + (v - cv) ** 2) / fwhm ** 2).astype(np.float32)
+    return heat / heat.max() if heat.max() > 0 else heat
+
+
+def train_saliency_predictor(predictor, data: EpisodeDataset, camera: CameraModel, args: Args, device) -> dict:
+    """ViSaRL's predictor on `args.visarl_frames` annotated front frames (one from each of as many episodes,
+    evenly spaced), colour-jittered (this project's --augment color ranges; ViSaRL: ColorJitter(0.4, 0.4, 0.4,
+    0.2)), AdamW (weight decay 0.005, ViSaRL's), lr 1e-3, its loss; as many other annotated frames measure it."""
+    rng = np.random.default_rng([args.seed, 31])
+    episodes = np.linspace(0, len(data.episodes) - 1, min(2 * args.visarl_frames, len(data.episodes))).round().astype(int)
+    picks = [int(data.starts[e] + rng.integers(data.episodes[e]["info"]["length"])) for e in episodes]
+    held_out, picks = picks[1::2], picks[0::2]
+    def frames_and_maps(idx):
+        rgb = np.stack([data.views(i)[0][0] for i in idx])  # (N, H, W, 3) uint8
+        maps = torch.from_numpy(np.stack([saliency_annotation(data, i, camera) for i in idx]))[:, None]
+        return rgb, maps
+    rgb, maps = frames_and_maps(picks)
+    optimizer = torch.optim.AdamW(predictor.parameters(), lr=1e-3, weight_decay=0.005)
+    predictor.to(device).train()
+    losses = []
+    for _ in tqdm(range(args.visarl_steps), desc="[student] visarl saliency predictor"):
+        batch = rng.choice(len(picks), size=min(8, len(picks)), replace=False)
+        jittered = augment_color(rgb[batch][:, None, None], rng)  # (b, 1, 1, H, W, 3)
+        x = preprocess_frames(jittered, "rgb", camera.max_depth)[:, 0].to(device)  # (b, 3, H, W)
+        loss = visarl_loss(predictor(x), maps[batch].to(device))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    predictor.eval()
+    out = {"frames": len(picks), "steps": args.visarl_steps, "loss_first": losses[0],
+           "loss_last_tenth": float(np.mean(losses[-max(len(losses) // 10, 1):])),
+           "clicks_per_frame": float((maps.flatten(1).amax(1) > 0).float().mean())}
+    if held_out:
+        rgb_h, maps_h = frames_and_maps(held_out)
+        with torch.no_grad():
+            x = preprocess_frames(rgb_h[:, None, None], "rgb", camera.max_depth)[:, 0].to(device)
+            out["loss_held_out_frames"] = float(visarl_loss(predictor(x), maps_h.to(device)))
+            out["loss_held_out_frames_mean_map"] = float(visarl_loss(maps.mean(0, keepdim=True).expand_as(maps_h).to(device),
+                                                                     maps_h.to(device)))  # a map-free reference
+    return out
+
+
 def nt_xent(a: torch.Tensor, b: torch.Tensor, tau: float) -> torch.Tensor:
     """CL4Nav's loss (SimCLR's NT-Xent): 2B embeddings, a_i and b_i a positive pair, every other of the
     2B - 2 a negative; cross-entropy over cosine similarity / tau with the sample itself left out."""
@@ -507,7 +602,8 @@ def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict,
     save_checkpoint(path, {
         "model": {k: v.cpu() for k, v in unwrap(model).state_dict().items()}, "optimizer": optimizer.state_dict(),
         "model_args": {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
-                       "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window},
+                       "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window,
+                       "saliency_input": args.method == "visarl"},
         "args": dataclasses.asdict(args), "dataset": dataset_fields, "teacher": teacher_info,
         "progress": progress, "metrics": metrics})
 
@@ -532,6 +628,10 @@ def check_args(args: Args) -> None:
         user_error(f"--method robosaga needs --saga-share and --saga-cap in (0, 1], --saga-warmup in [0, 1) and "
                    f"--saga-backgrounds >= 1, got {args.saga_share}, {args.saga_cap}, {args.saga_warmup}, "
                    f"{args.saga_backgrounds}")
+    if args.method == "visarl" and (args.visarl_frames < 1 or args.visarl_steps < 1 or args.encoder != "small_cnn"):
+        user_error(f"--method visarl needs --visarl-frames >= 1, --visarl-steps >= 1 and --encoder small_cnn (its "
+                   f"stem takes the fourth, saliency channel), got {args.visarl_frames}, {args.visarl_steps}, "
+                   f"{args.encoder}")
     if args.method == "cl4nav" and (args.cl4nav_steps < 1 or args.cl4nav_batch < 2 or not args.cl4nav_tau > 0):
         user_error(f"--method cl4nav needs --cl4nav-steps >= 1, --cl4nav-batch >= 2 and --cl4nav-tau > 0, got "
                    f"{args.cl4nav_steps}, {args.cl4nav_batch}, {args.cl4nav_tau}")
@@ -622,7 +722,17 @@ if __name__ == "__main__":
     total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
 
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
-                          resolve_pretrained(args.pretrained, args.encoder, args.preset) if args.encoder != "none" else None)
+                          resolve_pretrained(args.pretrained, args.encoder, args.preset) if args.encoder != "none" else None,
+                          saliency_input=args.method == "visarl")
+    visarl = None
+    if args.method == "visarl":  # ViSaRL's saliency predictor, trained first on its annotated frames, then frozen
+        if not args.resume:
+            t0 = time.time()
+            visarl = train_saliency_predictor(model.encoder.predictor, train_data, CameraModel(**camera), args, dist.device)
+            visarl["seconds"] = time.time() - t0
+            print(f"[student] visarl saliency predictor: {visarl}")
+            model = model.cpu()
+        model.encoder.predictor.requires_grad_(False)
     cl4nav = None
     if args.method == "cl4nav" and not args.resume:  # stage one: the encoder by RGB-depth contrast, then frozen
         t0 = time.time()
@@ -650,8 +760,10 @@ if __name__ == "__main__":
             check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"--resume: {last_path}",
                              str(run_dir / "data" / "train" / "meta.json"))
         wanted = {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
-                  "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window}  # as save_student records them
-        differ = {k: (ckpt["model_args"].get(k), v) for k, v in wanted.items() if ckpt["model_args"].get(k) != v}
+                  "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window,
+                  "saliency_input": args.method == "visarl"}  # as save_student records them
+        saved = {"saliency_input": False, **ckpt["model_args"]}  # checkpoints before ViSaRL's row lack the key
+        differ = {k: (saved.get(k), v) for k, v in wanted.items() if saved.get(k) != v}
         if differ:
             user_error(f"--resume: {last_path} holds another network: " + ", ".join(
                 f"{k} = {saved!r} there, {now!r} asked" for k, (saved, now) in differ.items()) + "; resume with its flags")
@@ -777,6 +889,7 @@ if __name__ == "__main__":
     final_lambda = lambda_con_at(progress["step"] - 1, total_steps, args.lambda_con_start, args.lambda_con_end)
     metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd, "method": args.method,
                **({"cl4nav_pretraining": cl4nav} if cl4nav else {}),
+               **({"visarl_predictor": visarl} if visarl else {}),
                "ae_train": action_error(model, train, args.window, max_depth),
                "ae_test": action_error(model, test, args.window, max_depth),
                "final_lambda_con": final_lambda if args.kd == "infonce" else None,

@@ -126,6 +126,7 @@ def cross_appearance_retrieval(features: np.ndarray, trajectory: np.ndarray, ste
 
 def encoder_feature_layer(encoder):
     """The encoder's last spatial feature map: layer4 of a ResNet, the last ReLU of the small CNN."""
+    encoder = getattr(encoder, "encoder", encoder)  # ViSaRL's: the encoder behind its saliency predictor
     return encoder.layer4 if hasattr(encoder, "layer4") else encoder.features[-2]
 
 

@@ -51,7 +51,7 @@ def full_gradients(model: nn.Module, x: torch.Tensor):
 
     def catch(module, _inputs, output):
         bias = effective_bias(module)
-        if bias is None:
+        if bias is None or not output.requires_grad:  # no bias, or no gradient path (a frozen part under no_grad)
             return None
         caught.append((output, bias.detach()))
         return output.clone()
@@ -156,3 +156,52 @@ def random_backgrounds(pool: torch.Tensor, count: int, generator: torch.Generato
     grid = F.affine_grid(theta, list(bg.shape), align_corners=False)
     rotated = F.grid_sample(bg, grid, mode="bilinear", padding_mode="border", align_corners=False)
     return (rotated + shift.view(-1, 1, 1, 1)).clamp(0, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# ViSaRL (Liang et al. 2024): saliency as an input. A predictor trained on a few annotated frames
+# maps each RGB frame to a saliency map, fed to the encoder as a fourth channel (its CNN path); the
+# predictor is frozen while the policy trains and runs with it on the robot.
+# ----------------------------------------------------------------------------------------------
+class SaliencyPredictor(nn.Module):
+    """A small encoder-decoder (ViSaRL uses PiCANet, a VGG-16 U-Net, at 224 x 224; this one is sized for
+    64 x 32 frames): ImageNet-normalized RGB (N, 3, H, W) -> saliency (N, 1, H, W) in (0, 1)."""
+
+    def __init__(self, width: int = 16):
+        super().__init__()
+        self.down1 = nn.Sequential(nn.Conv2d(3, width, 3, stride=2, padding=1), nn.BatchNorm2d(width), nn.ReLU())
+        self.down2 = nn.Sequential(nn.Conv2d(width, 2 * width, 3, stride=2, padding=1), nn.BatchNorm2d(2 * width),
+                                   nn.ReLU())
+        self.up1 = nn.Sequential(nn.Conv2d(3 * width, width, 3, padding=1), nn.BatchNorm2d(width), nn.ReLU())
+        self.out = nn.Conv2d(width + 3, 1, 3, padding=1)
+
+    def forward(self, x):
+        d1 = self.down1(x)  # (N, w, H/2, W/2)
+        d2 = self.down2(d1)  # (N, 2w, H/4, W/4)
+        u1 = self.up1(torch.cat([F.interpolate(d2, size=d1.shape[-2:], mode="bilinear", align_corners=False), d1], 1))
+        u0 = F.interpolate(u1, size=x.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.sigmoid(self.out(torch.cat([u0, x], 1)))  # (N, 1, H, W)
+
+
+def visarl_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """ViSaRL's saliency loss: ((1 / (1.05 - t)) * (p - t)^2).mean(), heavier where the target is salient."""
+    return ((1.0 / (1.05 - target)) * (predicted - target) ** 2).mean()
+
+
+class WithSaliency(nn.Module):
+    """ViSaRL's encoder input: the frame and the frozen predictor's map as a fourth channel,
+    (N, 3, H, W) -> encoder(cat(frame, saliency)) (N, D); the predictor stays in eval mode."""
+
+    def __init__(self, encoder: nn.Module):
+        super().__init__()
+        self.predictor, self.encoder, self.out_dim = SaliencyPredictor().eval(), encoder, encoder.out_dim
+
+    def forward(self, x):
+        with torch.no_grad():
+            saliency = self.predictor(x)
+        return self.encoder(torch.cat([x, saliency], 1))
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        self.predictor.eval()
+        return self

@@ -28,6 +28,7 @@ import torch.nn as nn
 from common.checkpoint import load_checkpoint
 from common.dataset import window_indices
 from common.encoders import IMAGENET_MEAN, IMAGENET_STD, make_encoder
+from common.saliency import WithSaliency
 from common.teacher import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS
 
@@ -73,13 +74,17 @@ def preprocess_frames(frames, modality: str, max_depth: float) -> torch.Tensor:
 
 class StudentPolicy(nn.Module):
     def __init__(self, modality: str = "rgb", view: str = "single", encoder: str = "small_cnn", z_dim: int = 1024,
-                 goal_dim: int = 64, hidden: int = 256, window: int = 5, pretrained: str | None = None):
+                 goal_dim: int = 64, hidden: int = 256, window: int = 5, pretrained: str | None = None,
+                 saliency_input: bool = False):
         super().__init__()
         if modality not in MODALITIES:
             raise ValueError(f"modality {modality!r} is not one of {MODALITIES}")
         self.modality, self.view, self.window = modality, view, int(window)
         self.views = num_views(view)
-        self.encoder = make_encoder(encoder, in_channels=3 if modality == "rgb" else 1, pretrained=pretrained)
+        in_channels = (3 if modality == "rgb" else 1) + (1 if saliency_input else 0)
+        self.encoder = make_encoder(encoder, in_channels=in_channels, pretrained=pretrained)
+        if saliency_input:  # ViSaRL's student: a saliency predictor's map as a fourth channel (common/saliency.py)
+            self.encoder = WithSaliency(self.encoder)
         self.goal_mlp = goal_mlp(goal_dim)
         self.lstm = nn.LSTM(self.views * self.encoder.out_dim + goal_dim, z_dim, batch_first=True)
         self.action_mlp = action_mlp(z_dim, hidden)

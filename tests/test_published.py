@@ -11,11 +11,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common.saliency import (background_image, background_pool, full_gradients, fullgrad_map, normalize_maps,
-                             random_backgrounds, saliency_mix)
+from common.saliency import (SaliencyPredictor, WithSaliency, background_image, background_pool, full_gradients,
+                             fullgrad_map, normalize_maps, random_backgrounds, saliency_mix, visarl_loss)
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
-from train_student import nt_xent, paired_views, saliency_augment
+from train_student import annotation_clicks, nt_xent, paired_views, saliency_annotation, saliency_augment
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -172,6 +172,53 @@ def test_paired_views_crop_flip_and_blur_both_images_alike():
     torch.testing.assert_close(again, out_rgb)
 
 
+def test_visarl_loss_is_the_formula_and_the_predictor_input_is_a_fourth_channel():
+    p, t = torch.rand(2, 1, 4, 5), torch.rand(2, 1, 4, 5)
+    expected = sum((1 / (1.05 - t.flatten()[k])) * (p.flatten()[k] - t.flatten()[k]) ** 2 for k in range(40)) / 40
+    torch.testing.assert_close(visarl_loss(p, t), expected)
+    torch.manual_seed(0)
+    student = StudentPolicy("rgb", "single", "small_cnn", 32, 8, 16, 5, saliency_input=True)
+    assert isinstance(student.encoder, WithSaliency) and student.encoder.encoder.features[0].in_channels == 4
+    x = torch.randn(3, 3, 32, 64)
+    saliency = student.encoder.predictor(x)
+    assert saliency.shape == (3, 1, 32, 64) and 0 < saliency.min() and saliency.max() < 1
+    student.eval()
+    torch.testing.assert_close(student.encoder(x), student.encoder.encoder(torch.cat([x, saliency], 1)))
+    student.train()
+    assert not student.encoder.predictor.training  # the predictor stays in eval mode while the policy trains
+
+
+def test_visarl_annotation_clicks_land_on_obstacles_by_pybullet_segmentation(smoke_recording):
+    """Each obstacle click's pixel shows an obstacle in PyBullet's own segmentation buffer, rendered afresh at
+    the tuple's pose in its layout; each map peaks at 1 on a click."""
+    import pybullet as p
+    from common.dataset import EpisodeDataset, camera_from_meta
+    from common.geometry import make_layout
+    from common.world import CameraModel, World
+    data = EpisodeDataset(smoke_recording / "data" / "train")
+    camera = CameraModel(**camera_from_meta(data.meta))
+    obstacle_clicks = 0
+    with World(camera) as world:
+        for i in range(0, len(data), 3):
+            info = data.episodes[data.episode_of[i]]["info"]
+            world.load(make_layout(info["layout_seed"], info["density"], info["goal_mode"]), "lab")
+            seg = p.getCameraImage(camera.width, camera.height, world.view_matrix(data.pose[i], 0), world._projection,
+                                   renderer=p.ER_TINY_RENDERER, physicsClientId=world.client)[4]
+            seg = np.asarray(seg).reshape(camera.height, camera.width)
+            clicks = annotation_clicks(data, i, camera)
+            for u, v, what in clicks:
+                if what == "obstacle":
+                    assert seg[int(v), int(u)] in world.obstacle_ids, (i, u, v)
+                    obstacle_clicks += 1
+            heat = saliency_annotation(data, i, camera)
+            if clicks:
+                u, v, _ = clicks[0]
+                assert heat.max() == pytest.approx(1.0) and heat[int(round(v)), int(round(u))] > 0.5
+            else:
+                assert heat.max() == 0
+    assert obstacle_clicks >= 5
+
+
 @pytest.fixture(scope="module")
 def run_dir(recorded_run):
     return recorded_run  # conftest's shared planner recording, copied; --kd none needs no teacher
@@ -183,8 +230,8 @@ def train(run, *extra):
                           timeout=600)
 
 
-def test_robosaga_and_cl4nav_rows_end_to_end(run_dir):
-    """Both rows train through the CLI; CL4Nav's encoder is exactly its pretrained one after the policy
+def test_robosaga_visarl_and_cl4nav_rows_end_to_end(run_dir):
+    """The three rows train through the CLI; CL4Nav's encoder is exactly its pretrained one after the policy
     stage (frozen, BatchNorm statistics too) while the LSTM trains; the report labels each as its method."""
     out = train(run_dir, "--method", "robosaga", "--saga-warmup", "0", "--name", "rgb_single_robosaga")
     assert out.returncode == 0, out.stderr[-2000:]
@@ -205,10 +252,26 @@ def test_robosaga_and_cl4nav_rows_end_to_end(run_dir):
     for k, v in encoder.items():
         assert torch.equal(again.state_dict()[k], v), k
     assert any(not torch.equal(again.state_dict()[k], v) for k, v in cl4nav.state_dict().items() if k.startswith("lstm."))
+    # ViSaRL: the predictor trains first, then stays frozen: with and without DAgger it is the same network.
+    for name, rounds in (("rgb_single_visarl", "1"), ("rgb_single_visarl_offline", "0")):
+        out = train(run_dir, "--method", "visarl", "--name", name, "--dagger-rounds", rounds)
+        assert out.returncode == 0, out.stderr[-2000:]
+    visarl, ckpt = load_student(run_dir / "rgb_single_visarl.pt")
+    offline, _ = load_student(run_dir / "rgb_single_visarl_offline.pt")
+    assert ckpt["model_args"]["saliency_input"] and "loss_held_out_frames" in ckpt["metrics"]["visarl_predictor"]
+    for k, v in visarl.encoder.predictor.state_dict().items():
+        assert torch.equal(v, offline.encoder.predictor.state_dict()[k]), k
+    assert not torch.equal(visarl.lstm.weight_ih_l0, offline.lstm.weight_ih_l0)
+    # It exports (the predictor inside the encoder pass) and ONNX Runtime matches torch (export_onnx.py's parity check).
+    out = subprocess.run([sys.executable, str(ROOT / "export_onnx.py"), "--preset", "smoke", "--run-dir", str(run_dir),
+                          "--policies", "rgb_single_visarl", "--latency-runs", "5"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
     from common.dataset import load_meta
     from evaluate import describe_policy
     meta = load_meta(run_dir / "data" / "train")
     for name, method in (("rgb_single_robosaga", "RoboSaGA (RGB single, saliency-guided augmentation)"),
+                         ("rgb_single_visarl", "ViSaRL (RGB single, predicted saliency as a fourth channel)"),
                          ("rgb_single_cl4nav", "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)")):
         described = describe_policy(name, run_dir / f"{name}.pt", "planner", meta, run_dir / "data" / "train" / "meta.json")
         assert described["method"] == method and described["paper_row"] is None
@@ -221,6 +284,8 @@ def test_robosaga_and_cl4nav_rows_end_to_end(run_dir):
     (["--method", "robosaga", "--saga-cap", "0"], "--saga-cap"),
     (["--method", "cl4nav", "--kd", "infonce"], "--kd none"),
     (["--method", "cl4nav", "--cl4nav-steps", "0"], "--cl4nav-steps"),
+    (["--method", "visarl", "--visarl-frames", "0"], "--visarl-frames"),
+    (["--method", "visarl", "--encoder", "resnet18"], "--encoder small_cnn"),
 ])
 def test_bad_method_flags_are_one_line_exit_2(run_dir, extra, named):
     out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir",
