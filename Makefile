@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test test-paper reproduce results study smoke bench preview clean
+.PHONY: test test-paper reproduce compare results study smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -28,6 +28,11 @@ test-paper: $(VENV)/.installed
 # On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).
 reproduce: $(VENV)/.installed
 	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+
+# The paper's Table IV: make reproduce plus RoboSaGA, ViSaRL and CL4Nav on every seed, evaluated beside ours
+# (in runs/$(PRESET): the stages make reproduce already ran are skipped). README: The published comparisons.
+compare: $(VENV)/.installed
+	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) --compare $(if $(PRETRAINED),--pretrained $(PRETRAINED))
 
 # After make reproduce: its summary into results/$(PRESET).json (committed), and README.md's results block and
 # docs/results.md rendered from it (summarize.py; `python summarize.py --check` says whether they are current).

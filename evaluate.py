@@ -116,7 +116,9 @@ class Args:
     similarity_steps: int = 60
     """poses per trajectory used there"""
     attention_samples: int = 4
-    """held-out test frames shown with Grad-CAM maps"""
+    """held-out test frames shown with attention maps (--attention)"""
+    attention: str = "fullgrad"
+    """the attention figure's maps: fullgrad (the paper's FullGrad, common/saliency.py) or grad-cam"""
     alignment_episodes: int = 32
     """distinct episodes per alignment group (z2 vs z1): each group holds one tuple of each"""
     alignment_groups: int = 8
@@ -483,22 +485,15 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -
     return out
 
 
-def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path,
-                        layouts_per_look: int) -> dict | None:
-    """The key comparison (ours vs RGB single imitation-only, both with the paper's recipe) over this
-    run's episodes and those of every pooled seed directory, for each group of scenes: the held-out
-    looks with the look as the unit (common.stats.look_effect), each named test scene on its own, the
-    user's looks and the training scenes with the layout as the unit (common.stats.paired_effect)."""
-    by_method = {p["method"]: n for n, p in described.items()}
-    if not all(m in by_method for m in KEY_PAIR):
-        if pool_seed_dirs:
-            user_error(f"--pool-seed-dirs needs both {list(KEY_PAIR)} among the evaluated policies "
-                       f"(found {sorted(by_method)})")
-        return None
-    names = tuple(by_method[m] for m in KEY_PAIR)
+def pooled_pair(names: tuple[str, str], episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path,
+                layouts_per_look: int) -> dict:
+    """Policy names[0] minus names[1] in success-rate points over this run's episodes and those of every
+    pooled seed directory, for each group of scenes: the held-out looks with the look as the unit
+    (common.stats.look_effect), each named test scene on its own, the user's looks and the training
+    scenes with the layout as the unit (common.stats.paired_effect)."""
     out = {"ours": names[0], "baseline": names[1], "seed_dirs": [str(run_dir)] + [str(d) for d in pool_seed_dirs]}
 
-    def pooled(group_keys):  # (S, 2, L) successes of (ours, baseline) over this run and every pooled seed
+    def pooled(group_keys):  # (S, 2, L) successes of (names[0], names[1]) over this run and every pooled seed
         mine = np.stack([success_matrix(episodes, n, group_keys) for n in names])  # (2, L)
         return np.stack([mine] + pooled_seed_episodes(pool_seed_dirs, names, group_keys))
 
@@ -522,6 +517,53 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
     if keys.get("extra"):
         out["own_looks"] = by_layout(keys["extra"])
     return out
+
+
+def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path,
+                        layouts_per_look: int) -> dict | None:
+    """The key comparison (ours vs RGB single imitation-only, both with the paper's recipe), pooled over seeds
+    (pooled_pair); None when either is not among the evaluated policies."""
+    by_method = {p["method"]: n for n, p in described.items()}
+    if not all(m in by_method for m in KEY_PAIR):
+        if pool_seed_dirs:
+            user_error(f"--pool-seed-dirs needs both {list(KEY_PAIR)} among the evaluated policies "
+                       f"(found {sorted(by_method)})")
+        return None
+    return pooled_pair(tuple(by_method[m] for m in KEY_PAIR), episodes, keys, pool_seed_dirs, draws, run_dir,
+                       layouts_per_look)
+
+
+def seeds_with(name: str, seed_dirs) -> list:
+    """The pooled seed directories whose eval/episodes.csv holds policy `name`."""
+    found = []
+    for seed_dir in seed_dirs:
+        path = Path(seed_dir) / "eval" / "episodes.csv"
+        if path.is_file():
+            with open(path, newline="") as f:
+                if any(r["policy"] == name for r in csv.DictReader(f)):
+                    found.append(seed_dir)
+    return found
+
+
+def published_comparison(described: dict, effect: dict | None, episodes: dict, keys: dict, pool_seed_dirs,
+                         draws: int, run_dir: Path, layouts_per_look: int) -> dict:
+    """The paper's Table IV on our protocol: each published method's row (train_student.py --method) against
+    the imitation-only twin, and ours against it, pooled over the seeds that trained it (all of them under
+    make compare); the key pair's own effect beside them."""
+    if not effect:
+        return {}
+    ours, baseline = effect["ours"], effect["baseline"]
+    rows = {}
+    for name, p in described.items():
+        if p.get("published_method", "none") == "none":
+            continue
+        seeds = [d for d in seeds_with(name, pool_seed_dirs) if d in seeds_with(baseline, [d]) and d in seeds_with(ours, [d])]
+        rows[name] = {"method": p["published_method"],
+                      "against_imitation_only": pooled_pair((name, baseline), episodes, keys, seeds, draws, run_dir,
+                                                            layouts_per_look),
+                      "ours_minus_it": pooled_pair((ours, name), episodes, keys, seeds, draws, run_dir, layouts_per_look),
+                      "seeds": 1 + len(seeds)}
+    return rows
 
 
 def looks_analysis(described: dict, episodes: dict, keys: dict, effect: dict | None) -> dict:
@@ -556,6 +598,8 @@ if __name__ == "__main__":
     if args.backend not in ("torch", "onnx") or args.onnx_precision not in ("fp32", "fp16"):
         user_error(f"--backend {args.backend!r} / --onnx-precision {args.onnx_precision!r}: "
                    f"expected torch|onnx and fp32|fp16")
+    if args.attention not in ("fullgrad", "grad-cam"):
+        user_error(f"--attention {args.attention!r}: expected fullgrad or grad-cam")
     if not 2 <= args.episodes_per_scene <= EPISODES_PER_SCENE_MAX:
         user_error(f"--episodes-per-scene {args.episodes_per_scene}: at least 2 layouts per scene (the "
                    f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
@@ -626,6 +670,8 @@ if __name__ == "__main__":
     effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
                                  args.layouts_per_look)
     by_look = looks_analysis(described, episodes, keys, effect)
+    table4 = published_comparison(described, effect, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
+                                  args.layouts_per_look)
     ours = next((n for n, p in described.items() if p["method"] == "ours"), None)
     paired = {name: paired_comparison([episodes[(ours, *k)] for k in keys["test"]],
                                       [episodes[(name, *k)] for k in keys["test"]], args.bootstrap_draws,
@@ -718,8 +764,10 @@ if __name__ == "__main__":
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"
                     and m.encoder.out_dim > 0}
     if rgb_students and args.attention_samples > 0 and args.backend == "torch":
-        attention_figure(rgb_students, test_data, args.attention_samples, camera["max_depth"], eval_dir / "attention.png")
-        figures["Grad-CAM attention on held-out test frames (RGB single-view students)"] = "attention.png"
+        attention_figure(rgb_students, test_data, args.attention_samples, camera["max_depth"], eval_dir / "attention.png",
+                         args.attention)
+        figures[f"{'FullGrad' if args.attention == 'fullgrad' else 'Grad-CAM'} attention on held-out test frames "
+                f"(RGB single-view students)"] = "attention.png"
 
     results = {"run_dir": str(run_dir), "command": "python " + " ".join(sys.argv), "config": dataclasses.asdict(args),
                "provenance": provenance(), "camera": camera, "expert": meta["expert"],
@@ -727,7 +775,7 @@ if __name__ == "__main__":
                "looks": {"count": len(looks), "layouts_per_look": args.layouts_per_look, "first": looks[0],
                          "last": looks[-1]},
                "scenes": {**scenes, "all": all_scenes, "embedding": embedding_scenes}, "policies": described,
-               "distillation_effect": effect, "by_look": by_look,
+               "distillation_effect": effect, "by_look": by_look, "published_comparison": table4,
                "paired": paired, "paired_with_without_kd": matched, "embedding_similarity": similarity,
                "retrieval": retrieval, "alignment_with_teacher": alignment, "probe": probe, "figures": figures,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},

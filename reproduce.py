@@ -72,6 +72,13 @@ EXTRA_STUDENTS = {
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
 }
+# The paper's Table IV (--compare, make compare): the published alternatives to distillation, each an RGB
+# single-view student with the same data, LSTM, heads, DAgger and budget, trained on every seed like the key pair.
+PUBLISHED_STUDENTS = {
+    "rgb_single_robosaga": ["--kd", "none", "--method", "robosaga"],
+    "rgb_single_visarl": ["--kd", "none", "--method", "visarl"],
+    "rgb_single_cl4nav": ["--kd", "none", "--method", "cl4nav"],
+}
 STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
 STAGES = ("collect", "train", "evaluate", "export")
 
@@ -142,10 +149,11 @@ def seed_dir_of(run_dir: Path, seed: int) -> Path:
 
 
 def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, extra_rows: bool = False,
-                    pretrained: str = "") -> list[dict]:
+                    pretrained: str = "", compare: bool = False) -> list[dict]:
     """Every stage before the evaluation, in the order reproduce.py runs them, as StageRunner.stage's
-    arguments: collect_expert (shared by all seeds), then on every seed the teacher and the key pair,
-    on the first seed the other rows. summarize.py asks it what each stage would record now."""
+    arguments: collect_expert (shared by all seeds), then on every seed the teacher and the key pair
+    (and with `compare` the published rows), on the first seed the other rows. summarize.py asks it what
+    each stage would record now."""
     common, weights = ["--preset", preset], (["--pretrained", pretrained] if pretrained else [])
     collect_flags = ["--expert", expert] + (["--phases", "eval", "record"] if expert == "planner" else [])
     metas = [run_dir / "data" / split / "meta.json" for split in ("train", "test")]
@@ -159,7 +167,7 @@ def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, e
         stages.append(dict(label=f"train_teacher_seed{seed}", script="train_teacher.py", module=train_teacher,
                            flags=seed_flags + weights, outputs=[seed_dir / "teacher.pt"],
                            config_path=seed_dir / "config_train_teacher.json", stage_dir=seed_dir, inputs=metas))
-        students = {**KEY_STUDENTS, **(OTHER_STUDENTS if seed == seeds[0] else {}),
+        students = {**KEY_STUDENTS, **(PUBLISHED_STUDENTS if compare else {}), **(OTHER_STUDENTS if seed == seeds[0] else {}),
                     **(EXTRA_STUDENTS if seed == seeds[0] and extra_rows else {})}
         for name, flags in students.items():
             row_weights = weights if "--encoder" not in flags else []  # the blind control has no encoder
@@ -219,6 +227,9 @@ def main(argv=None):
     parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     parser.add_argument("--extra-rows", action="store_true",
                         help="also train and evaluate the RGB omni row and the colour-jitter pair (17 more minutes measured, cpu)")
+    parser.add_argument("--compare", action="store_true",
+                        help="also train the published rows of the paper's Table IV (RoboSaGA, ViSaRL, CL4Nav) on every "
+                             "seed and evaluate them beside ours (make compare; README: The published comparisons)")
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth (ImageNet weights) for the teacher's and every student's "
                              "ResNet, or 'none' (from scratch); the paper preset needs one of the two")
@@ -237,7 +248,8 @@ def main(argv=None):
 
     # Stages 1-3: the expert and the recording (shared by all seeds), then on every seed the teacher
     # and the key pair, on the first seed the other rows (training_stages, below).
-    collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained)
+    collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained,
+                                         opts.compare)
     stage(**collect)
     seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}  # linking the shared data
     first = opts.seeds[0]
@@ -252,9 +264,10 @@ def main(argv=None):
 
     if opts.until in ("evaluate", "export"):
         others = [s for s in opts.seeds if s != first]
+        pooled_rows = [*KEY_STUDENTS, *(PUBLISHED_STUDENTS if opts.compare else {})]
         for seed in others:
-            evaluate_seed(seed, seed_dirs[seed], ["--policies", *KEY_STUDENTS],
-                          [seed_dirs[seed] / f"{n}.pt" for n in KEY_STUDENTS])
+            evaluate_seed(seed, seed_dirs[seed], ["--policies", *pooled_rows],
+                          [seed_dirs[seed] / f"{n}.pt" for n in pooled_rows])
         pooled = [str(seed_dirs[s]) for s in others]
         evaluate_seed(first, seed_dirs[first], ["--pool-seed-dirs", *pooled] if pooled else [],
                       list(seed_dirs[first].glob("*.pt")) + [seed_dirs[s] / "eval" / "episodes.csv" for s in others])

@@ -21,6 +21,7 @@ from common.expert import make_expert
 from common.geometry import make_layout
 from common.io import atomic_write_bytes
 from common.scenes import TRAIN_SCENES
+from common.saliency import fullgrad_map, normalize_maps
 from common.student import StudentPolicy, dataset_windows, preprocess_frames, select_views
 from common.teacher import preprocess_goal, preprocess_omni_depth, split_quads, teacher_goals
 from common.world import CameraModel, World, to_omni
@@ -216,8 +217,25 @@ def alignment_with_teacher(students: dict, teacher, train_data: EpisodeDataset, 
     return out
 
 
-def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth: float, path: Path) -> list[str]:
-    """Rows: RGB, depth, then one Grad-CAM row per RGB single-view student; columns: test frames."""
+def fullgrad_attention(model: StudentPolicy, frames: torch.Tensor, goals: torch.Tensor) -> np.ndarray:
+    """FullGrad (common/saliency.py, RoboSaGA's form: the encoder's features summed, eval mode) of the
+    window's last frame, rescaled to [0, 1]: (H, V*W)."""
+    frame = frames[:, -1]  # (1, C, H, V*W)
+    views = split_quads(frame) if model.views > 1 else frame
+    maps = normalize_maps(fullgrad_map(model.encoder, views))[:, 0]  # (V, H, W)
+    return torch.cat(list(maps), dim=1).numpy()
+
+
+def colour_bar(height: int, width: int = 14) -> np.ndarray:
+    """A vertical JET bar, 1 at the top and 0 at the bottom, (height, width, 3) BGR uint8."""
+    ramp = np.linspace(255, 0, height).astype(np.uint8)[:, None].repeat(width, 1)
+    return cv2.applyColorMap(ramp, cv2.COLORMAP_JET)
+
+
+def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth: float, path: Path,
+                     method: str = "fullgrad") -> list[str]:
+    """Rows: RGB, depth, then one attention row per RGB single-view student (FullGrad, the paper's, or
+    Grad-CAM), each with its colour bar (0 blue .. 1 red); columns: test frames."""
     picks = np.linspace(0, len(data) - 1, count).round().astype(int)
     rows = {"RGB (front)": [], "depth (front)": []}
     for i in picks:
@@ -225,20 +243,25 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
         rows["RGB (front)"].append(cv2.cvtColor(rgb[0], cv2.COLOR_RGB2BGR))
         rows["depth (front)"].append(cv2.applyColorMap((255 * (1 - np.clip(depth[0] / max_depth, 0, 1))).astype(np.uint8),
                                                        cv2.COLORMAP_VIRIDIS))
+    attention = fullgrad_attention if method == "fullgrad" else grad_cam
     for name, model in students.items():
         images, empty = [], 0
         for i in picks:
-            cam = grad_cam(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
+            cam = attention(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
             empty += cam.max() == 0
             heat = cv2.applyColorMap((255 * cam).astype(np.uint8), cv2.COLORMAP_JET)
             base = cv2.cvtColor(data.views(int(i))[0][0], cv2.COLOR_RGB2BGR)
             images.append(cv2.addWeighted(base, 0.5, heat, 0.5, 0))
         # An all-zero map (uniform blue) means no positive evidence survived Grad-CAM's ReLU: say so.
-        note = f"; {empty}/{len(picks)} all zero (no positive evidence)" if empty else ""
-        rows[f"Grad-CAM {name}: 0 blue..1 red{note}"] = images
+        note = f"; {empty}/{len(picks)} all zero" if empty else ""
+        rows[f"{'FullGrad' if method == 'fullgrad' else 'Grad-CAM'} {name}: 0 blue..1 red{note}"] = \
+            images + [colour_bar(images[0].shape[0])]
     scale = max(1, 192 // rows["RGB (front)"][0].shape[1])
     strips = []
+    bar_width = colour_bar(1).shape[1]
     for label, images in rows.items():
+        if not label.startswith(("FullGrad", "Grad-CAM")):  # the image rows: a blank where the maps have their bar
+            images = images + [np.full((images[0].shape[0], bar_width, 3), 255, np.uint8)]
         strip = np.concatenate([cv2.resize(im, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) for im in images], 1)
         band = np.full((18, strip.shape[1], 3), 255, np.uint8)
         cv2.putText(band, label, (4, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)

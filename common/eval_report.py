@@ -35,6 +35,9 @@ def appearance_table(policies: dict, scenes: list[str]) -> list[str]:
         f"| {s} | " + " | ".join(cell(p, s) for p in policies.values()) + " |" for s in scenes]
 
 
+# The paper's Table IV, SR % (its arena): RoboSaGA, VISARL, Zhang et al. (CL4Nav) and Ours-Rnet50.
+PAPER_TABLE4 = {"robosaga": 47.0, "visarl": 40.0, "cl4nav": 62.0, "ours": 72.0}
+
 PAPER_CORRESPONDENCE = {
     "ours": "Ours-Rnet18 (Table III), the same recipe with a small CNN from scratch",
     "teacher": "no row: the paper's teacher (omni depth, no LSTM) is not in its tables",
@@ -56,6 +59,10 @@ PAPER_CORRESPONDENCE = {
     "RGB single, imitation only (EfficientNet-Lite0, from ImageNet)": "no row: the fine-tuned imitation-only twin of "
                                                                       "ours (the paper's RGB baselines are all frozen)",
     "blind (goal history only)": "no row: a control (how far the goal alone gets)",
+    "RoboSaGA (RGB single, saliency-guided augmentation)": "RoboSaGA (Table IV): its augmentation on our student",
+    "ViSaRL (RGB single, predicted saliency as a fourth channel)": "VISARL (Table IV): its saliency input on our student",
+    "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)": "Zhang et al. (Table IV): its frozen contrastive encoder "
+                                                                  "under our LSTM, trained by BC and DAgger, not PPO",
 }
 
 
@@ -165,6 +172,26 @@ def write_report(results: dict, path: Path) -> str:
                      f"{te['moving_distance_mean']:.2f} ± {te['moving_distance_std']:.2f} | {100 * te['collision_rate']:.0f}% | "
                      f"{params} | {fmt(te['policy_ms_mean'], 2)} ({fmt(te['policy_ms_p99'], 2)}) | "
                      f"{paper.get('method', '-')} | {paper.get('sr', '-')} | {paper.get('md', '-')} |")
+    table4 = results.get("published_comparison") or {}
+    if table4:
+        key = results["distillation_effect"]
+        lines += ["", "## Table IV: the published methods on this protocol", "",
+                  "Each row is an RGB single-view student with the same data, LSTM, heads, DAgger and budget as ours, "
+                  "trained with its method instead of distillation (train_student.py --method; README: The published "
+                  "comparisons). SR: held-out looks pooled over the seeds that trained the row; effects in points "
+                  "[95% interval, the look the unit]. The paper's SR is its own arena's (compare directions).", "",
+                  "| method | seeds | AE train | AE test | SR held-out looks | against imitation only | ours minus it | "
+                  "SR training scenes | paper SR |", "|-|-|-|-|-|-|-|-|-|"]
+        for name, row in table4.items():
+            versus, ours_minus = row["against_imitation_only"], row["ours_minus_it"]
+            lines.append(f"| {pol[name]['method']} | {row['seeds']} | {fmt(pol[name]['ae_train'], 4)} | "
+                         f"{fmt(pol[name]['ae_test'], 4)} | {versus['held_out']['sr_ours']:.1f} | "
+                         f"{effect_text(versus['held_out'])} | {effect_text(ours_minus['held_out'])} | "
+                         f"{versus['training_scenes']['sr_ours']:.1f} | {PAPER_TABLE4.get(row['method'], '-')} |")
+        ours = pol[key["ours"]]
+        lines.append(f"| {ours['method']} | {key['held_out']['seeds']} | {fmt(ours['ae_train'], 4)} | "
+                     f"{fmt(ours['ae_test'], 4)} | {key['held_out']['sr_ours']:.1f} | {effect_text(key['held_out'])} | - | "
+                     f"{key['training_scenes']['sr_ours']:.1f} | {PAPER_TABLE4['ours']} |")
     lines += ["", "Which paper row each of ours corresponds to:", ""]
     for name, p in pol.items():
         if p["kind"] != "expert":

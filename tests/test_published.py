@@ -292,3 +292,50 @@ def test_bad_method_flags_are_one_line_exit_2(run_dir, extra, named):
                           str(run_dir), *(["--kd", "none"] if "--kd" not in extra else []), *extra], cwd=ROOT,
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 2 and named in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
+def test_table4_rows_are_pooled_over_the_seeds_that_trained_them(tmp_path):
+    """evaluate.published_comparison on hand-made episodes: a published row against the imitation-only
+    twin and ours against it, pooled over this run and a second seed directory, equal the differences of
+    success rates counted directly; a seed directory without the row is left out of its pooling."""
+    import csv
+    from evaluate import episode_options, evaluation_keys, published_comparison
+    rng = np.random.default_rng(0)
+    keys = evaluation_keys(["lab", "warehouse", "office", "garden"], [f"proc-{600000 + j}" for j in range(6)], 4, 4)
+    keys.pop("extra")
+    names = ("rgb_single_infonce", "rgb_single_none", "rgb_single_robosaga")
+    rate = {"rgb_single_infonce": 0.7, "rgb_single_none": 0.5, "rgb_single_robosaga": 0.3}
+    runs = []
+    for _ in range(3):  # this run, a second seed with the row, a third without it
+        runs.append({(n, *k): {"event": "success" if rng.random() < rate[n] else "collision"}
+                     for n in names for g in keys for k in keys[g]})
+    seed_dirs = []
+    for s, run in enumerate(runs[1:], start=2):
+        d = tmp_path / f"seed_{s}"
+        (d / "eval").mkdir(parents=True)
+        with open(d / "eval" / "episodes.csv", "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["policy", "scene", "episode", "layout_seed", "event"])
+            for (n, block, scene, i), r in run.items():
+                if s == 3 and n == "rgb_single_robosaga":
+                    continue
+                writer.writerow([n, scene, i, episode_options(block, scene, i)["layout_seed"], r["event"]])
+        seed_dirs.append(d)
+    described = {"rgb_single_robosaga": {"published_method": "robosaga"}, "rgb_single_infonce": {}, "rgb_single_none": {}}
+    effect = {"ours": "rgb_single_infonce", "baseline": "rgb_single_none"}
+    table = published_comparison(described, effect, runs[0], keys, seed_dirs, 500, tmp_path, 4)
+    row = table["rgb_single_robosaga"]
+    assert row["seeds"] == 2 and row["method"] == "robosaga"
+
+    def sr(n, group, pooled):
+        return 100 * np.mean([run[(n, *k)]["event"] == "success" for run in pooled for k in keys[group]])
+
+    pooled = runs[:2]  # the third seed has no robosaga row
+    for group, field in (("test", "held_out"), ("train", "training_scenes")):
+        assert row["against_imitation_only"][field]["effect_pts"] == pytest.approx(
+            sr("rgb_single_robosaga", group, pooled) - sr("rgb_single_none", group, pooled))
+        assert row["ours_minus_it"][field]["effect_pts"] == pytest.approx(
+            sr("rgb_single_infonce", group, pooled) - sr("rgb_single_robosaga", group, pooled))
+        assert row["against_imitation_only"][field]["seeds"] == 2
+    assert row["ours_minus_it"]["held_out"]["unit"] == "look"
+    assert published_comparison(described, None, runs[0], keys, seed_dirs, 500, tmp_path, 4) == {}

@@ -102,7 +102,7 @@ def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smok
     assert summary["pipeline_wall_s"] == cost["pipeline_wall_s"] and len(summary["stages"]) == len(cost["stages"])
     assert summary["configs"]["train_teacher_seed1"] == json.loads((run_dir / "config_train_teacher.json").read_text())
     readme = (tmp_path / "README.md").read_text()
-    assert "stale text" not in readme and readme.endswith("after\n") and "runs now." in readme
+    assert "stale text" not in readme and readme.endswith("after\n") and "would run now." in readme
     assert summarize("--check").returncode == 0
     # A changed number in the summary: the README no longer matches its rendering.
     changed = json.loads((tmp_path / "results" / "smoke.json").read_text())
@@ -116,6 +116,12 @@ def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smok
     assert summarize().returncode == 0
     epochs = changed["configs"]["train_teacher_seed1"]["epochs"]
     assert f"train_teacher_seed1: epochs {epochs} -> {epochs - 1}" in (tmp_path / "README.md").read_text()
+    # A setting a stage records now but did not record then is named as added, not as changed.
+    del changed["configs"]["train_teacher_seed1"]["epochs"], changed["configs"]["train_teacher_seed1"]["lr_head"]
+    (tmp_path / "results" / "smoke.json").write_text(json.dumps(changed))
+    assert summarize().returncode == 0
+    readme = (tmp_path / "README.md").read_text()
+    assert "settings added since, absent from that run's configs: epochs (1 stages), lr_head (1 stages)." in readme
     assert summarize("--check").returncode == 0
 
 
