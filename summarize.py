@@ -230,6 +230,10 @@ def render_doc(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+NOT_YET = ("No reproduction on the current protocol has been summarized yet: run `make reproduce`, then `make results`"
+           " (results/{preset}.json).\n")
+
+
 def replace_block(text: str, preset: str, block: str, path: Path) -> str:
     begin, end = f"<!-- results:{preset} begin (summarize.py renders this block; do not edit) -->", f"<!-- results:{preset} end -->"
     if begin not in text or end not in text:
@@ -254,11 +258,11 @@ def main(argv=None) -> int:
         results_path.parent.mkdir(exist_ok=True)
         atomic_write_json(results_path, summary)
         print(f"[summarize] {results_path}")
-    elif not results_path.is_file():
-        parser.error(f"{results_path} missing: run python summarize.py --run-dir runs/{opts.preset} after make reproduce")
-    summary = read_json(results_path)
+    summary = read_json(results_path) if results_path.is_file() else None  # None: no run summarized yet
     readme, doc = root / "README.md", root / "docs" / f"results{'' if opts.preset == 'cpu' else '_' + opts.preset}.md"
-    wanted = {readme: replace_block(readme.read_text(), opts.preset, render_block(summary), readme), doc: render_doc(summary)}
+    block = render_block(summary) if summary else NOT_YET.format(preset=opts.preset)
+    text = render_doc(summary) if summary else "# Results of the last full reproduction\n\n" + NOT_YET.format(preset=opts.preset)
+    wanted = {readme: replace_block(readme.read_text(), opts.preset, block, readme), doc: text}
     differ = [p for p, text in wanted.items() if not p.is_file() or p.read_text() != text]
     if opts.check:
         for p in differ:
