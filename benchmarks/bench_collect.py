@@ -5,7 +5,7 @@ and demonstration recording throughput against the bare render rate.
 
 Prints one JSON line:
 - sac_env_steps_per_s: state-only NavEnv steps with the actor choosing actions (num_envs envs);
-- sac_updates_per_s: full SAC updates (collect_expert.SACLearner: the critics as one batched
+- sac_updates_per_s: full SAC updates (common.sac.SACLearner: the critics as one batched
   network, the delayed actor, temperature, target update) at the cpu preset's sizes, against the
   same update with two separate critic networks (CleanRL's form) and the bare arithmetic (one
   forward+backward of the critics and of the actor through them) in the same run: ms per update
@@ -28,7 +28,8 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from collect_expert import Args, ReplayBuffer, SACLearner, SoftQNetwork, soft_update  # noqa: E402
+from collect_expert import Args  # noqa: E402
+from common.sac import ReplayBuffer, SACLearner, SoftQNetwork, soft_update  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.dataset import complete_episodes  # noqa: E402
 from common.env import STATE_DIM, NavEnv  # noqa: E402

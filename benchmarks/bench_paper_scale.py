@@ -41,7 +41,7 @@ import evaluate  # noqa: E402
 import reproduce  # noqa: E402
 import train_student  # noqa: E402
 import train_teacher  # noqa: E402
-from collect_expert import SACLearner, TrainingEnv  # noqa: E402
+from common.sac import SACLearner, TrainingEnv  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.scenes import TEST_SCENES, TRAIN_SCENES  # noqa: E402

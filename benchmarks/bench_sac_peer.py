@@ -1,5 +1,5 @@
 """Benchmark our SAC expert against a peer: Stable-Baselines3's SAC with its default settings, on the
-same NavEnv, the same shaped reward and curriculum (collect_expert.TrainingEnv), the same wall-clock
+same NavEnv, the same shaped reward and curriculum (common.sac.TrainingEnv), the same wall-clock
 budget, each keeping the actor that scored best on the same 60 validation layouts, then both
 evaluated on the same 200 held-out layouts (collect_expert.py's evaluation). SB3 sees the state of
 collect_expert.py's defaults (with path_features where --path-state is the default).
@@ -27,7 +27,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from collect_expert import (Args, TrainingEnv, eval_episode_options, rollout, summarize)  # noqa: E402
+from collect_expert import Args, eval_episode_options, rollout, summarize  # noqa: E402
+from common.sac import TrainingEnv  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.expert import PlannerExpert, path_features  # noqa: E402

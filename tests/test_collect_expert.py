@@ -12,8 +12,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from collect_expert import (Args, CriticEnsemble, ReplayBuffer, SACLearner, SoftQNetwork, sample_mixed, shaped_reward,
-                            soft_update)
+from collect_expert import Args
+from common.sac import CriticEnsemble, ReplayBuffer, SACLearner, SoftQNetwork, sample_mixed, shaped_reward, soft_update
 from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
 from common.env import STATE_DIM, NavEnv
