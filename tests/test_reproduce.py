@@ -197,3 +197,35 @@ def test_torchrun_two_gloo_processes_give_the_same_kind_of_checkpoint(smoke_run,
     assert ddp["model_args"] == single["model_args"] and set(ddp) == set(single)
     assert {k: v.shape for k, v in ddp["model"].items()} == {k: v.shape for k, v in single["model"].items()}
     assert not any(k.startswith("module.") for k in ddp["model"])  # saved unwrapped, loadable by one process
+
+
+def test_distributed_data_parallel_averages_the_gradients_across_processes(tmp_path):
+    """Two gloo processes (torchrun) wrap a model with common.distributed and take one SGD step, each on its
+    own batch: both end with the weights of one process's step on the mean of the two batches' gradients,
+    which neither rank's own batch alone gives (a run that never averaged would leave them apart)."""
+    import os
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                          str(ROOT / "tests" / "ddp_worker.py"), str(tmp_path)], cwd=ROOT, capture_output=True,
+                         text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert out.returncode == 0, out.stderr[-3000:]
+    ranks = [torch.load(tmp_path / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
+
+    def one_process_step(batches):
+        torch.manual_seed(0)
+        model = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Tanh(), torch.nn.Linear(8, 2))
+        optimizer = torch.optim.SGD(model.parameters(), lr=0.5)
+        loss = sum(torch.nn.functional.mse_loss(model(x), y) for x, y in batches) / len(batches)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        return model.state_dict()
+
+    batches = []
+    for rank in (0, 1):
+        g = torch.Generator().manual_seed(100 + rank)
+        batches.append((torch.randn(6, 4, generator=g), torch.randn(6, 2, generator=g)))
+    averaged, alone = one_process_step(batches), one_process_step(batches[:1])
+    for key, value in averaged.items():
+        torch.testing.assert_close(ranks[0][key], value, rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(ranks[1][key], value, rtol=1e-6, atol=1e-7)
+    assert any(not torch.allclose(ranks[0][k], alone[k]) for k in alone)
