@@ -10,6 +10,22 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+SUBPROCESS_TIMEOUT_S = 1200  # the longest single call, the smoke chain of tests/test_reproduce.py, takes minutes
+
+
+@pytest.fixture(scope="session", autouse=True)
+def subprocess_deadline():
+    """Every subprocess.run a test (or a fixture) makes ends within SUBPROCESS_TIMEOUT_S unless it sets its
+    own timeout: a deadlocked worker pool fails its test with TimeoutExpired instead of hanging CI."""
+    real = subprocess.run
+
+    def run(*args, **kwargs):
+        kwargs.setdefault("timeout", SUBPROCESS_TIMEOUT_S)
+        return real(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(subprocess, "run", run)
+        yield
 
 
 @pytest.fixture(scope="session")

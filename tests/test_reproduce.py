@@ -185,8 +185,10 @@ def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_pat
 
 @pytest.mark.parametrize("script,extra,name", [("train_teacher.py", [], "teacher"),
                                                ("train_student.py", ["--name", "ddp_student"], "ddp_student")])
-def test_torchrun_two_gloo_processes_give_the_same_kind_of_checkpoint(smoke_run, script, extra, name):
-    run_dir, _ = smoke_run
+def test_torchrun_two_gloo_processes_give_the_same_kind_of_checkpoint(smoke_run, script, extra, name, tmp_path):
+    import shutil
+    run_dir = tmp_path / "run"  # a copy: the shared run's teacher.pt stays the one-process teacher for every other test
+    shutil.copytree(smoke_run[0], run_dir, symlinks=True)
     single = torch.load(run_dir / ("teacher.pt" if name == "teacher" else "rgb_single_infonce.pt"), weights_only=True)
     out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
                           str(ROOT / script), "--preset", "smoke", "--run-dir", str(run_dir), "--torch-threads", "1",
