@@ -12,9 +12,12 @@ Writes: runs/NAME/export/<name>_window[_fp16].onnx   the whole policy: frames (1
         export/<name>_step[_fp16].onnx     both as one graph, what a robot runs per control step (one session):
                                            frame, cached_embeddings (1, T-1, V*D), goals (1, T, 2) -> action,
                                            z, embedding (the frame's, cached by the caller)
+        export/<name>_policy.json          what a robot-side runner needs besides the files: input sizes and
+                                           preprocessing, window, action scale (m/s, rad/s), control rate
         export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goals (1, K, 2) -> action, z1
         export/latency.json, export/REPORT.md (parity and latency tables)
 Next:   python evaluate.py --run-dir runs/NAME --backend onnx   (the closed loop through ONNX Runtime)
+        python deploy/policy_node.py --ros-args -p export_dir:=runs/NAME/export   (on a robot, over ROS 2)
 
 FP16 in the TensorRT manner: the weights and all compute in half precision (a half copy of the
 model, exported), with Cast nodes at the edges so inputs and outputs stay float32 and the robot-side
@@ -53,7 +56,9 @@ from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.onnx_policy import BoundRun, ort_session
 from common.student import dataset_windows, load_student
-from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
+from common.encoders import IMAGENET_MEAN, IMAGENET_STD
+from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED
+from common.teacher import GOAL_SCALE, load_teacher, preprocess_omni_depth, teacher_goals
 
 CHECKED_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera")  # checkpoint vs data
 MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17
@@ -391,8 +396,29 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                                               period_s=args.paced_period_ms / 1000)})
     for form in ("window", "encoder"):
         trt_rows(latency_rows, name, form, out_dir / f"{name}_{form}_fp16.onnx", args.latency_runs)
+    atomic_write_json(out_dir / f"{name}_policy.json", policy_description(name, model, ckpt, test, embeddings.shape[-1]))
     return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
-            "files": sorted(p.name for p in tmp)}
+            "files": sorted(p.name for p in tmp) + [f"{name}_policy.json"]}
+
+
+def policy_description(name: str, model, ckpt: dict, test: EpisodeDataset, embedding_dim: int) -> dict:
+    """<name>_policy.json: what a robot-side runner needs besides the ONNX files, with no torch and no code
+    of this project (deploy/policy_node.py reads it): the inputs' sizes and preprocessing, the window, the
+    action's scale in SI units, the control rate, the files."""
+    camera = test.meta["camera"]
+    return {"name": name, "modality": model.modality, "view": model.view, "window": model.window,
+            "embedding_dim": int(embedding_dim),
+            "image": {"width": int(test.meta["image_width"]), "height": int(test.meta["image_height"]),
+                      "channels": "RGB", "scale": 1 / 255.0, "mean": IMAGENET_MEAN.tolist(), "std": IMAGENET_STD.tolist()},
+            "max_depth_m": camera["max_depth_m"], "goal": {"frame": "robot (x forward, y left), metres",
+                                                          "scale_m": GOAL_SCALE},
+            "action": {"order": ["vx", "vy", "omega"], "range": [-1.0, 1.0], "linear_m_s": MAX_LINEAR_SPEED,
+                       "angular_rad_s": MAX_ANGULAR_SPEED},
+            "control_hz": CONTROL_HZ,
+            "files": {"step": f"{name}_step.onnx", "step_fp16": f"{name}_step_fp16.onnx"},
+            "step_io": {"inputs": ["frame (1, C, H, V*W)", "cached_embeddings (1, T-1, V*D)", "goals (1, T, 2)"],
+                        "outputs": ["action (1, 3)", "z (1, z)", "embedding (1, V*D)"]},
+            "trained_on": ckpt["dataset"], "provenance": provenance()}
 
 
 def trt_rows(latency_rows: list, policy: str, form: str, fp16_file: Path, runs: int) -> None:

@@ -1,0 +1,234 @@
+"""The exported student on a robot, over ROS 2: camera and goal in, velocity commands out.
+
+    python deploy/policy_node.py --ros-args -p export_dir:=runs/cpu/export              # ours, FP32
+    python deploy/policy_node.py --ros-args -p export_dir:=runs/cpu/export -p precision:=fp16 \
+        -p image_topic:=/camera/color/image_raw -p goal_topic:=/target_in_base_link
+
+Runs `export_onnx.py`'s streaming step (`<policy>_step[_fp16].onnx`, described by `<policy>_policy.json`)
+through ONNX Runtime with numpy and OpenCV only: no torch, no code of this project at run time.
+
+Topics (ROS parameters, defaults in brackets):
+  image_topic ['camera/front/image_raw']  sensor_msgs/Image, rgb8 or bgr8, any size (resized, INTER_AREA,
+                                          to the size the policy was trained on): the front camera
+  goal_topic  ['goal']                    geometry_msgs/PointStamped in the robot frame (header.frame_id =
+                                          robot_frame ['base_link']; x forward, y left, metres)
+  cmd_topic   ['cmd_vel']                 geometry_msgs/Twist: linear.x, linear.y (m/s), angular.z (rad/s)
+  cmd_topic + '_stamped'                  geometry_msgs/TwistStamped, the same command stamped with the image
+                                          it was computed from (what a lock-step simulator waits for)
+Parameters: export_dir (required), policy ['rgb_single_infonce'], precision ['fp32'], rate_hz [the
+policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1].
+
+Each tick (rate_hz): if the newest image is newer than the last one used, run the step on it and the
+newest goal, and publish; otherwise publish the last command again (the window only advances on a new
+frame, as in training, one step per frame). Safety: no image or no goal for longer than stale_s, an
+image it cannot read, or a goal that is not finite or not in robot_frame: publish a zero Twist, log
+once per stall, never crash. The window restarts (as at an episode's start) when the stream resumes
+after a stall, and when the goal jumps by more than goal_jump_m between two goal messages (a new
+goal, not the motion of the one being tracked). SIGINT: a last zero Twist, then a clean shutdown.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class StreamingStudent:
+    """The exported streaming step with its window, in numpy: reset(); act(frame, goal) -> action (3,)
+    in [-1, 1]. frame: preprocess()'s (1, 3, H, W); goal (2,) metres in the robot frame. The same
+    arithmetic as common.student.StreamingWindow and common.onnx_policy.OnnxStudentPolicy."""
+
+    def __init__(self, export_dir, policy: str = "rgb_single_infonce", precision: str = "fp32", threads: int = 1):
+        import onnxruntime as ort
+        export_dir = Path(export_dir)
+        meta_path = export_dir / f"{policy}_policy.json"
+        if not meta_path.is_file():
+            raise ValueError(f"{meta_path} does not exist: export the policy first (python export_onnx.py --run-dir "
+                             f"{export_dir.parent} --policies {policy})")
+        self.meta = json.loads(meta_path.read_text())
+        if (self.meta["modality"], self.meta["view"]) != ("rgb", "single"):
+            raise ValueError(f"{meta_path}: a {self.meta['modality']} {self.meta['view']}-view policy; this node runs "
+                             f"the RGB front-camera student (modality rgb, view single)")
+        if precision not in ("fp32", "fp16"):
+            raise ValueError(f"precision {precision!r}: expected fp32 or fp16")
+        step = export_dir / self.meta["files"]["step" if precision == "fp32" else "step_fp16"]
+        if not step.is_file():
+            raise ValueError(f"{step} does not exist (export_onnx.py writes it beside {meta_path.name})")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads, options.inter_op_num_threads = threads, 1
+        self.session = ort.InferenceSession(str(step), options, providers=["CPUExecutionProvider"])
+        image = self.meta["image"]
+        self.width, self.height, self.window = image["width"], image["height"], self.meta["window"]
+        self.mean = np.asarray(image["mean"], np.float32)
+        self.std = np.asarray(image["std"], np.float32)
+        self.embedding_dim = self.meta["embedding_dim"]
+        self.reset()
+
+    def reset(self) -> None:
+        self.embeddings, self.goals = [], []
+
+    def preprocess(self, rgb: np.ndarray) -> np.ndarray:
+        """(h, w, 3) uint8 RGB, any size -> (1, 3, H, W) float32, resized and normalized as in training."""
+        if rgb.shape[:2] != (self.height, self.width):
+            rgb = cv2.resize(rgb, (self.width, self.height), interpolation=cv2.INTER_AREA)
+        x = (rgb.astype(np.float32) / np.float32(255.0) - self.mean) / self.std  # (H, W, 3)
+        return np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+
+    def _step(self, frame, cached, goals):
+        cached = np.stack(cached, 1) if cached else np.zeros((1, 0, self.embedding_dim), np.float32)
+        action, _, embedding = self.session.run(["action", "z", "embedding"],
+                                                {"frame": frame, "cached_embeddings": cached, "goals": goals})
+        return action, embedding
+
+    def act(self, frame: np.ndarray, goal_local) -> np.ndarray:
+        goal = (np.asarray(goal_local, np.float32) / np.float32(self.meta["goal"]["scale_m"]))[None]  # (1, 2)
+        if not self.goals:  # the window's first step pads it with the frame's own embedding and goal
+            padding = [np.zeros((1, self.embedding_dim), np.float32)] * (self.window - 1)
+            first = self._step(frame, padding, np.zeros((1, self.window, 2), np.float32))[1]
+            self.embeddings, self.goals = [first] * (self.window - 1), [goal] * self.window
+        self.goals = self.goals[1:] + [goal]
+        action, embedding = self._step(frame, self.embeddings, np.stack(self.goals, 1))
+        self.embeddings = (self.embeddings + [embedding])[1:] if self.window > 1 else []
+        return action[0].astype(np.float32)
+
+    def velocity(self, action: np.ndarray) -> tuple[float, float, float]:
+        """[-1, 1]^3 -> (vx m/s, vy m/s, omega rad/s), the scale the policy was trained with."""
+        a = self.meta["action"]
+        return (float(action[0]) * a["linear_m_s"], float(action[1]) * a["linear_m_s"],
+                float(action[2]) * a["angular_rad_s"])
+
+
+def image_to_rgb(msg) -> np.ndarray:
+    """sensor_msgs/Image (rgb8 or bgr8, any row padding) -> (h, w, 3) uint8 RGB; ValueError otherwise."""
+    if msg.encoding not in ("rgb8", "bgr8"):
+        raise ValueError(f"image encoding {msg.encoding!r}: this node reads rgb8 or bgr8")
+    if msg.height == 0 or msg.width == 0 or msg.step < 3 * msg.width or len(msg.data) < msg.step * msg.height:
+        raise ValueError(f"image {msg.width}x{msg.height} with step {msg.step} and {len(msg.data)} bytes is inconsistent")
+    rows = np.frombuffer(bytes(msg.data), np.uint8)[:msg.step * msg.height].reshape(msg.height, msg.step)
+    image = rows[:, :3 * msg.width].reshape(msg.height, msg.width, 3)
+    return image[..., ::-1].copy() if msg.encoding == "bgr8" else image.copy()
+
+
+def make_node():
+    """The PolicyNode class (built here so that importing this file needs no ROS)."""
+    import rclpy
+    from geometry_msgs.msg import PointStamped, Twist, TwistStamped
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    class PolicyNode(Node):
+        def __init__(self, **overrides):
+            super().__init__("omni_distill_policy")
+            p = {name: self.declare_parameter(name, overrides.get(name, default)).value for name, default in (
+                ("export_dir", ""), ("policy", "rgb_single_infonce"), ("precision", "fp32"),
+                ("image_topic", "camera/front/image_raw"), ("goal_topic", "goal"), ("cmd_topic", "cmd_vel"),
+                ("robot_frame", "base_link"), ("rate_hz", 0.0), ("stale_s", 0.5), ("goal_jump_m", 1.0), ("threads", 1))}
+            if not p["export_dir"]:
+                raise ValueError("parameter export_dir is required: the export directory of export_onnx.py "
+                                 "(-p export_dir:=runs/cpu/export)")
+            self.student = StreamingStudent(p["export_dir"], p["policy"], p["precision"], int(p["threads"]))
+            self.params = p
+            rate = p["rate_hz"] or self.student.meta["control_hz"]
+            self.cmd = self.create_publisher(Twist, p["cmd_topic"], 10)
+            self.cmd_stamped = self.create_publisher(TwistStamped, p["cmd_topic"] + "_stamped", 10)
+            self.create_subscription(Image, p["image_topic"], self.on_image, 1)
+            self.create_subscription(PointStamped, p["goal_topic"], self.on_goal, 10)
+            self.image, self.image_time, self.image_stamp = None, None, None
+            self.goal, self.goal_time = None, None
+            self.used_stamp, self.last_velocity, self.stalled = None, (0.0, 0.0, 0.0), True
+            self.step_ms = []  # image-to-Twist time of each step (the benchmark reads it)
+            self.timer = self.create_timer(1.0 / rate, self.tick)
+            self.get_logger().info(f"policy {p['policy']} ({p['precision']}) from {p['export_dir']}: "
+                                   f"{p['image_topic']} + {p['goal_topic']} -> {p['cmd_topic']} at {rate:g} Hz")
+
+        def warn_once(self, reason: str) -> None:
+            if not self.stalled:
+                self.get_logger().warning(f"stopping: {reason}")
+            self.stalled = True
+            self.student.reset()  # the window restarts when the stream resumes
+
+        def on_image(self, msg) -> None:
+            try:
+                self.image = image_to_rgb(msg)
+            except ValueError as exc:
+                self.image = None
+                self.warn_once(str(exc))
+                self.publish((0.0, 0.0, 0.0), msg.header.stamp)
+                return
+            self.image_time, self.image_stamp = time.monotonic(), msg.header.stamp
+            self.image_received = time.perf_counter()
+
+        def on_goal(self, msg) -> None:
+            goal = np.array([msg.point.x, msg.point.y], np.float64)
+            if not np.isfinite(goal).all() or (msg.header.frame_id and msg.header.frame_id != self.params["robot_frame"]):
+                self.goal = None
+                self.warn_once(f"goal {goal.tolist()} in frame {msg.header.frame_id!r}: need finite x, y in "
+                               f"{self.params['robot_frame']!r}")
+                return
+            if self.goal is not None and np.hypot(*(goal - self.goal)) > self.params["goal_jump_m"]:
+                self.student.reset()  # a new goal: a new window
+            self.goal, self.goal_time = goal, time.monotonic()
+
+        def publish(self, velocity, stamp) -> None:
+            twist = Twist()
+            twist.linear.x, twist.linear.y, twist.angular.z = velocity
+            self.cmd.publish(twist)
+            stamped = TwistStamped()
+            stamped.header.stamp, stamped.header.frame_id = stamp, self.params["robot_frame"]
+            stamped.twist = twist
+            self.cmd_stamped.publish(stamped)
+
+        def tick(self) -> None:
+            now, stale = time.monotonic(), self.params["stale_s"]
+            if self.image is None or self.goal is None or now - self.image_time > stale or now - self.goal_time > stale:
+                self.warn_once("no image" if self.image is None or now - self.image_time > stale else "no goal")
+                self.last_velocity = (0.0, 0.0, 0.0)
+                self.publish(self.last_velocity, self.get_clock().now().to_msg())
+                return
+            if self.stalled:
+                self.get_logger().info("image and goal: driving")
+                self.stalled = False
+            stamp = self.image_stamp
+            if self.used_stamp is None or (stamp.sec, stamp.nanosec) != (self.used_stamp.sec, self.used_stamp.nanosec):
+                action = self.student.act(self.student.preprocess(self.image), self.goal)
+                self.last_velocity, self.used_stamp = self.student.velocity(action), stamp
+                self.step_ms.append(1000 * (time.perf_counter() - self.image_received))
+            self.publish(self.last_velocity, self.used_stamp)
+
+        def stop(self) -> None:
+            self.publish((0.0, 0.0, 0.0), self.get_clock().now().to_msg())
+
+    return PolicyNode
+
+
+def main(argv=None) -> int:
+    if any(a in ("-h", "--help") for a in (argv or [])[1:]):
+        print(__doc__)
+        return 0
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=argv)
+    try:
+        node = make_node()()
+    except (ValueError, KeyError, OSError) as exc:  # a bad parameter or export directory: one line, exit 2
+        print("error: " + " ".join(str(exc).split()), file=sys.stderr)
+        rclpy.try_shutdown()
+        return 2
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if rclpy.ok():
+            node.stop()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,164 @@
+"""A simulated robot over ROS 2: the PyBullet world (common.env.NavEnv) publishes the front camera and
+the goal, takes the velocity commands, and steps; with the policy node beside it, one command drives
+an episode and prints its outcome.
+
+    python deploy/sim_robot.py --export-dir runs/cpu/export                              # one held-out look
+    python deploy/sim_robot.py --export-dir runs/cpu/export --scene night --episode 3 --policy rgb_single_none
+
+The episode is evaluate.py's (`evaluate.episode_options`: the same layout, start, goal and look for the
+same --block, --scene and --episode), so its outcome can be set beside `evaluate.py --backend onnx`'s.
+The simulator runs in lock step: it publishes frame k (sensor_msgs/Image rgb8 on camera/front/image_raw,
+stamped k / 10 s) and the goal in the robot frame (geometry_msgs/PointStamped on goal, frame base_link),
+waits for the command the policy node stamped with frame k (geometry_msgs/TwistStamped on
+cmd_vel_stamped; the node publishes the same command as a Twist on cmd_vel), turns it back into the
+normalized action and steps the world by one control period. Between episodes it stops publishing for
+longer than the node's stale_s, so the node restarts its window (its rule). Both nodes run in this
+process on one executor, talking through the middleware (Fast DDS; set ROS_AUTOMATIC_DISCOVERY_RANGE=
+LOCALHOST to keep the graph on this machine). Prints one JSON line per episode.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "deploy"))
+
+
+def stamp_of(step: int):
+    from builtin_interfaces.msg import Time
+    return Time(sec=step // 10, nanosec=(step % 10) * 100_000_000)
+
+
+def make_sim(env, export_meta: dict):
+    from geometry_msgs.msg import PointStamped, TwistStamped
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+
+    class SimRobot(Node):
+        def __init__(self):
+            super().__init__("omni_distill_sim_robot")
+            self.env, self.meta = env, export_meta
+            self.image_pub = self.create_publisher(Image, "camera/front/image_raw", 1)
+            self.goal_pub = self.create_publisher(PointStamped, "goal", 10)
+            self.create_subscription(TwistStamped, "cmd_vel_stamped", self.on_command, 10)
+            self.commands = {}  # (sec, nanosec) -> (vx, vy, omega)
+
+        def on_command(self, msg) -> None:
+            t = msg.twist
+            self.commands[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = (t.linear.x, t.linear.y, t.angular.z)
+
+        def publish(self, obs: dict, step: int) -> None:
+            rgb = np.ascontiguousarray(obs["rgb"][0])  # the front camera (H, W, 3) uint8
+            image = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", is_bigendian=0,
+                          step=3 * rgb.shape[1], data=rgb.tobytes())
+            image.header.stamp, image.header.frame_id = stamp_of(step), "front_camera"
+            goal = PointStamped()
+            goal.header.stamp, goal.header.frame_id = stamp_of(step), "base_link"
+            goal.point.x, goal.point.y = float(obs["goal"][0]), float(obs["goal"][1])
+            self.goal_pub.publish(goal)
+            self.image_pub.publish(image)
+
+        def action_of(self, velocity) -> np.ndarray:
+            a = self.meta["action"]
+            return np.array([velocity[0] / a["linear_m_s"], velocity[1] / a["linear_m_s"],
+                             velocity[2] / a["angular_rad_s"]], np.float32)
+
+    return SimRobot
+
+
+def drive(executor, sim, options: dict, timeout_s: float = 5.0) -> dict:
+    """One episode in lock step: publish frame k, wait for the command stamped k, step. -> its outcome and actions."""
+    obs, info = sim.env.reset(seed=0, options=options)
+    actions, step = [], 0
+    while True:
+        sim.publish(obs, step)
+        key, deadline = (stamp_of(step).sec, stamp_of(step).nanosec), time.monotonic() + timeout_s
+        while key not in sim.commands:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no command for frame {step} within {timeout_s} s: is the policy node running?")
+            executor.spin_once(timeout_sec=0.01)
+        action = sim.action_of(sim.commands.pop(key))
+        actions.append(action)
+        obs, _, terminated, truncated, info = sim.env.step(action)
+        step += 1
+        if terminated or truncated:
+            break
+    return {"event": info["event"], "steps": info["step"], "distance_moved": round(float(info["distance_moved"]), 4),
+            "actions": np.array(actions)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--export-dir", required=True, help="export_onnx.py's directory (runs/NAME/export)")
+    parser.add_argument("--policy", default="rgb_single_infonce", help="the exported student")
+    parser.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
+    parser.add_argument("--scene", default="proc-600000", help="the look: a held-out look, a named scene, ...")
+    parser.add_argument("--block", type=int, default=None,
+                        help="evaluate.py's block of the episode (default: the scene's own: the first held-out look's "
+                             "block for proc-600000, 4 / 5 for night / desert, 0 for the training scenes)")
+    parser.add_argument("--episode", type=int, default=0, help="the layout's index within the block")
+    parser.add_argument("--episodes", type=int, default=1, help="how many consecutive layouts to drive")
+    parser.add_argument("--max-steps", type=int, default=0, help="episode time limit in control steps (0: evaluate.py's)")
+    opts = parser.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    import evaluate
+    from common.dataset import camera_from_meta
+    from common.env import NavEnv
+    from common.scenes import HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_seed
+    from common.world import CameraModel
+    from policy_node import make_node
+
+    export_dir = Path(opts.export_dir)
+    meta_path = export_dir / f"{opts.policy}_policy.json"
+    if not meta_path.is_file():
+        parser.error(f"{meta_path} does not exist: export the policy first (python export_onnx.py --run-dir "
+                     f"{export_dir.parent} --policies {opts.policy})")
+    meta = json.loads(meta_path.read_text())
+    camera = CameraModel(**camera_from_meta(meta["trained_on"]))  # the camera the policy was trained with
+    block = opts.block
+    if block is None:
+        seed = appearance_seed(opts.scene)
+        block = (evaluate.LOOK_BLOCK + seed - HELD_OUT_LOOK_START if seed is not None and seed >= HELD_OUT_LOOK_START
+                 else len(TRAIN_SCENES) + list(TEST_SCENES).index(opts.scene) if opts.scene in TEST_SCENES else 0)
+    max_steps = opts.max_steps or evaluate.Args.max_steps
+    env = NavEnv(obs_mode="images", camera=camera, max_steps=max_steps, cameras=(0,))
+    rclpy.init()
+    policy = make_node()(export_dir=str(export_dir), policy=opts.policy, precision=opts.precision)
+    sim = make_sim(env, meta)()
+    executor = SingleThreadedExecutor()
+    executor.add_node(policy)
+    executor.add_node(sim)
+    try:
+        for episode in range(opts.episode, opts.episode + opts.episodes):
+            result = drive(executor, sim, evaluate.episode_options(block, opts.scene, episode))
+            print(json.dumps({"scene": opts.scene, "block": block, "episode": episode, "event": result["event"],
+                              "steps": result["steps"], "distance_moved": result["distance_moved"],
+                              "node_step_ms_p50": float(np.median(policy.step_ms)) if policy.step_ms else None}),
+                  flush=True)
+            end = time.monotonic() + policy.params["stale_s"] + 0.2  # a stall: the node restarts its window
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+    finally:
+        policy.stop()
+        env.close()
+        executor.shutdown()
+        policy.destroy_node()
+        sim.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

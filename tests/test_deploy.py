@@ -1,0 +1,172 @@
+"""The student on a robot over ROS 2 (deploy/): the closed loop over a real ROS 2 graph (Fast DDS on
+localhost) against the in-process ONNX evaluation on the same layouts, the watchdog, image encodings
+and sizes, bad goals, and a bad export directory. Needs deploy/requirements-ros.txt (make test-ros)."""
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "deploy"))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+
+@pytest.fixture(scope="module")
+def export_dir(recorded_run):
+    run = recorded_run
+    for argv in (["train_student.py", "--kd", "none", "--name", "rgb_single_none"],
+                 ["export_onnx.py", "--policies", "rgb_single_none", "--latency-runs", "3", "--paced-runs", "2"]):
+        out = subprocess.run([sys.executable, str(ROOT / argv[0]), "--preset", "smoke", "--run-dir", str(run), *argv[1:]],
+                             cwd=ROOT, capture_output=True, text=True, timeout=900)
+        assert out.returncode == 0, out.stderr[-2000:]
+    return run / "export"
+
+
+@pytest.fixture
+def ros():
+    import rclpy
+    rclpy.init()
+    yield rclpy
+    rclpy.try_shutdown()
+
+
+def in_process_episode(export_dir: Path, options: dict, max_steps: int):
+    """evaluate.py --backend onnx's episode, in this process: OnnxStudentPolicy through NavEnv."""
+    from common.dataset import camera_from_meta
+    from common.env import NavEnv
+    from common.onnx_policy import OnnxStudentPolicy
+    from common.world import CameraModel
+    meta = json.loads((export_dir / "rgb_single_none_policy.json").read_text())
+    camera = CameraModel(**camera_from_meta(meta["trained_on"]))
+    policy = OnnxStudentPolicy(export_dir, "rgb_single_none", "rgb", "single", meta["window"], camera.max_depth)
+    env = NavEnv(obs_mode="images", camera=camera, max_steps=max_steps, cameras=(0,))
+    obs, info = env.reset(seed=0, options=options)
+    actions = []
+    while True:
+        action = policy.act(obs["rgb"], obs["depth"], obs["goal"])
+        actions.append(action)
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    env.close()
+    return {"event": info["event"], "steps": info["step"], "actions": np.array(actions)}
+
+
+def test_closed_loop_over_ros_equals_the_in_process_onnx_evaluation(export_dir, ros):
+    import evaluate
+    import sim_robot
+    from common.dataset import camera_from_meta
+    from common.env import NavEnv
+    from common.world import CameraModel
+    from policy_node import make_node
+    from rclpy.executors import SingleThreadedExecutor
+    meta = json.loads((export_dir / "rgb_single_none_policy.json").read_text())
+    env = NavEnv(obs_mode="images", camera=CameraModel(**camera_from_meta(meta["trained_on"])), max_steps=25, cameras=(0,))
+    policy = make_node()(export_dir=str(export_dir), policy="rgb_single_none")
+    sim = sim_robot.make_sim(env, meta)()
+    executor = SingleThreadedExecutor()
+    executor.add_node(policy)
+    executor.add_node(sim)
+    try:
+        for block, scene, i in ((evaluate.LOOK_BLOCK, "proc-600000", 0), (5, "desert", 1)):
+            options = evaluate.episode_options(block, scene, i)
+            over_ros = sim_robot.drive(executor, sim, options)
+            reference = in_process_episode(export_dir, options, 25)
+            assert (over_ros["event"], over_ros["steps"]) == (reference["event"], reference["steps"])
+            np.testing.assert_allclose(over_ros["actions"], reference["actions"], atol=1e-4, rtol=0)
+            end = time.monotonic() + policy.params["stale_s"] + 0.2  # a stall between episodes: a fresh window
+            while time.monotonic() < end:
+                executor.spin_once(timeout_sec=0.05)
+    finally:
+        env.close()
+        executor.shutdown()
+        policy.destroy_node()
+        sim.destroy_node()
+
+
+def spin_for(executor, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.01)
+
+
+def test_watchdog_bad_goals_and_encodings(export_dir, ros):
+    """Images stop: a zero Twist within stale_s plus one period, and the node lives on. A NaN goal: a zero
+    Twist. A bgr8 image gives the action of its rgb8 twin; an image twice the size is resized."""
+    from geometry_msgs.msg import PointStamped, Twist
+    from policy_node import StreamingStudent, image_to_rgb, make_node
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+    node = make_node()(export_dir=str(export_dir), policy="rgb_single_none", stale_s=0.5)
+    driver = Node("test_driver")
+    image_pub = driver.create_publisher(Image, "camera/front/image_raw", 1)
+    goal_pub = driver.create_publisher(PointStamped, "goal", 10)
+    received = []
+    driver.create_subscription(Twist, "cmd_vel", lambda m: received.append((time.monotonic(), m.linear.x, m.linear.y,
+                                                                            m.angular.z)), 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    executor.add_node(driver)
+    rng = np.random.default_rng(0)
+    h, w = node.student.height, node.student.width
+
+    def send(k, goal=(1.5, 0.3), encoding="rgb8", image=None):
+        image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8) if image is None else image
+        data = image[..., ::-1] if encoding == "bgr8" else image
+        msg = Image(height=image.shape[0], width=image.shape[1], encoding=encoding, step=3 * image.shape[1],
+                    data=np.ascontiguousarray(data).tobytes())
+        msg.header.stamp.sec, msg.header.stamp.nanosec = k // 10, (k % 10) * 100_000_000
+        g = PointStamped()
+        g.header.frame_id, g.point.x, g.point.y = "base_link", float(goal[0]), float(goal[1])
+        goal_pub.publish(g)
+        image_pub.publish(msg)
+
+    try:
+        for k in range(15):  # 1.5 s of a live stream
+            send(k)
+            spin_for(executor, 0.1)
+        assert any(abs(x) + abs(y) + abs(z) > 0 for _, x, y, z in received[-5:])  # driving
+        stopped_at = time.monotonic()
+        spin_for(executor, 1.0)  # the camera stalls
+        zero = [t for t, x, y, z in received if t > stopped_at and (x, y, z) == (0.0, 0.0, 0.0)]
+        assert zero and zero[0] - stopped_at <= 0.5 + 1 / node.student.meta["control_hz"] + 0.15
+        for k in range(15, 20):  # the stream resumes; then a NaN goal
+            send(k)
+            spin_for(executor, 0.1)
+        send(20, goal=(float("nan"), 0.0))
+        spin_for(executor, 0.3)
+        assert received[-1][1:] == (0.0, 0.0, 0.0) and node.goal is None
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        driver.destroy_node()
+    # Encodings and sizes, through the node's own conversion and the exported step.
+    student = StreamingStudent(export_dir, "rgb_single_none")
+    image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    as_msg = {enc: Image(height=h, width=w, encoding=enc, step=3 * w,
+                         data=np.ascontiguousarray(image[..., ::-1] if enc == "bgr8" else image).tobytes())
+              for enc in ("rgb8", "bgr8")}
+    actions = []
+    for enc in ("rgb8", "bgr8"):
+        student.reset()
+        actions.append(student.act(student.preprocess(image_to_rgb(as_msg[enc])), (1.0, 0.5)))
+    np.testing.assert_array_equal(actions[0], actions[1])
+    large = np.repeat(np.repeat(image, 2, 0), 2, 1)  # twice the size: INTER_AREA back to the trained size
+    np.testing.assert_array_equal(student.preprocess(large), student.preprocess(image))
+    with pytest.raises(ValueError, match="mono8"):
+        image_to_rgb(Image(height=h, width=w, encoding="mono8", step=w, data=bytes(h * w)))
+
+
+def test_the_node_refuses_a_bad_export_directory_in_one_line(tmp_path):
+    for argv in (["--ros-args", "-p", f"export_dir:={tmp_path}"], []):
+        out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), *argv], cwd=ROOT,
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+        assert "export" in out.stderr and "Traceback" not in out.stderr
