@@ -57,18 +57,18 @@ from common.distributed import barrier, finish, init, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
 from common.encoders import IMAGENET_MEAN, IMAGENET_STD, check_encoder_input, resolve_pretrained
+from common.env import to_robot_frame
+from common.geometry import make_layout
 from common.io import atomic_write_json, provenance
 from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
-from common.env import to_robot_frame
-from common.geometry import make_layout
 from common.saliency import (background_pool, fullgrad_map, normalize_maps, random_backgrounds, saliency_mix,
                              visarl_loss)
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
-from common.world import CameraModel
 from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
                             teacher_goals)
+from common.world import CameraModel
 
 
 @dataclass
@@ -393,7 +393,8 @@ def action_error(model, tuples: dict, window: int, max_depth: float, batch_size:
 
 # ----------------------------------------------------------------------------------------------
 # The published comparisons (paper Table IV), each an RGB single-view student without distillation.
-# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.py). CL4Nav: the encoder
+# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.py). ViSaRL: a saliency
+# predictor trained on annotated frames, its map a fourth input channel. CL4Nav: the encoder
 # pretrained by NT-Xent between a frame's RGB and its depth, then frozen for the policy stage.
 # ----------------------------------------------------------------------------------------------
 def saliency_augment(encoder, frames: torch.Tensor, pool: torch.Tensor, share: float, cap: float,

@@ -115,7 +115,6 @@ def image_to_rgb(msg) -> np.ndarray:
 
 def make_node():
     """The PolicyNode class (built here so that importing this file needs no ROS)."""
-    import rclpy
     from geometry_msgs.msg import PointStamped, Twist, TwistStamped
     from rclpy.node import Node
     from sensor_msgs.msg import Image

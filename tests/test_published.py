@@ -11,7 +11,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from common.saliency import (SaliencyPredictor, WithSaliency, background_image, background_pool, full_gradients,
+from common.saliency import (WithSaliency, background_image, background_pool, full_gradients,
                              fullgrad_map, normalize_maps, random_backgrounds, saliency_mix, visarl_loss)
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
