@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test test-paper test-ros ros reproduce compare results study smoke bench preview clean
+.PHONY: test test-slow test-paper test-ros ros reproduce compare results study smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,6 +19,11 @@ $(VENV)/.installed: requirements.txt
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q
+
+# The end-to-end runs of whole stages and chains through their CLIs (minutes each; pytest -m slow), which make
+# test leaves out to stay within 10 minutes. CI runs both (.ci/run).
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -q -m slow
 
 # The paper preset's shapes end to end on the CPU (tests/test_paper_shapes.py; minutes): before a GPU run.
 test-paper: $(VENV)/.installed

@@ -136,6 +136,7 @@ def test_behaviour_cloning_counts_only_the_labelled_rows():
     assert sac.behaviour_cloning(torch.zeros(8, 5), torch.full((8, 3), float("nan")), deterministic) == 0
 
 
+@pytest.mark.slow
 def test_cloning_pretraining_and_the_bc_term_pull_the_actor_to_the_planners_actions():
     torch.manual_seed(0)
     obs = torch.randn(128, 7)
@@ -240,6 +241,7 @@ def test_planner_reaches_goals():
     assert successes >= 7
 
 
+@pytest.mark.slow
 def test_smoke_run_end_to_end(tmp_path):
     run = tmp_path / "run"
     out = run_stage("--preset", "smoke", "--run-dir", str(run))
@@ -269,6 +271,7 @@ def test_smoke_run_end_to_end(tmp_path):
     assert (run / "expert.pt").stat().st_mtime_ns == before
 
 
+@pytest.mark.slow
 def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "--critics", "3",
                     "--critic-layer-norm", "--demo-fraction", "0.5", "--updates-per-step", "1.0",
@@ -289,6 +292,7 @@ def test_smoke_sac_runs_with_every_new_flag(tmp_path):
     assert not plain.path_state and plain.encoder.net[0].in_features == STATE_DIM
 
 
+@pytest.mark.slow
 def test_path_state_expert_records_its_layout_and_acts_on_the_extended_state(tmp_path):
     from common.expert import PATH_STATE_DIM, SACExpert, make_expert, path_features
     out = run_stage("--preset", "smoke", "--run-dir", str(tmp_path / "run"), "--phases", "sac", "eval",  # the default
@@ -318,6 +322,7 @@ def _episode_arrays(split_dir):
     return {i: {n: np.load(d / f"{n}.npy") for n in EPISODE_ARRAYS} for i, d in complete_episodes(split_dir).items()}
 
 
+@pytest.mark.slow
 def test_interrupted_collection_resumes_to_the_same_dataset(tmp_path):
     """Kill a recording mid-way (SIGKILL), run it again: every episode once, none lost, and the
     result is identical, array for array, to an uninterrupted run with the same seed."""
@@ -367,6 +372,7 @@ def test_bad_inputs_are_named(tmp_path):
     assert out.returncode != 0 and "3/2" in out.stderr
 
 
+@pytest.mark.slow
 def test_two_shards_at_once_then_damaged_episodes_found_by_verify_and_recorded_again(tmp_path):
     """Two shards record into one dataset at the same time: both finish, nothing lost. Then a truncated
     episode.json and an array whose bytes changed (same length, so only the checksum can tell) are

@@ -214,6 +214,7 @@ def evaluated(run_dir):
     return run_dir / "eval", json.loads((run_dir / "eval" / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_cli_writes_the_report_with_every_table_and_figure(evaluated):
     eval_dir, results = evaluated
     names = {"expert", "teacher", "rgb_single_infonce", "rgb_single_none", "blind"}
@@ -245,6 +246,7 @@ def test_cli_writes_the_report_with_every_table_and_figure(evaluated):
         assert f"]({figure})" in report and (eval_dir / figure).stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_layouts_are_distinct_across_scenes_and_identical_across_policies(evaluated):
     eval_dir, results = evaluated
     rows = read_episodes(eval_dir / "episodes.csv")
@@ -261,6 +263,7 @@ def test_layouts_are_distinct_across_scenes_and_identical_across_policies(evalua
     assert len(set(layouts)) == len(layouts)  # N episodes are N layouts
 
 
+@pytest.mark.slow
 def test_distillation_effect_matches_episodes_csv(evaluated):
     eval_dir, results = evaluated
     effect = results["distillation_effect"]
@@ -295,6 +298,7 @@ def test_distillation_effect_matches_episodes_csv(evaluated):
     assert [w["sr"] for w in by_look["hardest"][teacher]] == sorted(sr)[:5]
 
 
+@pytest.mark.slow
 def test_alignment_groups_hold_as_many_episodes_in_every_split(evaluated):
     _, results = evaluated
     for student, splits in results["alignment_with_teacher"].items():
@@ -302,6 +306,7 @@ def test_alignment_groups_hold_as_many_episodes_in_every_split(evaluated):
         assert len({(a["episodes_per_group"], a["groups"]) for a in splits.values()}) == 1, student
 
 
+@pytest.mark.slow
 def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
     eval_dir, results = evaluated
     rows = read_episodes(eval_dir / "episodes.csv")
@@ -330,6 +335,7 @@ def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
     assert out.returncode == 2 and "'rgb_single_none' missing" in out.stderr and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_bad_inputs_are_named(run_dir, tmp_path):
     out = evaluate(run_dir, "--policies", "nobody")
     assert out.returncode != 0 and "nobody" in out.stderr and "rgb_single_none" in out.stderr

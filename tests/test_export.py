@@ -43,6 +43,7 @@ def run_dir(recorded_run):
     return run_dir
 
 
+@pytest.mark.slow
 def test_files_pass_the_checker_with_named_inputs(run_dir):
     expected = {f"{NAME}_{form}{p}.onnx": names for form, names in
                 (("window", ["frames", "goals"]), ("encoder", ["frame"]), ("head", ["frame_embeddings", "goals"]),
@@ -59,6 +60,7 @@ def test_files_pass_the_checker_with_named_inputs(run_dir):
     assert not list((run_dir / "export").glob(".*tmp"))
 
 
+@pytest.mark.slow
 def test_parity_against_torch_on_real_samples(run_dir):
     model, _ = load_student(run_dir / f"{NAME}.pt")
     test = EpisodeDataset(run_dir / "data" / "test")
@@ -104,6 +106,7 @@ def test_parity_against_torch_on_real_samples(run_dir):
     assert "## Latency" in (run_dir / "export" / "REPORT.md").read_text()
 
 
+@pytest.mark.slow
 def test_onnx_closed_loop_takes_the_torch_actions(run_dir):
     """The step file driven as on a robot (one session run per step, the embeddings cached, the episode's
     first step padding the window) against the torch student's streaming form."""
@@ -121,6 +124,7 @@ def test_onnx_closed_loop_takes_the_torch_actions(run_dir):
     env.close()
 
 
+@pytest.mark.slow
 def test_failed_exports_leave_nothing_behind(run_dir):
     shutil.copy(run_dir / f"{NAME}.pt", run_dir / "other.pt")
     out = run("export_onnx.py", run_dir, "--policies", "other", "--fp32-tolerance", "-1")  # a bound nothing meets

@@ -213,6 +213,7 @@ def test_new_flags_refuse_bad_values_in_one_line(module, flags, match, capsys):
     assert exit_info.value.code == 2 and match in err and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_stages_train_on_paired_data_with_every_new_flag(paired_run):
     gpu_path = ["--loader-workers", "2", "--precision", "bf16", "--channels-last"]  # as the paper preset, on the CPU
     out = stage("train_teacher.py", "--run-dir", str(paired_run), "--action-loss", "l2", *gpu_path)

@@ -230,6 +230,7 @@ def train(run, *extra):
                           timeout=600)
 
 
+@pytest.mark.slow
 def test_robosaga_visarl_and_cl4nav_rows_end_to_end(run_dir):
     """The three rows train through the CLI; CL4Nav's encoder is exactly its pretrained one after the policy
     stage (frozen, BatchNorm statistics too) while the LSTM trains; the report labels each as its method."""

@@ -31,6 +31,7 @@ def smoke_run(tmp_path_factory):
     return run_dir, out.stdout
 
 
+@pytest.mark.slow
 def test_smoke_chain_writes_every_artifact(smoke_run):
     run_dir, stdout = smoke_run
     for path in ["expert_eval.json", "data/train/meta.json", "data/test/meta.json", "teacher.pt", "teacher_metrics.json",
@@ -68,6 +69,7 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
     assert "## Table III" in stdout and "REPORT.md" in stdout
 
 
+@pytest.mark.slow
 def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smoke_run, tmp_path):
     """summarize.py: results/<preset>.json holds the run's own numbers (checked against the episodes
     and the metrics files), the README block is what it renders (a changed number fails --check),
@@ -125,6 +127,7 @@ def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smok
     assert summarize("--check").returncode == 0
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_run):
     """A re-run skips everything; a refused run (--resume with another --z-dim) changes nothing, its
     config included; then one student's recorded config differs from what would run now (blind_none)
@@ -183,6 +186,7 @@ def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_pat
     assert cells[4] == f"{np.mean([50, 70]):.3f} ± {np.std([50, 70], ddof=1):.3f}"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("script,extra,name", [("train_teacher.py", [], "teacher"),
                                                ("train_student.py", ["--name", "ddp_student"], "ddp_student")])
 def test_torchrun_two_gloo_processes_give_the_same_kind_of_checkpoint(smoke_run, script, extra, name, tmp_path):

@@ -224,6 +224,7 @@ def test_cli_trains_the_controls(run_dir):
     assert out.returncode != 0 and "--encoder none" in out.stderr
 
 
+@pytest.mark.slow
 def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
     """--encoder efficientnet-lite0 starts from the packaged ImageNet weights. --freeze-encoder keeps them
     bit-identical (BatchNorm statistics too) while the LSTM trains; distilled and fine-tuned, the

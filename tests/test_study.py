@@ -29,6 +29,7 @@ def test_pools_are_named_first_then_procedural():
     assert [pool_spec(a) for a in (1, 4, 16, 64)] == ["named:1", "named:4", "named+proc:12", "named+proc:60"]
 
 
+@pytest.mark.slow
 def test_every_point_has_the_same_image_budget_and_equal_k_means_the_same_poses(study_run):
     budget = SIZES["smoke"]["train_tuples"]
     metas = {a: json.loads((study_run / f"A{a}" / "data" / "train" / "meta.json").read_text()) for a in (1, 2)}
@@ -56,6 +57,7 @@ def episodes(run: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+@pytest.mark.slow
 def test_every_point_drives_the_same_held_out_episodes_and_its_own_pool(study_run):
     runs = {a: study_run / f"A{a}" / "s1" for a in (1, 2)}
     results = {a: json.loads((r / "eval" / "results.json").read_text()) for a, r in runs.items()}
@@ -69,6 +71,7 @@ def test_every_point_drives_the_same_held_out_episodes_and_its_own_pool(study_ru
     assert training[1] == training[2]  # the same layouts, each in its point's appearances
 
 
+@pytest.mark.slow
 def test_the_table_is_recomputed_from_every_runs_results(study_run):
     table = json.loads((study_run / "study.json").read_text())
     assert table["appearances"] == [1, 2] and table["seeds"] == [1]
@@ -92,6 +95,7 @@ def test_the_table_is_recomputed_from_every_runs_results(study_run):
     assert (study_run / "study.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_summary_only_redraws_the_same_table_without_running_a_stage(study_run):
     before = json.loads((study_run / "study.json").read_text())
     (study_run / "STUDY.md").unlink()
@@ -103,6 +107,7 @@ def test_summary_only_redraws_the_same_table_without_running_a_stage(study_run):
     assert json.loads((study_run / "study.json").read_text())["points"] == before["points"]
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_every_finished_stage(study_run):
     out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
                           "--run-dir", str(study_run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
