@@ -108,6 +108,11 @@ def summarize_run(run_dir: Path) -> dict:
         "hardest_looks": {method: [x["scene"] for x in looks] for method, looks in by_look["hardest"].items()},
         "look_correlations": {"chance_rho_5pct": by_look["chance_rho_5pct"], "rho": by_look["correlations"]},
         "policies": policies, "per_seed": per_seed,
+        "published_comparison": {name: {"method": row["method"], "seeds": row["seeds"],
+                                        "against_imitation_only": {k: row["against_imitation_only"]["held_out"][k]
+                                                                   for k in EFFECT_FIELDS},
+                                        "ours_minus_it": {k: row["ours_minus_it"]["held_out"][k] for k in EFFECT_FIELDS}}
+                                 for name, row in (results.get("published_comparison") or {}).items()},
         "latency_ms": [{k: x[k] for k in ("policy", "form", "backend", "precision", "p50_ms")} for x in latency.get("latency", [])],
         "stages": [{k: s.get(k) for k in ("stage", "wall_s", "peak_rss_mb", "commit", "skipped")} for s in cost["stages"]],
         "pipeline_wall_s": cost["pipeline_wall_s"],
@@ -210,6 +215,14 @@ def render_doc(summary: dict) -> str:
              "## What each stage cost", "", "| stage | wall s | peak RSS MB | commit |", "|-|-|-|-|"]
     lines += [f"| {s['stage']} | {s['wall_s'] if s['wall_s'] is not None else '-'} | {s['peak_rss_mb'] or '-'} | "
               f"`{(s['commit'] or '-')[:7]}` |" for s in summary["stages"]]
+    table4 = summary.get("published_comparison") or {}
+    if table4:
+        lines += ["", "## Table IV: the published methods (held-out looks, pooled over the seeds that trained each)", "",
+                  "| method | seeds | SR held-out | against imitation only [95%] | ours minus it [95%] |", "|-|-|-|-|-|"]
+        lines += [f"| {summary['policies'][n]['method']} | {r['seeds']} | {r['against_imitation_only']['sr_ours']:.1f} | "
+                  f"{effect_text(r['against_imitation_only'])} | {effect_text(r['ours_minus_it'])} |" for n, r in table4.items()]
+    for name, title in summary.get("figures", {}).items():
+        lines += ["", f"**{title}**", "", f"![{title}](figures/{summary['preset']}/{name})"]
     lines += ["", "## The looks where each policy fails most (held-out, seed 1)", ""]
     lines += [f"- {method}: " + ", ".join(f"`{s}`" for s in looks) for method, looks in summary["hardest_looks"].items()]
     corr = summary["look_correlations"]
@@ -230,6 +243,9 @@ def render_doc(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+FIGURES = {"distillation_effect.png": "The distillation effect in every group, pooled over seeds",
+           "effect_by_look.png": "The effect look by look (held-out looks, sorted; the named test scenes beside them)",
+           "attention.png": "Attention on held-out test frames (RGB single-view students)"}
 NOT_YET = ("No reproduction on the current protocol has been summarized yet: run `make reproduce`, then `make results`"
            " (results/{preset}.json).\n")
 
@@ -255,6 +271,14 @@ def main(argv=None) -> int:
         summary = summarize_run(Path(opts.run_dir))
         if summary["preset"] != opts.preset:
             parser.error(f"--run-dir {opts.run_dir} ran the {summary['preset']} preset, not --preset {opts.preset}")
+        figures = root / "docs" / "figures" / opts.preset  # the run's figures beside the tables that cite them
+        figures.mkdir(parents=True, exist_ok=True)
+        summary["figures"] = {}
+        for name, title in FIGURES.items():
+            source = reproduce.seed_dir_of(Path(opts.run_dir), summary["seeds"][0]) / "eval" / name
+            if source.is_file():
+                atomic_write_bytes(figures / name, source.read_bytes())
+                summary["figures"][name] = title
         results_path.parent.mkdir(exist_ok=True)
         atomic_write_json(results_path, summary)
         print(f"[summarize] {results_path}")
