@@ -533,16 +533,13 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
                        layouts_per_look)
 
 
-def seeds_with(name: str, seed_dirs) -> list:
-    """The pooled seed directories whose eval/episodes.csv holds policy `name`."""
-    found = []
-    for seed_dir in seed_dirs:
-        path = Path(seed_dir) / "eval" / "episodes.csv"
-        if path.is_file():
-            with open(path, newline="") as f:
-                if any(r["policy"] == name for r in csv.DictReader(f)):
-                    found.append(seed_dir)
-    return found
+def policies_in(seed_dir) -> set:
+    """The policies a pooled seed directory's eval/episodes.csv holds (none when it has no episodes.csv)."""
+    path = Path(seed_dir) / "eval" / "episodes.csv"
+    if not path.is_file():
+        return set()
+    with open(path, newline="") as f:
+        return {r["policy"] for r in csv.DictReader(f)}
 
 
 def published_comparison(described: dict, effect: dict | None, episodes: dict, keys: dict, pool_seed_dirs,
@@ -553,11 +550,12 @@ def published_comparison(described: dict, effect: dict | None, episodes: dict, k
     if not effect:
         return {}
     ours, baseline = effect["ours"], effect["baseline"]
+    held = {d: policies_in(d) for d in pool_seed_dirs}  # each episodes.csv read once
     rows = {}
     for name, p in described.items():
         if p.get("published_method", "none") == "none":
             continue
-        seeds = [d for d in seeds_with(name, pool_seed_dirs) if d in seeds_with(baseline, [d]) and d in seeds_with(ours, [d])]
+        seeds = [d for d in pool_seed_dirs if {name, ours, baseline} <= held[d]]
         rows[name] = {"method": p["published_method"],
                       "against_imitation_only": pooled_pair((name, baseline), episodes, keys, seeds, draws, run_dir,
                                                             layouts_per_look),
