@@ -12,7 +12,6 @@ mean and p99. Needs deploy/requirements-ros.txt (make ros).
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -23,6 +22,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "deploy"))
+sys.path.insert(0, str(ROOT))
+from common.cli import OneLineParser, positive, user_errors  # noqa: E402
+from policy_node import StreamingStudent  # noqa: E402  (numpy, OpenCV and ONNX Runtime only)
 
 
 def stats(ms) -> dict:
@@ -32,12 +34,13 @@ def stats(ms) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--export-dir", required=True)
-    parser.add_argument("--policy", default="rgb_single_infonce")
-    parser.add_argument("--seconds", type=float, default=20.0, help="how long the camera streams")
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    parser.add_argument("--export-dir", required=True, help="export_onnx.py's output directory; required")
+    parser.add_argument("--policy", default="rgb_single_infonce", help="which exported policy the node runs")
+    parser.add_argument("--seconds", type=positive(float), default=20.0, help="how long the camera streams")
     opts = parser.parse_args()
+    with user_errors():  # a missing export or policy: one line, exit 2, before ROS is imported
+        student = StreamingStudent(opts.export_dir, opts.policy)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     import rclpy
     from geometry_msgs.msg import PointStamped, TwistStamped
@@ -45,10 +48,9 @@ def main() -> None:
     from rclpy.node import Node
     from sensor_msgs.msg import Image
 
-    from policy_node import StreamingStudent, image_to_rgb, make_node
+    from policy_node import image_to_rgb, make_node
 
     # The bare step on the same kind of inputs, before any ROS.
-    student = StreamingStudent(opts.export_dir, opts.policy)
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (50, student.height, student.width, 3), dtype=np.uint8)
     frames = [student.preprocess(im) for im in images]

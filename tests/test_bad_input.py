@@ -155,6 +155,10 @@ CASES = [
     ("bench-export-runs-0", "benchmarks/bench_export.py", ["--runs", "0"], None, "--runs: 0"),
     ("bench-sac-peer-minutes-0", "benchmarks/bench_sac_peer.py", ["--minutes", "0"], None, "--minutes: 0"),
     ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
+    ("bench-ros-node-seconds-0", "benchmarks/bench_ros_node.py", ["--export-dir", "RUN", "--seconds", "0"], None,
+     "--seconds: 0"),
+    ("bench-ros-node-no-export", "benchmarks/bench_ros_node.py", ["--export-dir", "RUN/nothing"], None,
+     "rgb_single_infonce_policy.json does not exist"),
     ("bench-paper-scale-workers-0", "benchmarks/bench_paper_scale.py", ["--workers", "0"], None, "--workers: 0"),
 ]
 
