@@ -319,7 +319,7 @@ def evaluate_expert(kind: str, expert_path, args: Args, n: int, seed_base: int, 
     jobs = [(eval_episode_options(i, n, seed_base), args.seed * 100_003 + i) for i in range(n)]
     env_kwargs = dict(obs_mode="state", max_steps=args.eval_max_steps)
     with worker_pool(args.workers, _setup_worker, kind, str(expert_path), env_kwargs) as pool:
-        return list(tqdm(pool.imap(_eval_job, jobs), total=n, desc=f"[eval] {kind}", disable=not progress))
+        return list(tqdm(pool.imap(_eval_job, jobs), total=n, desc=f"[eval] {kind}", disable=None if progress else True))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -369,7 +369,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
     outcomes, curve, best = [], [], (-1.0, None)
     update_credit, cloned = 0.0, False
     val_seed_base = LAYOUT_SEED_SPLITS["expert_eval"][0] + 50_000  # disjoint from the final evaluation
-    bar = tqdm(total=args.total_env_steps, desc="[sac] env steps")
+    bar = tqdm(total=args.total_env_steps, desc="[sac] env steps", disable=None)
     while global_step < args.total_env_steps:
         minutes = (time.time() - started) / 60
         if minutes > args.time_budget_minutes:
@@ -489,7 +489,7 @@ def record(args: Args, run_dir: Path, expert_path: Path) -> None:
         jobs = ((str(split_dir), split, i, noise, args.seed * 1_000_003 + i, tuple(meta["scenes"]), per_episode)
                 for i in indices if i not in existing)
         have, done_indices = 0, []
-        bar = tqdm(total=shard_target, desc=f"[record] {split} tuples")
+        bar = tqdm(total=shard_target, desc=f"[record] {split} tuples", disable=None)
         # Walk the shard's episodes in index order: existing ones count, missing ones are recorded
         # (imap returns them in the order of `jobs`, which is the missing ones in index order).
         with worker_pool(args.workers, _setup_worker, args.expert, str(expert_path), env_kwargs) as pool:

@@ -651,7 +651,7 @@ if __name__ == "__main__":
     with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
                      args.max_steps, args.backend, args.onnx_precision) as pool:
         for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
-                                desc="[eval] episodes"):
+                                desc="[eval] episodes", disable=None):
             episodes[job] = result
     print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / (time.time() - t0):.1f} episodes/s)")
 

@@ -476,7 +476,7 @@ def train_saliency_predictor(predictor, data: EpisodeDataset, camera: CameraMode
     optimizer = torch.optim.AdamW(predictor.parameters(), lr=1e-3, weight_decay=0.005)
     predictor.to(device).train()
     losses = []
-    for _ in tqdm(range(args.visarl_steps), desc="[student] visarl saliency predictor"):
+    for _ in tqdm(range(args.visarl_steps), desc="[student] visarl saliency predictor", disable=None):
         batch = rng.choice(len(picks), size=min(8, len(picks)), replace=False)
         jittered = augment_color(rgb[batch][:, None, None], rng)  # (b, 1, 1, H, W, 3)
         x = preprocess_frames(jittered, "rgb", camera.max_depth)[:, 0].to(device)  # (b, 3, H, W)
@@ -550,7 +550,7 @@ def cl4nav_pretrain(encoder, rgb: np.ndarray, depth_m: np.ndarray, max_depth: fl
     mean, std = IMAGENET_MEAN.view(1, 3, 1, 1), IMAGENET_STD.view(1, 3, 1, 1)
     encoder.train()
     losses, top1 = [], []
-    for _ in tqdm(range(args.cl4nav_steps), desc="[student] cl4nav pretraining"):
+    for _ in tqdm(range(args.cl4nav_steps), desc="[student] cl4nav pretraining", disable=None):
         idx = rng.choice(len(rgb), size=min(args.cl4nav_batch, len(rgb)), replace=False)
         x_rgb = torch.from_numpy(rgb[idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W) in [0, 1]
         x_depth = (torch.from_numpy(depth_m[idx]).float().clamp(0, max_depth) / max_depth)[:, None].repeat(1, 3, 1, 1)
@@ -797,7 +797,7 @@ if __name__ == "__main__":
         make = functools.partial(planned_batch, tuples, window=args.window, modality=args.modality, max_depth=max_depth,
                                  augment=args.augment == "color")
         loader = batch_loader(make, plans, args.loader_workers, pin_memory=dist.device.type == "cuda")
-        bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=not dist.is_main)
+        bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=None if dist.is_main else True)
         for (idx, slot), batch in bar:
             frames, goals, action, z_teacher = to_device(batch, dist.device)
             if saga_pool is not None and progress["step"] >= args.saga_warmup * total_steps:

@@ -266,7 +266,7 @@ if __name__ == "__main__":
         losses = []
         bar = tqdm(batches(data, order, args.batch_size, max_depth, args.goal_history, dist.device, args.loader_workers,
                            args.channels_last),
-                   total=-(-len(order) // args.batch_size), desc=f"[teacher] {phase}", disable=not dist.is_main)
+                   total=-(-len(order) // args.batch_size), desc=f"[teacher] {phase}", disable=None if dist.is_main else True)
         for step, (depth, goals, action) in enumerate(bar):
             with autocast(args.precision, dist.device):
                 action_pred = model(depth, goals)[0]

@@ -120,7 +120,7 @@ def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int
              per_episode) for i in range(episodes)]
     with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
                      max_steps) as pool:
-        return list(tqdm(pool.imap(_job, jobs), total=len(jobs), desc=f"[{tag}] round {round_index} (beta {beta:.2f})"))
+        return list(tqdm(pool.imap(_job, jobs), total=len(jobs), desc=f"[{tag}] round {round_index} (beta {beta:.2f})", disable=None))
 
 
 def round_statistics(round_index: int, beta: float, results: list[dict]) -> dict:
@@ -165,7 +165,7 @@ def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_met
     with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
                      max_steps) as pool:
         results = list(tqdm(pool.imap(_validation_job, [(i, scenes) for i in range(episodes)]), total=episodes,
-                            desc=f"[{tag}] closed loop"))
+                            desc=f"[{tag}] closed loop", disable=None))
     return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],
             "scenes": list(scenes), "outcomes": [r["event"] == "success" for r in results],
             **rates(results),

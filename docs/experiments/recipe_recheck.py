@@ -14,18 +14,15 @@ Stage 3 rule picks. Finished students are not retrained (their metrics file is t
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import ROOT, link, run, summarise, table, train_student  # noqa: E402
+
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
-from common.stats import look_effect, paired_effect  # noqa: E402
 
 # The Stage 3 variants, on the cpu preset (whose defaults are Q's flags: l2, same-appearance, pose).
 VARIANTS = {
@@ -34,21 +31,6 @@ VARIANTS = {
     "N": ("K1", ["--action-loss", "l2", "--positives", "diagonal", "--negatives", "same-appearance"]),
     "Q": ("K2", []),
 }
-VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
-
-
-def run(cmd: list[str], log: Path) -> None:
-    print("[recheck]", " ".join(cmd), flush=True)
-    with open(log, "a") as f:
-        if subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode:
-            raise SystemExit(f"[recheck] failed: {' '.join(cmd)} (log: {log})")
-
-
-def link(path: Path, target: Path) -> None:
-    """path -> target (relative), once; nothing where the target does not exist (the planner has no expert.pt)."""
-    if target.exists() and not os.path.lexists(path):
-        path.symlink_to(os.path.relpath(target, path.parent))
-
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -63,7 +45,6 @@ def main() -> None:
             parser.error(f"{needed} missing: run make reproduce first")
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    python = sys.executable
     for k in ("K1", "K2"):
         (run_dir / k).mkdir(exist_ok=True)
         link(run_dir / k / "teacher.pt", reproduction / "teacher.pt")
@@ -71,33 +52,14 @@ def main() -> None:
     link(run_dir / "K2" / "data", reproduction / "data")
     # Always called: the recording resumes where an interrupted one stopped (a meta.json alone does
     # not say a split is complete) and checks the episodes it keeps.
-    run([python, "collect_expert.py", "--preset", "cpu", "--run-dir", str(run_dir / "K1"), "--expert", "planner",
-         "--phases", "record", "--appearances-per-episode", "1"], logs / "collect_K1.log")
+    run([sys.executable, "collect_expert.py", "--preset", "cpu", "--run-dir", str(run_dir / "K1"), "--expert", "planner",
+         "--phases", "record", "--appearances-per-episode", "1"], logs / "collect_K1.log", "recheck")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds, "variants": {}}
     for variant, (data, flags) in VARIANTS.items():
-        outcomes = {}
-        for kd in ("infonce", "none"):
-            for seed in opts.seeds:
-                name = f"{variant}_{kd}_s{seed}"
-                metrics = run_dir / data / f"{name}_metrics.json"
-                if not metrics.is_file():
-                    run([python, "train_student.py", "--preset", "cpu", "--run-dir", str(run_dir / data), "--seed",
-                         str(seed), "--kd", kd, "--name", name, *VALIDATION, *flags], logs / f"{name}.log")
-                v = json.loads(metrics.read_text())["validation"]
-                outcomes[(kd, seed)] = {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in v}
-        row = {}
-        for group in ("training_appearances", "validation_appearances"):
-            ours = np.stack([outcomes[("infonce", s)][group] for s in opts.seeds])  # (S, N)
-            base = np.stack([outcomes[("none", s)][group] for s in opts.seeds])
-            looks = 24 if group == "validation_appearances" else 0  # episode i in look i mod 24
-            diff = ours - base
-            effect = look_effect(diff.reshape(len(opts.seeds), -1, looks).transpose(0, 2, 1), opts.draws) if looks \
-                else paired_effect(diff, opts.draws)
-            row[group] = {"sr_distilled_per_seed": [100 * float(x) for x in ours.mean(axis=1)],
-                          "sr_imitation_per_seed": [100 * float(x) for x in base.mean(axis=1)],
-                          "sr_distilled": 100 * float(ours.mean()), "sr_imitation": 100 * float(base.mean()),
-                          "effect": {k: effect[k] for k in ("effect_pts", "ci95", "p_value", "min_detectable_effect_pts",
-                                                            "episodes", "seeds")}}
+        students = {kd: [train_student(run_dir / data, f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck")
+                         for seed in opts.seeds] for kd in ("infonce", "none")}
+        ours, base = ({g: np.stack([o[g] for o in students[kd]]) for g in students[kd][0]} for kd in ("infonce", "none"))
+        row = summarise(ours, base, opts.draws)  # (seeds, episodes) per group
         summary["variants"][variant] = row
     # The Stage 3 rule: the largest validation-look effect, unless its distilled SR in the training
     # appearances is more than 5 points below P's; of two within 5 points, the one higher in the table.
@@ -107,17 +69,7 @@ def main() -> None:
     summary["chosen"] = next(k for k in VARIANTS if k in eligible and
                              v[k]["validation_appearances"]["effect"]["effect_pts"] >= best - 5)
     atomic_write_json(run_dir / "summary.json", summary)
-    lines = ["| variant | training appearances: distilled | imitation only | effect | validation looks: distilled | "
-             "imitation only | effect (look the unit) |", "|-|-|-|-|-|-|-|"]
-    for k, row in v.items():
-        cells = []
-        for group in ("training_appearances", "validation_appearances"):
-            g = row[group]
-            e = g["effect"]
-            cells += [" / ".join(f"{x:.0f}" for x in g["sr_distilled_per_seed"]),
-                      " / ".join(f"{x:.0f}" for x in g["sr_imitation_per_seed"]),
-                      f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"]
-        lines.append(f"| {'**' + k + '**' if k == summary['chosen'] else k} | " + " | ".join(cells) + " |")
+    lines = table(v, summary["chosen"])
     text = "\n".join(lines) + f"\n\nChosen by the Stage 3 rule: {summary['chosen']}.\n"
     atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
     print(text)

@@ -1,0 +1,128 @@
+"""What limits the student (issue 29): one factor at a time from the cpu default D, on validation only
+(docs/experiments/what_limits_the_student.md, whose design this runs unchanged).
+
+    python docs/experiments/student_limits.py --reproduction runs/cpu --run-dir runs/student_limits \
+        [--points D init-imagenet ...]
+
+Each point trains its distilled (`--kd infonce`) and imitation-only (`--kd none`) students on seeds 1
+and 2 with closed-loop validation (validation_points.py: 96 validation layouts in the training
+appearances, the same 96 in 24 validation looks) and writes summary.json and SUMMARY.md: per point,
+SR and the effect in both groups (the look the unit in the validation looks), ours at the point
+minus ours at D in the validation looks (the same episodes, so paired), each student's training
+time, and the design's rule applied once every point has run. Points with D's data use the
+reproduction's recording and seed 1's teacher; the others record their own data (and `size` trains
+its own teacher on it). Finished students and recordings are kept and not redone.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import GROUPS, ROOT, effect, interval, link, run, summarise, table, train_student  # noqa: E402
+
+from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
+
+RECORD = ["collect_expert.py", "--preset", "cpu", "--expert", "planner", "--phases", "record"]
+# point: (data: 'D' for the reproduction's or the recording flags of its own, student flags, teacher: 'D' or 'own')
+POINTS = {
+    "D": ("D", [], "D"),
+    "init-imagenet": ("D", ["--encoder", "efficientnet-lite0", "--lr-encoder", "1e-4"], "D"),
+    "init-scratch": ("D", ["--encoder", "efficientnet-lite0", "--pretrained", "none"], "D"),
+    "size": (["--image-width", "128", "--image-height", "64"], [], "own"),
+    "looks-64": (["--train-appearances", "named+proc:60"], [], "D"),
+    "poses-2x": (["--train-tuples", "48000"], [], "D"),
+    "augment": ("D", ["--augment", "color"], "D"),
+    "depth-single": ("D", ["--modality", "depth"], "D"),
+}
+MARGIN = 5.0  # points of validation-look SR of ours a point must gain over D (the design's rule)
+
+
+def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> Path:
+    """The point's run directory, with its data and teacher (recorded and trained here when its own)."""
+    data, _, teacher = POINTS[point]
+    point_dir = run_dir / point
+    point_dir.mkdir(parents=True, exist_ok=True)
+    link(point_dir / "expert.pt", reproduction / "expert.pt")
+    if data == "D":
+        link(point_dir / "data", reproduction / "data")
+    else:  # always called: the recording resumes where an interrupted one stopped
+        run([sys.executable, *RECORD, "--run-dir", str(point_dir), *data], logs / f"collect_{point}.log", "limits")
+    if teacher == "D":
+        link(point_dir / "teacher.pt", reproduction / "teacher.pt")
+    elif not (point_dir / "config_train_teacher.json").is_file():  # written when the stage succeeds
+        run([sys.executable, "train_teacher.py", "--preset", "cpu", "--run-dir", str(point_dir), "--seed", "1"],
+            logs / f"teacher_{point}.log", "limits")
+    return point_dir
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
+    parser.add_argument("--run-dir", default="runs/student_limits")
+    parser.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS),
+                        help="which points to run now (D is always run: every comparison is against it)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
+    opts = parser.parse_args()
+    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
+    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
+        if not needed.is_file():
+            parser.error(f"{needed} missing: run make reproduce first")
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    points = ["D"] + [p for p in POINTS if p in opts.points and p != "D"]
+    summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
+               "points": {}}
+    ours_at = {}
+    for point in points:
+        point_dir = prepare(point, reproduction, run_dir, logs)
+        flags = POINTS[point][1]
+        students, minutes = {}, {}
+        for kd in ("infonce", "none"):
+            students[kd] = []
+            for seed in opts.seeds:
+                name = f"{point}_{kd}_s{seed}"
+                started, fresh = time.time(), not (point_dir / f"{name}_metrics.json").is_file()
+                students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, "limits"))
+                timing = point_dir / f"{name}_minutes.json"  # measured once, when the student was trained
+                if fresh:
+                    atomic_write_json(timing, {"minutes": (time.time() - started) / 60})
+                minutes[name] = json.loads(timing.read_text())["minutes"] if timing.is_file() else None
+        ours, base = ({g: np.stack([o[g] for o in students[kd]]) for g in GROUPS} for kd in ("infonce", "none"))
+        row = summarise(ours, base, opts.draws)  # ours, base: {group: (seeds, episodes)}
+        row["student_minutes"] = minutes
+        ours_at[point] = ours
+        row["ours_minus_D_validation_looks"] = effect(ours["validation_appearances"], ours_at["D"]["validation_appearances"],
+                                                      "validation_appearances", opts.draws) if point != "D" else None
+        summary["points"][point] = row
+    rows = summary["points"]
+    complete = set(rows) == set(POINTS)
+    sr = {k: r["validation_appearances"]["sr_distilled"] for k, r in rows.items()}
+    best = max(sr, key=sr.get)
+    # The design's rule: the best point by validation-look SR of ours if it beats D by more than MARGIN
+    # (and make reproduce stays within 60 minutes with it: judged by hand from the point's cost); else D.
+    summary["rule"] = {"complete": complete, "best": best, "best_minus_D_pts": sr[best] - sr["D"],
+                       "candidate": best if sr[best] - sr["D"] > MARGIN else "D"}
+    atomic_write_json(run_dir / "summary.json", summary)
+    lines = table(rows, summary["rule"]["candidate"] if complete else "")
+    lines += ["", "| point | validation looks: ours minus ours at D (look the unit) | student minutes (each) |", "|-|-|-|"]
+    for k, r in rows.items():
+        d = r["ours_minus_D_validation_looks"]
+        each = " / ".join(f"{m:.1f}" if m is not None else "?" for m in r["student_minutes"].values())
+        lines.append(f"| {k} | {interval(d) if d else '(the reference)'} | {each} |")
+    verdict = (f"The rule picks {summary['rule']['candidate']} (best {best}, {sr[best] - sr['D']:+.1f} points over D)."
+               if complete else f"Partial ({len(rows)} of {len(POINTS)} points): the rule is not applied yet; "
+               f"best so far {best}, {sr[best] - sr['D']:+.1f} points over D.")
+    text = "\n".join(lines) + f"\n\n{verdict}\n"
+    atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

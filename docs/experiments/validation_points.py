@@ -1,0 +1,93 @@
+"""What the validation-only comparisons in docs/experiments/ share: train a point's distilled and
+imitation-only students with closed-loop validation, read their outcomes, and summarise them with the
+look as the unit. Used by recipe_recheck.py (issue 28) and student_limits.py (issue 29).
+
+Every student runs `train_student.py --validation-episodes 96 --validation-appearances 24`: 96
+validation layouts in the training appearances, and the same 96 layouts in 24 validation looks
+(episode i in look i mod 24, so 4 layouts per look). A student whose metrics file exists is not
+retrained (the file is the record); an interrupted one starts again.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from common.stats import look_effect, paired_effect  # noqa: E402
+
+VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
+VALIDATION_LOOKS = 24
+GROUPS = ("training_appearances", "validation_appearances")
+EFFECT_KEYS = ("effect_pts", "ci95", "p_value", "min_detectable_effect_pts", "episodes", "seeds")
+
+
+def run(cmd: list[str], log: Path, tag: str) -> None:
+    """One stage command, its output appended to `log`; a failure stops the study, naming the log."""
+    print(f"[{tag}]", " ".join(cmd), flush=True)
+    with open(log, "a") as f:
+        if subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode:
+            raise SystemExit(f"[{tag}] failed: {' '.join(cmd)} (log: {log})")
+
+
+def link(path: Path, target: Path) -> None:
+    """path -> target (relative), once; nothing where the target does not exist (the planner has no expert.pt)."""
+    if target.exists() and not os.path.lexists(path):
+        path.symlink_to(os.path.relpath(target, path.parent))
+
+
+def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str], logs: Path, tag: str) -> dict:
+    """Trains one student (unless its metrics file exists) and returns its validation outcomes:
+    {group: (episodes,) float array of 0/1}."""
+    metrics = run_dir / f"{name}_metrics.json"
+    if not metrics.is_file():
+        run([sys.executable, "train_student.py", "--preset", "cpu", "--run-dir", str(run_dir), "--seed", str(seed),
+             "--kd", kd, "--name", name, *VALIDATION, *flags], logs / f"{name}.log", tag)
+    v = json.loads(metrics.read_text())["validation"]
+    return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
+
+
+def effect(a: np.ndarray, b: np.ndarray, group: str, draws: int) -> dict:
+    """a - b for outcomes (seeds, episodes) on the same episodes: in the validation looks with the look
+    as the unit (seeds x looks x layouts), in the training appearances with the layout as the unit."""
+    diff = a - b
+    if group == "validation_appearances":
+        by_look = diff.reshape(len(diff), -1, VALIDATION_LOOKS).transpose(0, 2, 1)  # (S, looks, layouts)
+        e = look_effect(by_look, draws)
+    else:
+        e = paired_effect(diff, draws)
+    return {k: e[k] for k in EFFECT_KEYS}
+
+
+def summarise(ours: dict, base: dict, draws: int) -> dict:
+    """One point's row. ours, base: {group: (seeds, episodes)} of the distilled and imitation-only students."""
+    row = {}
+    for group in GROUPS:
+        row[group] = {"sr_distilled_per_seed": [100 * float(x) for x in ours[group].mean(axis=1)],
+                      "sr_imitation_per_seed": [100 * float(x) for x in base[group].mean(axis=1)],
+                      "sr_distilled": 100 * float(ours[group].mean()), "sr_imitation": 100 * float(base[group].mean()),
+                      "effect": effect(ours[group], base[group], group, draws)}
+    return row
+
+
+def interval(e: dict) -> str:
+    return f"{e['effect_pts']:+.1f} [{e['ci95'][0]:+.1f}, {e['ci95'][1]:+.1f}]"
+
+
+def table(rows: dict, chosen: str) -> list[str]:
+    """Markdown: per point, SR per seed of both students and the effect, in both groups; `chosen` in bold."""
+    lines = ["| point | training appearances: distilled | imitation only | effect | validation looks: distilled | "
+             "imitation only | effect (look the unit) |", "|-|-|-|-|-|-|-|"]
+    for k, row in rows.items():
+        cells = []
+        for group in GROUPS:
+            g = row[group]
+            cells += [" / ".join(f"{x:.0f}" for x in g["sr_distilled_per_seed"]),
+                      " / ".join(f"{x:.0f}" for x in g["sr_imitation_per_seed"]), interval(g["effect"])]
+        lines.append(f"| {'**' + k + '**' if k == chosen else k} | " + " | ".join(cells) + " |")
+    return lines
