@@ -1,0 +1,93 @@
+"""Tune the published rows of Table IV (issue 30) on validation only, with the budget ours got
+(docs/experiments/published_comparisons.md, "Fixed before anything below is measured").
+
+    python docs/experiments/published_tuning.py --reproduction runs/cpu --run-dir runs/published_tuning \
+        [--methods robosaga visarl cl4nav]
+
+Each method's default and three variants of its own knobs, seeds 1 and 2, every student
+`train_student.py --kd none --method <m>` on the reproduction's data with closed-loop validation
+(validation_points.py: 96 validation layouts in the training appearances, the same 96 in 24
+validation looks), beside the imitation-only twin (`--kd none`, trained here once). Writes
+summary.json and SUMMARY.md: per variant, SR per seed in both groups and its effect against the twin
+(the look the unit in the validation looks), and per method the variant the rule picks: the highest SR
+in the validation looks pooled over the seeds; the default where it is within 2 points of that.
+The chosen flags then go into reproduce.py's PUBLISHED_STUDENTS for `make compare`.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import GROUPS, ROOT, effect, interval, link, train_student  # noqa: E402
+
+from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
+
+VARIANTS = {  # method: {variant: flags beyond --method}; the first is the method's default
+    "robosaga": {"default": [], "share-0.25": ["--saga-share", "0.25"], "share-0.75": ["--saga-share", "0.75"],
+                 "cap-1.0": ["--saga-cap", "1.0"]},
+    "visarl": {"default": [], "frames-100": ["--visarl-frames", "100"], "steps-2000": ["--visarl-steps", "2000"],
+               "frames-100-steps-2000": ["--visarl-frames", "100", "--visarl-steps", "2000"]},
+    "cl4nav": {"default": [], "steps-6000": ["--cl4nav-steps", "6000"], "tau-0.2": ["--cl4nav-tau", "0.2"],
+               "lr-head-3e-3": ["--lr-head", "3e-3"]},
+}
+TIE_PTS = 2.0  # the default stands where it is within this many points of the best variant
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
+    parser.add_argument("--run-dir", default="runs/published_tuning")
+    parser.add_argument("--methods", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
+    opts = parser.parse_args()
+    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
+    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
+        if not needed.is_file():
+            parser.error(f"{needed} missing: run make reproduce first")
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    for name in ("data", "teacher.pt", "expert.pt"):
+        link(run_dir / name, reproduction / name)
+
+    def outcomes(name: str, flags: list[str]) -> dict:  # {group: (seeds, episodes)}
+        per_seed = [train_student(run_dir, f"{name}_s{seed}", seed, "none", flags, logs, "tuning") for seed in opts.seeds]
+        return {g: np.stack([o[g] for o in per_seed]) for g in GROUPS}
+
+    twin = outcomes("imitation_none", [])
+    summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
+               "twin": {g: 100 * float(twin[g].mean()) for g in GROUPS}, "methods": {}}
+    lines = ["| method | variant | training appearances: SR per seed | effect vs imitation only | validation looks: "
+             "SR per seed | pooled | effect vs imitation only (look the unit) |", "|-|-|-|-|-|-|-|"]
+    for method in opts.methods:
+        rows = {}
+        for variant, flags in VARIANTS[method].items():
+            got = outcomes(f"{method}_{variant}", ["--method", method, *flags])
+            rows[variant] = {"flags": ["--method", method, *flags]}
+            for g in GROUPS:
+                rows[variant][g] = {"sr_per_seed": [100 * float(x) for x in got[g].mean(axis=1)], "sr": 100 * float(got[g].mean()),
+                                    "effect_vs_imitation": effect(got[g], twin[g], g, opts.draws)}
+        sr = {k: r["validation_appearances"]["sr"] for k, r in rows.items()}
+        best = max(sr, key=sr.get)
+        chosen = "default" if sr["default"] >= sr[best] - TIE_PTS else best
+        summary["methods"][method] = {"variants": rows, "chosen": chosen, "chosen_flags": rows[chosen]["flags"]}
+        for k, r in rows.items():
+            t, v = r["training_appearances"], r["validation_appearances"]
+            lines.append(f"| {method} | {'**' + k + '**' if k == chosen else k} | {' / '.join(f'{x:.0f}' for x in t['sr_per_seed'])} | "
+                         f"{interval(t['effect_vs_imitation'])} | {' / '.join(f'{x:.0f}' for x in v['sr_per_seed'])} | "
+                         f"{v['sr']:.1f} | {interval(v['effect_vs_imitation'])} |")
+    atomic_write_json(run_dir / "summary.json", summary)
+    twin_line = (f"Imitation only (the twin): {summary['twin']['training_appearances']:.1f}% in the training appearances, "
+                 f"{summary['twin']['validation_appearances']:.1f}% in the validation looks.")
+    chosen = "; ".join(f"{m}: {s['chosen']} ({' '.join(s['chosen_flags'])})" for m, s in summary["methods"].items())
+    text = "\n".join(lines) + f"\n\n{twin_line}\n\nChosen (bold): {chosen}.\n"
+    atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
