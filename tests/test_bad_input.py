@@ -9,11 +9,12 @@ import hashlib
 import json
 import runpy
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from stages import stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "rgb_single_infonce"
@@ -25,9 +26,7 @@ def base_run(recorded_run):
     """A whole smoke run: planner demonstrations (conftest's shared recording), a teacher, a distilled student."""
     run = recorded_run
     for script, extra in (("train_teacher.py", ["--probe-tuples", "0"]), ("train_student.py", ["--dagger-rounds", "0"])):
-        out = subprocess.run([sys.executable, script, "--preset", "smoke", "--run-dir", str(run), *extra], cwd=ROOT,
-                             capture_output=True, text=True, timeout=600)
-        assert out.returncode == 0, out.stderr[-3000:]
+        stage_ok(script, "--run-dir", run, *extra, timeout=600)
     return run
 
 

@@ -18,13 +18,13 @@ from common.dataset import EPISODE_ARRAYS, EpisodeDataset, complete_episodes
 from common.expert import PlannerExpert, SACActor, load_expert
 from common.env import STATE_DIM, NavEnv
 from common.world import to_omni
+import stages
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_stage(*argv, timeout=300):
-    return subprocess.run([sys.executable, str(ROOT / "collect_expert.py"), *argv], cwd=ROOT,
-                          capture_output=True, text=True, timeout=timeout)
+    return stages.run_stage("collect_expert.py", *argv, preset=None, timeout=timeout)
 
 
 def test_squashed_gaussian_log_prob_matches_torch_transformed_distribution():

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stages import stage_ok
+
 pytestmark = pytest.mark.ros
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "deploy"))
@@ -22,9 +24,7 @@ def export_dir(recorded_run):
     run = recorded_run
     for argv in (["train_student.py", "--kd", "none", "--name", "rgb_single_none"],
                  ["export_onnx.py", "--policies", "rgb_single_none", "--latency-runs", "3", "--paced-runs", "2"]):
-        out = subprocess.run([sys.executable, str(ROOT / argv[0]), "--preset", "smoke", "--run-dir", str(run), *argv[1:]],
-                             cwd=ROOT, capture_output=True, text=True, timeout=900)
-        assert out.returncode == 0, out.stderr[-2000:]
+        stage_ok(argv[0], "--run-dir", run, *argv[1:], timeout=900)
     return run / "export"
 
 

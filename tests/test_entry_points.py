@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from stages import run_stage
+
 ROOT = Path(__file__).resolve().parents[1]
 ENTRY_POINTS = [["collect_expert.py"], ["train_teacher.py"], ["train_student.py"], ["evaluate.py"], ["export_onnx.py"],
                 ["reproduce.py"], ["study.py"], ["-m", "common.world"]] + [[f"benchmarks/{p.name}"] for p in
@@ -49,12 +51,10 @@ def one_error_line(out) -> str:
 @pytest.mark.parametrize("stage", ["collect_expert", "train_teacher", "train_student", "evaluate", "export_onnx"])
 def test_a_run_dir_that_is_a_file_or_holds_no_data_is_one_line(stage, tmp_path):
     (tmp_path / "file").write_text("not a run directory")
-    out = subprocess.run([sys.executable, f"{stage}.py", "--preset", "smoke", "--run-dir", str(tmp_path / "file")],
-                         cwd=ROOT, capture_output=True, text=True, timeout=120)
+    out = run_stage(f"{stage}.py", "--run-dir", tmp_path / "file", timeout=120)
     assert "is a file, not a directory" in one_error_line(out)
     if stage != "collect_expert":  # a reader on an empty run directory names the missing file
-        out = subprocess.run([sys.executable, f"{stage}.py", "--preset", "smoke", "--run-dir", str(tmp_path / "empty")],
-                             cwd=ROOT, capture_output=True, text=True, timeout=120)
+        out = run_stage(f"{stage}.py", "--run-dir", tmp_path / "empty", timeout=120)
         assert "meta.json" in one_error_line(out)
 
 

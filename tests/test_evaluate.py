@@ -2,8 +2,6 @@
 pairing, the embedding similarity, and a smoke run through the CLI that writes the whole report."""
 import csv
 import json
-import subprocess
-import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -20,6 +18,7 @@ from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TRAIN_SC
 from common.stats import spearman, wilson_interval
 from evaluate import (SHARED_LAYOUT_BASE, episode_options, evaluation_keys, paired_comparison, run_episode,
                       shared_layout_options, summarize)
+from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -182,15 +181,12 @@ def run_dir(recorded_run):
               ("train_student.py", ["--dagger-rounds", "0", "--kd", "none"]),
               ("train_student.py", ["--dagger-rounds", "0", "--kd", "none", "--encoder", "none", "--name", "blind"])]
     for script, extra in stages:
-        out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
-                             cwd=ROOT, capture_output=True, text=True)
-        assert out.returncode == 0, out.stderr[-2000:]
+        stage_ok(script, "--run-dir", run, *extra)
     return run
 
 
 def evaluate(run, *extra):
-    return subprocess.run([sys.executable, str(ROOT / "evaluate.py"), "--preset", "smoke", "--run-dir", str(run), *extra],
-                          cwd=ROOT, capture_output=True, text=True)
+    return run_stage("evaluate.py", "--run-dir", run, *extra)
 
 
 def read_episodes(path):

@@ -4,8 +4,6 @@ export leaves no .onnx behind."""
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,14 +18,14 @@ from common.student import WindowPolicy, load_student
 from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 from common.world import CameraModel, to_omni
 from export_onnx import student_samples
+from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 NAME = "rgb_single_infonce"
 
 
 def run(script, run_dir, *extra):
-    return subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run_dir), *extra],
-                          cwd=ROOT, capture_output=True, text=True)
+    return run_stage(script, "--run-dir", run_dir, *extra)
 
 
 @pytest.fixture(scope="module")

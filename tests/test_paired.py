@@ -3,8 +3,6 @@ against loops written out pair by pair, the batch sampler's structure, every new
 import csv
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,13 +16,13 @@ from common.losses import action_loss
 from common.scenes import TRAIN_SCENES, appearance_pool, episode_appearances, validation_appearances
 from common.world import CameraModel, World
 from train_student import appearance_code, contrastive_masks, info_nce, near_pairs, sample_batches
+from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def stage(script, *argv):
-    return subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", *argv], cwd=ROOT,
-                          capture_output=True, text=True, timeout=600)
+    return run_stage(script, *argv, timeout=600)
 
 
 # ------------------------------------------------------------------------------------------------

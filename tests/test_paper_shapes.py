@@ -6,8 +6,6 @@ paper's shape.
 
 Opt-in (minutes of CPU): `make test-paper` (= pytest -m paper_shape); `make test` leaves it out."""
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +13,7 @@ import torch
 
 from common.encoders import resnet18
 from common.student import StudentPolicy
+from stages import stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.paper_shape
@@ -46,9 +45,7 @@ def paper_run(tmp_path_factory):
     run = tmp / "run"
     for script, extra in TINY.items():
         pretrained = ["--pretrained", str(weights)] if script in ("train_teacher.py", "train_student.py") else []
-        out = subprocess.run([sys.executable, script, "--preset", "paper", "--run-dir", str(run), *extra, *pretrained],
-                             cwd=ROOT, capture_output=True, text=True, timeout=1200)
-        assert out.returncode == 0, f"{script}: {out.stderr[-3000:]}"
+        stage_ok(script, "--run-dir", run, *extra, *pretrained, preset="paper", timeout=1200)
     return run
 
 

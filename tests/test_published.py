@@ -1,8 +1,6 @@
 """The published comparisons of the paper's Table IV (train_student.py --method): FullGrad against its
 definition written out, RoboSaGA's mixing and backgrounds, CL4Nav's NT-Xent against a loop pair by
 pair and its paired augmentation, and each row end to end on the smoke preset through the CLI."""
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +14,7 @@ from common.saliency import (WithSaliency, background_image, background_pool, fu
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
 from train_student import annotation_clicks, nt_xent, paired_views, saliency_annotation, saliency_augment
+from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -225,9 +224,7 @@ def run_dir(recorded_run):
 
 
 def train(run, *extra):
-    return subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run),
-                           "--kd", "none", "--dagger-rounds", "1", *extra], cwd=ROOT, capture_output=True, text=True,
-                          timeout=600)
+    return run_stage("train_student.py", "--run-dir", run, "--kd", "none", "--dagger-rounds", "1", *extra, timeout=600)
 
 
 @pytest.mark.slow
@@ -264,10 +261,7 @@ def test_robosaga_visarl_and_cl4nav_rows_end_to_end(run_dir):
         assert torch.equal(v, offline.encoder.predictor.state_dict()[k]), k
     assert not torch.equal(visarl.lstm.weight_ih_l0, offline.lstm.weight_ih_l0)
     # It exports (the predictor inside the encoder pass) and ONNX Runtime matches torch (export_onnx.py's parity check).
-    out = subprocess.run([sys.executable, str(ROOT / "export_onnx.py"), "--preset", "smoke", "--run-dir", str(run_dir),
-                          "--policies", "rgb_single_visarl", "--latency-runs", "5"], cwd=ROOT, capture_output=True,
-                         text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
+    stage_ok("export_onnx.py", "--run-dir", run_dir, "--policies", "rgb_single_visarl", "--latency-runs", "5", timeout=600)
     from common.dataset import load_meta
     from evaluate import describe_policy
     meta = load_meta(run_dir / "data" / "train")
@@ -289,9 +283,8 @@ def test_robosaga_visarl_and_cl4nav_rows_end_to_end(run_dir):
     (["--method", "visarl", "--encoder", "resnet18"], "--encoder small_cnn"),
 ])
 def test_bad_method_flags_are_one_line_exit_2(run_dir, extra, named):
-    out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir",
-                          str(run_dir), *(["--kd", "none"] if "--kd" not in extra else []), *extra], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    out = run_stage("train_student.py", "--run-dir", run_dir, *(["--kd", "none"] if "--kd" not in extra else []), *extra,
+                    timeout=120)
     assert out.returncode == 2 and named in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
 
 

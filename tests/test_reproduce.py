@@ -14,13 +14,13 @@ import torch
 import numpy as np
 
 from reproduce import KEY_STUDENTS, STUDENTS, ensure_seed_dir, seeds_summary
+from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def reproduce(run_dir, *extra):
-    return subprocess.run([sys.executable, str(ROOT / "reproduce.py"), "--preset", "smoke", "--run-dir", str(run_dir),
-                           *extra], cwd=ROOT, capture_output=True, text=True)
+    return run_stage("reproduce.py", "--run-dir", run_dir, *extra)
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,6 @@ train_student.py through its CLI on the smoke preset."""
 import csv
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +17,7 @@ from common.student import StudentPolicy, WindowPolicy, load_student, preprocess
 from common.world import CameraModel
 from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
 from train_student import augment_color, info_nce, lambda_con_at, near_pairs
+from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -163,15 +162,12 @@ def test_dagger_labels_are_the_experts_actions_at_the_visited_states():
 @pytest.fixture(scope="module")
 def run_dir(recorded_run):
     run = recorded_run  # conftest's shared planner recording, copied
-    out = subprocess.run([sys.executable, str(ROOT / "train_teacher.py"), "--preset", "smoke", "--run-dir", str(run)],
-                         cwd=ROOT, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-2000:]
+    stage_ok("train_teacher.py", "--run-dir", run)
     return run
 
 
 def train(run, *extra):
-    return subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "smoke", "--run-dir", str(run),
-                           *extra], cwd=ROOT, capture_output=True, text=True)
+    return run_stage("train_student.py", "--run-dir", run, *extra)
 
 
 # The paper's rows: ours, and every modality and view without distillation (a depth or omni student
@@ -266,10 +262,7 @@ def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
             ("lite_scratch", "RGB single, imitation only, encoder frozen at random init (EfficientNet-Lite0)", None)):
         described = describe_policy(name, run_dir / f"{name}.pt", "planner", meta, run_dir / "data" / "train" / "meta.json")
         assert described["method"] == method and (described["paper_row"] or {}).get("method") == paper_row, described
-    out = subprocess.run([sys.executable, str(ROOT / "export_onnx.py"), "--preset", "smoke", "--run-dir", str(run_dir),
-                          "--policies", "lite_tuned", "--latency-runs", "5"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
+    stage_ok("export_onnx.py", "--run-dir", run_dir, "--policies", "lite_tuned", "--latency-runs", "5", timeout=600)
 
 
 def test_cli_resume_continues_the_schedule(run_dir):

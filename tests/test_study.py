@@ -3,14 +3,13 @@ stages: the equal image budget, the same poses where K is equal, the same held-o
 A, the table recomputed from every run's results.json, and a re-run that skips every stage."""
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from common.dataset import EpisodeDataset
+from stages import stage_ok
 from study import GROUPS, STUDENTS, SIZES, pool_spec, study_table
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,9 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def study_run(tmp_path_factory):
     run = tmp_path_factory.mktemp("study") / "study"
-    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "2", "1", "--seeds", "1",
-                          "--run-dir", str(run)], cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    stage_ok("study.py", "--appearances", "2", "1", "--seeds", "1", "--run-dir", run, timeout=600)
     return run
 
 
@@ -99,19 +96,15 @@ def test_the_table_is_recomputed_from_every_runs_results(study_run):
 def test_summary_only_redraws_the_same_table_without_running_a_stage(study_run):
     before = json.loads((study_run / "study.json").read_text())
     (study_run / "STUDY.md").unlink()
-    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
-                          "--run-dir", str(study_run), "--summary-only"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
+    out = stage_ok("study.py", "--appearances", "1", "2", "--seeds", "1", "--run-dir", study_run, "--summary-only",
+                   timeout=300)
     assert "[study] collect" not in out.stdout and (study_run / "STUDY.md").is_file()
     assert json.loads((study_run / "study.json").read_text())["points"] == before["points"]
 
 
 @pytest.mark.slow
 def test_a_rerun_skips_every_finished_stage(study_run):
-    out = subprocess.run([sys.executable, "study.py", "--preset", "smoke", "--appearances", "1", "2", "--seeds", "1",
-                          "--run-dir", str(study_run)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0, out.stderr[-3000:]
+    stage_ok("study.py", "--appearances", "1", "2", "--seeds", "1", "--run-dir", study_run, timeout=300)
     cost = json.loads((study_run / "study_cost.json").read_text())
     assert cost["stages"] and all(s["skipped"] for s in cost["stages"]), [s["stage"] for s in cost["stages"]]
     assert all("wall_s" in s for s in cost["stages"])  # each keeps what it cost when it ran

@@ -1,7 +1,5 @@
 """The encoders and the quad-split teacher, and train_teacher.py through its CLI."""
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +18,7 @@ from common.student import preprocess_frames
 from common.teacher import (TeacherPolicy, TeacherStream, TorchTeacherStream, join_quads, load_teacher, preprocess_goal,
                             preprocess_omni_depth, split_quads, teacher_goals)
 from common.world import CameraModel, split_omni
+from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -177,8 +176,7 @@ def run_dir(recorded_run):
 
 
 def train(run, *extra):
-    return subprocess.run([sys.executable, str(ROOT / "train_teacher.py"), "--preset", "smoke", "--run-dir", str(run),
-                           *extra], cwd=ROOT, capture_output=True, text=True)
+    return run_stage("train_teacher.py", "--run-dir", run, *extra)
 
 
 def test_cli_trains_resumes_and_round_trips(run_dir):
@@ -247,8 +245,7 @@ def test_a_teacher_with_the_old_goal_input_is_refused_by_name(run_dir, tmp_path)
     with pytest.raises(ValueError, match=r"old goal input \(one goal position, \(B, 2\).*\(B, K, 2\)"):
         load_teacher(run / "teacher.pt")
     for script, extra in (("train_student.py", []), ("evaluate.py", ["--policies", "teacher"])):
-        out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
-                             cwd=ROOT, capture_output=True, text=True)
+        out = run_stage(script, "--run-dir", run, *extra)
         assert out.returncode == 2 and "old goal input" in out.stderr and "Traceback" not in out.stderr, script
 
 

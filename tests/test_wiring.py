@@ -2,8 +2,6 @@
 embedding of that same tuple, in the offline data and after concat_tuples joins the DAgger rounds
 (a row shifted by one fails the check, shown), and training with InfoNCE leaves the student's z2
 closer to z1 than its --kd none twin's."""
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,15 +13,13 @@ from common.dataset import EpisodeDataset, camera_from_meta
 from common.student import load_student
 from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 from train_student import concat_tuples, load_tuples, make_batch, sample_batches, teacher_embeddings
+from stages import stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def train(script, run, *extra):
-    out = subprocess.run([sys.executable, str(ROOT / script), "--preset", "smoke", "--run-dir", str(run), *extra],
-                         cwd=ROOT, capture_output=True, text=True, timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out
+    return stage_ok(script, "--run-dir", run, *extra, timeout=600)
 
 
 @pytest.fixture(scope="module")
