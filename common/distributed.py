@@ -44,6 +44,9 @@ def resolve_device(name: str) -> torch.device:
         device = None
     if device is None or device.type not in ("cpu", "cuda"):
         user_error(f"--device {name!r} is not a device; allowed: auto, cpu, cuda, cuda:N")
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        user_error(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s); "
+                   f"allowed: cuda:0 ... cuda:{torch.cuda.device_count() - 1}, cpu, auto")
     return device
 
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from stages import stage_ok
 
@@ -86,7 +87,9 @@ CASES = [
     ("collect-other-image-size", "collect_expert.py", ["--run-dir", "RUN", "--image-width", "48", "--phases", "record",
                                                        "--expert", "planner"], None, "image_width"),
     ("teacher-empty-run-dir", "train_teacher.py", ["--run-dir", "NEW"], None, "meta.json"),
-    ("teacher-device-cuda", "train_teacher.py", ["--run-dir", "RUN", "--device", "cuda"], None, "--device cuda"),
+    # A device this machine lacks, on any machine: cuda:0 without CUDA, one past the last GPU with it.
+    ("teacher-device-missing", "train_teacher.py", ["--run-dir", "RUN", "--device", f"cuda:{torch.cuda.device_count()}"],
+     None, f"--device cuda:{torch.cuda.device_count()}"),
     ("teacher-device-foo", "train_teacher.py", ["--run-dir", "RUN", "--device", "foo"], None, "--device 'foo'"),
     ("teacher-fp16-on-cpu", "train_teacher.py", ["--run-dir", "RUN", "--precision", "fp16"], None, "--precision fp16"),
     ("student-precision-foo", "train_student.py", ["--run-dir", "RUN", "--precision", "fp64"], None, "'fp64'"),

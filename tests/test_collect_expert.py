@@ -352,10 +352,8 @@ def test_interrupted_collection_resumes_to_the_same_dataset(tmp_path):
     assert sum(len(v["action"]) for v in _episode_arrays(fresh / "data" / "train").values()) >= 400
 
 
-def test_bad_inputs_are_named(tmp_path):
-    run = tmp_path / "run"
-    out = run_stage("--preset", "smoke", "--expert", "planner", "--phases", "record", "--run-dir", str(run))
-    assert out.returncode == 0, out.stderr[-3000:]
+def test_bad_inputs_are_named(recorded_run, tmp_path):
+    run = recorded_run  # a private copy of conftest's smoke planner recording: this test damages it
     episode = sorted(complete_episodes(run / "data" / "train").values())[0]
     rgb = episode / "rgb.npy"
     rgb.write_bytes(rgb.read_bytes()[:200])  # truncate

@@ -226,9 +226,14 @@ def test_stages_train_on_paired_data_with_every_new_flag(paired_run):
     with open(paired_run / "rgb_single_infonce_log.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["step"]) for r in rows] == list(range(metrics["total_steps"]))
-    for r in rows:  # the balance of Eq. 3, as logged
-        assert float(r["weighted_con"]) == pytest.approx(float(r["lambda_con"]) * float(r["loss_con"]), abs=2e-6)
-        assert float(r["loss"]) == pytest.approx(float(r["loss_act"]) + float(r["weighted_con"]), abs=2e-5)
+    config = json.loads((paired_run / "config_rgb_single_infonce.json").read_text())
+    start, end, last = config["lambda_con_start"], config["lambda_con_end"], metrics["total_steps"] - 1
+    assert (start, end) == (0.9, 0.1)  # the paper's schedule
+    for r in rows:  # the balance of Eq. 3, as logged, against lambda1's linear decay written out here
+        lam = start + (end - start) * int(r["step"]) / last
+        assert float(r["lambda_con"]) == pytest.approx(lam, abs=2e-6)
+        assert float(r["weighted_con"]) == pytest.approx(lam * float(r["loss_con"]), abs=5e-6)
+        assert float(r["loss"]) == pytest.approx(float(r["loss_act"]) + lam * float(r["loss_con"]), abs=2e-5)
     round_0 = EpisodeDataset(paired_run / "dagger" / "rgb_single_infonce" / "round_0")
     assert round_0.appearances_per_episode == 3 and round_0.episode_rgb(round_0.episodes[0]).shape[1] == 3
     out = stage("train_student.py", "--run-dir", str(paired_run), "--kd", "none", "--dagger-rounds", "0",

@@ -72,17 +72,23 @@ def test_every_point_drives_the_same_held_out_episodes_and_its_own_pool(study_ru
 def test_the_table_is_recomputed_from_every_runs_results(study_run):
     table = json.loads((study_run / "study.json").read_text())
     assert table["appearances"] == [1, 2] and table["seeds"] == [1]
+    srs = {}
     for a in (1, 2):
         results = json.loads((study_run / f"A{a}" / "s1" / "eval" / "results.json").read_text())
         for label, (group, _) in GROUPS.items():
             point = table["points"][str(a)][label]
             sr = {name: 100 * results["policies"][name]["closed_loop"][f"{group}_scenes"]["success_rate"] for name in STUDENTS}
-            ours, imitation = sr.values()
+            ours, imitation = srs[(a, label)] = tuple(sr.values())
             assert point["sr_ours"]["pts"] == pytest.approx(ours)
             assert point["sr_imitation"]["pts"] == pytest.approx(imitation)
             assert point["effect"]["pts"] == pytest.approx(ours - imitation)
             n = results["policies"]["rgb_single_infonce"]["closed_loop"][f"{group}_scenes"]["episodes"]
             assert point["effect"]["layouts"] == n
+    for label in GROUPS:  # the two contrasts fixed before the study ran, from each run's own results.json
+        (ours_1, imitation_1), (ours_2, imitation_2) = srs[(1, label)], srs[(2, label)]
+        contrasts = table["contrasts"][label]
+        assert contrasts["effect_change_A1_to_A2"]["pts"] == pytest.approx((ours_2 - imitation_2) - (ours_1 - imitation_1))
+        assert contrasts["imitation_A2_minus_ours_A1"]["pts"] == pytest.approx(imitation_2 - ours_1)
     teacher = json.loads((study_run / "teacher" / "eval" / "results.json").read_text())["policies"]["teacher"]
     assert table["teacher"]["held_out"]["pts"] == pytest.approx(100 * teacher["closed_loop"]["test_scenes"]["success_rate"])
     assert study_table(study_run, [1, 2], [1], draws=200)["points"]["2"]["held_out"]["effect"]["pts"] == \
