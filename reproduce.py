@@ -65,12 +65,18 @@ OTHER_STUDENTS = {
 }
 # Opt-in (--extra-rows), outside the 60-minute budget: the two omni rows (four encoder passes per
 # frame: the depth omni student takes 10 minutes, the RGB omni one 12) and both RGB single-view
-# students with colour jitter.
+# students with colour jitter; and the paper's "Finetuned: no" RGB rows, the ImageNet encoder
+# (EfficientNet-Lite0 where the paper has ResNet-18) frozen with its BatchNorm statistics, single and
+# omni, beside the same encoder fine-tuned without distillation (issue 29's rate, 1e-4).
+LITE0 = ["--encoder", "efficientnet-lite0"]
 EXTRA_STUDENTS = {
     "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
     "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
+    "rgb_single_lite0_frozen_none": ["--kd", "none", *LITE0, "--freeze-encoder"],
+    "rgb_omni_lite0_frozen_none": ["--kd", "none", "--view", "omni", *LITE0, "--freeze-encoder"],
+    "rgb_single_lite0_none": ["--kd", "none", *LITE0, "--lr-encoder", "1e-4"],
 }
 # The paper's Table IV (--compare, make compare): the published alternatives to distillation, each an RGB
 # single-view student with the same data, LSTM, heads, DAgger and budget, trained on every seed like the key pair.
