@@ -43,7 +43,7 @@ POINTS = {
 MARGIN = 5.0  # points of validation-look SR of ours a point must gain over D (the design's rule)
 
 
-def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> Path:
+def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> None:
     """The point's run directory, with its data and teacher (recorded and trained here when its own)."""
     data, _, teacher = POINTS[point]
     point_dir = run_dir / point
@@ -58,7 +58,6 @@ def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> Path:
     elif not (point_dir / "config_train_teacher.json").is_file():  # written when the stage succeeds
         run([sys.executable, "train_teacher.py", "--preset", "cpu", "--run-dir", str(point_dir), "--seed", "1"],
             logs / f"teacher_{point}.log", "limits")
-    return point_dir
 
 
 def main() -> None:
@@ -81,8 +80,10 @@ def main() -> None:
                "points": {}}
     ours_at = {}
     for point in points:
-        point_dir = prepare(point, reproduction, run_dir, logs)
-        flags = POINTS[point][1]
+        point_dir, flags = run_dir / point, POINTS[point][1]
+        names = [f"{point}_{kd}_s{seed}" for kd in ("infonce", "none") for seed in opts.seeds]
+        if not all((point_dir / f"{name}_metrics.json").is_file() for name in names):  # else nothing left to do
+            prepare(point, reproduction, run_dir, logs)
         students, minutes = {}, {}
         for kd in ("infonce", "none"):
             students[kd] = []

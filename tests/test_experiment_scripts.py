@@ -1,0 +1,102 @@
+"""The validation-only comparison scripts of docs/experiments/ read their students' metrics files and
+apply their rules as written: checked on metrics files built so that the answer is known (the
+students themselves are the stages', tested elsewhere)."""
+import json
+import runpy
+import sys
+
+import numpy as np
+import pytest
+
+from stages import ROOT
+
+EPISODES, LOOKS = 96, 24  # validation_points.py: episode i in validation look i mod 24
+
+
+def outcomes(successes: int, rng) -> list[int]:
+    """96 outcomes with exactly `successes` ones, in a random order."""
+    out = np.zeros(EPISODES, dtype=int)
+    out[rng.choice(EPISODES, successes, replace=False)] = 1
+    return out.tolist()
+
+
+def write_metrics(path, training: int, validation: int, rng) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"validation": {"training_appearances": {"outcomes": outcomes(training, rng)},
+                                               "validation_appearances": {"outcomes": outcomes(validation, rng)}}}))
+
+
+def reproduction(tmp_path):
+    repro = tmp_path / "repro"
+    (repro / "data" / "train").mkdir(parents=True)
+    (repro / "teacher.pt").write_bytes(b"")
+    (repro / "data" / "train" / "meta.json").write_text("{}")
+    return repro
+
+
+def run_script(name, monkeypatch, *argv):
+    monkeypatch.setattr(sys, "argv", [name, *map(str, argv)])
+    runpy.run_path(str(ROOT / "docs" / "experiments" / name), run_name="__main__")
+
+
+def test_published_tuning_picks_the_best_variant_unless_the_default_is_within_two_points(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from published_tuning import VARIANTS
+    rng, run_dir = np.random.default_rng(0), tmp_path / "tuning"
+    # validation-look successes of 96 per seed: robosaga's best variant is 1 success (~1 point) above its
+    # default (a tie: the default stands); cl4nav's is 10 above (it wins); visarl's default is the best.
+    validation = {"robosaga": {"default": 48, "share-0.25": 40, "share-0.75": 49, "cap-1.0": 30},
+                  "visarl": {"default": 50, "frames-100": 45, "steps-2000": 44, "frames-100-steps-2000": 20},
+                  "cl4nav": {"default": 40, "steps-6000": 50, "tau-0.2": 41, "lr-head-3e-3": 42}}
+    for seed in (1, 2):
+        write_metrics(run_dir / f"imitation_none_s{seed}_metrics.json", 60, 45, rng)
+        for method, variants in VARIANTS.items():
+            for variant in variants:
+                write_metrics(run_dir / f"{method}_{variant}_s{seed}_metrics.json", 50, validation[method][variant], rng)
+    run_script("published_tuning.py", monkeypatch, "--reproduction", reproduction(tmp_path), "--run-dir", run_dir,
+               "--draws", "200")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert {m: s["chosen"] for m, s in summary["methods"].items()} == {"robosaga": "default", "visarl": "default",
+                                                                       "cl4nav": "steps-6000"}
+    assert summary["methods"]["cl4nav"]["chosen_flags"] == ["--method", "cl4nav", "--cl4nav-steps", "6000"]
+    cl4nav = summary["methods"]["cl4nav"]["variants"]["steps-6000"]["validation_appearances"]
+    assert cl4nav["sr_per_seed"] == pytest.approx([100 * 50 / 96] * 2)
+    assert cl4nav["effect_vs_imitation"]["effect_pts"] == pytest.approx(100 * (50 - 45) / 96)
+    assert summary["twin"]["training_appearances"] == pytest.approx(100 * 60 / 96)
+    assert "**steps-6000**" in (run_dir / "SUMMARY.md").read_text()
+
+
+def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_when_complete(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from student_limits import POINTS
+    rng, run_dir = np.random.default_rng(1), tmp_path / "limits"
+    ours = {"D": 40, "init-imagenet": 52, "init-scratch": 30, "size": 44, "looks-64": 41, "poses-2x": 43,
+            "augment": 44, "depth-single": 20}  # validation-look successes of ours, of 96 per seed
+    for point in ("D", "init-imagenet"):
+        for seed in (1, 2):
+            write_metrics(run_dir / point / f"{point}_infonce_s{seed}_metrics.json", 70, ours[point], rng)
+            write_metrics(run_dir / point / f"{point}_none_s{seed}_metrics.json", 70, 38, rng)
+    repro = reproduction(tmp_path)
+    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--points", "init-imagenet",
+               "--draws", "200")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert not summary["rule"]["complete"] and summary["rule"]["best"] == "init-imagenet"
+    gain = summary["points"]["init-imagenet"]["ours_minus_D_validation_looks"]
+    assert gain["effect_pts"] == pytest.approx(100 * (52 - 40) / 96)  # paired on the same episodes
+    assert "Partial (2 of 8 points)" in (run_dir / "SUMMARY.md").read_text()
+    for point in POINTS:  # every point measured: the rule applies (12 successes of 96 = 12.5 points > 5)
+        for kd, n in (("infonce", ours[point]), ("none", 38)):
+            for seed in (1, 2):
+                path = run_dir / point / f"{point}_{kd}_s{seed}_metrics.json"
+                if not path.is_file():
+                    write_metrics(path, 70, n, rng)
+    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--draws", "200")
+    rule = json.loads((run_dir / "summary.json").read_text())["rule"]
+    assert rule == {"complete": True, "best": "init-imagenet", "best_minus_D_pts": pytest.approx(12.5),
+                    "candidate": "init-imagenet"}
+    # The best point only 4 successes of 96 (4.2 points) above D: D stays the default.
+    for seed in (1, 2):
+        write_metrics(run_dir / "init-imagenet" / f"init-imagenet_infonce_s{seed}_metrics.json", 70, 42, rng)
+    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--draws", "200")
+    rule = json.loads((run_dir / "summary.json").read_text())["rule"]
+    assert rule == {"complete": True, "best": "size", "best_minus_D_pts": pytest.approx(100 * 4 / 96), "candidate": "D"}
