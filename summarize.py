@@ -142,7 +142,7 @@ def changed_defaults(summary: dict) -> tuple[list[str], list[str]]:
                 added.setdefault(field, []).append(label)
             elif recorded.get(field) != now.get(field):
                 changes.append(f"{label}: {field} {json.dumps(recorded.get(field))} -> {json.dumps(now.get(field))}")
-    return changes, [f"{field} ({len(labels)} stages)" for field, labels in added.items()]
+    return changes, [f"{field} ({len(labels)} stage{'s' if len(labels) != 1 else ''})" for field, labels in added.items()]
 
 
 def pct(x: float) -> str:
