@@ -84,8 +84,19 @@ def test_the_table_is_recomputed_from_every_runs_results(study_run):
             assert point["effect"]["pts"] == pytest.approx(ours - imitation)
             n = results["policies"]["rgb_single_infonce"]["closed_loop"][f"{group}_scenes"]["episodes"]
             assert point["effect"]["layouts"] == n
-    for label in GROUPS:  # the two contrasts fixed before the study ran, from each run's own results.json
-        (ours_1, imitation_1), (ours_2, imitation_2) = srs[(1, label)], srs[(2, label)]
+    for label, (group, _) in GROUPS.items():  # the two contrasts fixed before the study ran, counted from episodes.csv
+        counted = {}
+        for a in (1, 2):
+            scenes = json.loads((study_run / f"A{a}" / "s1" / "eval" / "results.json").read_text())["scenes"][group]
+            for name in STUDENTS:
+                wins = total = 0
+                for row in episodes(study_run / f"A{a}" / "s1"):
+                    if row["policy"] == name and row["scene"] in scenes:
+                        total += 1
+                        wins += row["event"] == "success"
+                counted[(a, name)] = 100 * wins / total
+        (ours_1, imitation_1), (ours_2, imitation_2) = ([counted[(a, name)] for name in STUDENTS] for a in (1, 2))
+        assert (ours_1, imitation_1) == pytest.approx(srs[(1, label)]) and (ours_2, imitation_2) == pytest.approx(srs[(2, label)])
         contrasts = table["contrasts"][label]
         assert contrasts["effect_change_A1_to_A2"]["pts"] == pytest.approx((ours_2 - imitation_2) - (ours_1 - imitation_1))
         assert contrasts["imitation_A2_minus_ours_A1"]["pts"] == pytest.approx(imitation_2 - ours_1)
