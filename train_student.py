@@ -203,9 +203,10 @@ PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
                   saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
-    # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024); the
-    # loss and batches chosen on validation layouts (README: Stage 3), on the cpu data's paired appearances
-    "cpu": dict(z_dim=256, action_loss="l2", negatives="same-appearance", positives="pose"),
+    # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
+    # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
+    # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)
+    "cpu": dict(z_dim=256),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
                   device="auto", action_loss="l2",

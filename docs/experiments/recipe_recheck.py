@@ -3,8 +3,9 @@
 
     python docs/experiments/recipe_recheck.py --reproduction runs/cpu --run-dir runs/recipe_recheck
 
-Uses the reproduction's recording (K = 2: variant Q's data) and seed 1's teacher for every variant,
-records the K = 1 data P, L and N were chosen on, trains each variant's distilled and imitation-only
+Uses seed 1's teacher for every variant and the reproduction's recording for the variants of its K
+(looks per pose: K = 1 for P, L and N, K = 2 for Q), records the other K's data with the same image
+budget, trains each variant's distilled and imitation-only
 students on seeds 1 and 2 with closed-loop validation on 96 validation layouts in the training
 appearances and the same 96 in 24 validation looks (4 layouts each), and writes summary.json and
 SUMMARY.md: per variant, SR and the effect (distilled minus imitation only) in both groups, the
@@ -14,6 +15,7 @@ Stage 3 rule picks. Finished students are not retrained (their metrics file is t
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -24,12 +26,13 @@ from validation_points import ROOT, link, run, summarise, table, train_student  
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
-# The Stage 3 variants, on the cpu preset (whose defaults are Q's flags: l2, same-appearance, pose).
+# The Stage 3 variants, every flag written out (the cpu preset's defaults have been P's since this re-check
+# picked it; they were Q's when it ran, at 6cd62fa): (the recording's looks per pose, student flags).
 VARIANTS = {
-    "P": ("K1", ["--action-loss", "mse", "--positives", "diagonal", "--negatives", "all"]),
-    "L": ("K1", ["--action-loss", "l2", "--positives", "diagonal", "--negatives", "all"]),
-    "N": ("K1", ["--action-loss", "l2", "--positives", "diagonal", "--negatives", "same-appearance"]),
-    "Q": ("K2", []),
+    "P": (1, ["--action-loss", "mse", "--positives", "diagonal", "--negatives", "all"]),
+    "L": (1, ["--action-loss", "l2", "--positives", "diagonal", "--negatives", "all"]),
+    "N": (1, ["--action-loss", "l2", "--positives", "diagonal", "--negatives", "same-appearance"]),
+    "Q": (2, ["--action-loss", "l2", "--positives", "pose", "--negatives", "same-appearance"]),
 }
 
 def main() -> None:
@@ -45,18 +48,20 @@ def main() -> None:
             parser.error(f"{needed} missing: run make reproduce first")
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    for k in ("K1", "K2"):
-        (run_dir / k).mkdir(exist_ok=True)
-        link(run_dir / k / "teacher.pt", reproduction / "teacher.pt")
-        link(run_dir / k / "expert.pt", reproduction / "expert.pt")
-    link(run_dir / "K2" / "data", reproduction / "data")
-    # Always called: the recording resumes where an interrupted one stopped (a meta.json alone does
-    # not say a split is complete) and checks the episodes it keeps.
-    run([sys.executable, "collect_expert.py", "--preset", "cpu", "--run-dir", str(run_dir / "K1"), "--expert", "planner",
-         "--phases", "record", "--appearances-per-episode", "1"], logs / "collect_K1.log", "recheck")
+    reproduced_k = json.loads((reproduction / "data" / "train" / "meta.json").read_text()).get("appearances_per_episode", 1)
+    for k in (1, 2):  # the reproduction's recording for its own K, a recording of the same budget for the other
+        k_dir = run_dir / f"K{k}"
+        k_dir.mkdir(exist_ok=True)
+        link(k_dir / "teacher.pt", reproduction / "teacher.pt")
+        link(k_dir / "expert.pt", reproduction / "expert.pt")
+        if k == reproduced_k:
+            link(k_dir / "data", reproduction / "data")
+        else:  # always called: the recording resumes where an interrupted one stopped and checks what it keeps
+            run([sys.executable, "collect_expert.py", "--preset", "cpu", "--run-dir", str(k_dir), "--expert", "planner",
+                 "--phases", "record", "--appearances-per-episode", str(k)], logs / f"collect_K{k}.log", "recheck")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds, "variants": {}}
-    for variant, (data, flags) in VARIANTS.items():
-        students = {kd: [train_student(run_dir / data, f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck")
+    for variant, (k, flags) in VARIANTS.items():
+        students = {kd: [train_student(run_dir / f"K{k}", f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck")
                          for seed in opts.seeds] for kd in ("infonce", "none")}
         ours, base = ({g: np.stack([o[g] for o in students[kd]]) for g in students[kd][0]} for kd in ("infonce", "none"))
         row = summarise(ours, base, opts.draws)  # (seeds, episodes) per group
