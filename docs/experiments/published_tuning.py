@@ -15,14 +15,11 @@ The chosen flags then go into reproduce.py's PUBLISHED_STUDENTS for `make compar
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import GROUPS, ROOT, effect, interval, link, train_student  # noqa: E402
+from validation_points import GROUPS, effect, interval, link, stack_seeds, study_dirs, study_parser, train_student  # noqa: E402
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -38,25 +35,15 @@ TIE_PTS = 2.0  # the default stands where it is within this many points of the b
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
-    parser.add_argument("--run-dir", default="runs/published_tuning")
+    parser = study_parser(__doc__, "runs/published_tuning")
     parser.add_argument("--methods", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
-    opts = parser.parse_args()
-    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
-    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
-        if not needed.is_file():
-            parser.error(f"{needed} missing: run make reproduce first")
-    logs = run_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    opts, reproduction, run_dir, logs = study_dirs(parser)
     for name in ("data", "teacher.pt", "expert.pt"):
         link(run_dir / name, reproduction / name)
 
     def outcomes(name: str, flags: list[str]) -> dict:  # {group: (seeds, episodes)}
         per_seed = [train_student(run_dir, f"{name}_s{seed}", seed, "none", flags, logs, "tuning") for seed in opts.seeds]
-        return {g: np.stack([o[g] for o in per_seed]) for g in GROUPS}
+        return stack_seeds(per_seed)
 
     twin = outcomes("imitation_none", [])
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,

@@ -14,15 +14,12 @@ Stage 3 rule picks. Finished students are not retrained (their metrics file is t
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import ROOT, link, run, summarise, table, train_student  # noqa: E402
+from validation_points import link, run, stack_seeds, study_dirs, study_parser, summarise, table, train_student  # noqa: E402
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -36,18 +33,7 @@ VARIANTS = {
 }
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
-    parser.add_argument("--run-dir", default="runs/recipe_recheck")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
-    opts = parser.parse_args()
-    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
-    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
-        if not needed.is_file():
-            parser.error(f"{needed} missing: run make reproduce first")
-    logs = run_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    opts, reproduction, run_dir, logs = study_dirs(study_parser(__doc__, "runs/recipe_recheck"))
     reproduced_k = json.loads((reproduction / "data" / "train" / "meta.json").read_text()).get("appearances_per_episode", 1)
     for k in (1, 2):  # the reproduction's recording for its own K, a recording of the same budget for the other
         k_dir = run_dir / f"K{k}"
@@ -63,7 +49,7 @@ def main() -> None:
     for variant, (k, flags) in VARIANTS.items():
         students = {kd: [train_student(run_dir / f"K{k}", f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck")
                          for seed in opts.seeds] for kd in ("infonce", "none")}
-        ours, base = ({g: np.stack([o[g] for o in students[kd]]) for g in students[kd][0]} for kd in ("infonce", "none"))
+        ours, base = stack_seeds(students["infonce"]), stack_seeds(students["none"])
         row = summarise(ours, base, opts.draws)  # (seeds, episodes) per group
         summary["variants"][variant] = row
     # The Stage 3 rule: the largest validation-look effect, unless its distilled SR in the training

@@ -15,16 +15,14 @@ its own teacher on it). Finished students and recordings are kept and not redone
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import GROUPS, ROOT, effect, interval, link, run, summarise, table, train_student  # noqa: E402
+from validation_points import (effect, interval, link, run, stack_seeds, study_dirs, study_parser,  # noqa: E402
+                               summarise, table, train_student)
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -61,20 +59,10 @@ def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> None:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
-    parser.add_argument("--run-dir", default="runs/student_limits")
+    parser = study_parser(__doc__, "runs/student_limits")
     parser.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS),
                         help="which points to run now (D is always run: every comparison is against it)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
-    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
-    opts = parser.parse_args()
-    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
-    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
-        if not needed.is_file():
-            parser.error(f"{needed} missing: run make reproduce first")
-    logs = run_dir / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    opts, reproduction, run_dir, logs = study_dirs(parser)
     points = ["D"] + [p for p in POINTS if p in opts.points and p != "D"]
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": {}}
@@ -95,7 +83,7 @@ def main() -> None:
                 if fresh:
                     atomic_write_json(timing, {"minutes": (time.time() - started) / 60})
                 minutes[name] = json.loads(timing.read_text())["minutes"] if timing.is_file() else None
-        ours, base = ({g: np.stack([o[g] for o in students[kd]]) for g in GROUPS} for kd in ("infonce", "none"))
+        ours, base = stack_seeds(students["infonce"]), stack_seeds(students["none"])
         row = summarise(ours, base, opts.draws)  # ours, base: {group: (seeds, episodes)}
         row["student_minutes"] = minutes
         ours_at[point] = ours

@@ -9,6 +9,7 @@ retrained (the file is the record); an interrupted one starts again.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -25,6 +26,28 @@ VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
 VALIDATION_LOOKS = 24
 GROUPS = ("training_appearances", "validation_appearances")
 EFFECT_KEYS = ("effect_pts", "ci95", "p_value", "min_detectable_effect_pts", "episodes", "seeds")
+
+
+def study_parser(doc: str, run_dir: str) -> argparse.ArgumentParser:
+    """The flags every validation-only comparison takes; a script adds its own before study_dirs."""
+    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
+    parser.add_argument("--run-dir", default=run_dir)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
+    return parser
+
+
+def study_dirs(parser: argparse.ArgumentParser):
+    """(opts, the reproduction, the run directory, its logs/): the reproduction must hold a teacher and data."""
+    opts = parser.parse_args()
+    reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
+    for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
+        if not needed.is_file():
+            parser.error(f"{needed} missing: run make reproduce first")
+    logs = run_dir / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    return opts, reproduction, run_dir, logs
 
 
 def run(cmd: list[str], log: Path, tag: str) -> None:
@@ -50,6 +73,11 @@ def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str]
              "--kd", kd, "--name", name, *VALIDATION, *flags], logs / f"{name}.log", tag)
     v = json.loads(metrics.read_text())["validation"]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
+
+
+def stack_seeds(per_seed: list[dict]) -> dict:
+    """[{group: (episodes,)} per seed] -> {group: (seeds, episodes)}."""
+    return {g: np.stack([o[g] for o in per_seed]) for g in GROUPS}
 
 
 def effect(a: np.ndarray, b: np.ndarray, group: str, draws: int) -> dict:
