@@ -123,7 +123,7 @@ def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smok
     (tmp_path / "results" / "smoke.json").write_text(json.dumps(changed))
     assert summarize().returncode == 0
     readme = (tmp_path / "README.md").read_text()
-    assert "settings added since, absent from that run's configs: epochs (1 stages), lr_head (1 stages)." in readme
+    assert "settings added since, absent from that run's configs: epochs (1 stage), lr_head (1 stage)." in readme
     assert summarize("--check").returncode == 0
 
 
