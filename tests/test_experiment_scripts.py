@@ -68,35 +68,52 @@ def test_published_tuning_picks_the_best_variant_unless_the_default_is_within_tw
 
 def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_when_complete(tmp_path, monkeypatch):
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_limits import POINTS
+    from student_limits import EXCLUDED_BY_COST, POINTS
     rng, run_dir = np.random.default_rng(1), tmp_path / "limits"
-    ours = {"D": 40, "init-imagenet": 52, "init-scratch": 30, "size": 44, "looks-64": 41, "poses-2x": 43,
+    ours = {"D": 40, "init-imagenet": 60, "init-scratch": 30, "size": 44, "looks-64": 50, "poses-2x": 43,
             "augment": 44, "depth-single": 20}  # validation-look successes of ours, of 96 per seed
-    for point in ("D", "init-imagenet"):
-        for seed in (1, 2):
-            write_metrics(run_dir / point / f"{point}_infonce_s{seed}_metrics.json", 70, ours[point], rng)
-            write_metrics(run_dir / point / f"{point}_none_s{seed}_metrics.json", 70, 38, rng)
-    repro = reproduction(tmp_path)
-    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--points", "init-imagenet",
-               "--draws", "200")
-    summary = json.loads((run_dir / "summary.json").read_text())
-    assert not summary["rule"]["complete"] and summary["rule"]["best"] == "init-imagenet"
-    gain = summary["points"]["init-imagenet"]["ours_minus_D_validation_looks"]
-    assert gain["effect_pts"] == pytest.approx(100 * (52 - 40) / 96)  # paired on the same episodes
-    assert "Partial (2 of 8 points)" in (run_dir / "SUMMARY.md").read_text()
-    for point in POINTS:  # every point measured: the rule applies (12 successes of 96 = 12.5 points > 5)
-        for kd, n in (("infonce", ours[point]), ("none", 38)):
+
+    def write_point(point, successes):
+        for kd, n in (("infonce", successes), ("none", 38)):
             for seed in (1, 2):
-                path = run_dir / point / f"{point}_{kd}_s{seed}_metrics.json"
-                if not path.is_file():
-                    write_metrics(path, 70, n, rng)
-    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--draws", "200")
-    rule = json.loads((run_dir / "summary.json").read_text())["rule"]
-    assert rule == {"complete": True, "best": "init-imagenet", "best_minus_D_pts": pytest.approx(12.5),
-                    "candidate": "init-imagenet"}
+                write_metrics(run_dir / point / f"{point}_{kd}_s{seed}_metrics.json", 70, n, rng)
+
+    def rule_after(*points):
+        run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--points", *points,
+                   "--draws", "200")
+        return json.loads((run_dir / "summary.json").read_text())
+
+    repro = reproduction(tmp_path)
+    for point in ("D", "size"):
+        write_point(point, ours[point])
+    summary = rule_after("size")
+    assert not summary["rule"]["complete"] and summary["rule"]["best"] == "size"
+    gain = summary["points"]["size"]["ours_minus_D_validation_looks"]
+    assert gain["effect_pts"] == pytest.approx(100 * (44 - 40) / 96)  # paired on the same episodes
+    assert "Partial (2 of the 6 points the cost clause leaves)" in (run_dir / "SUMMARY.md").read_text()
+    eligible = [p for p in POINTS if p not in EXCLUDED_BY_COST]
+    for point in eligible:
+        if point not in ("D", "size"):
+            write_point(point, ours[point])
+    # Every point but the two the cost clause excludes: the rule applies (10 successes of 96 = 10.4 points > 5).
+    rule = rule_after(*eligible)["rule"]
+    assert (rule["complete"], rule["best"], rule["candidate"]) == (True, "looks-64", "looks-64")
+    assert rule["best_minus_D_pts"] == pytest.approx(100 * 10 / 96)
+    # A Lite0 point measured anyway, far above the rest, is reported but never the candidate.
+    write_point("init-imagenet", ours["init-imagenet"])
+    summary = rule_after(*eligible, "init-imagenet")
+    assert summary["rule"]["candidate"] == "looks-64" and "init-imagenet" in summary["points"]
+    assert "Not a candidate by cost: init-imagenet" in (run_dir / "SUMMARY.md").read_text()
     # The best point only 4 successes of 96 (4.2 points) above D: D stays the default.
-    for seed in (1, 2):
-        write_metrics(run_dir / "init-imagenet" / f"init-imagenet_infonce_s{seed}_metrics.json", 70, 42, rng)
-    run_script("student_limits.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--draws", "200")
-    rule = json.loads((run_dir / "summary.json").read_text())["rule"]
-    assert rule == {"complete": True, "best": "size", "best_minus_D_pts": pytest.approx(100 * 4 / 96), "candidate": "D"}
+    write_point("looks-64", 42)
+    rule = rule_after(*eligible)["rule"]
+    assert (rule["best"], rule["candidate"]) == ("size", "D") and rule["best_minus_D_pts"] == pytest.approx(100 * 4 / 96)
+
+
+@pytest.mark.parametrize("name", ["student_limits.py", "published_tuning.py", "recipe_recheck.py"])
+def test_a_missing_reproduction_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, name):
+    with pytest.raises(SystemExit) as exit_:
+        run_script(name, monkeypatch, "--reproduction", tmp_path / "nowhere", "--run-dir", tmp_path / "run")
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert err.startswith("error: --reproduction ") and "teacher.pt missing" in err

@@ -20,6 +20,7 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+from common.cli import user_error  # noqa: E402
 from common.stats import look_effect, paired_effect  # noqa: E402
 
 VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
@@ -44,7 +45,8 @@ def study_dirs(parser: argparse.ArgumentParser):
     reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
     for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
         if not needed.is_file():
-            parser.error(f"{needed} missing: run make reproduce first")
+            user_error(f"--reproduction {opts.reproduction}: {needed} missing (run make reproduce first, or name a "
+                       "finished reproduction's run directory)")
     logs = run_dir / "logs"
     logs.mkdir(parents=True, exist_ok=True)
     return opts, reproduction, run_dir, logs
