@@ -14,6 +14,9 @@ def fmt(x, digits=3):
 
 
 def sr_text(s: dict) -> str:
+    """'SR [lo, hi]' in %; '-' for a group without episodes (a goal mode no layout drew, say)."""
+    if s["success_rate"] is None:
+        return "-"
     lo, hi = s["success_ci95"]
     return f"{100 * s['success_rate']:.0f} [{100 * lo:.0f}, {100 * hi:.0f}]"
 

@@ -354,6 +354,15 @@ def test_bad_inputs_are_named(run_dir, tmp_path):
     (run_dir / "wrong_size.pt").unlink()
 
 
+def test_a_group_without_episodes_is_a_dash_in_the_report():
+    """The paper-shape run's two episodes per scene can leave a goal mode empty (success_rate None)."""
+    from common.eval_report import sr_text
+    from evaluate import summarize
+    assert sr_text(summarize([])) == "-"
+    episode = {"event": "success", "distance_moved": 1.0, "time_to_goal": 2.0, "policy_ms": np.array([1.0])}
+    assert sr_text(summarize([episode, dict(episode, event="collision")])) == "50 [9, 91]"  # Wilson for 1 of 2
+
+
 def test_the_appearance_table_turns_a_row_per_scene_when_scenes_are_many():
     from common.eval_report import MAX_SCENE_COLUMNS, appearance_table, sr_text
 
