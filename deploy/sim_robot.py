@@ -77,6 +77,9 @@ def make_sim(env, export_meta: dict):
 def drive(executor, sim, options: dict, timeout_s: float = 5.0) -> dict:
     """One episode in lock step: publish frame k, wait for the command stamped k, step. -> its outcome and actions."""
     obs, info = sim.env.reset(seed=0, options=options)
+    # The node republishes its last command (stamped with its frame) at every tick until it stalls, so the
+    # previous episode's last stamps are here too; frames restart at 0, so they would be taken for this one's.
+    sim.commands.clear()
     actions, step = [], 0
     while True:
         sim.publish(obs, step)
