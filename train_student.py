@@ -238,14 +238,15 @@ def load_tuples(data: EpisodeDataset, modality: str, view: str) -> dict:
     layout = np.concatenate([np.full(e["info"]["length"], e["info"]["layout_seed"]) for e in data.episodes])
     return {"frames": frames, "appearance": appearance, "goal": data.goal_local, "action": data.action,
             "pose": data.pose, "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64),
-            "z_teacher": None}
+            "z_teacher": None, "features": None}
 
 
 def concat_tuples(parts: list[dict]) -> dict:
     offsets = np.cumsum([0] + [len(p["action"]) for p in parts[:-1]])
     out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "appearance", "goal", "action", "pose", "layout")}
     out["episode_start"] = np.concatenate([p["episode_start"] + o for p, o in zip(parts, offsets)])
-    out["z_teacher"] = None if any(p["z_teacher"] is None for p in parts) else np.concatenate([p["z_teacher"] for p in parts])
+    for key in ("z_teacher", "features"):
+        out[key] = None if any(p.get(key) is None for p in parts) else np.concatenate([p[key] for p in parts])
     return out
 
 
@@ -292,6 +293,21 @@ def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_si
     return np.concatenate(out)
 
 
+@torch.no_grad()
+def frozen_features(model, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """A frozen encoder's embedding of every frame of `tuples` in every appearance slot, computed once
+    -> (N, K, V*D) float32: what the encoder gives each frame of a window (eval mode, fixed weights), so
+    a training step runs the goal MLP, LSTM and heads only."""
+    frames, device = tuples["frames"], next(model.parameters()).device
+    n, k = frames.shape[:2]
+    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
+    if model.modality == "depth":
+        flat = flat.astype(np.float32) / DEPTH_SCALE  # mm -> m
+    out = [model.encode_frames(preprocess_frames(flat[i:i + batch_size], model.modality, max_depth)[:, 0].to(device))
+           .float().cpu().numpy() for i in range(0, n * k, batch_size)]
+    return np.concatenate(out).reshape(n, k, -1)
+
+
 def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Photometric jitter of RGB windows (B, T, V, H, W, 3) uint8, one draw per window so the T
     frames stay consistent: brightness x[0.5, 1.5], contrast and saturation blends in [0.5, 1.5],
@@ -319,18 +335,21 @@ def planned_batch(tuples: dict, plan: tuple, window: int, modality: str, max_dep
 def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu",
                augment_rng: np.random.Generator | None = None, slot: np.ndarray | None = None):
     """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None; the
-    frames of tuple idx[b] in its appearance slot[b] (slot 0, the episode's own, if None)."""
+    frames of tuple idx[b] in its appearance slot[b] (slot 0, the episode's own, if None). Where the
+    tuples carry a frozen encoder's features (frozen_features), those instead of frames: (B, T, V*D)."""
     windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
     slot = np.zeros(len(windows), np.int64) if slot is None or tuples["frames"].shape[1] == 1 else np.asarray(slot)
+    goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
+    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx]).to(device)
+    action = torch.from_numpy(tuples["action"][idx]).to(device)
+    if tuples.get("features") is not None:
+        return torch.from_numpy(tuples["features"][windows, slot[:, None]]).to(device), goals.to(device), action, z
     frames = tuples["frames"][windows, slot[:, None]]  # (B, T, V, H, W[, 3]): one appearance per window
     if augment_rng is not None and modality == "rgb":
         frames = augment_color(frames, augment_rng)
     if modality == "depth":
         frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
-    goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
-    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx]).to(device)
-    return (preprocess_frames(frames, modality, max_depth).to(device), goals.to(device),
-            torch.from_numpy(tuples["action"][idx]).to(device), z)
+    return preprocess_frames(frames, modality, max_depth).to(device), goals.to(device), action, z
 
 
 # ----------------------------------------------------------------------------------------------
@@ -790,6 +809,13 @@ if __name__ == "__main__":
 
     saga_pool = background_pool(args.saga_backgrounds, train_data.meta["image_height"],
                                 train_data.meta["image_width"]) if args.method == "robosaga" else None
+    # A frozen encoder whose input no step changes (no colour jitter, no saliency augmentation): its
+    # features once per frame, so each step runs the goal MLP, LSTM and heads only (the same numbers).
+    cache_features = getattr(unwrap(model), "encoder_frozen", False) and args.augment == "none" and saga_pool is None
+    if cache_features:
+        t0 = time.time()
+        train["features"] = frozen_features(unwrap(model), train, max_depth)
+        print(f"[student] frozen encoder: features of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
 
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
@@ -868,6 +894,8 @@ if __name__ == "__main__":
         barrier(dist)
         round_dirs.append(round_dir)
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
+        if cache_features:
+            dagger["features"] = frozen_features(unwrap(model), dagger, max_depth)
         aggregated = concat_tuples([train, dagger])
         batches = epoch_batches(aggregated, args.dagger_steps * args.batch_size * dist.world_size,
                                 np.random.default_rng([args.seed, 1_000 + k]))

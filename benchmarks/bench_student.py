@@ -6,7 +6,9 @@
 Prints one JSON line. For each encoder and view: samples/s of the full training step of
 train_student.py (windows gathered from in-memory tuples, preprocessing, encoder over B*T frames,
 goal MLP, LSTM, action MLP, InfoNCE with the pose mask, backward, Adam step), of the same step with
-the encoder frozen (--freeze-encoder: no encoder gradients), and of the bare encoder forward +
+the encoder frozen (--freeze-encoder: no encoder gradients), of that step as train_student.py runs it
+(the frozen encoder's features computed once per frame beforehand, the step on them; the one-off
+pass's cost per frame reported beside it), and of the bare encoder forward +
 backward on the same preprocessed B*T frames, timed alternately in the same run; the ratio is the
 whole step's overhead over the encoder. Then the closed-loop step as a robot runs it (WindowPolicy:
 one encoder pass on the newest frame, the LSTM over the cached window), median ms. Synthetic tuples
@@ -27,7 +29,7 @@ from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.encoders import ENCODERS  # noqa: E402
 from common.student import VIEWS, StudentPolicy, WindowPolicy  # noqa: E402
-from train_student import Args as StudentArgs, info_nce, make_batch, near_pairs  # noqa: E402
+from train_student import Args as StudentArgs, frozen_features, info_nce, make_batch, near_pairs  # noqa: E402
 
 
 def synthetic_tuples(n, views, height, width, z_dim, episode_length=100):
@@ -49,10 +51,15 @@ def time_student(encoder, view, args, h, w, batch, window, student) -> dict:
                                            if p.requires_grad], lr=1e-4) for label, m in models.items()}
     rng = np.random.default_rng(1)
 
+    t0 = time.perf_counter()
+    cached = {**tuples, "features": frozen_features(models["frozen"], tuples, 6.0)}  # what train_student.py does once
+    feature_ms_per_frame = 1000 * (time.perf_counter() - t0) / len(tuples["action"])
+
     def train_step(label):  # train_student.py's step: the whole student, or all but a frozen encoder
-        model, optimizer = models[label], optimizers[label]
+        trained = "frozen" if label == "cached" else label  # the cached step trains the frozen-encoder student
+        model, optimizer = models[trained], optimizers[trained]
         idx = rng.integers(0, len(tuples["action"]), batch)
-        frames, goals, action, z_teacher = make_batch(tuples, idx, window, "rgb", 6.0)
+        frames, goals, action, z_teacher = make_batch(cached if label == "cached" else tuples, idx, window, "rgb", 6.0)
         action_pred, z_student = model(frames, goals)
         exclude = near_pairs(torch.from_numpy(tuples["pose"][idx]), torch.from_numpy(tuples["layout"][idx]), 0.3)
         loss = F.mse_loss(action_pred, action) + 0.5 * info_nce(z_teacher, z_student, 0.1, exclude)
@@ -68,7 +75,8 @@ def time_student(encoder, view, args, h, w, batch, window, student) -> dict:
         optimizers["bare"].step()
         optimizers["bare"].zero_grad()
 
-    steps = {"full": lambda: train_step("full"), "frozen": lambda: train_step("frozen"), "bare": bare_step}
+    steps = {"full": lambda: train_step("full"), "frozen": lambda: train_step("frozen"),
+             "cached": lambda: train_step("cached"), "bare": bare_step}
     timings = {label: [] for label in steps}
     for step in steps.values():  # warm-up
         step()
@@ -90,6 +98,8 @@ def time_student(encoder, view, args, h, w, batch, window, student) -> dict:
             act_ms.append(1000 * (time.perf_counter() - t0))
     return {"train_step_samples_per_s": round(rate["full"], 1),
             "frozen_encoder_train_step_samples_per_s": round(rate["frozen"], 1),
+            "frozen_cached_features_train_step_samples_per_s": round(rate["cached"], 1),
+            "frozen_features_once_ms_per_frame": round(feature_ms_per_frame, 3),
             "bare_encoder_samples_per_s": round(rate["bare"], 1),
             "step_time_over_bare": round(rate["bare"] / rate["full"], 3),
             "closed_loop_step_ms": round(float(np.median(act_ms)), 2),

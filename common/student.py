@@ -123,7 +123,10 @@ class StudentPolicy(nn.Module):
         return self.action_mlp(z_student), z_student
 
     def forward(self, frames: torch.Tensor, goals: torch.Tensor):
-        """(B, T, C, H, V*W), (B, T, 2) -> action (B, 3), z2 (B, z_dim)."""
+        """(B, T, C, H, V*W), (B, T, 2) -> action (B, 3), z2 (B, z_dim). Frames of 3 dimensions are a
+        frozen encoder's embeddings computed beforehand, (B, T, V*D): the encoder is skipped."""
+        if frames.dim() == 3:
+            return self.head(frames, goals)
         b, t = frames.shape[:2]
         embeddings = self.encode_frames(frames.reshape(b * t, *frames.shape[2:]))  # (B*T, V*D)
         return self.head(embeddings.reshape(b, t, -1), goals)

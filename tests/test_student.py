@@ -16,7 +16,7 @@ from common.expert import PlannerExpert
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
 from common.world import CameraModel
 from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
-from train_student import augment_color, info_nce, lambda_con_at, near_pairs
+from train_student import augment_color, frozen_features, info_nce, lambda_con_at, make_batch, near_pairs
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -118,6 +118,32 @@ def test_window_policy_equals_the_window_forward(modality, view):
         np.testing.assert_allclose(action, expected[0].numpy(), atol=1e-5)
 
 
+@pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
+def test_frozen_features_give_the_forward_on_frames(modality, view):
+    """A frozen encoder's features computed once per frame (train_student.py's cached path) give the
+    same actions and z2 as the forward on the frames themselves, window by window, each window in its
+    own appearance slot (K = 2 looks for RGB; depth has one slot), the padded episode starts included."""
+    torch.manual_seed(0)
+    model = StudentPolicy(modality, view, z_dim=32, goal_dim=8, hidden=16, window=3)
+    model.freeze_encoder()
+    rng, v = np.random.default_rng(2), 1 if view == "single" else 4
+    n, k = 12, 2 if modality == "rgb" else 1
+    frames = (rng.integers(0, 256, (n, k, v, 16, 32, 3), dtype=np.uint8) if modality == "rgb"
+              else rng.integers(100, 6000, (n, k, v, 16, 32)).astype(np.uint16))  # depth in mm
+    tuples = {"frames": frames, "goal": rng.normal(size=(n, 2)).astype(np.float32),
+              "action": rng.uniform(-1, 1, (n, 3)).astype(np.float32), "z_teacher": None,
+              "episode_start": np.repeat([0, 5], [5, 7]).astype(np.int64)}
+    cached = {**tuples, "features": frozen_features(model, tuples, 6.0)}
+    idx, slot = np.arange(n), rng.integers(0, 2, n)
+    with torch.no_grad():
+        on_frames = model(*make_batch(tuples, idx, 3, modality, 6.0, slot=slot)[:2])
+        features, goals = make_batch(cached, idx, 3, modality, 6.0, slot=slot)[:2]
+        assert features.shape == (n, 3, v * model.encoder.out_dim)
+        on_features = model(features, goals)
+    for a, b in zip(on_frames, on_features):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+
+
 def test_student_overfits_a_tiny_batch():
     torch.manual_seed(0)
     model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=32, window=3)
@@ -208,6 +234,7 @@ def test_cli_trains_the_controls(run_dir):
     np.testing.assert_array_equal(blind(frames, goals)[0].detach(), blind(torch.randn_like(frames), goals)[0].detach())
     out = train(run_dir, "--kd", "none", "--freeze-encoder", "--name", "frozen", "--dagger-rounds", "0")
     assert out.returncode == 0, out.stderr[-2000:]
+    assert "frozen encoder: features of" in out.stdout  # the cached path (its numbers: the test above)
     frozen, ckpt = load_student(run_dir / "frozen.pt")
     torch.manual_seed(ckpt["args"]["seed"])  # the stage's initialization, rebuilt independently
     initial = StudentPolicy(**ckpt["model_args"]).state_dict()
