@@ -4,7 +4,7 @@ T = 5, on a handful of tuples and steps (collection, teacher with DAgger and the
 student with DAgger, evaluation, export with parity); and a ResNet-50 forward/backward at the
 paper's shape.
 
-Opt-in (minutes of CPU): `make test-paper` (= pytest -m paper_shape); `make test` leaves it out."""
+Minutes of CPU: `make test-paper` (= pytest -m paper_shape); `make test` leaves it out, `.ci/run` runs it."""
 import json
 from pathlib import Path
 
