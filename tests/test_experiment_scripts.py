@@ -68,10 +68,10 @@ def test_published_tuning_picks_the_best_variant_unless_the_default_is_within_tw
 
 def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_when_complete(tmp_path, monkeypatch):
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_limits import EXCLUDED_BY_COST, POINTS
+    from student_limits import NOT_CANDIDATES, POINTS
     rng, run_dir = np.random.default_rng(1), tmp_path / "limits"
     ours = {"D": 40, "init-imagenet": 60, "init-scratch": 30, "size": 44, "looks-64": 50, "poses-2x": 43,
-            "augment": 44, "depth-single": 20}  # validation-look successes of ours, of 96 per seed
+            "augment": 44, "depth-single": 66}  # validation-look successes of ours, of 96 per seed
 
     def write_point(point, successes):
         for kd, n in (("infonce", successes), ("none", 38)):
@@ -90,20 +90,21 @@ def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_whe
     assert not summary["rule"]["complete"] and summary["rule"]["best"] == "size"
     gain = summary["points"]["size"]["ours_minus_D_validation_looks"]
     assert gain["effect_pts"] == pytest.approx(100 * (44 - 40) / 96)  # paired on the same episodes
-    assert "Partial (2 of the 6 points the cost clause leaves)" in (run_dir / "SUMMARY.md").read_text()
-    eligible = [p for p in POINTS if p not in EXCLUDED_BY_COST]
+    assert "Partial (2 of the 5 candidate points)" in (run_dir / "SUMMARY.md").read_text()
+    eligible = [p for p in POINTS if p not in NOT_CANDIDATES]
     for point in eligible:
         if point not in ("D", "size"):
             write_point(point, ours[point])
-    # Every point but the two the cost clause excludes: the rule applies (10 successes of 96 = 10.4 points > 5).
+    # Every candidate point: the rule applies (10 successes of 96 = 10.4 points > 5).
     rule = rule_after(*eligible)["rule"]
     assert (rule["complete"], rule["best"], rule["candidate"]) == (True, "looks-64", "looks-64")
     assert rule["best_minus_D_pts"] == pytest.approx(100 * 10 / 96)
-    # A Lite0 point measured anyway, far above the rest, is reported but never the candidate.
-    write_point("init-imagenet", ours["init-imagenet"])
-    summary = rule_after(*eligible, "init-imagenet")
-    assert summary["rule"]["candidate"] == "looks-64" and "init-imagenet" in summary["points"]
-    assert "Not a candidate by cost: init-imagenet" in (run_dir / "SUMMARY.md").read_text()
+    # The points that are not candidates (a Lite0 point, the depth student), far above the rest: reported, never chosen.
+    for point in ("init-imagenet", "depth-single"):
+        write_point(point, ours[point])
+    summary = rule_after(*eligible, "init-imagenet", "depth-single")
+    assert summary["rule"]["candidate"] == "looks-64" and {"init-imagenet", "depth-single"} <= set(summary["points"])
+    assert "Not a candidate: init-imagenet (by cost" in (run_dir / "SUMMARY.md").read_text()
     # The best point only 4 successes of 96 (4.2 points) above D: D stays the default.
     write_point("looks-64", 42)
     rule = rule_after(*eligible)["rule"]
