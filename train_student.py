@@ -301,11 +301,17 @@ def frozen_features(model, tuples: dict, max_depth: float, batch_size: int = 256
     frames, device = tuples["frames"], next(model.parameters()).device
     n, k = frames.shape[:2]
     flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
-    if model.modality == "depth":
-        flat = flat.astype(np.float32) / DEPTH_SCALE  # mm -> m
-    out = [model.encode_frames(preprocess_frames(flat[i:i + batch_size], model.modality, max_depth)[:, 0].to(device))
+    out = [model.encode_frames(stored_to_input(flat[i:i + batch_size], model.modality, max_depth)[:, 0].to(device))
            .float().cpu().numpy() for i in range(0, n * k, batch_size)]
     return np.concatenate(out).reshape(n, k, -1)
+
+
+def stored_to_input(frames: np.ndarray, modality: str, max_depth: float) -> torch.Tensor:
+    """Frames as the dataset stores them (B, T, V, H, W[, 3]): RGB uint8, depth uint16 millimetres ->
+    the encoder's input (B, T, C, H, V*W)."""
+    if modality == "depth":
+        frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
+    return preprocess_frames(frames, modality, max_depth)
 
 
 def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -347,9 +353,7 @@ def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_de
     frames = tuples["frames"][windows, slot[:, None]]  # (B, T, V, H, W[, 3]): one appearance per window
     if augment_rng is not None and modality == "rgb":
         frames = augment_color(frames, augment_rng)
-    if modality == "depth":
-        frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
-    return preprocess_frames(frames, modality, max_depth).to(device), goals.to(device), action, z
+    return stored_to_input(frames, modality, max_depth).to(device), goals.to(device), action, z
 
 
 # ----------------------------------------------------------------------------------------------
