@@ -9,6 +9,7 @@ no GPU), so none of them has run in CI; run them on the GPU before trusting a GP
 The provider tests need onnxruntime-gpu in place of requirements.txt's CPU wheel (and TensorRT for its
 provider); without it they are skipped with that reason."""
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -32,7 +33,6 @@ MAX_DEPTH = 6.0
 def cuda_runs(smoke_recording, tmp_path_factory):
     """Per precision, a run directory with a teacher and a distilled student trained on CUDA (fp32 also
     exported), and beside them the same teacher trained on the CPU (same seed, same batches)."""
-    import shutil
     runs = {}
     for precision in ("fp32", "bf16", "fp16", "cpu"):
         run = tmp_path_factory.mktemp(f"cuda_{precision}") / "run"
@@ -61,7 +61,7 @@ def test_both_trainers_run_on_cuda_in_each_precision(cuda_runs, precision):
 
 def test_a_cuda_fp32_teacher_learns_what_the_cpu_teacher_learns(cuda_runs):
     # Same seed and batches; only the device differs (cuDNN's TF32 and kernel choices): the action error
-    # on the test split agrees to 10%, which a device bug (inputs on the wrong scale, a lost step) breaks.
+    # on the test split agrees to 10%, which a device bug that changes what is learned (inputs on the wrong scale, steps lost) breaks.
     cuda = json.loads((cuda_runs["fp32"] / "teacher_metrics.json").read_text())["ae_test"]
     cpu = json.loads((cuda_runs["cpu"] / "teacher_metrics.json").read_text())["ae_test"]
     assert abs(cuda - cpu) <= 0.1 * cpu, (cuda, cpu)
