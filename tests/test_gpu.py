@@ -61,7 +61,8 @@ def test_both_trainers_run_on_cuda_in_each_precision(cuda_runs, precision):
 
 def test_a_cuda_fp32_teacher_learns_what_the_cpu_teacher_learns(cuda_runs):
     # Same seed and batches; only the device differs (cuDNN's TF32 and kernel choices): the action error
-    # on the test split agrees to 10%, which a device bug that changes what is learned (inputs on the wrong scale, steps lost) breaks.
+    # on the test split agrees to 10%, which a device bug that changes what is learned (inputs on the
+    # wrong scale, steps lost) breaks.
     cuda = json.loads((cuda_runs["fp32"] / "teacher_metrics.json").read_text())["ae_test"]
     cpu = json.loads((cuda_runs["cpu"] / "teacher_metrics.json").read_text())["ae_test"]
     assert abs(cuda - cpu) <= 0.1 * cpu, (cuda, cpu)
@@ -101,8 +102,8 @@ def test_the_exported_window_runs_on_the_gpu_providers_as_torch_does(cuda_runs, 
     options = [(provider, {"trt_fp16_enable": True})] if provider == "TensorrtExecutionProvider" else [provider]
     session = ort_session(run / "export" / f"rgb_single_infonce_window{sfx}.onnx", 1, options)
     assert session.get_providers()[0] == provider, session.get_providers()  # not a silent fall-back to the CPU
-    actions = np.concatenate([session.run(["action"], {"frames": frames[i:i + 1].numpy(),
-                                                       "goals": goals[i:i + 1].numpy()})[0] for i in range(len(frames))])
+    actions = export_onnx.run_all(session, [{"frames": frames[i:i + 1].numpy(), "goals": goals[i:i + 1].numpy()}
+                                            for i in range(len(frames))])
     bound = export_onnx.Args.fp32_tolerance if precision == "fp32" else export_onnx.Args.fp16_tolerance
     bound = max(bound, 1e-3) if provider == "CUDAExecutionProvider" and precision == "fp32" else bound  # TF32 kernels
     assert np.abs(actions - reference).max() <= bound, (provider, precision, np.abs(actions - reference).max())
