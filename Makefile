@@ -10,7 +10,7 @@ EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
 
-.PHONY: test test-slow test-paper test-gpu test-ros ros reproduce compare results study smoke bench preview clean
+.PHONY: test test-slow test-paper test-gpu test-ros ros reproduce compare results results-study study smoke bench preview clean
 
 $(VENV)/.installed: requirements.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -63,6 +63,11 @@ results: $(VENV)/.installed
 # The appearance study (README: The appearance study): A in 1 4 16 64 training appearances, 3 seeds, in runs/study.
 study: $(VENV)/.installed
 	$(PY) study.py --preset $(PRESET) --seeds $(SEEDS)
+
+# After make study: its summary into results/study.json (committed), and the study's blocks in README.md and
+# docs/experiments/appearance_study.md rendered from it.
+results-study: $(VENV)/.installed
+	$(PY) summarize.py --study-dir runs/study
 
 # The same chain on the smoke preset (two seeds, so that pooling runs too), in a few minutes.
 smoke: $(VENV)/.installed

@@ -159,9 +159,11 @@ def signed(c: dict) -> str:
     return f"{c['pts']:+.1f} [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
 
 
-def study_report(table: dict, cost: dict, command: str) -> str:
+def study_report(table: dict, cost: dict, command: str, heading: str = "#", figure: str = "study.png") -> str:
+    """STUDY.md (and, with a deeper heading and the figure's own path, the block summarize.py renders
+    into docs/experiments/appearance_study.md)."""
     sizes = cost["sizes"]
-    lines = ["# The appearance study", "",
+    lines = [f"{heading} The appearance study", "",
              f"Command: `{command}`; code: commit `{cost['commit']}`"
              + (" with uncommitted changes" if cost["uncommitted_changes"] else "") +
              f". Wall time: {cost['pipeline_wall_s'] / 60:.1f} min for the whole study (every stage's own "
@@ -175,7 +177,7 @@ def study_report(table: dict, cost: dict, command: str) -> str:
              "at 5%.", ""]
     for label, (_, title) in GROUPS.items():
         t = table["teacher"][label]
-        lines += [f"## {title[0].upper() + title[1:]}", "",
+        lines += [f"{heading}# {title[0].upper() + title[1:]}", "",
                   f"Teacher (omni depth, seed 1): {interval(t)}% over {t['layouts']} layouts.", "",
                   "| A | pool | K | poses | images | SR ours % | SR imitation only % | effect (pts) | p | MDE | per seed |",
                   "|-|-|-|-|-|-|-|-|-|-|-|"]
@@ -190,7 +192,7 @@ def study_report(table: dict, cost: dict, command: str) -> str:
         for name, c in table["contrasts"][label].items():
             lines.append(f"- `{name}`: {signed(c)} pts (p = {c['p_value']:.3f})")
         lines.append("")
-    lines += ["![the study](study.png)", ""]
+    lines += [f"![the study]({figure})", ""]
     return "\n".join(lines)
 
 
@@ -233,7 +235,9 @@ def plot_study(table: dict, path: Path) -> None:
     save_figure(fig, path)
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """The study's options, refused (one line, exit 2) before anything runs; also how summarize.py
+    reads a finished study's recorded command back."""
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--preset", default="cpu", choices=list(SIZES), help="every stage's preset")
     parser.add_argument("--run-dir", default=None, help="None means runs/study (cpu) or runs/study_<preset>")
@@ -264,62 +268,90 @@ def main(argv=None):
                      f"range's procedural pool)")
     resolve_pretrained(opts.pretrained, train_teacher.PRESETS[opts.preset].get("encoder", train_teacher.Args.encoder),
                        opts.preset)  # refused before anything runs
-    pretrained = ["--pretrained", opts.pretrained] if opts.pretrained else []
-    appearances, seeds = sorted(opts.appearances), opts.seeds
-    sizes = {k: getattr(opts, k) or v for k, v in SIZES[opts.preset].items()}
-    if sizes["episodes_per_scene"] < 2:
-        parser.error(f"--episodes-per-scene {sizes['episodes_per_scene']}: at least 2 (the intervals resample layouts)")
-    run_dir = Path(opts.run_dir or ("runs/study" if opts.preset == "cpu" else f"runs/study_{opts.preset}"))
-    command = "python study.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    if opts.summary_only:
-        cost = recorded(run_dir / "study_cost.json")
-        if cost is None:
-            parser.error(f"--summary-only: {run_dir / 'study_cost.json'} missing or unreadable (run the study first)")
-        return summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, cost["command"])
-    run_dir.mkdir(parents=True, exist_ok=True)
-    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study")
-    started = time.time()
+    opts.appearances = sorted(opts.appearances)
+    opts.sizes = {k: getattr(opts, k) or v for k, v in SIZES[opts.preset].items()}
+    if opts.sizes["episodes_per_scene"] < 2:
+        parser.error(f"--episodes-per-scene {opts.sizes['episodes_per_scene']}: at least 2 (the intervals resample layouts)")
+    opts.run_dir = Path(opts.run_dir or ("runs/study" if opts.preset == "cpu" else f"runs/study_{opts.preset}"))
+    return opts
 
+
+def reference_point(opts) -> int:
+    """The A whose recording the teacher trains on: the first with K = --pairs (the same depth in each)."""
+    return next((a for a in opts.appearances if a >= opts.pairs), opts.appearances[0])
+
+
+def planned_stages(opts, run_dir: Path) -> list[dict]:
+    """Every stage of the study in the order it runs: StageRunner.stage's arguments, or, for
+    evaluate.py (script "evaluate.py"), StageRunner.evaluation's. Creates nothing (summarize.py
+    reads it to say which recorded settings the study would run differently now)."""
+    sizes, pretrained = opts.sizes, (["--pretrained", opts.pretrained] if opts.pretrained else [])
+    plan, metas = [], {}
     # 1. One recording per A, the same image budget.
-    metas = {}
-    for a in appearances:
+    for a in opts.appearances:
         point = run_dir / f"A{a}"
         metas[a] = [point / "data" / split / "meta.json" for split in ("train", "test")]
         flags = ["--expert", "planner", "--phases", "record", "--train-appearances", pool_spec(a),
                  "--appearances-per-episode", str(min(opts.pairs, a)), "--train-tuples", str(sizes["train_tuples"]),
                  "--test-tuples", str(sizes["test_tuples"])]
-        runner.stage(f"collect_A{a}", "collect_expert.py", collect_expert, flags, metas[a],
-                     point / "config_collect_expert.json", point,
-                     complete=lambda m=metas[a]: recorded_enough(m, sizes["train_tuples"], sizes["test_tuples"]))
-
-    # 2. One teacher, on the depth of the first recording with K = --pairs (the same depth in each).
-    reference = next((a for a in appearances if a >= opts.pairs), appearances[0])
+        plan.append(dict(label=f"collect_A{a}", script="collect_expert.py", module=collect_expert, flags=flags,
+                         outputs=metas[a], config_path=point / "config_collect_expert.json", stage_dir=point,
+                         complete=lambda m=metas[a]: recorded_enough(m, sizes["train_tuples"], sizes["test_tuples"])))
+    # 2. One teacher, on the depth of the reference recording, and its evaluation (the figure's reference line).
     teacher_dir = run_dir / "teacher"
-    teacher_dir.mkdir(exist_ok=True)
-    link(teacher_dir / "data", f"../A{reference}/data")
-    runner.stage("train_teacher", "train_teacher.py", train_teacher, ["--seed", "1", *pretrained], [teacher_dir / "teacher.pt"],
-                 teacher_dir / "config_train_teacher.json", teacher_dir, inputs=metas[reference])
+    plan.append(dict(label="train_teacher", script="train_teacher.py", module=train_teacher, flags=["--seed", "1", *pretrained],
+                     outputs=[teacher_dir / "teacher.pt"], config_path=teacher_dir / "config_train_teacher.json",
+                     stage_dir=teacher_dir, inputs=metas[reference_point(opts)]))
     evaluation = ["--episodes-per-scene", str(sizes["episodes_per_scene"]), *EVAL_FLAGS]
-    runner.evaluation("evaluate_teacher", teacher_dir, ["--seed", "1", "--policies", "teacher", *evaluation],
-                      [teacher_dir / "teacher.pt"])
-
+    plan.append(dict(label="evaluate_teacher", script="evaluate.py", stage_dir=teacher_dir,
+                     flags=["--seed", "1", "--policies", "teacher", *evaluation], inputs=[teacher_dir / "teacher.pt"]))
     # 3-4. Per A and seed: both students, then their evaluation.
+    for a in opts.appearances:
+        for seed in opts.seeds:
+            seed_dir = run_dir / f"A{a}" / f"s{seed}"
+            for name, flags in STUDENTS.items():
+                plan.append(dict(label=f"{name}_A{a}_s{seed}", script="train_student.py", module=train_student,
+                                 flags=["--seed", str(seed), "--name", name, *flags, *pretrained],
+                                 outputs=[seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"],
+                                 config_path=seed_dir / f"config_{name}.json", stage_dir=seed_dir,
+                                 inputs=metas[a] + ([teacher_dir / "teacher.pt"] if "--kd" not in flags else [])))
+            plan.append(dict(label=f"evaluate_A{a}_s{seed}", script="evaluate.py", stage_dir=seed_dir,
+                             flags=["--seed", str(seed), "--policies", *STUDENTS, *evaluation],
+                             inputs=[seed_dir / f"{name}.pt" for name in STUDENTS]))
+    return plan
+
+
+def main(argv=None):
+    opts = parse_args(argv)
+    run_dir, appearances, seeds = opts.run_dir, opts.appearances, opts.seeds
+    command = "python study.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if opts.summary_only:
+        cost = recorded(run_dir / "study_cost.json")
+        if cost is None:
+            user_error(f"study.py --summary-only: {run_dir / 'study_cost.json'} missing or unreadable (run the study first)")
+        return summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, cost["command"])
+    run_dir.mkdir(parents=True, exist_ok=True)
+    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study")
+    started = time.time()
+    # The teacher reads the reference recording, each A's seed directories their A's recording and the teacher.
+    (run_dir / "teacher").mkdir(exist_ok=True)
+    link(run_dir / "teacher" / "data", f"../A{reference_point(opts)}/data")
     for a in appearances:
         for seed in seeds:
             seed_dir = run_dir / f"A{a}" / f"s{seed}"
-            seed_dir.mkdir(exist_ok=True)
+            seed_dir.mkdir(parents=True, exist_ok=True)
             link(seed_dir / "data", "../data")
             link(seed_dir / "teacher.pt", "../../teacher/teacher.pt")
-            for name, flags in STUDENTS.items():
-                runner.stage(f"{name}_A{a}_s{seed}", "train_student.py", train_student,
-                             ["--seed", str(seed), "--name", name, *flags, *pretrained],
-                             [seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"], seed_dir / f"config_{name}.json",
-                             seed_dir, inputs=metas[a] + ([teacher_dir / "teacher.pt"] if "--kd" not in flags else []))
-            runner.evaluation(f"evaluate_A{a}_s{seed}", seed_dir, ["--seed", str(seed), "--policies", *STUDENTS, *evaluation],
-                              [seed_dir / f"{name}.pt" for name in STUDENTS])
+
+    # 1-4. The recordings, the teacher and its evaluation, then per A and seed both students and their evaluation.
+    for stage in planned_stages(opts, run_dir):
+        if stage["script"] == "evaluate.py":
+            runner.evaluation(stage["label"], stage["stage_dir"], stage["flags"], stage["inputs"])
+        else:
+            runner.stage(**stage)
 
     # 5. The table, the figure, the report: recomputed from every run's eval/ files.
-    cost = {"preset": opts.preset, "appearances": appearances, "seeds": seeds, "sizes": sizes,
+    cost = {"preset": opts.preset, "appearances": appearances, "seeds": seeds, "sizes": opts.sizes,
             "wall_s_this_invocation": round(time.time() - started, 1),
             "pipeline_wall_s": round(sum(s.get("wall_s", 0.0) for s in runner.stages), 1),
             "stages": runner.stages, **provenance(), "command": command}

@@ -3,7 +3,8 @@ rendered from it.
 
     python summarize.py --run-dir runs/cpu     # writes results/cpu.json, then renders README.md's block and docs/results.md
     python summarize.py                        # renders both again from the committed results/cpu.json
-    python summarize.py --check                # exit 1 where README.md or docs/results.md differ from that rendering
+    python summarize.py --check                # exit 1 where README.md or docs/*.md differ from that rendering
+    python summarize.py --study-dir runs/study # the same for a finished `make study`: results/study.json, its blocks
 
 Reads (with --run-dir): the run's reproduce.json (what each stage cost and at which commit),
 eval/results.json of the first seed (every policy; the distillation effect pooled over seeds) and of
@@ -17,15 +18,23 @@ record if `make reproduce` ran it now (reproduce.training_stages and the evaluat
 the stages' own presets), and names every field that differs: a changed default shows in the
 README until a new reproduction replaces the summary. tests/test_reproduce.py checks the README's
 block against the rendering of results/cpu.json.
+
+The appearance study (`--study-dir`, a finished `make study`): its study.json and study_cost.json and
+every stage's recorded config into results/study.json (committed), rendered into README.md's
+`results:study` block (one table) and docs/experiments/appearance_study.md's (every table), with the
+same staleness line: the study's recorded command is read back by study.py's own parser and planned
+again (study.planned_stages), and each recorded config is compared with what that plan would record.
 """
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from pathlib import Path
 
 import evaluate
 import reproduce
+import study
 from common.cli import OneLineParser, user_error
 from common.eval_report import effect_text
 from common.io import atomic_write_bytes, atomic_write_json
@@ -131,8 +140,13 @@ def changed_defaults(summary: dict) -> tuple[list[str], list[str]]:
     others = [str(reproduce.seed_dir_of(run_dir, s)) for s in seeds[1:]]
     planned[f"evaluate_seed{seeds[0]}"] = (evaluate, ["--preset", preset, "--run-dir", str(reproduce.seed_dir_of(
         run_dir, seeds[0])), "--seed", str(seeds[0])] + (["--pool-seed-dirs", *others] if others else []))
+    return compare_configs(summary["configs"], planned)
+
+
+def compare_configs(configs: dict, planned: dict) -> tuple[list[str], list[str]]:
+    """configs: {stage: the config it recorded}; planned: {stage: (its module, the argv it would run with now)}."""
     changes, added = [], {}
-    for label, recorded in summary["configs"].items():
+    for label, recorded in configs.items():
         if label not in planned:
             changes.append(f"{label}: no longer run")
             continue
@@ -143,6 +157,23 @@ def changed_defaults(summary: dict) -> tuple[list[str], list[str]]:
             elif recorded.get(field) != now.get(field):
                 changes.append(f"{label}: {field} {json.dumps(recorded.get(field))} -> {json.dumps(now.get(field))}")
     return changes, [f"{field} ({len(labels)} stage{'s' if len(labels) != 1 else ''})" for field, labels in added.items()]
+
+
+def staleness_text(changes: tuple[list[str], list[str]], tool: str, listed_in: str) -> str:
+    """The line that says whether the recorded settings are what `tool` would run now."""
+    stale, added = changes
+    return ((f"Every recorded setting is what `{tool}` would run now" if not stale else
+             f"**Since then {len(stale)} recorded setting(s) differ from what `{tool}` would run now** "
+             f"({listed_in} lists them; first: `{stale[0]}`)")
+            + (f"; settings added since, absent from that run's configs: {', '.join(added)}." if added else "."))
+
+
+def staleness_list(changes: tuple[list[str], list[str]]) -> list[str]:
+    stale, added = changes
+    lines = [f"- `{c}`" for c in stale] or ["None: every setting the run recorded is what its stage would record now."]
+    if added:
+        lines += ["", "Settings added since (absent from the run's configs): " + ", ".join(f"`{a}`" for a in added) + "."]
+    return lines
 
 
 def pct(x: float) -> str:
@@ -165,14 +196,10 @@ def render_block(summary: dict, changes: tuple | None = None) -> str:
     looks = summary["protocol"]["held_out_looks"]
     effects, seeds = summary["distillation_effect"], len(summary["seeds"])
     minutes = summary["pipeline_wall_s"] / 60
-    stale, added = changes or changed_defaults(summary)
     lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`, {seeds} seeds, on this "
              f"project's 2-core machine: {minutes:.1f} minutes of stage time (each stage's own, `reproduce.json`), "
              f"peak memory {summary['peak_rss_mb'] / 1024:.1f} GB. "
-             + ("Every recorded setting is what `make reproduce` would run now" if not stale else
-                f"**Since then {len(stale)} recorded setting(s) differ from what `make reproduce` would run now** "
-                f"(docs/results.md lists them; first: `{stale[0]}`)")
-             + (f"; settings added since, absent from that run's configs: {', '.join(added)}." if added else "."), "",
+             + staleness_text(changes or changed_defaults(summary), "make reproduce", "docs/results.md"), "",
              "| scenes | effect (points) [95% CI] | SR ours | SR imitation only | per seed | episodes | smallest "
              "detectable effect |", "|-|-|-|-|-|-|-|",
              effect_row(f"held-out looks ({looks['count']} x {looks['layouts_per_look']} layouts; the look the unit)",
@@ -209,7 +236,6 @@ def render_block(summary: dict, changes: tuple | None = None) -> str:
 def render_doc(summary: dict) -> str:
     """docs/results.md: the block, then every stage's cost, the hardest looks, the look correlations, latency, staleness."""
     changes = changed_defaults(summary)
-    stale, added = changes
     lines = ["# Results of the last full reproduction", "",
              f"Generated by `python summarize.py` from `results/{summary['preset']}.json` (written from "
              f"`{summary['run_dir']}`); do not edit by hand. Stage commits: "
@@ -238,10 +264,89 @@ def render_doc(summary: dict) -> str:
               "|-|-|-|-|-|"]
     lines += [f"| {x['policy']} | {x['form']} | {x['backend']} | {x['precision']} | {x['p50_ms']:.2f} |"
               for x in summary["latency_ms"]]
-    lines += ["", "## Settings that differ from what `make reproduce` would run now", ""]
-    lines += [f"- `{c}`" for c in stale] or ["None: every setting the run recorded is what its stage would record now."]
-    if added:
-        lines += ["", "Settings added since (absent from the run's configs): " + ", ".join(f"`{a}`" for a in added) + "."]
+    lines += ["", "## Settings that differ from what `make reproduce` would run now", "",
+              *staleness_list(changes)]
+    return "\n".join(lines) + "\n"
+
+
+def study_plan(summary: dict, run_dir: Path | None = None) -> list[dict]:
+    """The stages study.py would run now for the study's recorded command (in run_dir, or where the
+    command ran them: the directory its recorded configs name)."""
+    argv = shlex.split(summary["command"])[2:]  # "python study.py <flags>"
+    opts = study.parse_args([a for a in argv if a != "--summary-only"])
+    return study.planned_stages(opts, run_dir or opts.run_dir), opts
+
+
+def summarize_study(study_dir: Path) -> dict:
+    """Every number the appearance study reports, with what it cost and every stage's recorded config,
+    from the files of one finished `make study` run."""
+    table, cost = read_json(study_dir / "study.json"), read_json(study_dir / "study_cost.json")
+    configs = {}
+    for stage in study_plan(cost, study_dir)[0]:
+        path = stage["stage_dir"] / "eval" / "results.json" if stage["script"] == "evaluate.py" else stage["config_path"]
+        if path.is_file():
+            configs[stage["label"]] = read_json(path)["config"] if stage["script"] == "evaluate.py" else read_json(path)
+    return {"what": "the summary of one `make study` run, written by summarize.py from its files; README.md's study "
+                    "block and docs/experiments/appearance_study.md's are rendered from it",
+            "run_dir": str(study_dir), "command": cost["command"], "preset": cost["preset"], "commit": cost["commit"],
+            "uncommitted_changes": cost["uncommitted_changes"], "sizes": cost["sizes"],
+            "stage_commits": sorted({s["commit"] for s in cost["stages"] if s.get("commit")}),
+            "pipeline_wall_s": cost["pipeline_wall_s"],
+            "peak_rss_mb": max((s.get("peak_rss_mb") or 0) for s in cost["stages"]),
+            "stages": [{k: s.get(k) for k in ("stage", "wall_s", "peak_rss_mb", "commit", "skipped")} for s in cost["stages"]],
+            "table": {k: table[k] for k in ("appearances", "seeds", "points", "teacher", "contrasts")}, "configs": configs}
+
+
+def study_changes(summary: dict) -> tuple[list[str], list[str]]:
+    """What study.py, given the recorded command, would run differently now (as changed_defaults)."""
+    plan, opts = study_plan(summary)
+    planned = {s["label"]: (evaluate if s["script"] == "evaluate.py" else s["module"],
+                            ["--preset", opts.preset, "--run-dir", str(s["stage_dir"])] + s["flags"]) for s in plan}
+    return compare_configs(summary["configs"], planned)
+
+
+def signed(c: dict) -> str:
+    return f"{c['pts']:+.1f} [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
+
+
+def render_study_block(summary: dict, changes: tuple | None = None) -> str:
+    """README.md's study block: per A, both students' SR and the effect in the held-out looks (the look
+    the unit) and in new layouts of the training appearances; the teacher; the contrasts fixed before."""
+    table = summary["table"]
+    lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`, seeds "
+             f"{', '.join(map(str, table['seeds']))}, preset {summary['preset']} ({summary['sizes']['train_tuples']} images "
+             f"per recording at every A): {summary['pipeline_wall_s'] / 60:.1f} minutes of stage time. "
+             + staleness_text(changes or study_changes(summary), "make study", "docs/experiments/appearance_study.md"), "",
+             "| A | K | poses | held-out looks: SR ours / imitation only | effect [95%, the look the unit] | "
+             "training appearances, new layouts: SR ours / imitation only | effect [95%] |", "|-|-|-|-|-|-|-|"]
+    for a, point in table["points"].items():
+        h, t = point["held_out"], point["training"]
+        lines.append(f"| {a} | {point['appearances_per_pose']} | {point['poses']} | {h['sr_ours']['pts']:.1f} / "
+                     f"{h['sr_imitation']['pts']:.1f} | **{signed(h['effect'])}** | {t['sr_ours']['pts']:.1f} / "
+                     f"{t['sr_imitation']['pts']:.1f} | {signed(t['effect'])} |")
+    teacher = table["teacher"]
+    lines += ["", f"Teacher (omni depth, seed 1, one for every A): {teacher['held_out']['pts']:.1f}% held out, "
+              f"{teacher['training']['pts']:.1f}% in the training appearances. Contrasts fixed before the study ran "
+              "(held-out looks): " + "; ".join(f"`{name}` {signed(c)}" for name, c in table["contrasts"]["held_out"].items())
+              + "."]
+    return "\n".join(lines) + "\n"
+
+
+def render_study_doc_block(summary: dict, changes: tuple | None = None) -> str:
+    """docs/experiments/appearance_study.md's block: study.py's own report of every table, what each
+    stage cost, and every setting that differs from what `make study` would run now."""
+    changes = changes or study_changes(summary)
+    cost = {"sizes": summary["sizes"], "commit": summary["commit"], "uncommitted_changes": summary["uncommitted_changes"],
+            "pipeline_wall_s": summary["pipeline_wall_s"], "preset": summary["preset"]}
+    lines = [f"Generated by `python summarize.py` from `results/study.json` (written from `{summary['run_dir']}`); "
+             "do not edit by hand. Stage commits: " + ", ".join(f"`{c[:7]}`" for c in summary["stage_commits"]) + ". "
+             + staleness_text(changes, "make study", "the list below"), "",
+             study.study_report(summary["table"], cost, summary["command"], heading="###",
+                                figure="../figures/study/study.png").rstrip(), "",
+             "#### What each stage cost", "", "| stage | wall s | peak RSS MB | commit |", "|-|-|-|-|"]
+    lines += [f"| {s['stage']} | {s['wall_s'] if s['wall_s'] is not None else '-'} | {s['peak_rss_mb'] or '-'} | "
+              f"`{(s['commit'] or '-')[:7]}` |" for s in summary["stages"]]
+    lines += ["", "#### Settings that differ from what `make study` would run now", "", *staleness_list(changes)]
     return "\n".join(lines) + "\n"
 
 
@@ -250,10 +355,15 @@ FIGURES = {"distillation_effect.png": "The distillation effect in every group, p
            "attention.png": "Attention on held-out test frames (RGB single-view students)"}
 NOT_YET = ("No reproduction on the current protocol has been summarized yet: run `make reproduce`, then `make results`"
            " (results/{preset}.json).\n")
+STUDY_NOT_YET = "No appearance study has been summarized yet: run `make study`, then `make results-study` (results/study.json).\n"
+
+
+def markers(name: str) -> tuple[str, str]:
+    return f"<!-- results:{name} begin (summarize.py renders this block; do not edit) -->", f"<!-- results:{name} end -->"
 
 
 def replace_block(text: str, preset: str, block: str, path: Path) -> str:
-    begin, end = f"<!-- results:{preset} begin (summarize.py renders this block; do not edit) -->", f"<!-- results:{preset} end -->"
+    begin, end = markers(preset)
     if begin not in text or end not in text:
         user_error(f"summarize: {path} has no block between the markers '{begin}' and '{end}'")
     head, rest = text.split(begin, 1)
@@ -264,6 +374,8 @@ def main(argv=None) -> int:
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--run-dir", default=None, help="a finished make reproduce run: summarize it into results/<preset>.json first")
     parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="which results/<preset>.json")
+    parser.add_argument("--study-dir", default=None,
+                        help="a finished make study run: summarize it into results/study.json first")
     parser.add_argument("--check", action="store_true", help="render and compare, writing nothing: exit 1 where they differ")
     parser.add_argument("--root", default=str(ROOT), help="the checkout whose results/, README.md and docs/ are used")
     opts = parser.parse_args(argv)
@@ -289,10 +401,33 @@ def main(argv=None) -> int:
     block = render_block(summary) if summary else NOT_YET.format(preset=opts.preset)
     text = render_doc(summary) if summary else "# Results of the last full reproduction\n\n" + NOT_YET.format(preset=opts.preset)
     wanted = {readme: replace_block(readme.read_text(), opts.preset, block, readme), doc: text}
+    sources = {readme: [results_path.name], doc: [results_path.name]}  # what each rendering is made from
+    study_path = root / "results" / "study.json"
+    if opts.study_dir:
+        study_summary = summarize_study(Path(opts.study_dir))
+        figure = Path(opts.study_dir) / "study.png"
+        if figure.is_file():
+            (root / "docs" / "figures" / "study").mkdir(parents=True, exist_ok=True)
+            atomic_write_bytes(root / "docs" / "figures" / "study" / "study.png", figure.read_bytes())
+        study_path.parent.mkdir(exist_ok=True)
+        atomic_write_json(study_path, study_summary)
+        print(f"[summarize] {study_path}")
+    if study_path.is_file() or markers("study")[0] in wanted[readme]:  # the study's blocks, where this checkout has them
+        study_summary = read_json(study_path) if study_path.is_file() else None
+        notebook = root / "docs" / "experiments" / "appearance_study.md"
+        changes = study_changes(study_summary) if study_summary else None
+        wanted[readme] = replace_block(wanted[readme], "study", render_study_block(study_summary, changes)
+                                       if study_summary else STUDY_NOT_YET, readme)
+        wanted[notebook] = replace_block(notebook.read_text() if notebook.is_file() else "", "study",
+                                         render_study_doc_block(study_summary, changes) if study_summary else STUDY_NOT_YET,
+                                         notebook)
+        sources[readme].append(study_path.name)
+        sources[notebook] = [study_path.name]
     differ = [p for p, text in wanted.items() if not p.is_file() or p.read_text() != text]
     if opts.check:
         for p in differ:
-            print(f"[summarize] {p} differs from what {results_path} renders: run python summarize.py")
+            print(f"[summarize] {p} differs from what results/{' and results/'.join(sources[p])} render(s): "
+                  "run python summarize.py")
         return 1 if differ else 0
     for p in differ:
         atomic_write_bytes(p, wanted[p].encode())

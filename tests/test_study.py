@@ -125,3 +125,58 @@ def test_a_rerun_skips_every_finished_stage(study_run):
     cost = json.loads((study_run / "study_cost.json").read_text())
     assert cost["stages"] and all(s["skipped"] for s in cost["stages"]), [s["stage"] for s in cost["stages"]]
     assert all("wall_s" in s for s in cost["stages"])  # each keeps what it cost when it ran
+
+
+@pytest.mark.slow
+def test_results_study_json_is_the_runs_summary_and_the_blocks_are_its_rendering(study_run, tmp_path):
+    """summarize.py --study-dir: results/study.json holds the study's own table and every stage's
+    recorded config; README.md's and the notebook's blocks are what it renders (a changed number fails
+    --check); the plan read back from the study's recorded command is what ran (no setting named as
+    changed), and a recorded config that differs from it is named."""
+    import subprocess
+    import sys
+    from summarize import markers
+    smoke_begin, smoke_end = markers("smoke")
+    study_begin, study_end = markers("study")
+    (tmp_path / "README.md").write_text(f"# t\n\n{smoke_begin}\n{smoke_end}\n\n{study_begin}\nold\n{study_end}\n\nafter\n")
+    notebook = tmp_path / "docs" / "experiments" / "appearance_study.md"
+    notebook.parent.mkdir(parents=True)
+    notebook.write_text(f"# The appearance study\n\nmeasured before\n\n{study_begin}\n{study_end}\n")
+
+    def summarize(*extra):
+        return subprocess.run([sys.executable, str(ROOT / "summarize.py"), "--preset", "smoke", "--root", str(tmp_path),
+                               *extra], cwd=ROOT, capture_output=True, text=True, timeout=300)
+
+    out = summarize("--study-dir", str(study_run))
+    assert out.returncode == 0, out.stderr
+    summary = json.loads((tmp_path / "results" / "study.json").read_text())
+    table = json.loads((study_run / "study.json").read_text())
+    assert summary["table"]["points"] == table["points"] and summary["table"]["contrasts"] == table["contrasts"]
+    cost = json.loads((study_run / "study_cost.json").read_text())
+    assert summary["pipeline_wall_s"] == cost["pipeline_wall_s"] and summary["commit"] == cost["commit"]
+    assert summary["configs"]["rgb_single_infonce_A2_s1"] == json.loads(
+        (study_run / "A2" / "s1" / "config_rgb_single_infonce.json").read_text())
+    assert summary["configs"]["evaluate_A1_s1"] == json.loads(
+        (study_run / "A1" / "s1" / "eval" / "results.json").read_text())["config"]
+    assert {f"collect_A{a}" for a in (1, 2)} | {"train_teacher", "evaluate_teacher"} <= set(summary["configs"])
+    assert (tmp_path / "docs" / "figures" / "study" / "study.png").read_bytes() == (study_run / "study.png").read_bytes()
+    readme, doc = (tmp_path / "README.md").read_text(), notebook.read_text()
+    assert "old" not in readme and readme.endswith("after\n") and doc.startswith("# The appearance study\n\nmeasured before")
+    assert "Every recorded setting is what `make study` would run now." in readme  # the plan is what ran
+    effect = table["points"]["2"]["held_out"]["effect"]
+    assert f"**{effect['pts']:+.1f} [{effect['ci95'][0]:+.1f}, {effect['ci95'][1]:+.1f}]**" in readme
+    assert "effect_change_A1_to_A2" in doc and "### The appearance study" in doc
+    assert summarize("--check").returncode == 0
+    # A changed number: both blocks differ from their rendering.
+    summary["table"]["points"]["2"]["held_out"]["effect"]["pts"] += 1.0
+    (tmp_path / "results" / "study.json").write_text(json.dumps(summary))
+    out = summarize("--check")
+    assert out.returncode == 1 and "README.md differs" in out.stdout and "appearance_study.md differs" in out.stdout
+    # A recorded config that differs from what the study would record now is named, in both.
+    summary["configs"]["train_teacher"]["epochs"] += 1
+    (tmp_path / "results" / "study.json").write_text(json.dumps(summary))
+    assert summarize().returncode == 0
+    epochs = summary["configs"]["train_teacher"]["epochs"]
+    named = f"train_teacher: epochs {epochs} -> {epochs - 1}"
+    assert named in (tmp_path / "README.md").read_text() and f"- `{named}`" in notebook.read_text()
+    assert summarize("--check").returncode == 0
