@@ -127,14 +127,25 @@ def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce"
             log.write(line)
         rc = process.wait()
     wall = time.time() - t0
-    peak = None
-    if time_file.is_file():
-        match = re.search(r"Maximum resident set size \(kbytes\): (\d+)", time_file.read_text())
-        peak = int(match.group(1)) / 1024 if match else None
+    peak = time_file_cost(time_file).get("peak_rss_mb")
     if rc != 0:
         raise SystemExit(f"[{tag}] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
-    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": None if peak is None else round(peak),
-            "commit": commit}
+    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": peak, "commit": commit}
+
+
+def time_file_cost(path: Path) -> dict:
+    """What GNU time wrote for one stage run (logs/<stage>.time): {'wall_s', 'peak_rss_mb'}, {} if absent.
+    It is the stage's own record, so it outlives an invocation killed before it wrote its cost file."""
+    text = path.read_text() if path.is_file() else ""
+    cost = {}
+    if match := re.search(r"Maximum resident set size \(kbytes\): (\d+)", text):
+        cost["peak_rss_mb"] = round(int(match.group(1)) / 1024)
+    if match := re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): ([\d:.]+)", text):
+        seconds = 0.0
+        for part in match.group(1).split(":"):
+            seconds = 60 * seconds + float(part)
+        cost["wall_s"] = round(seconds, 1)
+    return cost
 
 
 def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
@@ -197,8 +208,12 @@ class StageRunner:
                         if not s.get("skipped") or "wall_s" in s}
 
     def skip(self, label: str, why: str) -> None:
+        """A skipped stage keeps its cost from the previous cost file, or, where the invocation that ran it
+        was killed before writing one, from what GNU time wrote when it ran (logs/<stage>.time; no commit)."""
         print(f"[{self.tag}] {label}: {why}, skipped")
         kept = {k: v for k, v in self.earlier.get(label, {}).items() if k in ("wall_s", "peak_rss_mb", "commit")}
+        if "wall_s" not in kept:
+            kept = time_file_cost(self.run_dir / "logs" / f"{label}.time")
         self.stages.append({"stage": label, "skipped": True, **kept})
 
     def stage(self, label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):

@@ -13,7 +13,7 @@ import torch
 
 import numpy as np
 
-from reproduce import KEY_STUDENTS, STUDENTS, ensure_seed_dir, seeds_summary
+from reproduce import KEY_STUDENTS, STUDENTS, StageRunner, ensure_seed_dir, run_stage as reproduce_stage, seeds_summary
 from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -163,6 +163,25 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
     assert ran == ["rgb_single_none_seed1", "blind_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
     assert json.loads((run_dir / "config_rgb_single_none.json").read_text())["kd"] == "none"
     assert json.loads((run_dir / "config_blind_none.json").read_text())["epochs"] == 1
+
+
+@pytest.mark.skipif(not Path("/usr/bin/time").is_file(), reason="GNU time is not installed")
+def test_a_stage_whose_invocation_was_killed_keeps_its_cost_from_gnu_times_record(tmp_path):
+    """An invocation killed before it wrote reproduce.json loses nothing: the next one skips the stage
+    and takes its wall time and peak memory from logs/<stage>.time, what GNU time wrote when it ran
+    (here a real stage that sleeps 1.5 s holding 200 MB, measured by the runner's own clock)."""
+    script = tmp_path / "stage.py"
+    script.write_text("import time\nblock = bytearray(200 * 2**20)\nblock[::4096] = b'x' * len(block[::4096])\n"
+                      "time.sleep(1.5)\n")
+    ran = reproduce_stage("sleeper", [str(script)], tmp_path / "run" / "logs", tag="test")
+    assert not (tmp_path / "run" / "reproduce.json").exists()  # as after a kill: no cost file
+    runner = StageRunner(tmp_path / "run", [])
+    runner.skip("sleeper", "done already")
+    kept = runner.stages[0]
+    assert kept["skipped"] and kept["wall_s"] == pytest.approx(ran["wall_s"], abs=0.3) and kept["wall_s"] >= 1.5
+    assert kept["peak_rss_mb"] == ran["peak_rss_mb"] and 200 <= kept["peak_rss_mb"] < 400
+    runner.skip("never_ran", "done already")
+    assert runner.stages[1] == {"stage": "never_ran", "skipped": True}  # nothing invented
 
 
 def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_path):
