@@ -269,9 +269,9 @@ def render_doc(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def study_plan(summary: dict, run_dir: Path | None = None) -> list[dict]:
-    """The stages study.py would run now for the study's recorded command (in run_dir, or where the
-    command ran them: the directory its recorded configs name)."""
+def study_plan(summary: dict, run_dir: Path | None = None) -> tuple[list[dict], object]:
+    """(the stages study.py would run now for the study's recorded command, its parsed options): in
+    run_dir, or where the command ran them (the directory its recorded configs name)."""
     argv = shlex.split(summary["command"])[2:]  # "python study.py <flags>"
     opts = study.parse_args([a for a in argv if a != "--summary-only"])
     return study.planned_stages(opts, run_dir or opts.run_dir), opts
@@ -305,10 +305,6 @@ def study_changes(summary: dict) -> tuple[list[str], list[str]]:
     return compare_configs(summary["configs"], planned)
 
 
-def signed(c: dict) -> str:
-    return f"{c['pts']:+.1f} [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
-
-
 def render_study_block(summary: dict, changes: tuple | None = None) -> str:
     """README.md's study block: per A, both students' SR and the effect in the held-out looks (the look
     the unit) and in new layouts of the training appearances; the teacher; the contrasts fixed before."""
@@ -322,12 +318,12 @@ def render_study_block(summary: dict, changes: tuple | None = None) -> str:
     for a, point in table["points"].items():
         h, t = point["held_out"], point["training"]
         lines.append(f"| {a} | {point['appearances_per_pose']} | {point['poses']} | {h['sr_ours']['pts']:.1f} / "
-                     f"{h['sr_imitation']['pts']:.1f} | **{signed(h['effect'])}** | {t['sr_ours']['pts']:.1f} / "
-                     f"{t['sr_imitation']['pts']:.1f} | {signed(t['effect'])} |")
+                     f"{h['sr_imitation']['pts']:.1f} | **{study.signed(h['effect'])}** | {t['sr_ours']['pts']:.1f} / "
+                     f"{t['sr_imitation']['pts']:.1f} | {study.signed(t['effect'])} |")
     teacher = table["teacher"]
     lines += ["", f"Teacher (omni depth, seed 1, one for every A): {teacher['held_out']['pts']:.1f}% held out, "
               f"{teacher['training']['pts']:.1f}% in the training appearances. Contrasts fixed before the study ran "
-              "(held-out looks): " + "; ".join(f"`{name}` {signed(c)}" for name, c in table["contrasts"]["held_out"].items())
+              "(held-out looks): " + "; ".join(f"`{name}` {study.signed(c)}" for name, c in table["contrasts"]["held_out"].items())
               + "."]
     return "\n".join(lines) + "\n"
 
