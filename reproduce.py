@@ -237,7 +237,8 @@ class StageRunner:
         self.stages.append(run_stage(label, ["evaluate.py"] + argv, self.run_dir / "logs", self.tag))
 
 
-def main(argv=None):
+def parse_args(argv=None):
+    """reproduce.py's options (summarize.py reads a recorded command back with it)."""
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"], help="every stage's preset")
     parser.add_argument("--run-dir", default=None, help="the run directory; None means runs/<preset>")
@@ -260,6 +261,11 @@ def main(argv=None):
                        opts.preset)
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")
+    return opts
+
+
+def main(argv=None):
+    opts = parse_args(argv)
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
     run_dir.mkdir(parents=True, exist_ok=True)
     common = ["--preset", opts.preset]

@@ -36,7 +36,7 @@ import evaluate
 import reproduce
 import study
 from common.cli import OneLineParser, user_error
-from common.eval_report import effect_text
+from common.eval_report import PAPER_TABLE4, effect_text
 from common.io import atomic_write_bytes, atomic_write_json
 
 ROOT = Path(__file__).resolve().parent
@@ -96,7 +96,7 @@ def summarize_run(run_dir: Path) -> dict:
             "teacher": {"ae_train": teacher["ae_train"], "ae_test": teacher["ae_test"],
                         "validation_sr": 100 * teacher["validation"]["success_rate"] if teacher.get("validation") else None}}
     configs = {}
-    for stage in reproduce.training_stages(run_dir, cost["preset"], seeds, cost["expert"]):
+    for stage in planned_training(cost["command"], run_dir):
         if stage["config_path"].is_file():
             configs[stage["label"]] = read_json(stage["config_path"])
     configs[f"evaluate_seed{seeds[0]}"] = results["config"]
@@ -130,13 +130,51 @@ def summarize_run(run_dir: Path) -> dict:
     }
 
 
+def verdict(e: dict, better: str, worse: str) -> str:
+    """The rule fixed before the comparison ran: an interval above zero, below zero, or across it."""
+    lo, hi = e["ci95"]
+    return better if lo > 0 else worse if hi < 0 else f"no detectable difference (MDE {e['min_detectable_effect_pts']:.0f} pts)"
+
+
+def render_table4(summary: dict) -> str:
+    """README.md's results:table4 block: the paper's Table IV on this protocol, each rule's verdict beside it."""
+    rows = summary.get("published_comparison") or {}
+    if not rows:
+        return TABLE4_NOT_YET
+    key, (ours, base) = summary["distillation_effect"]["held_out_looks"], KEY_PAIR
+    looks = summary["protocol"]["held_out_looks"]
+    lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`: {looks['count']} held-out looks x "
+             f"{looks['layouts_per_look']} layouts per seed, SR pooled over the seeds that trained the row, effects in "
+             "points [95% interval, the look the unit]. The paper's SR is its own arena's: compare directions, not "
+             "values.", "",
+             "| method | paper SR | seeds | SR held-out looks | against imitation only | ours minus it | verdict (ours against it) |",
+             "|-|-|-|-|-|-|-|"]
+    for name, r in rows.items():
+        versus, minus = r["against_imitation_only"], r["ours_minus_it"]
+        lines.append(f"| {summary['policies'][name]['method']} | {PAPER_TABLE4.get(r['method'], '-')} | {r['seeds']} | "
+                     f"{versus['sr_ours']:.1f}% | {effect_text(versus)} ({verdict(versus, 'helps', 'hurts')}) | "
+                     f"{effect_text(minus)} | {verdict(minus, 'ours better', 'ours worse')} |")
+    lines += [f"| {summary['policies'][ours]['method']} | {PAPER_TABLE4['ours']} | {len(key['per_seed_pts'])} | "
+              f"{key['sr_ours']:.1f}% | {effect_text(key)} ({verdict(key, 'helps', 'hurts')}) | - | - |",
+              f"| {summary['policies'][base]['method']} | - | {len(key['per_seed_pts'])} | {key['sr_baseline']:.1f}% | - | - | - |"]
+    return "\n".join(lines) + "\n"
+
+
+def planned_training(command: str, run_dir: Path) -> list[dict]:
+    """The training stages the recorded `python reproduce.py <flags>` would run now in run_dir (its
+    --compare, --extra-rows and --pretrained read back by reproduce.py's own parser)."""
+    opts = reproduce.parse_args(shlex.split(command)[2:])
+    return reproduce.training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained,
+                                     opts.compare)
+
+
 def changed_defaults(summary: dict) -> tuple[list[str], list[str]]:
     """What make reproduce would run differently now: ('stage: field recorded -> now' for every recorded
     field whose value would differ, and 'field (stages)' for every field the stages record now that they
     did not record then: a new setting, whose default may or may not be the old behaviour)."""
     run_dir, preset, seeds = Path(summary["run_dir"]), summary["preset"], summary["seeds"]
     planned = {s["label"]: (s["module"], ["--preset", preset, "--run-dir", str(s["stage_dir"])] + s["flags"])
-               for s in reproduce.training_stages(run_dir, preset, seeds, summary["expert"])}
+               for s in planned_training(summary["command"], run_dir)}
     others = [str(reproduce.seed_dir_of(run_dir, s)) for s in seeds[1:]]
     planned[f"evaluate_seed{seeds[0]}"] = (evaluate, ["--preset", preset, "--run-dir", str(reproduce.seed_dir_of(
         run_dir, seeds[0])), "--seed", str(seeds[0])] + (["--pool-seed-dirs", *others] if others else []))
@@ -243,12 +281,9 @@ def render_doc(summary: dict) -> str:
              "## What each stage cost", "", "| stage | wall s | peak RSS MB | commit |", "|-|-|-|-|"]
     lines += [f"| {s['stage']} | {s['wall_s'] if s['wall_s'] is not None else '-'} | {s['peak_rss_mb'] or '-'} | "
               f"`{(s['commit'] or '-')[:7]}` |" for s in summary["stages"]]
-    table4 = summary.get("published_comparison") or {}
-    if table4:
+    if summary.get("published_comparison"):
         lines += ["", "## Table IV: the published methods (held-out looks, pooled over the seeds that trained each)", "",
-                  "| method | seeds | SR held-out | against imitation only [95%] | ours minus it [95%] |", "|-|-|-|-|-|"]
-        lines += [f"| {summary['policies'][n]['method']} | {r['seeds']} | {r['against_imitation_only']['sr_ours']:.1f} | "
-                  f"{effect_text(r['against_imitation_only'])} | {effect_text(r['ours_minus_it'])} |" for n, r in table4.items()]
+                  render_table4(summary)]
     for name, title in summary.get("figures", {}).items():
         lines += ["", f"**{title}**", "", f"![{title}](figures/{summary['preset']}/{name})"]
     lines += ["", "## The looks where each policy fails most (held-out, seed 1)", ""]
@@ -351,6 +386,8 @@ FIGURES = {"distillation_effect.png": "The distillation effect in every group, p
            "attention.png": "Attention on held-out test frames (RGB single-view students)"}
 NOT_YET = ("No reproduction on the current protocol has been summarized yet: run `make reproduce`, then `make results`"
            " (results/{preset}.json).\n")
+TABLE4_NOT_YET = ("No reproduction with the published rows has been summarized yet: run `make compare`, then `make results`"
+                  " (results/cpu.json).\n")
 STUDY_NOT_YET = "No appearance study has been summarized yet: run `make study`, then `make results-study` (results/study.json).\n"
 
 
@@ -397,6 +434,9 @@ def main(argv=None) -> int:
     block = render_block(summary) if summary else NOT_YET.format(preset=opts.preset)
     text = render_doc(summary) if summary else "# Results of the last full reproduction\n\n" + NOT_YET.format(preset=opts.preset)
     wanted = {readme: replace_block(readme.read_text(), opts.preset, block, readme), doc: text}
+    if opts.preset == "cpu":  # the published comparison's block, beside the README's description of the rows
+        wanted[readme] = replace_block(wanted[readme], "table4", render_table4(summary) if summary else TABLE4_NOT_YET,
+                                       readme)
     sources = {readme: [results_path.name], doc: [results_path.name]}  # what each rendering is made from
     study_path = root / "results" / "study.json"
     if opts.study_dir:

@@ -333,3 +333,39 @@ def test_table4_rows_are_pooled_over_the_seeds_that_trained_them(tmp_path):
         assert row["against_imitation_only"][field]["seeds"] == 2
     assert row["ours_minus_it"]["held_out"]["unit"] == "look"
     assert published_comparison(described, None, runs[0], keys, seed_dirs, 500, tmp_path, 4) == {}
+
+
+def test_readme_table4_applies_the_rule_fixed_before_the_comparison_and_the_plan_reads_compare_back(tmp_path):
+    """summarize.render_table4: each row's verdict is the rule written before the comparison ran (an
+    interval above zero, below it, or across it), beside the paper's SR; summarize.planned_training reads
+    --compare back from the recorded command, so the published rows' configs are read and checked."""
+    from common.eval_report import PAPER_TABLE4
+    from summarize import planned_training, render_table4
+
+    def effect(pts, lo, hi, ours, base):
+        return {"effect_pts": pts, "ci95": [lo, hi], "min_detectable_effect_pts": 14.0, "per_seed_pts": [pts] * 3,
+                "sr_ours": ours, "sr_baseline": base}
+
+    methods = {"rgb_single_robosaga": "robosaga", "rgb_single_visarl": "visarl", "rgb_single_cl4nav": "cl4nav"}
+    minus = {"robosaga": effect(12, 3, 21, 50, 38), "visarl": effect(-9, -17, -1, 50, 59), "cl4nav": effect(2, -6, 10, 50, 48)}
+    summary = {"command": "python reproduce.py --compare", "commit": "abcdef0123",
+               "protocol": {"held_out_looks": {"count": 60, "layouts_per_look": 4}},
+               "distillation_effect": {"held_out_looks": effect(5, -4, 14, 50, 45)},
+               "policies": {**{n: {"method": m.upper()} for n, m in methods.items()},
+                            "rgb_single_infonce": {"method": "OURS"}, "rgb_single_none": {"method": "TWIN"}},
+               "published_comparison": {n: {"method": m, "seeds": 3, "ours_minus_it": minus[m],  # the row's SR, twin 45
+                                            "against_imitation_only": effect(minus[m]["sr_baseline"] - 45, -1, 30,
+                                                                             minus[m]["sr_baseline"], 45)}
+                                        for n, m in methods.items()}}
+    rows = {line.split(" | ")[0][2:]: line for line in render_table4(summary).splitlines() if line.startswith("| ")}
+    assert rows["ROBOSAGA"].endswith("| ours better |") and rows["VISARL"].endswith("| ours worse |")
+    assert rows["CL4NAV"].endswith("| no detectable difference (MDE 14 pts) |")
+    for m in methods.values():
+        assert f"| {PAPER_TABLE4[m]} | 3 | {minus[m]['sr_baseline']:.1f}% | " in rows[m.upper()]
+    assert f"| {PAPER_TABLE4['ours']} | 3 | 50.0% | +5.0 [-4.0, +14.0] (no detectable difference" in rows["OURS"]
+    assert "| 45.0% |" in rows["TWIN"]
+    # The plan of the recorded command: the published rows on every seed with --compare, on none without.
+    base = f"python reproduce.py --preset smoke --run-dir {tmp_path} --seeds 1 2"
+    labels = {s["label"] for s in planned_training(base + " --compare", tmp_path)}
+    assert {f"{n}_seed{s}" for n in methods for s in (1, 2)} <= labels
+    assert not any(n in s["label"] for s in planned_training(base, tmp_path) for n in methods)
