@@ -42,7 +42,7 @@ def main() -> None:
         link(run_dir / name, reproduction / name)
 
     def outcomes(name: str, flags: list[str]) -> dict:  # {group: (seeds, episodes)}
-        per_seed = [train_student(run_dir, f"{name}_s{seed}", seed, "none", flags, logs, "tuning") for seed in opts.seeds]
+        per_seed = [train_student(run_dir, f"{name}_s{seed}", seed, "none", flags, logs, "tuning", opts.device) for seed in opts.seeds]
         return stack_seeds(per_seed)
 
     twin = outcomes("imitation_none", [])

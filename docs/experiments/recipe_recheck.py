@@ -47,7 +47,7 @@ def main() -> None:
                  "--phases", "record", "--appearances-per-episode", str(k)], logs / f"collect_K{k}.log", "recheck")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds, "variants": {}}
     for variant, (k, flags) in VARIANTS.items():
-        students = {kd: [train_student(run_dir / f"K{k}", f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck")
+        students = {kd: [train_student(run_dir / f"K{k}", f"{variant}_{kd}_s{seed}", seed, kd, flags, logs, "recheck", opts.device)
                          for seed in opts.seeds] for kd in ("infonce", "none")}
         ours, base = stack_seeds(students["infonce"]), stack_seeds(students["none"])
         row = summarise(ours, base, opts.draws)  # (seeds, episodes) per group

@@ -86,7 +86,7 @@ def main() -> None:
             for seed in opts.seeds:
                 name = f"{point}_{kd}_s{seed}"
                 started, fresh = time.time(), not (point_dir / f"{name}_metrics.json").is_file()
-                students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, "limits"))
+                students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, "limits", opts.device))
                 timing = point_dir / f"{name}_minutes.json"  # measured once, when the student was trained
                 if fresh:
                     atomic_write_json(timing, {"minutes": (time.time() - started) / 60})

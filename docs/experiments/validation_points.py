@@ -36,6 +36,8 @@ def study_parser(doc: str, run_dir: str) -> argparse.ArgumentParser:
     parser.add_argument("--run-dir", default=run_dir)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
+    parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
+                        help="where every student trains (train_student.py --device; the cpu preset's is cpu)")
     return parser
 
 
@@ -66,13 +68,14 @@ def link(path: Path, target: Path) -> None:
         path.symlink_to(os.path.relpath(target, path.parent))
 
 
-def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str], logs: Path, tag: str) -> dict:
-    """Trains one student (unless its metrics file exists) and returns its validation outcomes:
-    {group: (episodes,) float array of 0/1}."""
+def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str], logs: Path, tag: str,
+                  device: str = "cpu") -> dict:
+    """Trains one student (unless its metrics file exists) on `device` and returns its validation
+    outcomes: {group: (episodes,) float array of 0/1}."""
     metrics = run_dir / f"{name}_metrics.json"
     if not metrics.is_file():
         run([sys.executable, "train_student.py", "--preset", "cpu", "--run-dir", str(run_dir), "--seed", str(seed),
-             "--kd", kd, "--name", name, *VALIDATION, *flags], logs / f"{name}.log", tag)
+             "--kd", kd, "--name", name, "--device", device, *VALIDATION, *flags], logs / f"{name}.log", tag)
     v = json.loads(metrics.read_text())["validation"]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
 
