@@ -80,9 +80,9 @@ EXTRA_STUDENTS = {
 }
 # The paper's Table IV (--compare, make compare): the published alternatives to distillation, each an RGB
 # single-view student with the same data, LSTM, heads, DAgger and budget, trained on every seed like the key pair.
-PUBLISHED_STUDENTS = {
-    "rgb_single_robosaga": ["--kd", "none", "--method", "robosaga"],
-    "rgb_single_visarl": ["--kd", "none", "--method", "visarl"],
+PUBLISHED_STUDENTS = {  # each with the variant its tuning on validation looks chose (docs/experiments/published_comparisons.md)
+    "rgb_single_robosaga": ["--kd", "none", "--method", "robosaga", "--saga-share", "0.25"],
+    "rgb_single_visarl": ["--kd", "none", "--method", "visarl", "--visarl-steps", "2000"],
     "rgb_single_cl4nav": ["--kd", "none", "--method", "cl4nav"],
 }
 STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
