@@ -136,6 +136,14 @@ def verdict(e: dict, better: str, worse: str) -> str:
     return better if lo > 0 else worse if hi < 0 else f"no detectable difference (MDE {e['min_detectable_effect_pts']:.0f} pts)"
 
 
+def commit_text(summary: dict) -> str:
+    """'at commit X' where every stage ran at one commit; else the last invocation's and each stage's commits."""
+    last, stages = summary["commit"][:7], [c[:7] for c in summary.get("stage_commits", [])]
+    if set(stages) <= {last}:
+        return f"at commit `{last}`"
+    return f"completed at commit `{last}` (its stages ran at " + ", ".join(f"`{c}`" for c in stages) + ")"
+
+
 def render_table4(summary: dict) -> str:
     """README.md's results:table4 block: the paper's Table IV on this protocol, each rule's verdict beside it."""
     rows = summary.get("published_comparison") or {}
@@ -143,7 +151,7 @@ def render_table4(summary: dict) -> str:
         return TABLE4_NOT_YET
     key, (ours, base) = summary["distillation_effect"]["held_out_looks"], KEY_PAIR
     looks = summary["protocol"]["held_out_looks"]
-    lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`: {looks['count']} held-out looks x "
+    lines = [f"Measured by `{summary['command']}` {commit_text(summary)}: {looks['count']} held-out looks x "
              f"{looks['layouts_per_look']} layouts per seed, SR pooled over the seeds that trained the row, effects in "
              "points [95% interval, the look the unit]. The paper's SR is its own arena's: compare directions, not "
              "values.", "",
@@ -152,10 +160,10 @@ def render_table4(summary: dict) -> str:
     for name, r in rows.items():
         versus, minus = r["against_imitation_only"], r["ours_minus_it"]
         lines.append(f"| {summary['policies'][name]['method']} | {PAPER_TABLE4.get(r['method'], '-')} | {r['seeds']} | "
-                     f"{versus['sr_ours']:.1f}% | {effect_text(versus)} ({verdict(versus, 'helps', 'hurts')}) | "
+                     f"{versus['sr_ours']:.1f}% | {effect_text(versus)}: {verdict(versus, 'helps', 'hurts')} | "
                      f"{effect_text(minus)} | {verdict(minus, 'ours better', 'ours worse')} |")
     lines += [f"| {summary['policies'][ours]['method']} | {PAPER_TABLE4['ours']} | {len(key['per_seed_pts'])} | "
-              f"{key['sr_ours']:.1f}% | {effect_text(key)} ({verdict(key, 'helps', 'hurts')}) | - | - |",
+              f"{key['sr_ours']:.1f}% | {effect_text(key)}: {verdict(key, 'helps', 'hurts')} | - | - |",
               f"| {summary['policies'][base]['method']} | - | {len(key['per_seed_pts'])} | {key['sr_baseline']:.1f}% | - | - | - |"]
     return "\n".join(lines) + "\n"
 
@@ -234,7 +242,7 @@ def render_block(summary: dict, changes: tuple | None = None) -> str:
     looks = summary["protocol"]["held_out_looks"]
     effects, seeds = summary["distillation_effect"], len(summary["seeds"])
     minutes = summary["pipeline_wall_s"] / 60
-    lines = [f"Measured by `{summary['command']}` at commit `{summary['commit'][:7]}`, {seeds} seeds, on this "
+    lines = [f"Measured by `{summary['command']}` {commit_text(summary)}, {seeds} seeds, on this "
              f"project's 2-core machine: {minutes:.1f} minutes of stage time (each stage's own, `reproduce.json`), "
              f"peak memory {summary['peak_rss_mb'] / 1024:.1f} GB. "
              + staleness_text(changes or changed_defaults(summary), "make reproduce", "docs/results.md"), "",

@@ -362,8 +362,12 @@ def test_readme_table4_applies_the_rule_fixed_before_the_comparison_and_the_plan
     assert rows["CL4NAV"].endswith("| no detectable difference (MDE 14 pts) |")
     for m in methods.values():
         assert f"| {PAPER_TABLE4[m]} | 3 | {minus[m]['sr_baseline']:.1f}% | " in rows[m.upper()]
-    assert f"| {PAPER_TABLE4['ours']} | 3 | 50.0% | +5.0 [-4.0, +14.0] (no detectable difference" in rows["OURS"]
+    assert f"| {PAPER_TABLE4['ours']} | 3 | 50.0% | +5.0 [-4.0, +14.0]: no detectable difference" in rows["OURS"]
     assert "| 45.0% |" in rows["TWIN"]
+    # The commit: one where every stage ran at it, each stage's commit where a run spans several.
+    assert render_table4(summary).startswith("Measured by `python reproduce.py --compare` at commit `abcdef0`:")
+    spanning = {**summary, "stage_commits": ["1234567890", "abcdef0123"]}
+    assert "completed at commit `abcdef0` (its stages ran at `1234567`, `abcdef0`)" in render_table4(spanning)
     # The plan of the recorded command: the published rows on every seed with --compare, on none without.
     base = f"python reproduce.py --preset smoke --run-dir {tmp_path} --seeds 1 2"
     labels = {s["label"] for s in planned_training(base + " --compare", tmp_path)}
