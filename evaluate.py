@@ -11,7 +11,9 @@ Reads:  runs/NAME/data/train/meta.json (the camera and the expert), expert.pt, t
 Writes: runs/NAME/eval/results.json (every number, `distillation_effect` among them, and the git
         commit), eval/REPORT.md (tables laid out as the paper's Tables II and III, the paper's rows
         beside ours where one corresponds), eval/episodes.csv (one row per episode and policy),
-        eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention).
+        eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention), eval/episodes/<name>.npz
+        (each policy's episodes, which a later run with the same checkpoint, settings and code reads
+        instead of driving them again: --reuse-episodes, on by default).
 Next:   python export_onnx.py --run-dir runs/NAME
 
 The protocol (docs/experiments/unit_of_appearance.md). The held-out claim is about a new look
@@ -53,9 +55,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
+import json
 import math
 import time
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -136,6 +141,10 @@ class Args:
     export_onnx.py; results go to eval_onnx/ instead of eval/)"""
     onnx_precision: str = "fp32"
     """with --backend onnx: fp32 or fp16 files"""
+    reuse_episodes: bool = True
+    """read a policy's episodes from eval/episodes/<name>.npz, written by an earlier run, where its checkpoint,
+    the episode settings and the code (evaluate.py, common/) are byte for byte the same, instead of driving them
+    again (torch backend; make compare after make reproduce drives only the new rows)"""
 
 
 PRESETS = {
@@ -402,6 +411,65 @@ def _episode_job(job):
 
 
 # ----------------------------------------------------------------------------------------------
+# The episode store: a policy's episodes, kept for a later run with the same checkpoint, settings and code
+# ----------------------------------------------------------------------------------------------
+EPISODE_CODE = [Path(__file__)] + sorted((Path(__file__).parent / "common").glob("*.py"))  # what an episode runs
+
+
+def episode_fingerprint(name: str, path: Path, setup: dict) -> str:
+    """sha256 of everything an episode's outcome depends on besides its options: the policy's name and
+    checkpoint bytes, the settings the workers get (setup) and the code. Any change: the episodes run again."""
+    digest = hashlib.sha256(json.dumps({"name": name, **setup}, sort_keys=True).encode())
+    for f in ([path] if path.is_file() else []) + EPISODE_CODE:
+        digest.update(f.read_bytes())
+    return digest.hexdigest()
+
+
+def save_episodes(path: Path, fingerprint: str, stored: dict) -> None:
+    """stored: {(scene_index, scene, index): run_episode's dict} -> one .npz (no pickle), written atomically
+    (what was hit, run_episode's "collision": a name or None, as a string, "" for None)."""
+    if not stored:
+        return
+    keys, results = list(stored), list(stored.values())
+    arrays = {"fingerprint": np.array(fingerprint), "scene_index": np.array([k[0] for k in keys], np.int64),
+              "scene": np.array([k[1] for k in keys]), "index": np.array([k[2] for k in keys], np.int64),
+              "event": np.array([r["event"] for r in results]), "collision": np.array([r["collision"] or "" for r in results]),
+              "steps": np.array([r["steps"] for r in results], np.int64),
+              "distance_moved": np.array([r["distance_moved"] for r in results], np.float64),
+              "start": np.array([r["start"] for r in results], np.float64).reshape(len(keys), -1),
+              "goal_start": np.array([r["goal_start"] for r in results], np.float64).reshape(len(keys), -1)}
+    for field in ("path", "policy_ms"):  # ragged: concatenated, with each episode's length
+        parts = [np.asarray(r[field], np.float64) for r in results]
+        arrays[field] = np.concatenate(parts) if parts else np.zeros(0)
+        arrays[f"{field}_len"] = np.array([len(x) for x in parts], np.int64)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def load_episodes(path: Path, fingerprint: str) -> dict:
+    """The episodes save_episodes wrote, as run_episode's dicts; none where the file is missing, unreadable
+    or was written for another fingerprint."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["fingerprint"]) != fingerprint:
+                return {}
+            a = {k: z[k] for k in z.files}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return {}
+    ragged = {f: np.split(a[f], np.cumsum(a[f"{f}_len"])[:-1]) if len(a[f"{f}_len"]) else [] for f in ("path", "policy_ms")}
+    stored = {}
+    for j, (scene_index, scene, index) in enumerate(zip(a["scene_index"], a["scene"], a["index"])):
+        event, steps = str(a["event"][j]), int(a["steps"][j])
+        stored[(int(scene_index), str(scene), int(index))] = {
+            "event": event, "collision": str(a["collision"][j]) or None, "steps": steps,
+            "time_to_goal": steps / 10.0 if event == "success" else None, "distance_moved": float(a["distance_moved"][j]),
+            "policy_ms": list(ragged["policy_ms"][j]), "path": ragged["path"][j].reshape(-1, 2),
+            "start": a["start"][j], "goal_start": a["goal_start"][j]}
+    return stored
+
+
+# ----------------------------------------------------------------------------------------------
 # Metrics (the statistics themselves are in common/stats.py)
 # ----------------------------------------------------------------------------------------------
 def summarize(results: list[dict]) -> dict:
@@ -644,16 +712,32 @@ if __name__ == "__main__":
     # The embedding analyses render every pose under each of these (their cost grows with the count).
     embedding_scenes = scenes["train"] + scenes["named"] + scenes["test"][:EMBEDDING_LOOKS]
 
-    # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers.
+    # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers;
+    # those an earlier run drove with the same checkpoint, settings and code are read from the episode store.
     t0 = time.time()
-    jobs = [(name, *key) for name in files for g in keys for key in keys[g]]
+    store = eval_dir / "episodes"
+    setup = dict(expert_kind=meta["expert"], camera=camera, max_steps=args.max_steps, backend=args.backend,
+                 precision=args.onnx_precision)
+    fingerprints = {n: episode_fingerprint(n, p, setup) for n, p in files.items()}
     episodes = {}
-    with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
-                     args.max_steps, args.backend, args.onnx_precision) as pool:
-        for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
-                                desc="[eval] episodes", disable=None):
-            episodes[job] = result
-    print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / (time.time() - t0):.1f} episodes/s)")
+    if args.reuse_episodes and args.backend == "torch":
+        for name in files:
+            episodes |= {(name, *k): r for k, r in load_episodes(store / f"{name}.npz", fingerprints[name]).items()}
+    jobs = [(name, *key) for name in files for g in keys for key in keys[g] if (name, *key) not in episodes]
+    if jobs:
+        with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
+                         args.max_steps, args.backend, args.onnx_precision) as pool:
+            for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
+                                    desc="[eval] episodes", disable=None):
+                episodes[job] = result
+    wanted = {(name, *key) for name in files for g in keys for key in keys[g]}
+    episodes = {k: r for k, r in episodes.items() if k in wanted}  # the store may hold episodes this run does not ask for
+    print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / max(time.time() - t0, 1e-9):.1f} "
+          f"episodes/s); {len(episodes) - len(jobs)} read from {store} (same checkpoint, settings and code)")
+    if args.backend == "torch":
+        store.mkdir(parents=True, exist_ok=True)
+        for name in files:
+            save_episodes(store / f"{name}.npz", fingerprints[name], {k[1:]: r for k, r in episodes.items() if k[0] == name})
 
     for name, p in described.items():
         mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}

@@ -16,8 +16,8 @@ from common.geometry import LAYOUT_SEED_SPLITS
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TRAIN_SCENES, appearance_pool, appearance_seed,
                            check_training_scene, held_out_appearances, held_out_looks, validation_appearances)
 from common.stats import spearman, wilson_interval
-from evaluate import (SHARED_LAYOUT_BASE, episode_options, evaluation_keys, paired_comparison, run_episode,
-                      shared_layout_options, summarize)
+from evaluate import (SHARED_LAYOUT_BASE, episode_fingerprint, episode_options, evaluation_keys, load_episodes,
+                      paired_comparison, run_episode, save_episodes, shared_layout_options, summarize)
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,6 +72,40 @@ def test_metrics_on_hand_made_episodes():
     assert s["moving_distance_mean"] == pytest.approx(np.mean(distances))
     assert s["moving_distance_std"] == pytest.approx(np.std(distances))
     assert s["time_to_goal_mean"] == pytest.approx(2.5) and s["success_ci95"] == pytest.approx(wilson_interval(1, 3))
+
+
+def test_the_episode_store_gives_back_what_was_driven(tmp_path):
+    """Real episodes (a crash, an arrival, a timeout) through save_episodes and load_episodes: every field
+    as run_episode returned it; another fingerprint, or a damaged file, gives nothing back."""
+    env = NavEnv(obs_mode="state", max_steps=50)
+    driven = {(0, "lab", i): run_episode(env, Scripted(a), {"layout": corridor((-1.525, 0.0))})
+              for i, a in enumerate([[1, 0, 0], [-1, 0, 0], [0, 0, 1]])}
+    path = tmp_path / "episodes" / "policy.npz"
+    path.parent.mkdir()
+    save_episodes(path, "f" * 64, driven)
+    back = load_episodes(path, "f" * 64)
+    assert list(back) == list(driven)
+    for key, r in driven.items():
+        for field in ("event", "collision", "steps", "time_to_goal", "distance_moved"):
+            assert back[key][field] == r[field], (key, field)
+        for field in ("policy_ms", "path", "start", "goal_start"):
+            np.testing.assert_array_equal(np.asarray(back[key][field]), np.asarray(r[field]))
+    assert summarize(list(back.values())) == summarize(list(driven.values()))
+    assert load_episodes(path, "e" * 64) == {} and load_episodes(tmp_path / "none.npz", "f" * 64) == {}
+    path.write_bytes(path.read_bytes()[:100])
+    assert load_episodes(path, "f" * 64) == {}
+
+
+def test_the_episode_fingerprint_changes_with_the_checkpoint_and_the_settings(tmp_path):
+    checkpoint = tmp_path / "student.pt"
+    checkpoint.write_bytes(b"weights")
+    setup = {"camera": {"width": 64}, "max_steps": 300}
+    first = episode_fingerprint("student", checkpoint, setup)
+    assert episode_fingerprint("student", checkpoint, dict(setup)) == first
+    assert episode_fingerprint("student", checkpoint, {**setup, "max_steps": 299}) != first
+    assert episode_fingerprint("other", checkpoint, setup) != first
+    checkpoint.write_bytes(b"weightz")
+    assert episode_fingerprint("student", checkpoint, setup) != first
 
 
 def test_paired_sign_test():
@@ -329,6 +363,22 @@ def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
         writer.writerows([r for r in rows if r["policy"] != "rgb_single_none"])
     out = evaluate(run_dir, "--pool-seed-dirs", str(seed_dir), "--similarity-trajectories", "0")
     assert out.returncode == 2 and "'rgb_single_none' missing" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.slow
+def test_a_second_run_reads_every_episode_from_the_store(run_dir, evaluated):
+    """The fixture's run drove every episode and stored them; run again with the same checkpoints, settings and
+    code, evaluate.py drives none and every closed-loop number equals the fresh run's."""
+    eval_dir, fresh = evaluated
+    out = evaluate(run_dir, "--similarity-trajectories", "0", "--alignment-groups", "0", "--attention-samples", "0",
+                   "--probe-tuples", "0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "[eval] 0 episodes in" in out.stdout
+    again = json.loads((eval_dir / "results.json").read_text())
+    assert set(again["policies"]) == set(fresh["policies"])
+    for name, p in fresh["policies"].items():
+        assert again["policies"][name]["closed_loop"] == p["closed_loop"], name
+    assert again["distillation_effect"] == fresh["distillation_effect"]
 
 
 @pytest.mark.slow
