@@ -51,7 +51,8 @@ reproduce: $(VENV)/.installed
 	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
 
 # The paper's Table IV: make reproduce plus RoboSaGA, ViSaRL and CL4Nav on every seed, evaluated beside ours
-# (in runs/$(PRESET): the stages make reproduce already ran are skipped). README: The published comparisons.
+# (in runs/$(PRESET): the stages make reproduce already ran are skipped, and the evaluations read the unchanged
+# policies' episodes from eval/episodes/). README: The published comparisons.
 compare: $(VENV)/.installed
 	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) --compare $(if $(PRETRAINED),--pretrained $(PRETRAINED))
 

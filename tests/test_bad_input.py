@@ -162,6 +162,7 @@ CASES = [
     ("bench-ros-node-no-export", "benchmarks/bench_ros_node.py", ["--export-dir", "RUN/nothing"], None,
      "rgb_single_infonce_policy.json does not exist"),
     ("bench-paper-scale-workers-0", "benchmarks/bench_paper_scale.py", ["--workers", "0"], None, "--workers: 0"),
+    ("bench-published-rounds-0", "benchmarks/bench_published.py", ["--rounds", "0"], None, "--rounds: 0"),
 ]
 
 
