@@ -3,9 +3,11 @@ finished stages, seed directories, the effect pooled over them, and the Distribu
 path: two gloo processes under torchrun write the same kind of checkpoint as one process."""
 import csv
 import json
+import re
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -161,6 +163,14 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
     assert ran == ["rgb_single_none_seed1", "blind_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
+    # The evaluation drove at most the two retrained students' episodes (none, where retraining gave the same
+    # bytes); every other policy's came from its episode store.
+    log = (run_dir / "logs" / "evaluate_seed1.log").read_text()
+    driven, stored = map(int, re.search(r"\[eval\] (\d+) episodes in .*; (\d+) read from", log).groups())
+    with open(run_dir / "eval" / "episodes.csv") as f:
+        per_policy = Counter(row["policy"] for row in csv.DictReader(f))
+    assert driven + stored == sum(per_policy.values())
+    assert stored >= sum(per_policy.values()) - per_policy["rgb_single_none"] - per_policy["blind_none"] > 0
     assert json.loads((run_dir / "config_rgb_single_none.json").read_text())["kd"] == "none"
     assert json.loads((run_dir / "config_blind_none.json").read_text())["epochs"] == 1
 
