@@ -238,14 +238,14 @@ def load_tuples(data: EpisodeDataset, modality: str, view: str) -> dict:
     layout = np.concatenate([np.full(e["info"]["length"], e["info"]["layout_seed"]) for e in data.episodes])
     return {"frames": frames, "appearance": appearance, "goal": data.goal_local, "action": data.action,
             "pose": data.pose, "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64),
-            "z_teacher": None, "features": None}
+            "z_teacher": None, "features": None, "saliency": None}
 
 
 def concat_tuples(parts: list[dict]) -> dict:
     offsets = np.cumsum([0] + [len(p["action"]) for p in parts[:-1]])
     out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "appearance", "goal", "action", "pose", "layout")}
     out["episode_start"] = np.concatenate([p["episode_start"] + o for p, o in zip(parts, offsets)])
-    for key in ("z_teacher", "features"):
+    for key in ("z_teacher", "features", "saliency"):
         out[key] = None if any(p.get(key) is None for p in parts) else np.concatenate([p[key] for p in parts])
     return out
 
@@ -306,6 +306,20 @@ def frozen_features(model, tuples: dict, max_depth: float, batch_size: int = 256
     return np.concatenate(out).reshape(n, k, -1)
 
 
+@torch.no_grad()
+def saliency_maps(predictor, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """ViSaRL's frozen predictor on every stored RGB frame of `tuples` in every appearance slot, once
+    -> (N, K, 1, H, W) float32: the fourth channel make_batch appends, so that a training step does not
+    run the predictor on every frame of every window (the same maps: eval mode, fixed weights)."""
+    frames, device = tuples["frames"], next(predictor.parameters()).device
+    predictor.eval()  # as WithSaliency keeps it
+    n, k = frames.shape[:2]
+    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V=1, H, W, 3)
+    out = [predictor(stored_to_input(flat[i:i + batch_size], "rgb", max_depth)[:, 0].to(device)).float().cpu().numpy()
+           for i in range(0, n * k, batch_size)]
+    return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
+
+
 def stored_to_input(frames: np.ndarray, modality: str, max_depth: float) -> torch.Tensor:
     """Frames as the dataset stores them (B, T, V, H, W[, 3]): RGB uint8, depth uint16 millimetres ->
     the encoder's input (B, T, C, H, V*W)."""
@@ -342,7 +356,8 @@ def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_de
                augment_rng: np.random.Generator | None = None, slot: np.ndarray | None = None):
     """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None; the
     frames of tuple idx[b] in its appearance slot[b] (slot 0, the episode's own, if None). Where the
-    tuples carry a frozen encoder's features (frozen_features), those instead of frames: (B, T, V*D)."""
+    tuples carry a frozen encoder's features (frozen_features), those instead of frames: (B, T, V*D); where
+    they carry ViSaRL's saliency maps (saliency_maps), each frame's map as a fourth channel (B, T, 4, H, W)."""
     windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
     slot = np.zeros(len(windows), np.int64) if slot is None or tuples["frames"].shape[1] == 1 else np.asarray(slot)
     goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
@@ -353,7 +368,10 @@ def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_de
     frames = tuples["frames"][windows, slot[:, None]]  # (B, T, V, H, W[, 3]): one appearance per window
     if augment_rng is not None and modality == "rgb":
         frames = augment_color(frames, augment_rng)
-    return stored_to_input(frames, modality, max_depth).to(device), goals.to(device), action, z
+    x = stored_to_input(frames, modality, max_depth)  # (B, T, C, H, V*W)
+    if tuples.get("saliency") is not None:  # ViSaRL's maps, computed once (saliency_maps): (B, T, 4, H, W)
+        x = torch.cat([x, torch.from_numpy(tuples["saliency"][windows, slot[:, None]])], dim=2)
+    return x.to(device), goals.to(device), action, z
 
 
 # ----------------------------------------------------------------------------------------------
@@ -820,6 +838,12 @@ if __name__ == "__main__":
         t0 = time.time()
         train["features"] = frozen_features(unwrap(model), train, max_depth)
         print(f"[student] frozen encoder: features of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
+    # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch.
+    cache_saliency = args.method == "visarl" and args.augment == "none"
+    if cache_saliency:
+        t0 = time.time()
+        train["saliency"] = saliency_maps(unwrap(model).encoder.predictor, train, max_depth)
+        print(f"[student] visarl: saliency maps of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
 
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
@@ -900,6 +924,8 @@ if __name__ == "__main__":
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
         if cache_features:
             dagger["features"] = frozen_features(unwrap(model), dagger, max_depth)
+        if cache_saliency:
+            dagger["saliency"] = saliency_maps(unwrap(model).encoder.predictor, dagger, max_depth)
         aggregated = concat_tuples([train, dagger])
         batches = epoch_batches(aggregated, args.dagger_steps * args.batch_size * dist.world_size,
                                 np.random.default_rng([args.seed, 1_000 + k]))

@@ -190,13 +190,17 @@ def visarl_loss(predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 
 class WithSaliency(nn.Module):
     """ViSaRL's encoder input: the frame and the frozen predictor's map as a fourth channel,
-    (N, 3, H, W) -> encoder(cat(frame, saliency)) (N, D); the predictor stays in eval mode."""
+    (N, 3, H, W) -> encoder(cat(frame, saliency)) (N, D); the predictor stays in eval mode. A frame
+    that comes with its map already, (N, 4, H, W) (train_student.py computes every stored frame's map
+    once: the predictor is frozen), goes to the encoder as it is."""
 
     def __init__(self, encoder: nn.Module):
         super().__init__()
         self.predictor, self.encoder, self.out_dim = SaliencyPredictor().eval(), encoder, encoder.out_dim
 
     def forward(self, x):
+        if x.shape[1] == 4:  # (N, 4, H, W): the frame and its map
+            return self.encoder(x)
         with torch.no_grad():
             saliency = self.predictor(x)
         return self.encoder(torch.cat([x, saliency], 1))

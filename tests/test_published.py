@@ -13,7 +13,8 @@ from common.saliency import (WithSaliency, background_image, background_pool, fu
                              fullgrad_map, normalize_maps, random_backgrounds, saliency_mix, visarl_loss)
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
-from train_student import annotation_clicks, nt_xent, paired_views, saliency_annotation, saliency_augment
+from train_student import (annotation_clicks, make_batch, nt_xent, paired_views, saliency_annotation, saliency_augment,
+                           saliency_maps)
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -185,6 +186,31 @@ def test_visarl_loss_is_the_formula_and_the_predictor_input_is_a_fourth_channel(
     torch.testing.assert_close(student.encoder(x), student.encoder.encoder(torch.cat([x, saliency], 1)))
     student.train()
     assert not student.encoder.predictor.training  # the predictor stays in eval mode while the policy trains
+
+
+def test_visarl_maps_computed_once_give_the_training_step_the_same_numbers():
+    """train_student.py computes every stored frame's saliency map once (the predictor is frozen): a batch
+    with the maps as a fourth channel gives the student what the predictor run on the batch's frames gives."""
+    torch.manual_seed(0)
+    student = StudentPolicy("rgb", "single", "small_cnn", 32, 8, 16, 5, saliency_input=True).train()
+    rng = np.random.default_rng(0)
+    n = 40
+    tuples = {"frames": rng.integers(0, 256, (n, 2, 1, 32, 64, 3), dtype=np.uint8),  # 2 appearance slots
+              "goal": rng.normal(size=(n, 2)).astype(np.float32), "action": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+              "episode_start": (np.arange(n) // 20 * 20).astype(np.int64), "z_teacher": None, "features": None}
+    idx, slot = np.array([3, 19, 25, 39]), np.array([0, 1, 1, 0])
+    plain, goals, _, _ = make_batch(tuples, idx, 5, "rgb", 6.0, slot=slot)  # (B, T, 3, H, W)
+    maps = saliency_maps(student.encoder.predictor, tuples, 6.0, batch_size=16)
+    assert maps.shape == (n, 2, 1, 32, 64)
+    cached, cached_goals, _, _ = make_batch({**tuples, "saliency": maps}, idx, 5, "rgb", 6.0, slot=slot)
+    assert cached.shape == (4, 5, 4, 32, 64)
+    torch.testing.assert_close(cached[:, :, :3], plain)
+    with torch.no_grad():
+        torch.testing.assert_close(cached[:, :, 3:], student.encoder.predictor(plain.flatten(0, 1)).unflatten(0, (4, 5)))
+    action_plain, z_plain = student(plain, goals)
+    action_cached, z_cached = student(cached, cached_goals)
+    torch.testing.assert_close(action_cached, action_plain)
+    torch.testing.assert_close(z_cached, z_plain)
 
 
 def test_visarl_annotation_clicks_land_on_obstacles_by_pybullet_segmentation(smoke_recording):
