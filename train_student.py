@@ -213,6 +213,7 @@ PRESETS = {
                   precision="bf16", channels_last=True, loader_workers=8),  # the GPU path (README: Paper scale)
 }
 METHODS = ("none", "robosaga", "visarl", "cl4nav")
+SALIENCY_CACHE_MAX_BYTES = 4 * 2**30  # ViSaRL's maps computed once (saliency_maps) up to this size
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
 
@@ -838,8 +839,13 @@ if __name__ == "__main__":
         t0 = time.time()
         train["features"] = frozen_features(unwrap(model), train, max_depth)
         print(f"[student] frozen encoder: features of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
-    # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch.
+    # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch,
+    # where the maps (float32, 4/3 of the uint8 frames' bytes) fit in SALIENCY_CACHE_MAX_BYTES.
     cache_saliency = args.method == "visarl" and args.augment == "none"
+    if cache_saliency and train["frames"].size * 4 // 3 > SALIENCY_CACHE_MAX_BYTES:
+        cache_saliency = False
+        print(f"[student] visarl: the maps would take {train['frames'].size * 4 / 3 / 2**30:.1f} GiB; the predictor "
+              f"runs on every batch instead")
     if cache_saliency:
         t0 = time.time()
         train["saliency"] = saliency_maps(unwrap(model).encoder.predictor, train, max_depth)
