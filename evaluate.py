@@ -723,15 +723,15 @@ if __name__ == "__main__":
     if args.reuse_episodes and args.backend == "torch":
         for name in files:
             episodes |= {(name, *k): r for k, r in load_episodes(store / f"{name}.npz", fingerprints[name]).items()}
-    jobs = [(name, *key) for name in files for g in keys for key in keys[g] if (name, *key) not in episodes]
+    wanted = [(name, *key) for name in files for g in keys for key in keys[g]]
+    jobs = [job for job in wanted if job not in episodes]
     if jobs:
         with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
                          args.max_steps, args.backend, args.onnx_precision) as pool:
             for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
                                     desc="[eval] episodes", disable=None):
                 episodes[job] = result
-    wanted = {(name, *key) for name in files for g in keys for key in keys[g]}
-    episodes = {k: r for k, r in episodes.items() if k in wanted}  # the store may hold episodes this run does not ask for
+    episodes = {job: episodes[job] for job in wanted}  # the store may hold episodes this run does not ask for
     print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / max(time.time() - t0, 1e-9):.1f} "
           f"episodes/s); {len(episodes) - len(jobs)} read from {store} (same checkpoint, settings and code)")
     if args.backend == "torch":

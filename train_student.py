@@ -295,30 +295,30 @@ def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_si
 
 
 @torch.no_grad()
-def frozen_features(model, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
+def per_stored_frame(fn, device, tuples: dict, modality: str, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """fn on every stored frame of `tuples` in every appearance slot, once, in batches of encoder inputs
+    (b, C, H, V*W) on `device` -> (N, K, *fn's output per frame) float32."""
+    frames = tuples["frames"]
+    n, k = frames.shape[:2]
+    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
+    out = [fn(stored_to_input(flat[i:i + batch_size], modality, max_depth)[:, 0].to(device)).float().cpu().numpy()
+           for i in range(0, n * k, batch_size)]
+    return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
+
+
+def frozen_features(model, tuples: dict, max_depth: float) -> np.ndarray:
     """A frozen encoder's embedding of every frame of `tuples` in every appearance slot, computed once
     -> (N, K, V*D) float32: what the encoder gives each frame of a window (eval mode, fixed weights), so
     a training step runs the goal MLP, LSTM and heads only."""
-    frames, device = tuples["frames"], next(model.parameters()).device
-    n, k = frames.shape[:2]
-    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
-    out = [model.encode_frames(stored_to_input(flat[i:i + batch_size], model.modality, max_depth)[:, 0].to(device))
-           .float().cpu().numpy() for i in range(0, n * k, batch_size)]
-    return np.concatenate(out).reshape(n, k, -1)
+    return per_stored_frame(model.encode_frames, next(model.parameters()).device, tuples, model.modality, max_depth)
 
 
-@torch.no_grad()
 def saliency_maps(predictor, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
     """ViSaRL's frozen predictor on every stored RGB frame of `tuples` in every appearance slot, once
     -> (N, K, 1, H, W) float32: the fourth channel make_batch appends, so that a training step does not
     run the predictor on every frame of every window (the same maps: eval mode, fixed weights)."""
-    frames, device = tuples["frames"], next(predictor.parameters()).device
     predictor.eval()  # as WithSaliency keeps it
-    n, k = frames.shape[:2]
-    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V=1, H, W, 3)
-    out = [predictor(stored_to_input(flat[i:i + batch_size], "rgb", max_depth)[:, 0].to(device)).float().cpu().numpy()
-           for i in range(0, n * k, batch_size)]
-    return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
+    return per_stored_frame(predictor, next(predictor.parameters()).device, tuples, "rgb", max_depth, batch_size)
 
 
 def stored_to_input(frames: np.ndarray, modality: str, max_depth: float) -> torch.Tensor:
@@ -842,10 +842,11 @@ if __name__ == "__main__":
     # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch,
     # where the maps (float32, 4/3 of the uint8 frames' bytes) fit in SALIENCY_CACHE_MAX_BYTES.
     cache_saliency = args.method == "visarl" and args.augment == "none"
-    if cache_saliency and train["frames"].size * 4 // 3 > SALIENCY_CACHE_MAX_BYTES:
+    map_bytes = train["frames"].size * 4 // 3  # one float32 per pixel where the frames hold three uint8
+    if cache_saliency and map_bytes > SALIENCY_CACHE_MAX_BYTES:
         cache_saliency = False
-        print(f"[student] visarl: the maps would take {train['frames'].size * 4 / 3 / 2**30:.1f} GiB; the predictor "
-              f"runs on every batch instead")
+        print(f"[student] visarl: the maps would take {map_bytes / 2**30:.1f} GiB; the predictor runs on every batch "
+              f"instead")
     if cache_saliency:
         t0 = time.time()
         train["saliency"] = saliency_maps(unwrap(model).encoder.predictor, train, max_depth)
