@@ -62,8 +62,7 @@ from common.geometry import make_layout
 from common.io import atomic_write_json, provenance
 from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
-from common.saliency import (background_pool, fullgrad_map, normalize_maps, random_backgrounds, saliency_mix,
-                             visarl_loss)
+from common.saliency import background_pool, saliency_augment, visarl_loss
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, preprocess_frames, select_views
 from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
@@ -436,27 +435,10 @@ def action_error(model, tuples: dict, window: int, max_depth: float, batch_size:
 
 # ----------------------------------------------------------------------------------------------
 # The published comparisons (paper Table IV), each an RGB single-view student without distillation.
-# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.py). ViSaRL: a saliency
+# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.saliency_augment). ViSaRL: a saliency
 # predictor trained on annotated frames, its map a fourth input channel. CL4Nav: the encoder
 # pretrained by NT-Xent between a frame's RGB and its depth, then frozen for the policy stage.
 # ----------------------------------------------------------------------------------------------
-def saliency_augment(encoder, frames: torch.Tensor, pool: torch.Tensor, share: float, cap: float,
-                     generator: torch.Generator) -> torch.Tensor:
-    """RoboSaGA on a batch of windows (B, T, 3, H, W) (ImageNet-normalized): the first `share` of its B*T
-    frames (the batch is in random order) become frame * M + background * (1 - M), M the encoder's FullGrad
-    map (eval mode) rescaled per frame and capped at `cap`, the background normalized as the frames are."""
-    b, t = frames.shape[:2]
-    flat = frames.reshape(b * t, *frames.shape[2:])  # (B*T, 3, H, W)
-    n = int(len(flat) * share)
-    if n == 0:
-        return frames
-    maps = normalize_maps(fullgrad_map(encoder, flat[:n]), cap)  # (n, 1, H, W)
-    mean, std = IMAGENET_MEAN.view(1, 3, 1, 1).to(flat.device), IMAGENET_STD.view(1, 3, 1, 1).to(flat.device)
-    backgrounds = (random_backgrounds(pool, n, generator).to(flat.device) - mean) / std
-    mixed = torch.cat([saliency_mix(flat[:n], maps, backgrounds), flat[n:]])
-    return mixed.reshape(frames.shape)
-
-
 def annotation_clicks(data: EpisodeDataset, i: int, camera: CameraModel, nearest: int = 3) -> list[tuple]:
     """ViSaRL's human clicks on tuple i's front frame, made from the simulator's geometry: (u, v, what) at the
     `nearest` obstacles closest to the robot that are in view ('obstacle', half their height up), and at the

@@ -6,7 +6,7 @@ Prints one JSON line. On one batch of B*T preprocessed front frames at the cpu p
 alternately in the same run: the bare small CNN's forward and backward (the baseline, what the
 imitation-only twin's encoder does each step); ViSaRL's encoder (common.saliency.WithSaliency: the
 frozen predictor's forward, then the four-channel CNN's forward and backward) and its predictor's
-forward alone; RoboSaGA's step (train_student.saliency_augment on the batch: FullGrad of the encoder
+forward alone; RoboSaGA's step (common.saliency.saliency_augment on the batch: FullGrad of the encoder
 on the augmented share, the mixing, then the CNN's forward and backward) at its default share and
 at the one reproduce.PUBLISHED_STUDENTS holds. Seconds per batch (median over rounds: this machine
 is shared and noisy) and each against the baseline. Synthetic frames, so no run directory is needed.
@@ -23,9 +23,9 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.encoders import SmallCNN  # noqa: E402
-from common.saliency import WithSaliency  # noqa: E402
+from common.saliency import WithSaliency, saliency_augment  # noqa: E402
 from reproduce import PUBLISHED_STUDENTS  # noqa: E402
-from train_student import Args as StudentArgs, saliency_augment  # noqa: E402
+from train_student import Args as StudentArgs  # noqa: E402
 
 
 def main() -> None:

@@ -28,6 +28,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from common.encoders import IMAGENET_MEAN, IMAGENET_STD
 from common.scenes import TEXTURE_KINDS, Texture
 
 BIAS_LAYERS = (nn.Conv2d, nn.Linear, nn.BatchNorm2d)
@@ -156,6 +157,23 @@ def random_backgrounds(pool: torch.Tensor, count: int, generator: torch.Generato
     grid = F.affine_grid(theta, list(bg.shape), align_corners=False)
     rotated = F.grid_sample(bg, grid, mode="bilinear", padding_mode="border", align_corners=False)
     return (rotated + shift.view(-1, 1, 1, 1)).clamp(0, 1)
+
+
+def saliency_augment(encoder, frames: torch.Tensor, pool: torch.Tensor, share: float, cap: float,
+                     generator: torch.Generator) -> torch.Tensor:
+    """RoboSaGA on a batch of windows (B, T, 3, H, W) (ImageNet-normalized): the first `share` of its B*T
+    frames (the batch is in random order) become frame * M + background * (1 - M), M the encoder's FullGrad
+    map (eval mode) rescaled per frame and capped at `cap`, the background normalized as the frames are."""
+    b, t = frames.shape[:2]
+    flat = frames.reshape(b * t, *frames.shape[2:])  # (B*T, 3, H, W)
+    n = int(len(flat) * share)
+    if n == 0:
+        return frames
+    maps = normalize_maps(fullgrad_map(encoder, flat[:n]), cap)  # (n, 1, H, W)
+    mean, std = IMAGENET_MEAN.view(1, 3, 1, 1).to(flat.device), IMAGENET_STD.view(1, 3, 1, 1).to(flat.device)
+    backgrounds = (random_backgrounds(pool, n, generator).to(flat.device) - mean) / std
+    mixed = torch.cat([saliency_mix(flat[:n], maps, backgrounds), flat[n:]])
+    return mixed.reshape(frames.shape)
 
 
 # ----------------------------------------------------------------------------------------------

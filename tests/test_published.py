@@ -10,11 +10,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from common.saliency import (WithSaliency, background_image, background_pool, full_gradients,
-                             fullgrad_map, normalize_maps, random_backgrounds, saliency_mix, visarl_loss)
+                             fullgrad_map, normalize_maps, random_backgrounds, saliency_augment, saliency_mix,
+                             visarl_loss)
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
-from train_student import (annotation_clicks, make_batch, nt_xent, paired_views, saliency_annotation, saliency_augment,
-                           saliency_maps)
+from train_student import annotation_clicks, make_batch, nt_xent, paired_views, saliency_annotation, saliency_maps
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
