@@ -81,3 +81,14 @@ def test_every_relative_link_resolves(doc):
 
 def test_the_readme_stays_short():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 250
+
+
+def test_the_file_by_file_map_names_every_source_file():
+    """docs/files.md says it describes the repository file by file: every script, every common/ module and
+    every deploy/ file has its line there (a module added without one fails here)."""
+    listed = {line.split()[0] for line in (ROOT / "docs" / "files.md").read_text().splitlines() if line.strip()}
+    sources = [*ROOT.glob("*.py"), *(ROOT / "common").glob("*.py"),
+               *(p for p in (ROOT / "deploy").iterdir() if p.is_file())]
+    missing = [str(p.relative_to(ROOT)) for p in sources
+               if p.name != "__init__.py" and str(p.relative_to(ROOT)) not in listed]
+    assert not missing, f"docs/files.md has no line for {missing}"
