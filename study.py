@@ -9,8 +9,8 @@ The design. For each A, a recording (collect_expert.py, the planner expert) in t
 first A named training scenes, then procedural proc-0 ... proc-<A-5> from the reserved training
 range, with the same image budget (--train-tuples) at every A: more appearances, fewer images per
 appearance. Each pose is rendered in K = min(--pairs, A) appearances (2, the paired recording of the
-recipe the study was designed with; the cpu preset now records K = 1), so at equal images A = 1 (K = 1) holds twice the poses of the others; the trajectories
-of episode i are the same in every pool (collect_expert.record_episode_options), so the points with
+recipe the study was designed with; the cpu preset now records K = 1), so at equal images A = 1
+(K = 1) holds twice the poses of the others; the trajectories of episode i are the same in every pool (collect_expert.record_episode_options), so the points with
 equal K hold exactly the same poses and depth, and differ in their images only.
 One teacher (seed 1) trains on the depth of the first recording with K = --pairs (the same depth in
 every such pool) and distils every student; its evaluation is the figure's reference line. For each
@@ -245,7 +245,8 @@ def parse_args(argv=None):
                         help="the numbers of training appearances A")
     parser.add_argument("--seeds", type=positive(int), nargs="+", default=[1, 2, 3], help="training seeds of the students")
     parser.add_argument("--pairs", type=positive(int), default=2,
-                        help="appearances per recorded pose, K = min(pairs, A) (2: the study's design; the cpu preset records 1)")
+                        help="appearances per recorded pose, K = min(pairs, A) (2: the study's design; the cpu "
+                             "preset records 1)")
     parser.add_argument("--train-tuples", type=positive(int), default=None,
                         help="images in each recording, the same at every A; None: the preset's (cpu 12000, smoke 60)")
     parser.add_argument("--test-tuples", type=positive(int), default=None,
