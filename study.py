@@ -10,8 +10,9 @@ first A named training scenes, then procedural proc-0 ... proc-<A-5> from the re
 range, with the same image budget (--train-tuples) at every A: more appearances, fewer images per
 appearance. Each pose is rendered in K = min(--pairs, A) appearances (2, the paired recording of the
 recipe the study was designed with; the cpu preset now records K = 1), so at equal images A = 1
-(K = 1) holds twice the poses of the others; the trajectories of episode i are the same in every pool (collect_expert.record_episode_options), so the points with
-equal K hold exactly the same poses and depth, and differ in their images only.
+(K = 1) holds twice the poses of the others; the trajectories of episode i are the same in every
+pool (collect_expert.record_episode_options), so the points with equal K hold exactly the same poses
+and depth, and differ in their images only.
 One teacher (seed 1) trains on the depth of the first recording with K = --pairs (the same depth in
 every such pool) and distils every student; its evaluation is the figure's reference line. For each
 A and seed, ours (`rgb_single_infonce`) and the imitation-only student (`rgb_single_none`, --kd
