@@ -160,6 +160,11 @@ def signed(c: dict) -> str:
     return f"{c['pts']:+.1f} [{c['ci95'][0]:+.1f}, {c['ci95'][1]:+.1f}]"
 
 
+def by_appearances(table: dict) -> list[tuple[int, dict]]:
+    """The table's points as (A, point), A ascending (study.json's keys are strings, which sort 1, 16, 4, 64)."""
+    return [(a, table["points"][str(a)]) for a in sorted(table["appearances"])]
+
+
 def study_report(table: dict, cost: dict, command: str, heading: str = "#", figure: str = "study.png") -> str:
     """STUDY.md (and, with a deeper heading and the figure's own path, the block summarize.py renders
     into docs/experiments/appearance_study.md)."""
@@ -182,7 +187,7 @@ def study_report(table: dict, cost: dict, command: str, heading: str = "#", figu
                   f"Teacher (omni depth, seed 1): {interval(t)}% over {t['layouts']} layouts.", "",
                   "| A | pool | K | poses | images | SR ours % | SR imitation only % | effect (pts) | p | MDE | per seed |",
                   "|-|-|-|-|-|-|-|-|-|-|-|"]
-        for a, point in table["points"].items():
+        for a, point in by_appearances(table):
             g = point[label]
             lines.append(f"| {a} | `{point['pool']}` | {point['appearances_per_pose']} | {point['poses']} | "
                          f"{point['images']} | {interval(g['sr_ours'])} | {interval(g['sr_imitation'])} | "
@@ -231,7 +236,8 @@ def plot_study(table: dict, path: Path) -> None:
                title=f"distillation effect, {title}")
         ax.set_xticks(a, [str(int(x)) for x in a])
         ax.minorticks_off()
-    fig.suptitle(f"The appearance study: {len(table['seeds'])} seed(s), 95% intervals over seeds and layouts")
+    fig.suptitle(f"The appearance study: {len(table['seeds'])} seed(s), 95% intervals over seeds and looks (held out), "
+                 "seeds and layouts (training appearances)")
     fig.tight_layout()
     save_figure(fig, path)
 

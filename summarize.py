@@ -358,7 +358,7 @@ def render_study_block(summary: dict, changes: tuple | None = None) -> str:
              + staleness_text(changes or study_changes(summary), "make study", "docs/experiments/appearance_study.md"), "",
              "| A | K | poses | held-out looks: SR ours / imitation only | effect [95%, the look the unit] | "
              "training appearances, new layouts: SR ours / imitation only | effect [95%] |", "|-|-|-|-|-|-|-|"]
-    for a, point in table["points"].items():
+    for a, point in study.by_appearances(table):
         h, t = point["held_out"], point["training"]
         lines.append(f"| {a} | {point['appearances_per_pose']} | {point['poses']} | {h['sr_ours']['pts']:.1f} / "
                      f"{h['sr_imitation']['pts']:.1f} | **{study.signed(h['effect'])}** | {t['sr_ours']['pts']:.1f} / "

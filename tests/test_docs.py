@@ -1,6 +1,7 @@
 """The documentation against the code: the README's results block is what summarize.py renders from
 results/cpu.json, every command in the README's code blocks names a script (or make target) that
 exists and flags that script's --help lists, and every relative link in README.md and docs/ resolves."""
+import json
 import re
 import shlex
 import subprocess
@@ -92,3 +93,15 @@ def test_the_file_by_file_map_names_every_source_file():
     missing = [str(p.relative_to(ROOT)) for p in sources
                if p.name != "__init__.py" and str(p.relative_to(ROOT)) not in listed]
     assert not missing, f"docs/files.md has no line for {missing}"
+
+
+def test_the_study_tables_list_a_in_ascending_order():
+    """results/study.json keeps its points under string keys, which sort 1, 16, 4, 64: both renderings
+    list A in ascending numeric order (on the committed summary, where the wrong order showed)."""
+    from summarize import render_study_block, render_study_doc_block
+    summary = json.loads((ROOT / "results" / "study.json").read_text())
+    ascending = sorted(summary["table"]["appearances"])
+    for text in (render_study_block(summary, ([], [])), render_study_doc_block(summary, ([], []))):
+        rows = [int(line.split("|")[1]) for line in text.splitlines() if re.match(r"\| \d+ \|", line)]
+        tables = [rows[i:i + len(ascending)] for i in range(0, len(rows), len(ascending))]
+        assert tables and all(t == ascending for t in tables), rows
