@@ -1,6 +1,7 @@
 """The documentation against the code: the README's results block is what summarize.py renders from
 results/cpu.json, every command in the README's code blocks names a script (or make target) that
-exists and flags that script's --help lists, and every relative link in README.md and docs/ resolves."""
+exists and flags that script's --help lists, every relative link in README.md and docs/ resolves,
+docs/files.md names every source file, and the study's rendered tables list A in ascending order."""
 import json
 import re
 import shlex
