@@ -71,7 +71,7 @@ from tqdm import tqdm
 from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset, camera_from_meta
-from common.env import NavEnv
+from common.env import CONTROL_HZ, NavEnv
 from common.expert import make_expert
 from common.encoders import starts_from_imagenet
 from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
@@ -371,6 +371,11 @@ def shared_layout_options(index: int) -> dict:
             "density": spread_density(index)}
 
 
+def time_to_goal(event: str, steps: int) -> float | None:
+    """Seconds to the goal of a successful episode of `steps` control steps; None otherwise."""
+    return steps / CONTROL_HZ if event == "success" else None
+
+
 def run_episode(env: NavEnv, driver, options: dict) -> dict:
     obs, info = env.reset(seed=0, options=options)
     driver.reset(env.layout)
@@ -385,7 +390,7 @@ def run_episode(env: NavEnv, driver, options: dict) -> dict:
         if terminated or truncated:
             break
     return {"event": info["event"], "collision": info["collision"], "steps": info["step"],
-            "time_to_goal": info["step"] / 10.0 if info["event"] == "success" else None,
+            "time_to_goal": time_to_goal(info["event"], info["step"]),
             "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses),
             "start": start, "goal_start": goal_start}
 
@@ -463,7 +468,7 @@ def load_episodes(path: Path, fingerprint: str) -> dict:
         event, steps = str(a["event"][j]), int(a["steps"][j])
         stored[(int(scene_index), str(scene), int(index))] = {
             "event": event, "collision": str(a["collision"][j]) or None, "steps": steps,
-            "time_to_goal": steps / 10.0 if event == "success" else None, "distance_moved": float(a["distance_moved"][j]),
+            "time_to_goal": time_to_goal(event, steps), "distance_moved": float(a["distance_moved"][j]),
             "policy_ms": list(ragged["policy_ms"][j]), "path": ragged["path"][j].reshape(-1, 2),
             "start": a["start"][j], "goal_start": a["goal_start"][j]}
     return stored
