@@ -739,9 +739,9 @@ if __name__ == "__main__":
     episodes = {job: episodes[job] for job in wanted}  # the store may hold episodes this run does not ask for
     print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / max(time.time() - t0, 1e-9):.1f} "
           f"episodes/s); {len(episodes) - len(jobs)} read from {store} (same checkpoint, settings and code)")
-    if args.backend == "torch":
+    if args.backend == "torch":  # a policy none of whose episodes was driven keeps its file as it is
         store.mkdir(parents=True, exist_ok=True)
-        for name in files:
+        for name in {job[0] for job in jobs}:
             save_episodes(store / f"{name}.npz", fingerprints[name], {k[1:]: r for k, r in episodes.items() if k[0] == name})
 
     for name, p in described.items():

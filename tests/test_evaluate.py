@@ -368,12 +368,14 @@ def test_pooling_over_seed_directories(run_dir, evaluated, tmp_path):
 @pytest.mark.slow
 def test_a_second_run_reads_every_episode_from_the_store(run_dir, evaluated):
     """The fixture's run drove every episode and stored them; run again with the same checkpoints, settings and
-    code, evaluate.py drives none and every closed-loop number equals the fresh run's."""
+    code, evaluate.py drives none, rewrites no stored file, and every closed-loop number equals the fresh run's."""
     eval_dir, fresh = evaluated
+    stored = {f: f.stat().st_mtime_ns for f in (eval_dir / "episodes").glob("*.npz")}
     out = evaluate(run_dir, "--similarity-trajectories", "0", "--alignment-groups", "0", "--attention-samples", "0",
                    "--probe-tuples", "0")
     assert out.returncode == 0, out.stderr[-3000:]
     assert "[eval] 0 episodes in" in out.stdout
+    assert stored and {f: f.stat().st_mtime_ns for f in stored} == stored  # nothing driven: no file rewritten
     again = json.loads((eval_dir / "results.json").read_text())
     assert set(again["policies"]) == set(fresh["policies"])
     for name, p in fresh["policies"].items():
