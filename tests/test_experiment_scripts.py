@@ -111,7 +111,57 @@ def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_whe
     assert (rule["best"], rule["candidate"]) == ("size", "D") and rule["best_minus_D_pts"] == pytest.approx(100 * 4 / 96)
 
 
-@pytest.mark.parametrize("name", ["student_limits.py", "published_tuning.py", "recipe_recheck.py"])
+def test_paired_recording_contrasts_the_variants_and_applies_the_rule_only_when_complete(tmp_path, monkeypatch):
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from paired_recording import VARIANTS
+    run_dir = tmp_path / "paired"
+
+    def write_variant(variant, twin, extra):
+        """Both groups: the twin succeeds in episodes [0, twin), ours in [0, twin + extra); 24 consecutive
+        episodes hold each validation look once, so extra = 24 is +25 points in every look (a zero-width interval)."""
+        for kd, n in (("infonce", twin + extra), ("none", twin)):
+            for seed in (1, 2, 3):
+                path = run_dir / variant / f"{variant}_{kd}_s{seed}_metrics.json"
+                path.parent.mkdir(parents=True, exist_ok=True)
+                hits = [int(i < n) for i in range(EPISODES)]
+                path.write_text(json.dumps({"validation": {"training_appearances": {"outcomes": hits},
+                                                           "validation_appearances": {"outcomes": hits}}}))
+
+    def summary_after(*variants):
+        run_script("paired_recording.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--variants",
+                   *variants, "--draws", "200")
+        return json.loads((run_dir / "summary.json").read_text())
+
+    repro = reproduction(tmp_path)
+    write_variant("P1-24k", 48, 0)   # no effect; ours 50.0%
+    write_variant("P2-24k", 30, 24)  # +25 points; ours 56.2%
+    summary = summary_after("P1-24k", "P2-24k")
+    assert summary["seeds"] == [1, 2, 3] and not summary["rule"]["complete"]
+    k24 = summary["contrasts"]["K at 24,000 images"]
+    assert k24["of"] == ["P2-24k", "P1-24k"] and set(summary["contrasts"]) == {"K at 24,000 images"}
+    assert k24["validation_appearances"]["effect_pts"] == pytest.approx(25.0)
+    assert k24["validation_appearances"]["ci95"] == pytest.approx([25.0, 25.0])
+    assert summary["variants"]["P2-24k"]["validation_appearances"]["sr_distilled"] == pytest.approx(100 * 54 / 96)
+    assert "Partial (2 of the 4 variants)" in (run_dir / "SUMMARY.md").read_text()
+    write_variant("P1-12k", 40, 24)  # +25 at 12,000 images and K = 1: the image count's contrast at K = 1 is -25
+    write_variant("P2-12k", 40, 24)
+    summary = summary_after(*VARIANTS)
+    assert summary["contrasts"]["images at K = 1"]["validation_appearances"]["effect_pts"] == pytest.approx(-25.0)
+    assert summary["contrasts"]["K at 12,000 images"]["training_appearances"]["effect_pts"] == pytest.approx(0.0)
+    assert summary["rule"]["complete"] and summary["rule"]["recording"] == "K = 2"
+    assert "**P2-24k**" in (run_dir / "SUMMARY.md").read_text()
+    # The K contrast above 0 but ours 6.2 points below P1-24k (42 against 48 of 96): K = 1 stays; 4.2 below: K = 2.
+    for twin, recording in ((18, "K = 1"), (20, "K = 2")):
+        write_variant("P2-24k", twin, 24)
+        rule = summary_after(*VARIANTS)["rule"]
+        assert rule["recording"] == recording and rule["ours_sr_loss_pts"] == pytest.approx(100 * (24 - twin) / 96)
+    # No effect of K at 24,000 images (the interval at 0): K = 1 whatever ours' SR.
+    write_variant("P2-24k", 72, 0)
+    rule = summary_after(*VARIANTS)["rule"]
+    assert (rule["k_contrast_above_zero"], rule["recording"]) == (False, "K = 1")
+
+
+@pytest.mark.parametrize("name", ["student_limits.py", "published_tuning.py", "recipe_recheck.py", "paired_recording.py"])
 def test_a_missing_reproduction_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, name):
     with pytest.raises(SystemExit) as exit_:
         run_script(name, monkeypatch, "--reproduction", tmp_path / "nowhere", "--run-dir", tmp_path / "run")

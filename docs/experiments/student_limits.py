@@ -15,14 +15,12 @@ its own teacher on it). Finished students and recordings are kept and not redone
 """
 from __future__ import annotations
 
-import json
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (effect, interval, link, run, stack_seeds, study_dirs, study_parser,  # noqa: E402
-                               summarise, table, train_student)
+from validation_points import (effect, interval, link, run, study_dirs, study_parser, summarise, table,  # noqa: E402
+                               train_pair)
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -80,19 +78,8 @@ def main() -> None:
         names = [f"{point}_{kd}_s{seed}" for kd in ("infonce", "none") for seed in opts.seeds]
         if not all((point_dir / f"{name}_metrics.json").is_file() for name in names):  # else nothing left to do
             prepare(point, reproduction, run_dir, logs)
-        students, minutes = {}, {}
-        for kd in ("infonce", "none"):
-            students[kd] = []
-            for seed in opts.seeds:
-                name = f"{point}_{kd}_s{seed}"
-                started, fresh = time.time(), not (point_dir / f"{name}_metrics.json").is_file()
-                students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, "limits", opts.device))
-                timing = point_dir / f"{name}_minutes.json"  # measured once, when the student was trained
-                if fresh:
-                    atomic_write_json(timing, {"minutes": (time.time() - started) / 60})
-                minutes[name] = json.loads(timing.read_text())["minutes"] if timing.is_file() else None
-        ours, base = stack_seeds(students["infonce"]), stack_seeds(students["none"])
-        row = summarise(ours, base, opts.draws)  # ours, base: {group: (seeds, episodes)}
+        ours, base, minutes = train_pair(point_dir, point, opts.seeds, flags, logs, "limits", opts.device)  # {group: (seeds, episodes)}
+        row = summarise(ours, base, opts.draws)
         row["student_minutes"] = minutes
         ours_at[point] = ours
         row["ours_minus_D_validation_looks"] = effect(ours["validation_appearances"], ours_at["D"]["validation_appearances"],

@@ -1,6 +1,7 @@
 """What the validation-only comparisons in docs/experiments/ share: train a point's distilled and
 imitation-only students with closed-loop validation, read their outcomes, and summarise them with the
-look as the unit. Used by recipe_recheck.py (issue 28) and student_limits.py (issue 29).
+look as the unit. Used by recipe_recheck.py (issue 28), student_limits.py (issue 29), published_tuning.py
+(issue 30) and paired_recording.py.
 
 Every student runs `train_student.py --validation-episodes 96 --validation-appearances 24`: 96
 validation layouts in the training appearances, and the same 96 layouts in 24 validation looks
@@ -14,6 +15,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from common.cli import user_error  # noqa: E402
+from common.io import atomic_write_json  # noqa: E402
 from common.stats import look_effect, paired_effect  # noqa: E402
 
 VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
@@ -33,8 +36,8 @@ def study_parser(doc: str, run_dir: str) -> argparse.ArgumentParser:
     """The flags every validation-only comparison takes; a script adds its own before study_dirs."""
     parser = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
-    parser.add_argument("--run-dir", default=run_dir)
-    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--run-dir", default=run_dir, help="where the comparison's recordings, students and summary go")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="training seeds (the replicates)")
     parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
                         help="where every student trains (train_student.py --device; the cpu preset's is cpu)")
@@ -78,6 +81,25 @@ def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str]
              "--kd", kd, "--name", name, "--device", device, *VALIDATION, *flags], logs / f"{name}.log", tag)
     v = json.loads(metrics.read_text())["validation"]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
+
+
+def train_pair(point_dir: Path, point: str, seeds: list[int], flags: list[str], logs: Path, tag: str,
+               device: str = "cpu") -> tuple[dict, dict, dict]:
+    """A point's distilled and imitation-only students, `{point}_{infonce,none}_s{seed}`, trained where
+    their metrics files are missing. Returns (ours, the twin: {group: (seeds, episodes)}, each student's
+    training minutes: measured once, when it was trained, and kept beside it; None where it never was)."""
+    students, minutes = {}, {}
+    for kd in ("infonce", "none"):
+        students[kd] = []
+        for seed in seeds:
+            name = f"{point}_{kd}_s{seed}"
+            started, fresh = time.time(), not (point_dir / f"{name}_metrics.json").is_file()
+            students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, tag, device))
+            timing = point_dir / f"{name}_minutes.json"
+            if fresh:
+                atomic_write_json(timing, {"minutes": (time.time() - started) / 60})
+            minutes[name] = json.loads(timing.read_text())["minutes"] if timing.is_file() else None
+    return stack_seeds(students["infonce"]), stack_seeds(students["none"]), minutes
 
 
 def stack_seeds(per_seed: list[dict]) -> dict:
