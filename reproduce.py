@@ -302,11 +302,12 @@ def main(argv=None):
     if opts.until == "export":
         seed_dir = seed_dirs[first]
         latency = seed_dir / "export" / "latency.json"
-        if latency.is_file() and latency.stat().st_mtime > max(p.stat().st_mtime for p in seed_dir.glob("*.pt")):
-            runner.skip(f"export_onnx_seed{first}", "latency.json is newer than every checkpoint")
+        exported = ["rgb_single_infonce", "teacher"]  # only these checkpoints decide whether the export is stale
+        if latency.is_file() and latency.stat().st_mtime > max((seed_dir / f"{n}.pt").stat().st_mtime for n in exported):
+            runner.skip(f"export_onnx_seed{first}", "latency.json is newer than the exported checkpoints")
         else:
             stages.append(run_stage(f"export_onnx_seed{first}", ["export_onnx.py"] + common + [
-                "--run-dir", str(seed_dir), "--policies", "rgb_single_infonce", "teacher"], run_dir / "logs"))
+                "--run-dir", str(seed_dir), "--policies", *exported], run_dir / "logs"))
 
     total = time.time() - started
     cost = {"preset": opts.preset, "seeds": opts.seeds, "expert": opts.expert, "until": opts.until,

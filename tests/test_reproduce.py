@@ -162,7 +162,8 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
     out = reproduce(run_dir, "--seeds", "1", "2")
     assert out.returncode == 0, out.stderr[-3000:]
     ran = [s["stage"] for s in json.loads((run_dir / "reproduce.json").read_text())["stages"] if not s["skipped"]]
-    assert ran == ["rgb_single_none_seed1", "blind_none_seed1", "evaluate_seed1", "export_onnx_seed1"]
+    # Neither retrained student is exported: the export (ours and the teacher) is not redone.
+    assert ran == ["rgb_single_none_seed1", "blind_none_seed1", "evaluate_seed1"]
     # The evaluation drove at most the two retrained students' episodes (none, where retraining gave the same
     # bytes); every other policy's came from its episode store.
     log = (run_dir / "logs" / "evaluate_seed1.log").read_text()
