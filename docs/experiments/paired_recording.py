@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (GROUPS, effect, interval, link, run, study_dirs, study_parser, summarise,  # noqa: E402
-                               table, train_pair)
+from validation_points import (GROUPS, effect, interval, link, pair_trained, run, study_dirs,  # noqa: E402
+                               study_parser, summarise, table, train_pair)
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -66,8 +66,7 @@ def main() -> None:
     diffs = {}  # variant -> {group: (seeds, episodes) of ours minus the twin}
     for variant in [v for v in VARIANTS if v in opts.variants]:
         variant_dir = run_dir / variant
-        names = [f"{variant}_{kd}_s{seed}" for kd in ("infonce", "none") for seed in opts.seeds]
-        if not all((variant_dir / f"{name}_metrics.json").is_file() for name in names):  # else nothing left to do
+        if not pair_trained(variant_dir, variant, opts.seeds):
             prepare(variant, reproduction, variant_dir, logs)
         # ours, base: {group: (seeds, episodes)} of the distilled student and its twin, recipe P unchanged
         ours, base, minutes = train_pair(variant_dir, variant, opts.seeds, [], logs, "paired", opts.device)
@@ -75,7 +74,8 @@ def main() -> None:
         diffs[variant] = {g: ours[g] - base[g] for g in GROUPS}
     for label, (a, b) in CONTRASTS.items():
         if a in diffs and b in diffs:
-            summary["contrasts"][label] = {"of": [a, b], **{g: effect(diffs[a][g], diffs[b][g], g, opts.draws) for g in GROUPS}}
+            summary["contrasts"][label] = {"of": [a, b],
+                                           **{g: effect(diffs[a][g], diffs[b][g], g, opts.draws) for g in GROUPS}}
     rows = summary["variants"]
     complete = set(rows) == set(VARIANTS)
     rule = {"complete": complete}

@@ -19,8 +19,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (effect, interval, link, run, study_dirs, study_parser, summarise, table,  # noqa: E402
-                               train_pair)
+from validation_points import (effect, interval, link, pair_trained, run, study_dirs, study_parser,  # noqa: E402
+                               summarise, table, train_pair)
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -75,10 +75,10 @@ def main() -> None:
     ours_at = {}
     for point in points:
         point_dir, flags = run_dir / point, POINTS[point][1]
-        names = [f"{point}_{kd}_s{seed}" for kd in ("infonce", "none") for seed in opts.seeds]
-        if not all((point_dir / f"{name}_metrics.json").is_file() for name in names):  # else nothing left to do
+        if not pair_trained(point_dir, point, opts.seeds):
             prepare(point, reproduction, run_dir, logs)
-        ours, base, minutes = train_pair(point_dir, point, opts.seeds, flags, logs, "limits", opts.device)  # {group: (seeds, episodes)}
+        # ours, base: {group: (seeds, episodes)} of the distilled student and its twin
+        ours, base, minutes = train_pair(point_dir, point, opts.seeds, flags, logs, "limits", opts.device)
         row = summarise(ours, base, opts.draws)
         row["student_minutes"] = minutes
         ours_at[point] = ours

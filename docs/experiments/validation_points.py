@@ -83,6 +83,16 @@ def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
 
 
+def student_name(point: str, kd: str, seed: int) -> str:
+    return f"{point}_{kd}_s{seed}"
+
+
+def pair_trained(point_dir: Path, point: str, seeds: list[int]) -> bool:
+    """Whether every student train_pair would train at this point has its metrics file (nothing left to do)."""
+    return all((point_dir / f"{student_name(point, kd, seed)}_metrics.json").is_file()
+               for kd in ("infonce", "none") for seed in seeds)
+
+
 def train_pair(point_dir: Path, point: str, seeds: list[int], flags: list[str], logs: Path, tag: str,
                device: str = "cpu") -> tuple[dict, dict, dict]:
     """A point's distilled and imitation-only students, `{point}_{infonce,none}_s{seed}`, trained where
@@ -92,7 +102,7 @@ def train_pair(point_dir: Path, point: str, seeds: list[int], flags: list[str], 
     for kd in ("infonce", "none"):
         students[kd] = []
         for seed in seeds:
-            name = f"{point}_{kd}_s{seed}"
+            name = student_name(point, kd, seed)
             started, fresh = time.time(), not (point_dir / f"{name}_metrics.json").is_file()
             students[kd].append(train_student(point_dir, name, seed, kd, flags, logs, tag, device))
             timing = point_dir / f"{name}_minutes.json"
