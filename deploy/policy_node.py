@@ -9,14 +9,18 @@ through ONNX Runtime with numpy and OpenCV only: no torch, no code of this proje
 
 Topics (ROS parameters, defaults in brackets):
   image_topic ['camera/front/image_raw']  sensor_msgs/Image, rgb8 or bgr8, any size (resized, INTER_AREA,
-                                          to the size the policy was trained on): the front camera
+                                          to the size the policy was trained on): the front camera, subscribed
+                                          with image_qos ['sensor_data']: best effort, keep last 1, which
+                                          receives from best-effort and reliable publishers alike (most camera
+                                          drivers publish best effort); 'reliable' where a user needs it
   goal_topic  ['goal']                    geometry_msgs/PointStamped in the robot frame (header.frame_id =
                                           robot_frame ['base_link']; x forward, y left, metres)
   cmd_topic   ['cmd_vel']                 geometry_msgs/Twist: linear.x, linear.y (m/s), angular.z (rad/s)
   cmd_topic + '_stamped'                  geometry_msgs/TwistStamped, the same command stamped with the image
                                           it was computed from (what a lock-step simulator waits for)
 Parameters: export_dir (required), policy ['rgb_single_infonce'], precision ['fp32'], rate_hz [the
-policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1].
+policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1], image_qos ['sensor_data'].
+The goal and command topics are reliable (keep last 10).
 
 Each tick (rate_hz): if the newest image is newer than the last one used, run the step on it and the
 newest goal, and publish; otherwise publish the last command again (the window only advances on a new
@@ -24,11 +28,16 @@ frame, as in training, one step per frame). Safety: no image or no goal for long
 image it cannot read, or a goal that is not finite or not in robot_frame: publish a zero Twist, log
 once per stall, never crash. The window restarts (as at an episode's start) when the stream resumes
 after a stall, and when the goal jumps by more than goal_jump_m between two goal messages (a new
-goal, not the motion of the one being tracked). SIGINT: a last zero Twist, then a clean shutdown.
+goal, not the motion of the one being tracked). SIGINT or SIGTERM (Ctrl-C, a launch system, a process
+manager): the node stops spinning, publishes a zero Twist on cmd_topic (and cmd_topic_stamped) while the
+ROS context is still valid, waits up to STOP_ACK_S (4 s; Fast DDS asks for acknowledgements every 3 s)
+for reliable subscribers to acknowledge it, so that a lost packet is still repaired, then exits 0: a
+base controller that holds its last command is left holding a stop.
 """
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -113,9 +122,26 @@ def image_to_rgb(msg) -> np.ndarray:
     return image[..., ::-1].copy() if msg.encoding == "bgr8" else image.copy()
 
 
+IMAGE_QOS = ("sensor_data", "reliable")  # the image_qos parameter's values
+STOP_ACK_S = 4.0  # how long the last zero Twist waits for its acknowledgements (Fast DDS's heartbeat period: 3 s)
+
+
+def image_qos_profile(name: str):
+    """image_qos -> the image subscription's QoSProfile: 'sensor_data' (best effort, volatile, keep last 1) or
+    'reliable' (keep last 1); ValueError for any other name."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    if name not in IMAGE_QOS:
+        raise ValueError(f"parameter image_qos {name!r}: expected one of {', '.join(IMAGE_QOS)}")
+    if name == "reliable":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos_profile_sensor_data.reliability,
+                      durability=qos_profile_sensor_data.durability)
+
+
 def make_node():
     """The PolicyNode class (built here so that importing this file needs no ROS)."""
     from geometry_msgs.msg import PointStamped, Twist, TwistStamped
+    from rclpy.duration import Duration
     from rclpy.node import Node
     from sensor_msgs.msg import Image
 
@@ -125,24 +151,28 @@ def make_node():
             p = {name: self.declare_parameter(name, overrides.get(name, default)).value for name, default in (
                 ("export_dir", ""), ("policy", "rgb_single_infonce"), ("precision", "fp32"),
                 ("image_topic", "camera/front/image_raw"), ("goal_topic", "goal"), ("cmd_topic", "cmd_vel"),
-                ("robot_frame", "base_link"), ("rate_hz", 0.0), ("stale_s", 0.5), ("goal_jump_m", 1.0), ("threads", 1))}
+                ("robot_frame", "base_link"), ("rate_hz", 0.0), ("stale_s", 0.5), ("goal_jump_m", 1.0), ("threads", 1),
+                ("image_qos", "sensor_data"))}
             if not p["export_dir"]:
                 raise ValueError("parameter export_dir is required: the export directory of export_onnx.py "
                                  "(-p export_dir:=runs/cpu/export)")
+            image_qos = image_qos_profile(p["image_qos"])
             self.student = StreamingStudent(p["export_dir"], p["policy"], p["precision"], int(p["threads"]))
             self.params = p
             rate = p["rate_hz"] or self.student.meta["control_hz"]
             self.cmd = self.create_publisher(Twist, p["cmd_topic"], 10)
             self.cmd_stamped = self.create_publisher(TwistStamped, p["cmd_topic"] + "_stamped", 10)
-            self.create_subscription(Image, p["image_topic"], self.on_image, 1)
+            self.create_subscription(Image, p["image_topic"], self.on_image, image_qos)
             self.create_subscription(PointStamped, p["goal_topic"], self.on_goal, 10)
             self.image, self.image_time, self.image_stamp = None, None, None
             self.goal, self.goal_time = None, None
             self.used_stamp, self.last_velocity, self.stalled = None, (0.0, 0.0, 0.0), True
             self.step_ms = []  # image-to-Twist time of each step (the benchmark reads it)
             self.timer = self.create_timer(1.0 / rate, self.tick)
-            self.get_logger().info(f"policy {p['policy']} ({p['precision']}) from {p['export_dir']}: "
-                                   f"{p['image_topic']} + {p['goal_topic']} -> {p['cmd_topic']} at {rate:g} Hz")
+            self.get_logger().info(
+                f"policy {p['policy']} ({p['precision']}) from {p['export_dir']}: {p['image_topic']} (QoS "
+                f"{p['image_qos']}: {image_qos.reliability.name.lower()}, keep last {image_qos.depth}) + "
+                f"{p['goal_topic']} (reliable) -> {p['cmd_topic']} (reliable) at {rate:g} Hz")
 
         def warn_once(self, reason: str) -> None:
             if not self.stalled:
@@ -198,8 +228,13 @@ def make_node():
                 self.step_ms.append(1000 * (time.perf_counter() - self.image_received))
             self.publish(self.last_velocity, self.used_stamp)
 
-        def stop(self) -> None:
-            self.publish((0.0, 0.0, 0.0), self.get_clock().now().to_msg())
+        def stop(self, timeout_s: float = STOP_ACK_S) -> bool:
+            """A zero Twist (and its stamped twin), then wait up to timeout_s for every reliable subscriber to
+            acknowledge both. -> whether they did. Needs a valid context: call it before rclpy's shutdown."""
+            self.last_velocity = (0.0, 0.0, 0.0)
+            self.publish(self.last_velocity, self.get_clock().now().to_msg())
+            timeout = Duration(nanoseconds=int(timeout_s * 1e9))
+            return all([self.cmd.wait_for_all_acked(timeout), self.cmd_stamped.wait_for_all_acked(timeout)])
 
     return PolicyNode
 
@@ -209,21 +244,31 @@ def main(argv=None) -> int:
         print(__doc__)
         return 0
     import rclpy
-    from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=argv)
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
+    # rclpy's own handlers would shut the context down on SIGINT before this code could publish the last zero
+    # Twist; with them off, a signal only asks the spin loop below to end, and the context stays valid.
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    signals = []
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda number, frame: signals.append(signal.Signals(number).name))
     try:
         node = make_node()()
     except (ValueError, KeyError, OSError) as exc:  # a bad parameter or export directory: one line, exit 2
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        while not signals and rclpy.ok():  # a signal handler runs between two spins (at most 0.1 s apart)
+            executor.spin_once(timeout_sec=0.1)
     finally:
         if rclpy.ok():
-            node.stop()
+            acked = node.stop()
+            node.get_logger().info(f"{signals[0] if signals else 'shutdown'}: zero Twist sent on "
+                                   f"{node.params['cmd_topic']}" + (", acknowledged" if acked else f" (not acknowledged within {STOP_ACK_S:g} s)"))
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
     return 0

@@ -1,8 +1,11 @@
 """The student on a robot over ROS 2 (deploy/): the closed loop over a real ROS 2 graph (Fast DDS on
 localhost) against the in-process ONNX evaluation on the same layouts, the watchdog, image encodings
-and sizes, bad goals, and a bad export directory. Needs deploy/requirements-ros.txt (make test-ros)."""
+and sizes, bad goals, a camera publishing best effort or reliable, SIGINT and SIGTERM sent to the node
+running as its own process (its last command a zero Twist), and bad parameters. Needs
+deploy/requirements-ros.txt (make test-ros)."""
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -164,7 +167,112 @@ def test_watchdog_bad_goals_and_encodings(export_dir, ros):
         image_to_rgb(Image(height=h, width=w, encoding="mono8", step=w, data=bytes(h * w)))
 
 
-def test_the_node_refuses_a_bad_export_directory_in_one_line(tmp_path):
+def driver_node(name: str, image_qos, received: list):
+    """A camera and goal publisher written apart from the node (its QoS the caller's), and a reliable
+    subscriber on cmd_vel appending (time, vx, vy, omega). -> (node, send(k, image))."""
+    from geometry_msgs.msg import PointStamped, Twist
+    from rclpy.node import Node
+    from sensor_msgs.msg import Image
+    driver = Node(name)
+    image_pub = driver.create_publisher(Image, "camera/front/image_raw", image_qos)
+    goal_pub = driver.create_publisher(PointStamped, "goal", 10)
+    driver.create_subscription(Twist, "cmd_vel", lambda m: received.append((time.monotonic(), m.linear.x, m.linear.y,
+                                                                            m.angular.z)), 10)
+
+    def send(k: int, image: np.ndarray) -> None:
+        msg = Image(height=image.shape[0], width=image.shape[1], encoding="rgb8", step=3 * image.shape[1],
+                    data=np.ascontiguousarray(image).tobytes())
+        msg.header.stamp.sec, msg.header.stamp.nanosec = k // 10, (k % 10) * 100_000_000
+        goal = PointStamped()
+        goal.header.frame_id, goal.point.x, goal.point.y = "base_link", 1.5, 0.3
+        goal_pub.publish(goal)
+        image_pub.publish(msg)
+    return driver, send
+
+
+def moving(command) -> bool:
+    return abs(command[1]) + abs(command[2]) + abs(command[3]) > 0
+
+
+def test_a_best_effort_camera_and_a_reliable_one_both_drive_the_node(export_dir, ros):
+    """The node's default image QoS (sensor_data, best effort) matches a camera driver's sensor-data publisher
+    and a reliable one alike; with image_qos reliable, a reliable camera drives it too."""
+    from policy_node import make_node
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    reliable = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+    rng = np.random.default_rng(1)
+    for case, (node_qos, camera_qos) in enumerate((("sensor_data", qos_profile_sensor_data),
+                                                   ("sensor_data", reliable), ("reliable", reliable))):
+        node = make_node()(export_dir=str(export_dir), policy="rgb_single_none", image_qos=node_qos)
+        received = []
+        driver, send = driver_node(f"camera_{case}", camera_qos, received)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.add_node(driver)
+        try:
+            h, w = node.student.height, node.student.width
+            spin_for(executor, 0.5)  # discovery
+            for k in range(15):
+                send(k, rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+                spin_for(executor, 0.1)
+            assert node.step_ms, f"node image_qos {node_qos}, camera {camera_qos.reliability.name}: no frame used"
+            assert any(moving(c) for c in received[-5:]), (node_qos, camera_qos.reliability.name, received[-5:])
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            driver.destroy_node()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_robot(export_dir, ros, signum):
+    """The node in its own process, driven by a camera in this one until it moves; then a real SIGINT or SIGTERM:
+    the last Twist on cmd_vel is zero, sent before the node's context went down, and the process exits 0."""
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    meta = json.loads((export_dir / "rgb_single_none_policy.json").read_text())
+    h, w = meta["image"]["height"], meta["image"]["width"]
+    received = []  # a reliable camera: the signal is the only thing this test changes from the node's last release
+    driver, send = driver_node(f"driver_{signum.name.lower()}", QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE),
+                               received)
+    executor = SingleThreadedExecutor()
+    executor.add_node(driver)
+    node = subprocess.Popen([sys.executable, str(ROOT / "deploy" / "policy_node.py"), "--ros-args",
+                             "-p", f"export_dir:={export_dir}", "-p", "policy:=rgb_single_none"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    rng = np.random.default_rng(2)
+    try:
+        k, deadline = 0, time.monotonic() + 90
+        while not (received and moving(received[-1])):  # drive until the robot moves
+            assert time.monotonic() < deadline and node.poll() is None, "the node never drove"
+            send(k, rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+            spin_for(executor, 0.1)
+            k += 1
+        node.send_signal(signum)
+        deadline = time.monotonic() + 20
+        while node.poll() is None:  # the camera keeps streaming while the node stops
+            assert time.monotonic() < deadline, f"the node did not exit within 20 s of {signum.name}"
+            send(k, rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
+            spin_for(executor, 0.1)
+            k += 1
+        spin_for(executor, 1.0)  # whatever is still in flight
+        log = node.stdout.read()
+        assert node.returncode == 0, log
+        assert received[-1][1:] == (0.0, 0.0, 0.0), (received[-3:], log)
+        assert f"{signum.name}: zero Twist sent on cmd_vel, acknowledged" in log, log
+    finally:
+        if node.poll() is None:
+            node.kill()
+        executor.shutdown()
+        driver.destroy_node()
+
+
+def test_the_node_refuses_a_bad_export_directory_or_image_qos_in_one_line(tmp_path):
+    out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), "--ros-args", "-p",
+                          f"export_dir:={tmp_path}", "-p", "image_qos:=fastest"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "image_qos 'fastest'" in out.stderr and "sensor_data, reliable" in out.stderr, out.stderr
     for argv in (["--ros-args", "-p", f"export_dir:={tmp_path}"], []):
         out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), *argv], cwd=ROOT,
                              capture_output=True, text=True, timeout=120)
