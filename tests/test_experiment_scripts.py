@@ -111,57 +111,77 @@ def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_whe
     assert (rule["best"], rule["candidate"]) == ("size", "D") and rule["best_minus_D_pts"] == pytest.approx(100 * 4 / 96)
 
 
-def test_paired_recording_contrasts_the_variants_and_applies_the_rule_only_when_complete(tmp_path, monkeypatch):
+def test_default_choice_picks_by_its_rule_from_the_record_and_only_when_a_phase_is_complete(tmp_path, monkeypatch,
+                                                                                             capsys):
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from paired_recording import VARIANTS
-    run_dir = tmp_path / "paired"
+    from default_choice import CELLS, ENCODERS
+    record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "choice", reproduction(tmp_path)
+    students = {}
 
-    def write_variant(variant, twin, extra):
-        """Both groups: the twin succeeds in episodes [0, twin), ours in [0, twin + extra); 24 consecutive
-        episodes hold each validation look once, so extra = 24 is +25 points in every look (a zero-width interval)."""
+    def write_point(point, twin, extra, minutes=3.5):
+        """Both groups, both seeds: the twin succeeds in episodes [0, twin), ours in [0, twin + extra); 24
+        consecutive episodes hold each validation look once, so extra = 24 is +25 points in every look."""
         for kd, n in (("infonce", twin + extra), ("none", twin)):
-            for seed in (1, 2, 3):
-                path = run_dir / variant / f"{variant}_{kd}_s{seed}_metrics.json"
-                path.parent.mkdir(parents=True, exist_ok=True)
+            for seed in (1, 2):
                 hits = [int(i < n) for i in range(EPISODES)]
-                path.write_text(json.dumps({"validation": {"training_appearances": {"outcomes": hits},
-                                                           "validation_appearances": {"outcomes": hits}}}))
+                students[f"{point}_{kd}_s{seed}"] = {"outcomes": {"training_appearances": hits,
+                                                                  "validation_appearances": hits},
+                                                     "minutes": minutes, "commit": "x", "flags": []}
+        record_path.write_text(json.dumps({"students": students}))
 
-    def summary_after(*variants):
-        run_script("paired_recording.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--variants",
-                   *variants, "--draws", "200")
-        return json.loads((run_dir / "summary.json").read_text())
+    def summary_after(*argv):
+        run_script("default_choice.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--record",
+                   record_path, "--draws", "200", *argv)
+        phase = "encoder" if "encoder" in argv else "recording"
+        return json.loads((run_dir / f"summary_{phase}.json").read_text())
 
-    repro = reproduction(tmp_path)
-    write_variant("P1-24k", 48, 0)   # no effect; ours 50.0%
-    write_variant("P2-24k", 30, 24)  # +25 points; ours 56.2%
-    summary = summary_after("P1-24k", "P2-24k")
-    assert summary["seeds"] == [1, 2, 3] and not summary["rule"]["complete"]
-    k24 = summary["contrasts"]["K at 24,000 images"]
-    assert k24["of"] == ["P2-24k", "P1-24k"] and set(summary["contrasts"]) == {"K at 24,000 images"}
-    assert k24["validation_appearances"]["effect_pts"] == pytest.approx(25.0)
-    assert k24["validation_appearances"]["ci95"] == pytest.approx([25.0, 25.0])
-    assert summary["variants"]["P2-24k"]["validation_appearances"]["sr_distilled"] == pytest.approx(100 * 54 / 96)
-    assert "Partial (2 of the 4 variants)" in (run_dir / "SUMMARY.md").read_text()
-    write_variant("P1-12k", 40, 24)  # +25 at 12,000 images and K = 1: the image count's contrast at K = 1 is -25
-    write_variant("P2-12k", 40, 24)
-    summary = summary_after(*VARIANTS)
-    assert summary["contrasts"]["images at K = 1"]["validation_appearances"]["effect_pts"] == pytest.approx(-25.0)
-    assert summary["contrasts"]["K at 12,000 images"]["training_appearances"]["effect_pts"] == pytest.approx(0.0)
-    assert summary["rule"]["complete"] and summary["rule"]["recording"] == "K = 2"
-    assert "**P2-24k**" in (run_dir / "SUMMARY.md").read_text()
-    # The K contrast above 0 but ours 6.2 points below P1-24k (42 against 48 of 96): K = 1 stays; 4.2 below: K = 2.
-    for twin, recording in ((18, "K = 1"), (20, "K = 2")):
-        write_variant("P2-24k", twin, 24)
-        rule = summary_after(*VARIANTS)["rule"]
-        assert rule["recording"] == recording and rule["ours_sr_loss_pts"] == pytest.approx(100 * (24 - twin) / 96)
-    # No effect of K at 24,000 images (the interval at 0): K = 1 whatever ours' SR.
-    write_variant("P2-24k", 72, 0)
-    rule = summary_after(*VARIANTS)["rule"]
-    assert (rule["k_contrast_above_zero"], rule["recording"]) == (False, "K = 1")
+    write_point("A4-K1", 48, 0)   # today's default: no effect, ours 50.0%
+    write_point("A4-K2", 30, 24)  # +25 points, ours 56.2%
+    summary = summary_after("--points", "A4-K1", "A4-K2")  # both in the record: nothing trains
+    assert set(summary["points"]) == {"A4-K1", "A4-K2"} and not summary["rule"]["complete"]
+    e = summary["points"]["A4-K2"]["validation_appearances"]["effect"]
+    assert e["effect_pts"] == pytest.approx(25.0) and e["ci95"] == pytest.approx([25.0, 25.0])
+    assert "Partial (2 of the 9 points)" in (run_dir / "SUMMARY_recording.md").read_text()
+    with pytest.raises(SystemExit) as exit_:  # phase 2 before phase 1 is complete: one line, exit 2
+        summary_after("--phase", "encoder")
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1 and "A64-K2" in err
+    for cell in CELLS:
+        if cell not in ("A4-K1", "A4-K2"):
+            write_point(cell, 40, 0)  # no effect: not eligible, whatever the SR
+    write_point("A64-K2", 36, 24)   # +25, ours 62.5%: the pick
+    write_point("A256-K2", 66, 0)   # ours 68.8% but no effect: not eligible
+    write_point("A64-K4", 36, 24, minutes=3.0)  # ties A64-K2's SR and costs less: the pick by the tie rule
+    rule = summary_after()["rule"]  # every cell from the record
+    assert rule["complete"] and rule["phase_pick"] == "A64-K4" and rule["adopted"]
+    assert rule["gain_over_default_pts"] == pytest.approx(100 * 12 / 96)
+    write_point("A64-K4", 36, 23, minutes=3.0)  # 1 episode (1.0 point) under A64-K2: no longer a tie
+    rule = summary_after()["rule"]
+    assert rule["phase_pick"] == "A64-K2" and rule["reproduce_minutes_estimate"] == pytest.approx(69.5 + 7.6 * 3.5)
+    assert "**A64-K2**" in (run_dir / "SUMMARY_recording.md").read_text()
+    write_point("A64-K2", 36, 24, minutes=5.0)  # the same SR at 5 minutes a student: make reproduce over 100
+    rule = summary_after()["rule"]
+    assert rule["phase_pick"] == "A64-K2" and not rule["adopted"] and "needs <= 100" in rule["why"]
+    write_point("A64-K2", 36, 24)
+    write_point("A64-K4", 36, 0)
+    write_point("A4-K2", 50, 2)  # ours 54.2%, 4.2 points over the default: picked in phase 1, not adopted
+    write_point("A64-K2", 40, 0)
+    rule = summary_after()["rule"]
+    assert rule["phase_pick"] == "A4-K2" and not rule["adopted"] and rule["gain_over_default_pts"] == pytest.approx(
+        100 * 4 / 96)
+    # Phase 2 on phase 1's pick (A4-K2): lite0-tuned +25 and ours 75.0%: picked and adopted.
+    write_point("A4-K2-lite0-frozen", 60, 0)
+    write_point("A4-K2-lite0-tuned", 48, 24, minutes=4.0)
+    summary = summary_after("--phase", "encoder")
+    assert summary["recording"] == "A4-K2" and set(summary["points"]) == set(ENCODERS)
+    assert summary["rule"]["phase_pick"] == "lite0-tuned" and summary["rule"]["adopted"]
+    for cell in CELLS:  # no cell with an effect above zero: phase 1 picks none, nothing adopted
+        write_point(cell, 40, 0)
+    rule = summary_after()["rule"]
+    assert rule["phase_pick"] is None and not rule["adopted"]
 
 
-@pytest.mark.parametrize("name", ["student_limits.py", "published_tuning.py", "recipe_recheck.py", "paired_recording.py"])
+@pytest.mark.parametrize("name", ["student_limits.py", "published_tuning.py", "recipe_recheck.py", "default_choice.py"])
 def test_a_missing_reproduction_is_one_line_and_exit_2(tmp_path, monkeypatch, capsys, name):
     with pytest.raises(SystemExit) as exit_:
         run_script(name, monkeypatch, "--reproduction", tmp_path / "nowhere", "--run-dir", tmp_path / "run")

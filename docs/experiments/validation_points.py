@@ -1,7 +1,7 @@
 """What the validation-only comparisons in docs/experiments/ share: train a point's distilled and
 imitation-only students with closed-loop validation, read their outcomes, and summarise them with the
 look as the unit. Used by recipe_recheck.py (issue 28), student_limits.py (issue 29), published_tuning.py
-(issue 30) and paired_recording.py.
+(issue 30) and default_choice.py (issue 45).
 
 Every student runs `train_student.py --validation-episodes 96 --validation-appearances 24`: 96
 validation layouts in the training appearances, and the same 96 layouts in 24 validation looks

@@ -1,0 +1,210 @@
+"""The default the main job ships, chosen on validation looks (docs/experiments/default_choice.md, whose
+design this runs unchanged)
+
+    python docs/experiments/default_choice.py --reproduction runs/cpu                    # phase 1: the recording
+    python docs/experiments/default_choice.py --reproduction runs/cpu --phase encoder    # phase 2: the encoder
+
+Phase 1: nine recordings at the default's 24,000 images, A in {4, 64, 256} training looks x K in {1, 2, 4}
+looks per pose (A4-K1 is the reproduction's own); phase 2: three encoders on phase 1's pick. At every
+point ours (`--kd infonce`) and its imitation-only twin (`--kd none`), the cpu preset's recipe P, seeds
+1 and 2, each distilled from the reproduction's seed-1 teacher, with closed-loop validation only
+(validation_points.py: 96 validation layouts in the training looks, the same 96 in 24 validation looks).
+
+Every trained student's validation outcomes, training minutes and commit go into the record
+(--record, committed: results/default_choice.json) as soon as it finishes, and a student in the record
+is never trained again, so a later session resumes where one stopped (a machine's run directories may
+not survive it). Writes summary.json and SUMMARY.md in --run-dir: per point SR and effect in both
+groups (the look the unit in the validation looks), each student's minutes, and the design's rule once
+every point of the phase has run.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import (GROUPS, ROOT, interval, link, run, stack_seeds, student_name,  # noqa: E402
+                               study_dirs, study_parser, summarise, table, train_student)
+
+from common.cli import user_error  # noqa: E402
+from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
+
+RECORD = ["collect_expert.py", "--preset", "cpu", "--expert", "planner", "--phases", "record"]
+POOLS = {4: "named", 64: "named+proc:60", 256: "named+proc:252"}  # A -> --train-appearances
+# phase 1's cells in the design's running order: cell -> (A, K)
+CELLS = {"A4-K1": (4, 1), "A4-K2": (4, 2), "A64-K2": (64, 2), "A64-K1": (64, 1), "A256-K2": (256, 2),
+         "A64-K4": (64, 4), "A256-K4": (256, 4), "A256-K1": (256, 1), "A4-K4": (4, 4)}
+DEFAULT = "A4-K1"  # today's cpu default: the reproduction's own recording, the small CNN
+# phase 2's encoders: name -> the students' flags (small_cnn: the cell's own students)
+FINETUNE_STAGES = None  # lite0-tuned's N: fixed by benchmarks/bench_finetune.py (timing only) before it trains
+ENCODERS = {"small_cnn": [], "lite0-frozen": ["--encoder", "efficientnet-lite0", "--freeze-encoder"],
+            "lite0-tuned": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(FINETUNE_STAGES),
+                            "--lr-encoder", "1e-4"]}
+MARGIN = 5.0  # points of ours' validation-look SR the final pick must gain over today's default
+TIE = 0.5  # points within which two points tie (the cheaper wins)
+BUDGET_MINUTES = 100.0  # make reproduce alone with the pick
+# make reproduce's cost model (results/cpu.json at cff31db, alone): 3 teachers, the evaluations, the export,
+# the collect stage, and its students: the key pair on 3 seeds plus seed 1's other rows (about 1.6 key
+# students' time: depth single, blind, frozen ImageNet)
+REPRODUCE_FIXED_MINUTES = 3 * 15.0 + 20.0 + 2.0 + 2.5
+REPRODUCE_STUDENTS = 6 + 1.6
+
+
+def record_of(path: Path) -> dict:
+    """The committed record: {'students': {name: {'outcomes': {group: [0/1]}, 'minutes', 'commit'}}}."""
+    if not path.is_file():
+        return {"students": {}}
+    try:
+        record = json.loads(path.read_text())
+        assert isinstance(record["students"], dict)
+    except (ValueError, KeyError, AssertionError, TypeError):
+        user_error(f"--record {path}: not a default_choice record (expected JSON with a 'students' object)")
+    return record
+
+
+def prepare_cell(cell: str, reproduction: Path, cell_dir: Path, logs: Path) -> None:
+    """The cell's run directory: its recording (recorded here unless it is the reproduction's) and the teacher."""
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    link(cell_dir / "expert.pt", reproduction / "expert.pt")
+    link(cell_dir / "teacher.pt", reproduction / "teacher.pt")
+    if cell == DEFAULT:
+        link(cell_dir / "data", reproduction / "data")
+        return
+    a, k = CELLS[cell]
+    run([sys.executable, *RECORD, "--run-dir", str(cell_dir), "--train-appearances", POOLS[a],
+         "--appearances-per-episode", str(k)], logs / f"collect_{cell}.log", "default_choice")
+
+
+def point_students(record: dict, record_path: Path, point: str, flags: list[str], seeds: list[int],
+                   prepare, point_dir: Path, logs: Path, device: str) -> tuple[dict, dict, dict]:
+    """The point's ours and twin on every seed, from the record or trained (then recorded at once).
+    -> (ours, the twin: {group: (seeds, episodes)}, {student: minutes})."""
+    names = {(kd, seed): student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds}
+    if any(name not in record["students"] for name in names.values()):
+        prepare()
+    for (kd, seed), name in names.items():
+        if name in record["students"]:
+            continue
+        started = time.time()
+        outcomes = train_student(point_dir, name, seed, kd, flags, logs, "default_choice", device)
+        record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
+                                    "minutes": (time.time() - started) / 60,
+                                    "commit": provenance()["commit"], "flags": flags}
+        atomic_write_json(record_path, record)
+    per = {kd: stack_seeds([{g: np.array(record["students"][names[kd, s]]["outcomes"][g], np.float64) for g in GROUPS}
+                            for s in seeds]) for kd in ("infonce", "none")}
+    return per["infonce"], per["none"], {n: record["students"][n]["minutes"] for n in names.values()}
+
+
+def pick(rows: dict) -> str | None:
+    """The design's rule within a phase: the highest validation-look SR of ours among the points whose
+    validation-look effect is above zero; within TIE points, the fewer student minutes. None: no such point."""
+    eligible = [k for k, r in rows.items() if r["validation_appearances"]["effect"]["effect_pts"] > 0]
+    if not eligible:
+        return None
+    best = max(rows[k]["validation_appearances"]["sr_distilled"] for k in eligible)
+    tied = [k for k in eligible if rows[k]["validation_appearances"]["sr_distilled"] >= best - TIE]
+    return min(tied, key=lambda k: (sum(rows[k]["student_minutes"].values()), list(rows).index(k)))
+
+
+def reproduce_minutes(row: dict) -> float:
+    """make reproduce's estimated minutes alone with a point's students (the cost model above)."""
+    minutes = list(row["student_minutes"].values())
+    return REPRODUCE_FIXED_MINUTES + REPRODUCE_STUDENTS * sum(minutes) / len(minutes)
+
+
+def final_rule(rows: dict, chosen: str | None, default_row: dict) -> dict:
+    """Whether the phase's pick replaces today's default: >= MARGIN points of ours' validation-look SR over
+    it and make reproduce estimated within BUDGET_MINUTES."""
+    if chosen is None:
+        return {"pick": None, "adopted": False, "why": "no point's validation-look effect is above zero"}
+    gain = rows[chosen]["validation_appearances"]["sr_distilled"] - default_row["validation_appearances"]["sr_distilled"]
+    minutes = reproduce_minutes(rows[chosen])
+    adopted = gain >= MARGIN and minutes <= BUDGET_MINUTES
+    return {"pick": chosen, "gain_over_default_pts": gain, "reproduce_minutes_estimate": minutes, "adopted": adopted,
+            "why": f"{gain:+.1f} points of ours' validation-look SR over {DEFAULT} (needs >= {MARGIN:g}); make "
+                   f"reproduce about {minutes:.0f} minutes (needs <= {BUDGET_MINUTES:g})"}
+
+
+def main() -> None:
+    parser = study_parser(__doc__, "runs/default_choice")
+    parser.add_argument("--phase", default="recording", choices=["recording", "encoder"],
+                        help="phase 1 (the nine recordings) or phase 2 (the encoders on phase 1's pick)")
+    parser.add_argument("--points", nargs="+", default=None,
+                        help="which points of the phase to run now, in the design's order (default: all); the rule "
+                             "is applied only once every point has run")
+    parser.add_argument("--record", default="results/default_choice.json",
+                        help="the committed record of every trained student's validation outcomes")
+    opts, reproduction, run_dir, logs = study_dirs(parser)
+    record_path = ROOT / opts.record
+    record = record_of(record_path)
+    every = list(CELLS) if opts.phase == "recording" else list(ENCODERS)
+    unknown = [p for p in opts.points or [] if p not in every]
+    if unknown:
+        user_error(f"--points {' '.join(unknown)}: phase {opts.phase} has {', '.join(every)}")
+    summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
+               "phase": opts.phase, "points": {}}
+    cells = {}
+    for cell in CELLS:  # phase 1's rows: those asked for now, and every one the record already holds
+        names = [student_name(cell, kd, s) for kd in ("infonce", "none") for s in opts.seeds]
+        asked = opts.phase == "recording" and cell in (opts.points or CELLS)
+        if asked or all(n in record["students"] for n in names):
+            cell_dir = run_dir / cell
+            ours, base, minutes = point_students(
+                record, record_path, cell, [], opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d, logs),
+                cell_dir, logs, opts.device)
+            cells[cell] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
+    recording_done = set(cells) == set(CELLS)
+    recording_pick = pick(cells) if recording_done else None
+    if opts.phase == "recording":
+        rows, done = cells, recording_done
+    else:
+        if not recording_done:
+            user_error(f"--phase encoder: phase 1 has run {len(cells)} of its {len(CELLS)} cells "
+                       f"({', '.join(c for c in CELLS if c not in cells)} missing): run phase 1 first")
+        base_cell = recording_pick or DEFAULT
+        rows = {"small_cnn": cells[base_cell]}
+        for encoder in list(ENCODERS)[1:]:
+            point, cell_dir = f"{base_cell}-{encoder}", run_dir / base_cell
+            names = [student_name(point, kd, s) for kd in ("infonce", "none") for s in opts.seeds]
+            if encoder not in (opts.points or ENCODERS) and not all(n in record["students"] for n in names):
+                continue
+            if encoder == "lite0-tuned" and FINETUNE_STAGES is None and not all(n in record["students"] for n in names):
+                user_error("--phase encoder: lite0-tuned's number of fine-tuned stages is not fixed yet "
+                           "(default_choice.md: benchmarks/bench_finetune.py first); run --points lite0-frozen")
+            ours, base, minutes = point_students(
+                record, record_path, point, ENCODERS[encoder], opts.seeds,
+                lambda c=base_cell, d=cell_dir: prepare_cell(c, reproduction, d, logs), cell_dir, logs, opts.device)
+            rows[encoder] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
+        summary["recording"] = base_cell
+        done = set(rows) == set(ENCODERS)
+    summary["points"] = rows
+    chosen = pick(rows) if done else None
+    rule = {"complete": done}
+    if done:
+        rule.update(phase_pick=chosen)
+        if opts.phase == "encoder" or DEFAULT in cells:
+            rule.update(final_rule(rows, chosen, cells[DEFAULT]))
+    summary["rule"] = rule
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)
+    lines = table(rows, chosen or "")
+    lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
+    lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
+              + f" | {reproduce_minutes(r):.0f} |" for k, r in rows.items()]
+    if done:
+        verdict = (f"The rule (phase {opts.phase}): pick {chosen or 'none'}; "
+                   + (f"{'adopted' if rule['adopted'] else 'not adopted'}: {rule['why']}." if "why" in rule else ""))
+    else:
+        verdict = f"Partial ({len(rows)} of the {len(every)} points): the rule is not applied yet."
+    text = "\n".join(lines) + f"\n\n{verdict}\n"
+    atomic_write_bytes(run_dir / f"SUMMARY_{opts.phase}.md", text.encode())
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
