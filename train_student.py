@@ -91,6 +91,10 @@ class Args:
     freeze_encoder: bool = False
     """keep the encoder at its initialization (random, or --pretrained weights) and train only the goal MLP,
     LSTM and action MLP (the paper's 'Finetuned: no' RGB rows use frozen ImageNet encoders)"""
+    finetune_stages: int = 0
+    """efficientnet-lite0 only: train its last N of 7 stages and its head; the trunk before them keeps its ImageNet
+    weights (frozen, eval mode) and its output is computed once per stored frame, so ImageNet initialisation costs
+    a few small-CNN students, not ten (0: the whole encoder trains, unless --freeze-encoder)"""
     pretrained: str = ""
     """weights to start the encoder from: a torchvision ResNet .pth (ImageNet, as the paper) for resnet18/50;
     for efficientnet-lite0 an EfficientNet-Lite0 .pth, by default (not given) the ImageNet one inside the package
@@ -305,11 +309,13 @@ def per_stored_frame(fn, device, tuples: dict, modality: str, max_depth: float, 
     return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
 
 
-def frozen_features(model, tuples: dict, max_depth: float) -> np.ndarray:
+def frozen_features(model, tuples: dict, max_depth: float, trunk: bool = False) -> np.ndarray:
     """A frozen encoder's embedding of every frame of `tuples` in every appearance slot, computed once
     -> (N, K, V*D) float32: what the encoder gives each frame of a window (eval mode, fixed weights), so
-    a training step runs the goal MLP, LSTM and heads only."""
-    return per_stored_frame(model.encode_frames, next(model.parameters()).device, tuples, model.modality, max_depth)
+    a training step runs the goal MLP, LSTM and heads only. trunk: the frozen trunk's maps under tuned
+    stages instead (StudentPolicy.encode_trunk) -> (N, K, V, C', H', W'), so a step runs the tuned stages on."""
+    return per_stored_frame(model.encode_trunk if trunk else model.encode_frames, next(model.parameters()).device,
+                            tuples, model.modality, max_depth)
 
 
 def saliency_maps(predictor, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
@@ -669,6 +675,10 @@ def check_args(args: Args) -> None:
     if args.encoder == "none" and (args.freeze_encoder or args.pretrained not in ("", "none")):
         user_error("--encoder none (the blind control) has no encoder to freeze or initialize; "
                    "drop --freeze-encoder / --pretrained")
+    if args.finetune_stages and (args.encoder != "efficientnet-lite0" or not 1 <= args.finetune_stages <= 7
+                                 or args.freeze_encoder or args.method != "none"):
+        user_error(f"--finetune-stages {args.finetune_stages}: needs --encoder efficientnet-lite0 (got {args.encoder}), "
+                   f"a stage count in 1..7 (its stages) and neither --freeze-encoder nor a --method; 0 trains it all")
     if args.encoder != "none":
         resolve_pretrained(args.pretrained, args.encoder, args.preset)
     if args.loader_workers < 0:
@@ -771,6 +781,8 @@ if __name__ == "__main__":
         model = model.cpu()
     if args.freeze_encoder or args.method == "cl4nav":
         model.freeze_encoder()
+    if args.finetune_stages:  # only Lite0's last stages and head train; its trunk's maps are computed once below
+        model.freeze_trunk(args.finetune_stages)
     # Two learning rates (paper IV-A): one for the encoder, one for the goal MLP, LSTM and action MLP.
     head = [p for n, p in model.named_parameters() if not n.startswith("encoder.")]
     trained_encoder = [p for p in model.encoder.parameters() if p.requires_grad]  # none: frozen, or no encoder
@@ -816,11 +828,15 @@ if __name__ == "__main__":
                                 train_data.meta["image_width"]) if args.method == "robosaga" else None
     # A frozen encoder whose input no step changes (no colour jitter, no saliency augmentation): its
     # features once per frame, so each step runs the goal MLP, LSTM and heads only (the same numbers).
-    cache_features = getattr(unwrap(model), "encoder_frozen", False) and args.augment == "none" and saga_pool is None
+    # The same for a frozen trunk under tuned stages: its maps once per frame (forward runs the tuned stages on them).
+    unchanging = args.augment == "none" and saga_pool is None
+    cache_features = ("features" if getattr(unwrap(model), "encoder_frozen", False) and unchanging else
+                      "trunk maps" if args.finetune_stages and unchanging else None)
     if cache_features:
         t0 = time.time()
-        train["features"] = frozen_features(unwrap(model), train, max_depth)
-        print(f"[student] frozen encoder: features of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
+        train["features"] = frozen_features(unwrap(model), train, max_depth, trunk=cache_features == "trunk maps")
+        print(f"[student] frozen {'encoder' if cache_features == 'features' else 'trunk'}: {cache_features} of "
+              f"{len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
     # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch,
     # where the maps (float32, 4/3 of the uint8 frames' bytes) fit in SALIENCY_CACHE_MAX_BYTES.
     cache_saliency = args.method == "visarl" and args.augment == "none"
@@ -912,7 +928,7 @@ if __name__ == "__main__":
         round_dirs.append(round_dir)
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
         if cache_features:
-            dagger["features"] = frozen_features(unwrap(model), dagger, max_depth)
+            dagger["features"] = frozen_features(unwrap(model), dagger, max_depth, trunk=cache_features == "trunk maps")
         if cache_saliency:
             dagger["saliency"] = saliency_maps(unwrap(model).encoder.predictor, dagger, max_depth)
         aggregated = concat_tuples([train, dagger])

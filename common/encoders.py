@@ -232,8 +232,26 @@ class EfficientNetLite0(nn.Module):
         self.register_buffer("input_shift", shift.reshape(1, -1, 1, 1), persistent=False)
 
     def forward(self, x):  # (B, C, H, W) -> (B, 1280) (or (B, num_classes) with a classifier)
+        return self.tail(self.trunk(x, len(self._blocks)), len(self._blocks))
+
+    def stage_start(self, stages: int) -> int:
+        """The index in _blocks of the first block of the last `stages` stages (1 to 7)."""
+        if not 1 <= stages <= len(LITE0_STAGES):
+            raise ValueError(f"EfficientNet-Lite0 has {len(LITE0_STAGES)} stages; cannot tune the last {stages}")
+        return len(self._blocks) - sum(repeats for repeats, *_ in LITE0_STAGES[-stages:])
+
+    def trunk_modules(self, end: int) -> list[nn.Module]:
+        """The modules trunk(x, end) runs: the stem and blocks [0, end)."""
+        return [self._conv_stem, self._bn0, *self._blocks[:end]]
+
+    def trunk(self, x, end: int):  # (B, C, H, W) -> the feature map before block `end` (B, C', H', W')
         x = nn.functional.relu6(self._bn0(self._conv_stem(x * self.input_scale + self.input_shift)))
-        for block in self._blocks:
+        for block in self._blocks[:end]:
+            x = block(x)
+        return x
+
+    def tail(self, x, end: int):  # trunk(., end)'s map -> (B, 1280) (or (B, num_classes)): blocks [end, 16), head
+        for block in self._blocks[end:]:
             x = block(x)
         x = nn.functional.relu6(self._bn1(self._conv_head(x)))
         return self._fc(x.mean(dim=(2, 3)))

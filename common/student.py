@@ -97,11 +97,32 @@ class StudentPolicy(nn.Module):
         self.encoder_frozen = True
         self.encoder.eval()
 
+    def freeze_trunk(self, stages: int) -> None:
+        """Fine-tune only EfficientNet-Lite0's last `stages` stages and its head: the trunk before them (the
+        stem and the earlier stages) keeps its weights, gets no gradients and stays in eval mode, so its
+        output per frame never changes and can be computed once (encode_trunk; forward takes it)."""
+        if not hasattr(self.encoder, "stage_start"):
+            raise ValueError(f"only efficientnet-lite0 has stages to tune, not {type(self.encoder).__name__}")
+        self.trunk_end = self.encoder.stage_start(stages)
+        for module in self.encoder.trunk_modules(self.trunk_end):
+            module.requires_grad_(False)
+            module.eval()
+
     def train(self, mode: bool = True):
         super().train(mode)
         if getattr(self, "encoder_frozen", False):
             self.encoder.eval()
+        if getattr(self, "trunk_end", None) is not None:
+            for module in self.encoder.trunk_modules(self.trunk_end):
+                module.eval()
         return self
+
+    def encode_trunk(self, frames: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, V*W) single frames -> the frozen trunk's maps (N, V, C', H', W') (after freeze_trunk)."""
+        n = frames.shape[0]
+        views = split_quads(frames) if self.views == NUM_CAMERAS else frames  # (N*V, C, H, W)
+        maps = self.encoder.trunk(views, self.trunk_end)
+        return maps.reshape(n, self.views, *maps.shape[1:])
 
     def cameras(self) -> tuple[int, ...]:
         """The cameras this student looks at (what the world must render for it)."""
@@ -124,9 +145,14 @@ class StudentPolicy(nn.Module):
 
     def forward(self, frames: torch.Tensor, goals: torch.Tensor):
         """(B, T, C, H, V*W), (B, T, 2) -> action (B, 3), z2 (B, z_dim). Frames of 3 dimensions are a
-        frozen encoder's embeddings computed beforehand, (B, T, V*D): the encoder is skipped."""
+        frozen encoder's embeddings computed beforehand, (B, T, V*D): the encoder is skipped; of 6, the
+        frozen trunk's maps (B, T, V, C', H', W') (encode_trunk): only the tuned stages and the head run."""
         if frames.dim() == 3:
             return self.head(frames, goals)
+        if frames.dim() == 6:
+            b, t, v = frames.shape[:3]
+            embeddings = self.encoder.tail(frames.reshape(b * t * v, *frames.shape[3:]), self.trunk_end)
+            return self.head(embeddings.reshape(b, t, -1), goals)  # (B, T, V*D)
         b, t = frames.shape[:2]
         embeddings = self.encode_frames(frames.reshape(b * t, *frames.shape[2:]))  # (B*T, V*D)
         return self.head(embeddings.reshape(b, t, -1), goals)

@@ -1,5 +1,6 @@
 """The student, its loss (InfoNCE with pose-masked negatives), the lambda1 schedule, DAgger, and
 train_student.py through its CLI on the smoke preset."""
+import copy
 import csv
 import json
 import math
@@ -247,6 +248,45 @@ def test_cli_trains_the_controls(run_dir):
     assert out.returncode != 0 and "--encoder none" in out.stderr
 
 
+@pytest.mark.parametrize("view,stages", [("single", 2), ("single", 7), ("omni", 1)])
+def test_the_cached_trunk_gives_the_full_networks_forward_and_gradients(view, stages):
+    """--finetune-stages: EfficientNet-Lite0's frozen trunk computed once per frame (train_student.py's cached
+    path) and the tuned stages run on its maps give the same actions, z2 and gradients of every trained
+    parameter as the full network on the frames (trunk in eval mode, the tuned stages in training mode,
+    BatchNorm batch statistics and all), and the trunk gets no gradient."""
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", view, encoder="efficientnet-lite0", z_dim=32, goal_dim=8, hidden=16, window=3)
+    model.freeze_trunk(stages)
+    twin = copy.deepcopy(model)
+    model.train(), twin.train()
+    rng, v = np.random.default_rng(3), 1 if view == "single" else 4
+    n = 12
+    tuples = {"frames": rng.integers(0, 256, (n, 2, v, 32, 64, 3), dtype=np.uint8),
+              "goal": rng.normal(size=(n, 2)).astype(np.float32),
+              "action": rng.uniform(-1, 1, (n, 3)).astype(np.float32), "z_teacher": None,
+              "episode_start": np.repeat([0, 5], [5, 7]).astype(np.int64)}
+    cached = {**tuples, "features": frozen_features(model, tuples, 6.0, trunk=True)}
+    idx, slot = np.arange(n), rng.integers(0, 2, n)
+    frames, goals = make_batch(tuples, idx, 3, "rgb", 6.0, slot=slot)[:2]
+    maps = make_batch(cached, idx, 3, "rgb", 6.0, slot=slot)[0]
+    end = model.encoder.stage_start(stages)
+    channels = model.encoder._blocks[end - 1]._project_conv.out_channels if end else model.encoder._bn0.num_features
+    assert maps.shape[:4] == (n, 3, v, channels)  # (B, T, V, C', H', W'): the map that enters block `end`
+    on_frames, on_maps = twin(frames, goals), model(maps, goals)
+    for a, b in zip(on_frames, on_maps):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    (on_frames[0].square().sum() + on_frames[1].sum()).backward()
+    (on_maps[0].square().sum() + on_maps[1].sum()).backward()
+    trained = {k: p.grad for k, p in model.named_parameters() if p.requires_grad}
+    assert any(k.startswith(f"encoder._blocks.{end}.") for k in trained) and "encoder._conv_head.weight" in trained
+    for k, p in twin.named_parameters():
+        if k in trained:
+            torch.testing.assert_close(trained[k], p.grad, atol=1e-5, rtol=1e-4)
+        else:  # the trunk: frozen in both
+            assert k.startswith(("encoder._conv_stem", "encoder._bn0", "encoder._blocks.")) and p.grad is None, k
+    assert not any(k.startswith(f"encoder._blocks.{end - 1}.") for k in trained)
+
+
 @pytest.mark.slow
 def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
     """--encoder efficientnet-lite0 starts from the packaged ImageNet weights. --freeze-encoder keeps them
@@ -273,6 +313,13 @@ def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
     tuned, _ = load_student(run_dir / "lite_tuned.pt")
     changed = [k for k, v in tuned.encoder.state_dict().items() if not torch.equal(v, packaged[k])]
     assert "_conv_stem.weight" in changed and "_blocks.15._project_conv.weight" in changed
+    out = train(run_dir, *lite, "--kd", "infonce", "--finetune-stages", "2", "--name", "lite_last2")
+    assert out.returncode == 0 and "frozen trunk: trunk maps of" in out.stdout, out.stderr[-2000:]
+    last2, _ = load_student(run_dir / "lite_last2.pt")  # blocks 11-15 (stages 6 and 7) and the head moved, no other
+    moved = {k for k, v in last2.encoder.state_dict().items() if not torch.equal(v, packaged[k])}
+    assert {"_blocks.11._depthwise_conv.weight", "_blocks.15._project_conv.weight", "_conv_head.weight"} <= moved
+    assert all(k.startswith(("_blocks.11.", "_blocks.12.", "_blocks.13.", "_blocks.14.", "_blocks.15.", "_conv_head",
+                             "_bn1")) for k in moved), sorted(moved)
     out = train(run_dir, *lite, "--kd", "none", "--pretrained", "none", "--freeze-encoder", "--name", "lite_scratch")
     assert out.returncode == 0, out.stderr[-2000:]
     scratch, _ = load_student(run_dir / "lite_scratch.pt")  # frozen at the seeded random initialization
