@@ -19,6 +19,7 @@ every point of the phase has run.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
 import time
@@ -79,6 +80,10 @@ def prepare_cell(cell: str, reproduction: Path, cell_dir: Path, logs: Path) -> N
          "--appearances-per-episode", str(k)], logs / f"collect_{cell}.log", "default_choice")
 
 
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
 def point_students(record: dict, record_path: Path, point: str, flags: list[str], seeds: list[int],
                    prepare, point_dir: Path, logs: Path, device: str) -> tuple[dict, dict, dict]:
     """The point's ours and twin on every seed, from the record or trained (then recorded at once).
@@ -92,8 +97,8 @@ def point_students(record: dict, record_path: Path, point: str, flags: list[str]
         started = time.time()
         outcomes = train_student(point_dir, name, seed, kd, flags, logs, "default_choice", device)
         record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
-                                    "minutes": (time.time() - started) / 60,
-                                    "commit": provenance()["commit"], "flags": flags}
+                                    "minutes": (time.time() - started) / 60, "commit": provenance()["commit"],
+                                    "flags": flags, "teacher_sha256": file_sha256(point_dir / "teacher.pt")}
         atomic_write_json(record_path, record)
     per = {kd: stack_seeds([{g: np.array(record["students"][names[kd, s]]["outcomes"][g], np.float64) for g in GROUPS}
                             for s in seeds]) for kd in ("infonce", "none")}
@@ -183,6 +188,12 @@ def main() -> None:
         summary["recording"] = base_cell
         done = set(rows) == set(ENCODERS)
     summary["points"] = rows
+    # Which teachers distilled the students read here (a session on another machine retrains the reproduction's
+    # teacher by the same recipe and seed, not to the same bits): each fingerprint with its students.
+    summary["teachers"] = {}
+    for name, entry in record["students"].items():
+        if "_infonce_" in name:
+            summary["teachers"].setdefault(entry.get("teacher_sha256", "unrecorded"), []).append(name)
     chosen = pick(rows) if done else None
     rule = {"complete": done}
     if done:
