@@ -58,7 +58,8 @@ from common.onnx_policy import BoundRun, ort_session
 from common.student import dataset_windows, load_student
 from common.encoders import IMAGENET_MEAN, IMAGENET_STD
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED
-from common.teacher import GOAL_SCALE, load_teacher, preprocess_omni_depth, teacher_goals
+from common.policy_parts import GOAL_SCALE
+from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
 
 CHECKED_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera")  # checkpoint vs data
 MIN_OPSET = 17  # LSTM, LayerNorm-free graphs and the dynamo exporter's translations need >= 17

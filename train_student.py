@@ -42,7 +42,6 @@ import dataclasses
 import functools
 import os
 import time
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -55,19 +54,16 @@ from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.distributed import barrier, finish, init, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
-from common.dataset import DEPTH_SCALE, EpisodeDataset, camera_from_meta, window_indices
-from common.encoders import IMAGENET_MEAN, IMAGENET_STD, check_encoder_input, resolve_pretrained
-from common.env import to_robot_frame
-from common.geometry import make_layout
+from common.dataset import EpisodeDataset, camera_from_meta
+from common.encoders import check_encoder_input, resolve_pretrained
 from common.io import atomic_write_json, provenance
 from common.loader import autocast, batch_loader, check_precision, grad_scaler, to_device
 from common.losses import ACTION_LOSSES, action_loss
-from common.saliency import background_pool, saliency_augment, visarl_loss
+from common.published import PublishedMethod  # the Table IV rows' training: the one seam (common/published.py)
 from common.scenes import validation_appearances
-from common.student import StudentPolicy, preprocess_frames, select_views
-from common.teacher import (preprocess_goal, preprocess_omni_depth, teacher_from_checkpoint, teacher_goal_history,
-                            teacher_goals)
-from common.world import CameraModel
+from common.student import StudentPolicy, frozen_features
+from common.student_data import concat_tuples, load_tuples, make_batch, planned_batch, sample_batches, teacher_embeddings
+from common.teacher import teacher_from_checkpoint, teacher_goal_history
 
 
 @dataclass
@@ -212,172 +208,11 @@ PRESETS = {
     "cpu": dict(z_dim=256),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
-                  device="auto", action_loss="l2",
-                  precision="bf16", channels_last=True, loader_workers=8),  # the GPU path (README: Paper scale)
+                  device="auto", action_loss="l2", precision="bf16", channels_last=True,
+                  loader_workers=8),  # the GPU path (README: Paper scale)
 }
-METHODS = ("none", "robosaga", "visarl", "cl4nav")
-SALIENCY_CACHE_MAX_BYTES = 4 * 2**30  # ViSaRL's maps computed once (saliency_maps) up to this size
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
-
-
-# ----------------------------------------------------------------------------------------------
-# Data: each split as arrays in memory, the student's views only, windows as index arrays.
-# ----------------------------------------------------------------------------------------------
-def appearance_code(name: str) -> int:
-    """A stable integer for an appearance name (equal names, equal codes, in every split and round)."""
-    return zlib.crc32(name.encode())
-
-
-def load_tuples(data: EpisodeDataset, modality: str, view: str) -> dict:
-    """The tuples of a split as arrays: frames (N, K, V, H, W, 3) uint8 or (N, K, V, H, W) uint16 mm in
-    each of the K appearances the split pairs, appearance (N, K) codes, goal (N, 2), action (N, 3),
-    pose (N, 3), layout (N,) layout seed, episode_start (N,)."""
-    if modality == "rgb":
-        frames = np.concatenate([select_views(data.episode_rgb(e), modality, view) for e in data.episodes])
-    else:  # depth does not change with appearance: one slot serves all K (make_batch reads slot 0)
-        frames = np.concatenate([select_views(np.asarray(e["depth_mm"]), modality, view)[:, None] for e in data.episodes])
-    appearance = np.concatenate([np.tile([appearance_code(s) for s in data.episode_scenes(e)], (e["info"]["length"], 1))
-                                 for e in data.episodes])
-    layout = np.concatenate([np.full(e["info"]["length"], e["info"]["layout_seed"]) for e in data.episodes])
-    return {"frames": frames, "appearance": appearance, "goal": data.goal_local, "action": data.action,
-            "pose": data.pose, "layout": layout, "episode_start": data.tuple_episode_start.astype(np.int64),
-            "z_teacher": None, "features": None, "saliency": None}
-
-
-def concat_tuples(parts: list[dict]) -> dict:
-    offsets = np.cumsum([0] + [len(p["action"]) for p in parts[:-1]])
-    out = {k: np.concatenate([p[k] for p in parts]) for k in ("frames", "appearance", "goal", "action", "pose", "layout")}
-    out["episode_start"] = np.concatenate([p["episode_start"] + o for p, o in zip(parts, offsets)])
-    for key in ("z_teacher", "features", "saliency"):
-        out[key] = None if any(p.get(key) is None for p in parts) else np.concatenate([p[key] for p in parts])
-    return out
-
-
-def sample_batches(appearance: np.ndarray, batch_size: int, samples: int, same_appearance: bool,
-                   rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
-    """About `samples` samples as batches of (tuple index (B,), appearance slot (B,)).
-
-    appearance (N, K) codes. Each batch's first part are "primary" samples, random (tuple, slot)
-    pairs, each once before any repeats. K = 1: B primaries. K >= 2: B/2 primaries, then the same
-    tuples under another of their appearances (paired batches: the same pose in two looks).
-    same_appearance: all primaries of a batch share one appearance code (the batches of each
-    appearance, then shuffled)."""
-    n, k = appearance.shape
-    per_batch = batch_size // 2 if k > 1 else batch_size
-    need = max(samples // batch_size, 1) * per_batch
-    flat = np.concatenate([rng.permutation(n * k) for _ in range(-(-need // (n * k)))])[:need]  # tuple * k + slot
-    groups = [flat]
-    if same_appearance:
-        codes = appearance.reshape(-1)[flat]
-        groups = [flat[codes == c] for c in np.unique(codes)]
-    batches = []
-    for group in groups:
-        for start in range(0, len(group), per_batch):
-            chunk = group[start:start + per_batch]
-            if len(chunk) * (2 if k > 1 else 1) < 2:
-                continue  # a contrastive batch needs a negative
-            idx, slot = chunk // k, chunk % k
-            if k > 1:  # the partner: the same tuple under another of its K appearances
-                idx, slot = np.concatenate([idx, idx]), np.concatenate([slot, (slot + rng.integers(1, k, len(slot))) % k])
-            batches.append((idx, slot))
-    return [batches[i] for i in rng.permutation(len(batches))]
-
-
-@torch.no_grad()
-def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_size: int = 256) -> np.ndarray:
-    """z1 for every tuple of a split: the frozen teacher on the omni depth at that tuple and its last
-    K goals (the teacher's goal history) -> (N, z_dim)."""
-    out, device = [], next(teacher.parameters()).device
-    for start in range(0, len(data), batch_size):
-        idx = np.arange(start, min(start + batch_size, len(data)))
-        depth = preprocess_omni_depth(np.stack([data.omni_depth(i) for i in idx]), max_depth)  # (B, 1, H, 4W)
-        goals = teacher_goals(data.goal_local, data.tuple_episode_start, idx, teacher.goal_history)  # (B, K, 2)
-        out.append(teacher.embed(depth.to(device), goals.to(device)).cpu().numpy())
-    return np.concatenate(out)
-
-
-@torch.no_grad()
-def per_stored_frame(fn, device, tuples: dict, modality: str, max_depth: float, batch_size: int = 256) -> np.ndarray:
-    """fn on every stored frame of `tuples` in every appearance slot, once, in batches of encoder inputs
-    (b, C, H, V*W) on `device` -> (N, K, *fn's output per frame) float32."""
-    frames = tuples["frames"]
-    n, k = frames.shape[:2]
-    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
-    out = [fn(stored_to_input(flat[i:i + batch_size], modality, max_depth)[:, 0].to(device)).float().cpu().numpy()
-           for i in range(0, n * k, batch_size)]
-    return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
-
-
-def frozen_features(model, tuples: dict, max_depth: float, trunk: bool = False) -> np.ndarray:
-    """A frozen encoder's embedding of every frame of `tuples` in every appearance slot, computed once
-    -> (N, K, V*D) float32: what the encoder gives each frame of a window (eval mode, fixed weights), so
-    a training step runs the goal MLP, LSTM and heads only. trunk: the frozen trunk's maps under tuned
-    stages instead (StudentPolicy.encode_trunk) -> (N, K, V, C', H', W'), so a step runs the tuned stages on."""
-    return per_stored_frame(model.encode_trunk if trunk else model.encode_frames, next(model.parameters()).device,
-                            tuples, model.modality, max_depth)
-
-
-def saliency_maps(predictor, tuples: dict, max_depth: float, batch_size: int = 256) -> np.ndarray:
-    """ViSaRL's frozen predictor on every stored RGB frame of `tuples` in every appearance slot, once
-    -> (N, K, 1, H, W) float32: the fourth channel make_batch appends, so that a training step does not
-    run the predictor on every frame of every window (the same maps: eval mode, fixed weights)."""
-    predictor.eval()  # as WithSaliency keeps it
-    return per_stored_frame(predictor, next(predictor.parameters()).device, tuples, "rgb", max_depth, batch_size)
-
-
-def stored_to_input(frames: np.ndarray, modality: str, max_depth: float) -> torch.Tensor:
-    """Frames as the dataset stores them (B, T, V, H, W[, 3]): RGB uint8, depth uint16 millimetres ->
-    the encoder's input (B, T, C, H, V*W)."""
-    if modality == "depth":
-        frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
-    return preprocess_frames(frames, modality, max_depth)
-
-
-def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Photometric jitter of RGB windows (B, T, V, H, W, 3) uint8, one draw per window so the T
-    frames stay consistent: brightness x[0.5, 1.5], contrast and saturation blends in [0.5, 1.5],
-    per-channel gains x[0.8, 1.2] (the ranges of common ColorJitter settings, fixed a priori)."""
-    b = len(frames)
-    x = frames.astype(np.float32) / 255.0
-    shape = (b, 1, 1, 1, 1, 1)
-    x = x * rng.uniform(0.5, 1.5, shape)  # brightness
-    mean = x.mean(axis=(1, 2, 3, 4, 5), keepdims=True)
-    x = mean + (x - mean) * rng.uniform(0.5, 1.5, shape)  # contrast
-    grey = x.mean(axis=-1, keepdims=True)
-    x = grey + (x - grey) * rng.uniform(0.5, 1.5, shape)  # saturation
-    x = x * rng.uniform(0.8, 1.2, (b, 1, 1, 1, 1, 3))  # colour balance
-    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
-
-
-def planned_batch(tuples: dict, plan: tuple, window: int, modality: str, max_depth: float, augment: bool):
-    """make_batch on the CPU for one plan (tuple indices (B,), appearance slots (B,), seed): the form a
-    loader worker prepares (common/loader.py); the colour jitter, if any, is drawn from the plan's seed."""
-    idx, slot, seed = plan
-    return make_batch(tuples, idx, window, modality, max_depth, "cpu",
-                      np.random.default_rng(seed) if augment else None, slot)
-
-
-def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_depth: float, device="cpu",
-               augment_rng: np.random.Generator | None = None, slot: np.ndarray | None = None):
-    """-> frames (B, T, C, H, V*W), goals (B, T, 2), expert action (B, 3), z1 (B, z) or None; the
-    frames of tuple idx[b] in its appearance slot[b] (slot 0, the episode's own, if None). Where the
-    tuples carry a frozen encoder's features (frozen_features), those instead of frames: (B, T, V*D); where
-    they carry ViSaRL's saliency maps (saliency_maps), each frame's map as a fourth channel (B, T, 4, H, W)."""
-    windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
-    slot = np.zeros(len(windows), np.int64) if slot is None or tuples["frames"].shape[1] == 1 else np.asarray(slot)
-    goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2)
-    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][idx]).to(device)
-    action = torch.from_numpy(tuples["action"][idx]).to(device)
-    if tuples.get("features") is not None:
-        return torch.from_numpy(tuples["features"][windows, slot[:, None]]).to(device), goals.to(device), action, z
-    frames = tuples["frames"][windows, slot[:, None]]  # (B, T, V, H, W[, 3]): one appearance per window
-    if augment_rng is not None and modality == "rgb":
-        frames = augment_color(frames, augment_rng)
-    x = stored_to_input(frames, modality, max_depth)  # (B, T, C, H, V*W)
-    if tuples.get("saliency") is not None:  # ViSaRL's maps, computed once (saliency_maps): (B, T, 4, H, W)
-        x = torch.cat([x, torch.from_numpy(tuples["saliency"][windows, slot[:, None]])], dim=2)
-    return x.to(device), goals.to(device), action, z
 
 
 # ----------------------------------------------------------------------------------------------
@@ -440,169 +275,6 @@ def action_error(model, tuples: dict, window: int, max_depth: float, batch_size:
 
 
 # ----------------------------------------------------------------------------------------------
-# The published comparisons (paper Table IV), each an RGB single-view student without distillation.
-# RoboSaGA: saliency-guided augmentation of each batch (common/saliency.saliency_augment). ViSaRL: a saliency
-# predictor trained on annotated frames, its map a fourth input channel. CL4Nav: the encoder
-# pretrained by NT-Xent between a frame's RGB and its depth, then frozen for the policy stage.
-# ----------------------------------------------------------------------------------------------
-def annotation_clicks(data: EpisodeDataset, i: int, camera: CameraModel, nearest: int = 3) -> list[tuple]:
-    """ViSaRL's human clicks on tuple i's front frame, made from the simulator's geometry: (u, v, what) at the
-    `nearest` obstacles closest to the robot that are in view ('obstacle', half their height up), and at the
-    goal when in view ('goal', on the floor); a point hidden behind something nearer (the recorded depth at its
-    pixel is shorter) is not clicked."""
-    episode, step = data.episodes[data.episode_of[i]], int(data.step_of[i])
-    info, pose = episode["info"], data.pose[i]
-    layout = make_layout(info["layout_seed"], info["density"], info["goal_mode"])
-    depth = np.asarray(episode["depth_mm"][step, 0], np.float32) / DEPTH_SCALE  # (H, W) along the optical axis
-    centres = np.concatenate([layout.cylinders[:, :2], layout.boxes[:, :2]])  # (M, 2) world
-    extents = np.concatenate([layout.cylinders[:, 2], np.hypot(layout.boxes[:, 2], layout.boxes[:, 3])])
-    heights = np.concatenate([layout.cylinders[:, 3], layout.boxes[:, 5]])
-    local = to_robot_frame(pose, centres - pose[:2])  # (M, 2): forward, left
-
-    def pixel(forward, left, up):
-        u = camera.width / 2 - 0.5 - camera.focal_px * left / forward
-        v = camera.height / 2 - 0.5 - camera.focal_px * up / forward
-        return (u, v) if forward > 0.1 and 0 <= u < camera.width and 0 <= v < camera.height else None
-
-    clicks = []
-    for k in np.argsort(np.hypot(local[:, 0], local[:, 1])):
-        near_face = local[k, 0] - extents[k]
-        at = pixel(local[k, 0], local[k, 1], min(heights[k], camera.mount_height) / 2 - camera.mount_height)
-        if at is not None and near_face > 0 and depth[int(at[1]), int(at[0])] >= near_face - 0.1:
-            clicks.append((*at, "obstacle"))
-        if len(clicks) == nearest:
-            break
-    goal = data.goal_local[i]
-    at = pixel(goal[0], goal[1], -camera.mount_height)  # on the floor
-    if at is not None and depth[int(at[1]), int(at[0])] >= goal[0] - 0.15:
-        clicks.append((*at, "goal"))
-    return clicks
-
-
-def saliency_annotation(data: EpisodeDataset, i: int, camera: CameraModel, nearest: int = 3) -> np.ndarray:
-    """The annotated map of tuple i: a Gaussian blob at each of its clicks (ViSaRL's form, full width at half
-    maximum 1/16 of the image width: its 25 px of 400) -> (H, W) float32, maximum 1 (all zero: no clicks)."""
-    clicks = annotation_clicks(data, i, camera, nearest)
-    u, v = np.meshgrid(np.arange(camera.width), np.arange(camera.height))
-    fwhm = camera.width / 16
-    heat = np.zeros((camera.height, camera.width), np.float32)
-    for cu, cv, _ in clicks:
-        heat += np.exp(-4 * np.log(2) * ((u - cu) ** 2 + (v - cv) ** 2) / fwhm ** 2).astype(np.float32)
-    return heat / heat.max() if heat.max() > 0 else heat
-
-
-def train_saliency_predictor(predictor, data: EpisodeDataset, camera: CameraModel, args: Args, device) -> dict:
-    """ViSaRL's predictor on `args.visarl_frames` annotated front frames (one from each of as many episodes,
-    evenly spaced), colour-jittered (this project's --augment color ranges; ViSaRL: ColorJitter(0.4, 0.4, 0.4,
-    0.2)), AdamW (weight decay 0.005, ViSaRL's), lr 1e-3, its loss; as many other annotated frames measure it."""
-    rng = np.random.default_rng([args.seed, 31])
-    episodes = np.linspace(0, len(data.episodes) - 1, min(2 * args.visarl_frames, len(data.episodes))).round().astype(int)
-    picks = [int(data.starts[e] + rng.integers(data.episodes[e]["info"]["length"])) for e in episodes]
-    held_out, picks = picks[1::2], picks[0::2]
-    def frames_and_maps(idx):
-        rgb = np.stack([data.views(i)[0][0] for i in idx])  # (N, H, W, 3) uint8
-        maps = torch.from_numpy(np.stack([saliency_annotation(data, i, camera) for i in idx]))[:, None]
-        return rgb, maps
-    rgb, maps = frames_and_maps(picks)
-    optimizer = torch.optim.AdamW(predictor.parameters(), lr=1e-3, weight_decay=0.005)
-    predictor.to(device).train()
-    losses = []
-    for _ in tqdm(range(args.visarl_steps), desc="[student] visarl saliency predictor", disable=None):
-        batch = rng.choice(len(picks), size=min(8, len(picks)), replace=False)
-        jittered = augment_color(rgb[batch][:, None, None], rng)  # (b, 1, 1, H, W, 3)
-        x = preprocess_frames(jittered, "rgb", camera.max_depth)[:, 0].to(device)  # (b, 3, H, W)
-        loss = visarl_loss(predictor(x), maps[batch].to(device))
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
-    predictor.eval()
-    out = {"frames": len(picks), "steps": args.visarl_steps, "loss_first": losses[0],
-           "loss_last_tenth": float(np.mean(losses[-max(len(losses) // 10, 1):])),
-           "clicks_per_frame": float((maps.flatten(1).amax(1) > 0).float().mean())}
-    if held_out:
-        rgb_h, maps_h = frames_and_maps(held_out)
-        with torch.no_grad():
-            x = preprocess_frames(rgb_h[:, None, None], "rgb", camera.max_depth)[:, 0].to(device)
-            out["loss_held_out_frames"] = float(visarl_loss(predictor(x), maps_h.to(device)))
-            out["loss_held_out_frames_mean_map"] = float(visarl_loss(maps.mean(0, keepdim=True).expand_as(maps_h).to(device),
-                                                                     maps_h.to(device)))  # a map-free reference
-    return out
-
-
-def nt_xent(a: torch.Tensor, b: torch.Tensor, tau: float) -> torch.Tensor:
-    """CL4Nav's loss (SimCLR's NT-Xent): 2B embeddings, a_i and b_i a positive pair, every other of the
-    2B - 2 a negative; cross-entropy over cosine similarity / tau with the sample itself left out."""
-    z = F.normalize(torch.stack([a, b], dim=1).reshape(2 * len(a), -1), dim=1)  # (2B, D): a0, b0, a1, b1, ...
-    logits = (z @ z.T / tau).fill_diagonal_(float("-inf"))
-    partner = torch.arange(len(z), device=z.device) ^ 1  # 0 <-> 1, 2 <-> 3, ...
-    return F.cross_entropy(logits, partner)
-
-
-def paired_views(rgb: torch.Tensor, depth: torch.Tensor, generator: torch.Generator):
-    """CL4Nav's paired augmentation of (B, 3, H, W) RGB and depth: the same random resized crop (area
-    U(0.08, 1), aspect ratio in [3/4, 4/3]), horizontal flip (p 0.5) and Gaussian blur (sigma U(0.1, 2),
-    kernel 0.1 x the width, odd) on both images of a pair."""
-    n, _, h, w = rgb.shape
-    area = torch.empty(n).uniform_(0.08, 1.0, generator=generator)
-    ratio = torch.exp(torch.empty(n).uniform_(np.log(3 / 4), np.log(4 / 3), generator=generator))
-    crop_w = torch.sqrt(area * ratio).clamp(max=1.0)  # fractions of the width and height
-    crop_h = torch.sqrt(area / ratio).clamp(max=1.0)
-    cx = (torch.rand(n, generator=generator) * (1 - crop_w) + crop_w / 2) * 2 - 1  # centres in [-1, 1]
-    cy = (torch.rand(n, generator=generator) * (1 - crop_h) + crop_h / 2) * 2 - 1
-    flip = torch.where(torch.rand(n, generator=generator) < 0.5, -1.0, 1.0)
-    zero = torch.zeros(n)
-    theta = torch.stack([torch.stack([crop_w * flip, zero, cx], 1), torch.stack([zero, crop_h, cy], 1)], 1)
-    grid = F.affine_grid(theta.to(rgb.device), [n, 3, h, w], align_corners=False)
-    both = F.grid_sample(torch.cat([rgb, depth], 1), grid, mode="bilinear", padding_mode="border", align_corners=False)
-    size = int(0.1 * w) | 1
-    sigma = torch.empty(n).uniform_(0.1, 2.0, generator=generator)
-    x = torch.arange(size, dtype=torch.float32) - size // 2
-    kernel = torch.exp(-x[None] ** 2 / (2 * sigma[:, None] ** 2))
-    kernel = (kernel / kernel.sum(1, keepdim=True)).to(rgb.device)  # (n, size), one per pair
-    c = both.shape[1]
-    k_h = kernel.repeat_interleave(c, 0)[:, None, None, :]  # (n*c, 1, 1, size)
-    flat = both.reshape(1, n * c, h, w)
-    flat = F.conv2d(F.pad(flat, (size // 2, size // 2, 0, 0), mode="replicate"), k_h, groups=n * c)
-    flat = F.conv2d(F.pad(flat, (0, 0, size // 2, size // 2), mode="replicate"), k_h.transpose(2, 3), groups=n * c)
-    both = flat.reshape(n, c, h, w)
-    return both[:, :3], both[:, 3:]
-
-
-def cl4nav_pretrain(encoder, rgb: np.ndarray, depth_m: np.ndarray, max_depth: float, args: Args, device) -> dict:
-    """Stage one of CL4Nav: the shared encoder and a projection head (Linear-ReLU-Linear to 128, dropped
-    afterwards) trained by NT-Xent between each front RGB frame (N, H, W, 3) uint8 and its depth (N, H, W)
-    metres (made three channels and normalized as RGB is); Adam, lr 3e-4, weight decay 1e-4 (CL4Nav's)."""
-    head = torch.nn.Sequential(torch.nn.Linear(encoder.out_dim, encoder.out_dim), torch.nn.ReLU(),
-                               torch.nn.Linear(encoder.out_dim, 128)).to(device)
-    optimizer = torch.optim.Adam(list(encoder.parameters()) + list(head.parameters()), lr=3e-4, weight_decay=1e-4)
-    generator = torch.Generator().manual_seed(args.seed)
-    rng = np.random.default_rng([args.seed, 77])
-    mean, std = IMAGENET_MEAN.view(1, 3, 1, 1), IMAGENET_STD.view(1, 3, 1, 1)
-    encoder.train()
-    losses, top1 = [], []
-    for _ in tqdm(range(args.cl4nav_steps), desc="[student] cl4nav pretraining", disable=None):
-        idx = rng.choice(len(rgb), size=min(args.cl4nav_batch, len(rgb)), replace=False)
-        x_rgb = torch.from_numpy(rgb[idx]).permute(0, 3, 1, 2).float() / 255.0  # (B, 3, H, W) in [0, 1]
-        x_depth = (torch.from_numpy(depth_m[idx]).float().clamp(0, max_depth) / max_depth)[:, None].repeat(1, 3, 1, 1)
-        x_rgb, x_depth = paired_views(x_rgb, x_depth, generator)
-        a = head(encoder(((x_rgb - mean) / std).to(device)))
-        b = head(encoder(((x_depth - mean) / std).to(device)))
-        loss = nt_xent(a, b, args.cl4nav_tau)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-        losses.append(loss.item())
-        with torch.no_grad():  # does each RGB frame find its own depth among the batch's depth frames?
-            top1.append(float((F.normalize(a, dim=1) @ F.normalize(b, dim=1).T).argmax(1).eq(
-                torch.arange(len(a), device=a.device)).float().mean()))
-    tail = max(len(losses) // 10, 1)
-    return {"steps": args.cl4nav_steps, "batch": args.cl4nav_batch, "tau": args.cl4nav_tau,
-            "loss_first": losses[0], "loss_last_tenth": float(np.mean(losses[-tail:])),
-            "rgb_to_depth_top1_last_tenth": float(np.mean(top1[-tail:]))}
-
-
-# ----------------------------------------------------------------------------------------------
 # DAgger (common/dagger.py): the student drives, mixed with the expert, which labels every state.
 # ----------------------------------------------------------------------------------------------
 def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: float) -> dict | None:
@@ -628,7 +300,6 @@ def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: f
     return tuples
 
 
-# ----------------------------------------------------------------------------------------------
 def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict, teacher_info, progress: dict,
                  metrics: dict):
     save_checkpoint(path, {
@@ -648,25 +319,7 @@ def check_args(args: Args) -> None:
                                  ("action-loss", args.action_loss, ACTION_LOSSES)):
         if value not in allowed:
             user_error(f"--{name} {value!r} is not one of {allowed}")
-    if args.method not in METHODS:
-        user_error(f"--method {args.method!r} is not one of {METHODS}")
-    if args.method != "none" and (args.kd != "none" or args.modality != "rgb" or args.view != "single"
-                                  or args.encoder == "none"):
-        user_error(f"--method {args.method} is an RGB single-view student without distillation (its own row of Table "
-                   f"IV): it needs --kd none --modality rgb --view single and an encoder, got --kd {args.kd} --modality "
-                   f"{args.modality} --view {args.view} --encoder {args.encoder}")
-    if args.method == "robosaga" and not (0 < args.saga_share <= 1 and 0 < args.saga_cap <= 1
-                                          and 0 <= args.saga_warmup < 1 and args.saga_backgrounds >= 1):
-        user_error(f"--method robosaga needs --saga-share and --saga-cap in (0, 1], --saga-warmup in [0, 1) and "
-                   f"--saga-backgrounds >= 1, got {args.saga_share}, {args.saga_cap}, {args.saga_warmup}, "
-                   f"{args.saga_backgrounds}")
-    if args.method == "visarl" and (args.visarl_frames < 1 or args.visarl_steps < 1 or args.encoder != "small_cnn"):
-        user_error(f"--method visarl needs --visarl-frames >= 1, --visarl-steps >= 1 and --encoder small_cnn (its "
-                   f"stem takes the fourth, saliency channel), got {args.visarl_frames}, {args.visarl_steps}, "
-                   f"{args.encoder}")
-    if args.method == "cl4nav" and (args.cl4nav_steps < 1 or args.cl4nav_batch < 2 or not args.cl4nav_tau > 0):
-        user_error(f"--method cl4nav needs --cl4nav-steps >= 1, --cl4nav-batch >= 2 and --cl4nav-tau > 0, got "
-                   f"{args.cl4nav_steps}, {args.cl4nav_batch}, {args.cl4nav_tau}")
+    PublishedMethod.check(args)
     if args.positives == "pose" and not args.negative_radius > 0:
         user_error(f"--positives pose needs --negative-radius > 0 (the positives' radius, m), got {args.negative_radius}")
     if args.validation_episodes < 0 or args.validation_appearances < 1:
@@ -737,8 +390,7 @@ if __name__ == "__main__":
         print(args_summary(args, PRESETS, name))
 
     # Offline data: the student's views of every tuple, z1 of the frozen teacher cached once.
-    train = load_tuples(train_data, args.modality, args.view)
-    test = load_tuples(test_data, args.modality, args.view)
+    train, test = load_tuples(train_data, args.modality, args.view), load_tuples(test_data, args.modality, args.view)
     if teacher is not None:
         t0 = time.time()
         train["z_teacher"] = teacher_embeddings(teacher, train_data, max_depth)
@@ -757,29 +409,12 @@ if __name__ == "__main__":
                                         np.random.default_rng([args.seed, 1_000])))
     total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
 
+    published = PublishedMethod(args, train_data, camera, dist.device)  # --method none: every hook a no-op
     model = StudentPolicy(args.modality, args.view, args.encoder, args.z_dim, args.goal_dim, args.hidden, args.window,
                           resolve_pretrained(args.pretrained, args.encoder, args.preset) if args.encoder != "none" else None,
-                          saliency_input=args.method == "visarl")
-    visarl = None
-    if args.method == "visarl":  # ViSaRL's saliency predictor, trained first on its annotated frames, then frozen
-        if not args.resume:
-            t0 = time.time()
-            visarl = train_saliency_predictor(model.encoder.predictor, train_data, CameraModel(**camera), args, dist.device)
-            visarl["seconds"] = time.time() - t0
-            print(f"[student] visarl saliency predictor: {visarl}")
-            model = model.cpu()
-        model.encoder.predictor.requires_grad_(False)
-    cl4nav = None
-    if args.method == "cl4nav" and not args.resume:  # stage one: the encoder by RGB-depth contrast, then frozen
-        t0 = time.time()
-        front_depth = np.concatenate([np.asarray(e["depth_mm"])[:, 0] for e in train_data.episodes]).astype(
-            np.float32) / DEPTH_SCALE  # (N, H, W) metres, the front camera's
-        cl4nav = cl4nav_pretrain(model.encoder.to(dist.device), train["frames"][:, 0, 0], front_depth, max_depth,
-                                 args, dist.device)
-        cl4nav["seconds"] = time.time() - t0
-        print(f"[student] cl4nav pretraining: {cl4nav}")
-        model = model.cpu()
-    if args.freeze_encoder or args.method == "cl4nav":
+                          saliency_input=published.saliency_input)
+    model = published.prepare(model, train, max_depth)  # ViSaRL's predictor, CL4Nav's pretraining, both then frozen
+    if args.freeze_encoder:
         model.freeze_encoder()
     if args.finetune_stages:  # only Lite0's last stages and head train; its trunk's maps are computed once below
         model.freeze_trunk(args.finetune_stages)
@@ -799,7 +434,7 @@ if __name__ == "__main__":
                              str(run_dir / "data" / "train" / "meta.json"))
         wanted = {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
                   "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window,
-                  "saliency_input": args.method == "visarl"}  # as save_student records them
+                  "saliency_input": published.saliency_input}  # as save_student records them
         saved = {"saliency_input": False, **ckpt["model_args"]}  # checkpoints before ViSaRL's row lack the key
         differ = {k: (saved.get(k), v) for k, v in wanted.items() if saved.get(k) != v}
         if differ:
@@ -824,12 +459,9 @@ if __name__ == "__main__":
     if progress["step"] == 0:
         log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con", "weighted_con"])
 
-    saga_pool = background_pool(args.saga_backgrounds, train_data.meta["image_height"],
-                                train_data.meta["image_width"]) if args.method == "robosaga" else None
-    # A frozen encoder whose input no step changes (no colour jitter, no saliency augmentation): its
-    # features once per frame, so each step runs the goal MLP, LSTM and heads only (the same numbers).
-    # The same for a frozen trunk under tuned stages: its maps once per frame (forward runs the tuned stages on them).
-    unchanging = args.augment == "none" and saga_pool is None
+    # A frozen encoder (or Lite0's trunk under tuned stages) whose input no step changes (no colour jitter, no saliency
+    # augmentation): its features (maps) once per frame, so a step runs only what trains on them (the same numbers).
+    unchanging = args.augment == "none" and not published.augments_batches
     cache_features = ("features" if getattr(unwrap(model), "encoder_frozen", False) and unchanging else
                       "trunk maps" if args.finetune_stages and unchanging else None)
     if cache_features:
@@ -837,18 +469,7 @@ if __name__ == "__main__":
         train["features"] = frozen_features(unwrap(model), train, max_depth, trunk=cache_features == "trunk maps")
         print(f"[student] frozen {'encoder' if cache_features == 'features' else 'trunk'}: {cache_features} of "
               f"{len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
-    # ViSaRL's frozen predictor on unjittered frames: every stored frame's map once, not on every batch,
-    # where the maps (float32, 4/3 of the uint8 frames' bytes) fit in SALIENCY_CACHE_MAX_BYTES.
-    cache_saliency = args.method == "visarl" and args.augment == "none"
-    map_bytes = train["frames"].size * 4 // 3  # one float32 per pixel where the frames hold three uint8
-    if cache_saliency and map_bytes > SALIENCY_CACHE_MAX_BYTES:
-        cache_saliency = False
-        print(f"[student] visarl: the maps would take {map_bytes / 2**30:.1f} GiB; the predictor runs on every batch "
-              f"instead")
-    if cache_saliency:
-        t0 = time.time()
-        train["saliency"] = saliency_maps(unwrap(model).encoder.predictor, train, max_depth)
-        print(f"[student] visarl: saliency maps of {len(train_data)} tuples computed once in {time.time() - t0:.0f} s")
+    published.cache(unwrap(model), train, max_depth)  # ViSaRL's maps of every stored frame, once
 
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
@@ -860,9 +481,7 @@ if __name__ == "__main__":
         bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=None if dist.is_main else True)
         for (idx, slot), batch in bar:
             frames, goals, action, z_teacher = to_device(batch, dist.device)
-            if saga_pool is not None and progress["step"] >= args.saga_warmup * total_steps:
-                frames = saliency_augment(unwrap(model).encoder, frames, saga_pool, args.saga_share, args.saga_cap,
-                                          torch.Generator().manual_seed(args.seed * 1_000_003 + progress["step"]))
+            frames = published.augment(unwrap(model), frames, progress["step"], total_steps)  # RoboSaGA's mixing
             with autocast(args.precision, dist.device):
                 action_pred, z_student = model(frames, goals)
             action_pred, z_student = action_pred.float(), z_student.float()  # the losses in fp32
@@ -929,8 +548,7 @@ if __name__ == "__main__":
         dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
         if cache_features:
             dagger["features"] = frozen_features(unwrap(model), dagger, max_depth, trunk=cache_features == "trunk maps")
-        if cache_saliency:
-            dagger["saliency"] = saliency_maps(unwrap(model).encoder.predictor, dagger, max_depth)
+        published.cache(unwrap(model), dagger, max_depth)
         aggregated = concat_tuples([train, dagger])
         batches = epoch_batches(aggregated, args.dagger_steps * args.batch_size * dist.world_size,
                                 np.random.default_rng([args.seed, 1_000 + k]))
@@ -953,8 +571,7 @@ if __name__ == "__main__":
 
     final_lambda = lambda_con_at(progress["step"] - 1, total_steps, args.lambda_con_start, args.lambda_con_end)
     metrics = {"name": name, "modality": args.modality, "view": args.view, "kd": args.kd, "method": args.method,
-               **({"cl4nav_pretraining": cl4nav} if cl4nav else {}),
-               **({"visarl_predictor": visarl} if visarl else {}),
+               **published.metrics,
                "ae_train": action_error(model, train, args.window, max_depth),
                "ae_test": action_error(model, test, args.window, max_depth),
                "final_lambda_con": final_lambda if args.kd == "infonce" else None,

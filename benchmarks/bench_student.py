@@ -29,7 +29,9 @@ from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.encoders import ENCODERS  # noqa: E402
 from common.student import VIEWS, StudentPolicy, WindowPolicy  # noqa: E402
-from train_student import Args as StudentArgs, frozen_features, info_nce, make_batch, near_pairs  # noqa: E402
+from common.student import frozen_features  # noqa: E402
+from common.student_data import make_batch  # noqa: E402
+from train_student import Args as StudentArgs, info_nce, near_pairs  # noqa: E402
 
 
 def synthetic_tuples(n, views, height, width, z_dim, episode_length=100):

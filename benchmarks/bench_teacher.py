@@ -27,7 +27,8 @@ from common.dataset import EpisodeDataset, depth_to_mm, write_episode  # noqa: E
 from common.encoders import ENCODERS  # noqa: E402
 from common.env import STATE_DIM  # noqa: E402
 from common.io import atomic_write_json  # noqa: E402
-from common.teacher import TeacherPolicy, split_quads  # noqa: E402
+from common.policy_parts import split_quads  # noqa: E402
+from common.teacher import TeacherPolicy  # noqa: E402
 from train_teacher import PRESETS as TEACHER_PRESETS, batches  # noqa: E402
 
 

@@ -20,10 +20,11 @@ from common.env import NavEnv, to_robot_frame
 from common.expert import make_expert
 from common.geometry import make_layout
 from common.io import atomic_write_bytes
+from common.policy_parts import preprocess_goal, split_quads
 from common.scenes import TRAIN_SCENES
 from common.saliency import fullgrad_map, normalize_maps
 from common.student import StudentPolicy, dataset_windows, preprocess_frames, select_views
-from common.teacher import preprocess_goal, preprocess_omni_depth, split_quads, teacher_goals
+from common.teacher import preprocess_omni_depth, teacher_goals
 from common.world import CameraModel, World, to_omni
 
 

@@ -26,10 +26,10 @@ import torch
 import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
-from common.dataset import window_indices
+from common.dataset import DEPTH_SCALE, window_indices
 from common.encoders import IMAGENET_MEAN, IMAGENET_STD, make_encoder
 from common.saliency import WithSaliency
-from common.teacher import action_mlp, goal_mlp, preprocess_goal, split_quads
+from common.policy_parts import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS
 
 MODALITIES = ("rgb", "depth")
@@ -70,6 +70,51 @@ def preprocess_frames(frames, modality: str, max_depth: float) -> torch.Tensor:
         raise ValueError(f"modality {modality!r} is not one of {MODALITIES}")
     b, t, c, h, v, w = x.shape
     return x.reshape(b, t, c, h, v * w).contiguous()  # (B, T, C, H, V*W)
+
+
+def stored_to_input(frames: np.ndarray, modality: str, max_depth: float) -> torch.Tensor:
+    """Frames as the dataset stores them (B, T, V, H, W[, 3]): RGB uint8, depth uint16 millimetres ->
+    the encoder's input (B, T, C, H, V*W)."""
+    if modality == "depth":
+        frames = frames.astype(np.float32) / DEPTH_SCALE  # mm -> m
+    return preprocess_frames(frames, modality, max_depth)
+
+
+def augment_color(frames: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Photometric jitter of RGB windows (B, T, V, H, W, 3) uint8, one draw per window so the T
+    frames stay consistent: brightness x[0.5, 1.5], contrast and saturation blends in [0.5, 1.5],
+    per-channel gains x[0.8, 1.2] (the ranges of common ColorJitter settings, fixed a priori)."""
+    b = len(frames)
+    x = frames.astype(np.float32) / 255.0
+    shape = (b, 1, 1, 1, 1, 1)
+    x = x * rng.uniform(0.5, 1.5, shape)  # brightness
+    mean = x.mean(axis=(1, 2, 3, 4, 5), keepdims=True)
+    x = mean + (x - mean) * rng.uniform(0.5, 1.5, shape)  # contrast
+    grey = x.mean(axis=-1, keepdims=True)
+    x = grey + (x - grey) * rng.uniform(0.5, 1.5, shape)  # saturation
+    x = x * rng.uniform(0.8, 1.2, (b, 1, 1, 1, 1, 3))  # colour balance
+    return (np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8)
+
+
+@torch.no_grad()
+def per_stored_frame(fn, device, tuples: dict, modality: str, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """fn on every stored frame of `tuples` in every appearance slot, once, in batches of encoder inputs
+    (b, C, H, V*W) on `device` -> (N, K, *fn's output per frame) float32."""
+    frames = tuples["frames"]
+    n, k = frames.shape[:2]
+    flat = frames.reshape(n * k, 1, *frames.shape[2:])  # (N*K, T=1, V, H, W[, 3])
+    out = [fn(stored_to_input(flat[i:i + batch_size], modality, max_depth)[:, 0].to(device)).float().cpu().numpy()
+           for i in range(0, n * k, batch_size)]
+    return np.concatenate(out).reshape(n, k, *out[0].shape[1:])
+
+
+def frozen_features(model, tuples: dict, max_depth: float, trunk: bool = False) -> np.ndarray:
+    """A frozen encoder's embedding of every frame of `tuples` in every appearance slot, computed once
+    -> (N, K, V*D) float32: what the encoder gives each frame of a window (eval mode, fixed weights), so
+    a training step runs the goal MLP, LSTM and heads only. trunk: the frozen trunk's maps under tuned
+    stages instead (StudentPolicy.encode_trunk) -> (N, K, V, C', H', W'), so a step runs the tuned stages on."""
+    return per_stored_frame(model.encode_trunk if trunk else model.encode_frames, next(model.parameters()).device,
+                            tuples, model.modality, max_depth)
 
 
 class StudentPolicy(nn.Module):

@@ -27,10 +27,8 @@ import torch.nn as nn
 from common.checkpoint import load_checkpoint
 from common.dataset import window_indices
 from common.encoders import make_encoder
+from common.policy_parts import action_mlp, goal_mlp, preprocess_goal, split_quads
 from common.world import NUM_CAMERAS, to_omni
-
-GOAL_SCALE = 4.0  # m
-
 
 def preprocess_omni_depth(omni_depth_m, max_depth: float) -> torch.Tensor:
     """(H, 4W) or (B, H, 4W) metres -> (B, 1, H, 4W) float32 in [0, 1]."""
@@ -39,42 +37,11 @@ def preprocess_omni_depth(omni_depth_m, max_depth: float) -> torch.Tensor:
     return (x.clamp(0, max_depth) / max_depth)[:, None]
 
 
-def preprocess_goal(goal_local) -> torch.Tensor:
-    """(2,) or (B, 2) metres in the robot frame -> (B, 2) float32."""
-    g = torch.as_tensor(np.asarray(goal_local), dtype=torch.float32)
-    return (g[None] if g.dim() == 1 else g) / GOAL_SCALE
-
-
-def split_quads(omni: torch.Tensor) -> torch.Tensor:
-    """(B, C, H, 4W) -> (B*4, C, H, W), camera order kept: quad k of sample b is row b*4 + k."""
-    b, c, h, w4 = omni.shape
-    if w4 % NUM_CAMERAS:
-        raise ValueError(f"omni width {w4} is not divisible by {NUM_CAMERAS}")
-    w = w4 // NUM_CAMERAS
-    return omni.reshape(b, c, h, NUM_CAMERAS, w).permute(0, 3, 1, 2, 4).reshape(b * NUM_CAMERAS, c, h, w)
-
-
-def join_quads(quads: torch.Tensor) -> torch.Tensor:
-    """(B*4, C, H, W) -> (B, C, H, 4W); the exact inverse of split_quads."""
-    bk, c, h, w = quads.shape
-    b = bk // NUM_CAMERAS
-    return quads.reshape(b, NUM_CAMERAS, c, h, w).permute(0, 2, 3, 1, 4).reshape(b, c, h, NUM_CAMERAS * w)
-
-
 def teacher_goals(goal_local: np.ndarray, episode_start: np.ndarray, idx, history: int) -> torch.Tensor:
     """The teacher's goal input at tuples `idx`: goal_local (N, 2) m and episode_start (N,) of a split
     -> (B, K, 2) preprocessed, the last K goals oldest first, never across an episode's start."""
     windows = window_indices(episode_start, idx, history)  # (B, K)
     return preprocess_goal(np.asarray(goal_local)[windows].reshape(-1, 2)).reshape(len(windows), history, 2)
-
-
-def goal_mlp(goal_dim: int, inputs: int = 2) -> nn.Module:
-    return nn.Sequential(nn.Linear(inputs, goal_dim), nn.ReLU(), nn.Linear(goal_dim, goal_dim), nn.ReLU())
-
-
-def action_mlp(z_dim: int, hidden: int) -> nn.Module:
-    return nn.Sequential(nn.Linear(z_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                         nn.Linear(hidden, 3), nn.Tanh())
 
 
 class TeacherPolicy(nn.Module):

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import torch
 
-import train_student
 import train_teacher
+from common import student_data
 from common.dataset import EpisodeDataset
 from common.loader import autocast, batch_loader
 from common.student import StudentPolicy
@@ -34,17 +34,17 @@ def test_teacher_loader_workers_give_the_single_process_batches(train_split):
 @pytest.mark.parametrize("augment", [False, True])
 def test_student_loader_workers_give_the_single_process_batches(train_split, augment):
     import functools
-    tuples = train_student.load_tuples(train_split, "rgb", "single")
-    batches = train_student.sample_batches(tuples["appearance"], 6, 30, False, np.random.default_rng(5))
+    tuples = student_data.load_tuples(train_split, "rgb", "single")
+    batches = student_data.sample_batches(tuples["appearance"], 6, 30, False, np.random.default_rng(5))
     plans = [(idx, slot, [1, 0, k]) for k, (idx, slot) in enumerate(batches)]
-    make = functools.partial(train_student.planned_batch, tuples, window=3, modality="rgb", max_depth=MAX_DEPTH,
+    make = functools.partial(student_data.planned_batch, tuples, window=3, modality="rgb", max_depth=MAX_DEPTH,
                              augment=augment)
     alone, pooled = list(batch_loader(make, plans, 0)), list(batch_loader(make, plans, 2))
     assert len(alone) == len(pooled) == len(plans)
     for a, b in zip(alone, pooled):
         assert all((x is None and y is None) or torch.equal(x, y) for x, y in zip(a, b))
     if augment:  # the jitter is drawn from each plan's seed: the same with or without workers, not a no-op
-        plain = train_student.make_batch(tuples, *plans[0][:1], 3, "rgb", MAX_DEPTH, slot=plans[0][1])
+        plain = student_data.make_batch(tuples, *plans[0][:1], 3, "rgb", MAX_DEPTH, slot=plans[0][1])
         assert not torch.equal(plain[0], alone[0][0])
 
 

@@ -15,7 +15,8 @@ from common.geometry import make_layout
 from common.losses import action_loss
 from common.scenes import TRAIN_SCENES, appearance_pool, episode_appearances, validation_appearances
 from common.world import CameraModel, World
-from train_student import appearance_code, contrastive_masks, info_nce, near_pairs, sample_batches
+from common.student_data import appearance_code, sample_batches
+from train_student import contrastive_masks, info_nce, near_pairs
 from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -14,7 +14,8 @@ from common.saliency import (WithSaliency, background_image, background_pool, fu
                              visarl_loss)
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
-from train_student import annotation_clicks, make_batch, nt_xent, paired_views, saliency_annotation, saliency_maps
+from common.published import annotation_clicks, nt_xent, paired_views, saliency_annotation, saliency_maps
+from common.student_data import make_batch
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]

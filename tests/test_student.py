@@ -17,7 +17,9 @@ from common.expert import PlannerExpert
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
 from common.world import CameraModel
 from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
-from train_student import augment_color, frozen_features, info_nce, lambda_con_at, make_batch, near_pairs
+from common.student import augment_color, frozen_features
+from common.student_data import make_batch
+from train_student import info_nce, lambda_con_at, near_pairs
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]

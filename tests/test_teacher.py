@@ -15,8 +15,9 @@ from common.expert import PlannerExpert
 from common.geometry import GoalMotion, Layout
 from common.probe import TARGETS, probe_targets, r2_scores, ridge_fit
 from common.student import preprocess_frames
-from common.teacher import (TeacherPolicy, TeacherStream, TorchTeacherStream, join_quads, load_teacher, preprocess_goal,
-                            preprocess_omni_depth, split_quads, teacher_goals)
+from common.policy_parts import join_quads, preprocess_goal, split_quads
+from common.teacher import (TeacherPolicy, TeacherStream, TorchTeacherStream, load_teacher, preprocess_omni_depth,
+                            teacher_goals)
 from common.world import CameraModel, split_omni
 from stages import run_stage
 

@@ -12,7 +12,7 @@ import torch.nn.functional as F
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.student import load_student
 from common.teacher import load_teacher, preprocess_omni_depth, teacher_goals
-from train_student import concat_tuples, load_tuples, make_batch, sample_batches, teacher_embeddings
+from common.student_data import concat_tuples, load_tuples, make_batch, sample_batches, teacher_embeddings
 from stages import stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]

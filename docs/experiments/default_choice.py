@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (GROUPS, ROOT, interval, link, run, stack_seeds, student_name,  # noqa: E402
-                               study_dirs, study_parser, summarise, table, train_student)
+from validation_points import (GROUPS, ROOT, link, run, stack_seeds, student_name, study_dirs,  # noqa: E402
+                               study_parser, summarise, table, train_student)
 
 from common.cli import user_error  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
