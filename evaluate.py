@@ -55,12 +55,8 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import hashlib
-import io
-import json
 import math
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -68,27 +64,26 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset, camera_from_meta
-from common.env import CONTROL_HZ, NavEnv
-from common.expert import make_expert
-from common.encoders import starts_from_imagenet
 from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
 from common.figures import plot_effect, plot_look_effects, plot_similarity, plot_trajectories, plot_tsne
 from common.geometry import LAYOUT_SEED_SPLITS, spread_density
-from common.io import atomic_write_bytes, atomic_write_json, provenance
-from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
-from common.probe import probe_embeddings, probe_picks, student_features, teacher_features
+from common.episode_store import (episode_fingerprint, load_episodes, pooled_seed_episodes, save_episodes,
+                                  write_episodes_csv)
+from common.io import atomic_write_json, provenance
+from common.policy_labels import CHECKED_FIELDS, describe_policy
+from common.probe import probe_policies
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_properties,
                             get_scene, held_out_appearances, held_out_looks)
 from common.stats import Z95, look_bootstrap, look_effect, paired_effect, sign_test, spearman, wilson_interval
-from common.student import WindowPolicy, load_student
-from common.teacher import TorchTeacherStream, load_teacher, teacher_goal_history
-from common.workers import worker_pool, worker_state
-from common.world import NUM_CAMERAS, CameraModel, World
+from common.rollouts import episode_job, setup_episode_worker
+from common.student import load_student
+from common.teacher import load_teacher
+from common.workers import worker_pool
+from common.world import CameraModel, World
 
 
 @dataclass
@@ -163,70 +158,7 @@ LOOKS_MAX = (SHARED_LAYOUT_BASE - EVAL_SEED_BASE - LOOK_LAYOUT_OFFSET) // LAYOUT
 OWN_LOOKS_MAX = LOOK_LAYOUT_OFFSET // EPISODES_PER_SCENE_MAX - len(TRAIN_SCENES) - len(TEST_SCENES)  # blocks 6-19
 EMBEDDING_LOOKS = 6  # the embedding analyses render the training scenes, the named test scenes and this many looks
 ALIGNMENT_LAYOUT_BASE = SHARED_LAYOUT_BASE + 5_000  # the alignment splits' new layouts
-CHECKED_FIELDS = ("image_width", "image_height", "num_cameras", "camera")
-# The paper's ResNet-18 rows (Tables II and III) that correspond to ours by modality, view, KD and
-# whether the encoder is trained ("finetuned"). The paper's RGB baselines are frozen ImageNet
-# encoders: only a frozen student started from --pretrained ImageNet weights corresponds to them.
-PAPER_ROWS = {
-    ("rgb", "single", "none", "frozen-imagenet"): {
-        "method": "Resnet18 RGB single (frozen)", "ae_train": 0.0051, "ae_test": 0.0734, "nav_ae": 0.0739,
-        "sr": 31.0, "md": "4.08 ± 0.34", "time": "16.51 (26.64)"},
-    ("rgb", "omni", "none", "frozen-imagenet"): {
-        "method": "Resnet18 RGB omni (frozen)", "ae_train": 0.0038, "ae_test": 0.0226, "nav_ae": 0.0479,
-        "sr": 40.0, "md": "5.19 ± 0.42", "time": "21.36 (29.54)"},
-    ("depth", "single", "none", "trained"): {
-        "method": "Resnet18 depth single", "ae_train": 0.0020, "ae_test": 0.0050, "nav_ae": 0.0050, "sr": 69.0,
-        "md": "8.28 ± 0.33", "time": "10.15 (17.62)"},
-    ("depth", "omni", "none", "trained"): {
-        "method": "Resnet18 depth omni", "ae_train": 0.0012, "ae_test": 0.0037, "nav_ae": 0.0037, "sr": 74.0,
-        "md": "8.94 ± 0.31", "time": "12.20 (19.90)"},
-    ("rgb", "single", "infonce", "trained"): {
-        "method": "Ours-Rnet18", "ae_train": 0.0030, "ae_test": 0.0070, "nav_ae": 0.0070, "sr": 67.0,
-        "md": "8.08 ± 0.21", "time": "16.85 (26.61)"},
-}
 KEY_PAIR = ("ours", "RGB single, imitation only")  # the methods of the distillation effect
-
-
-# ----------------------------------------------------------------------------------------------
-# The policies as drivers: reset(layout), act(obs, info) -> action (3,) in [-1, 1]
-# ----------------------------------------------------------------------------------------------
-class ExpertDriver:
-    obs_mode, cameras = "state", ()
-
-    def __init__(self, expert):
-        self.expert = expert
-
-    def reset(self, layout):
-        self.expert.reset(layout)
-
-    def act(self, obs, info):
-        return self.expert.act(obs, info["pose"], info["goal"])
-
-
-class TeacherDriver:
-    obs_mode, cameras = "images", tuple(range(NUM_CAMERAS))
-
-    def __init__(self, stream):  # a TorchTeacherStream or an OnnxTeacherPolicy: it keeps the goal history
-        self.stream = stream
-
-    def reset(self, layout):
-        self.stream.reset()
-
-    def act(self, obs, info):
-        return self.stream.act(obs["rgb"], obs["depth"], obs["goal"])
-
-
-class StudentDriver:
-    obs_mode = "images"
-
-    def __init__(self, policy, cameras: tuple[int, ...]):  # a WindowPolicy (torch) or an OnnxStudentPolicy
-        self.policy, self.cameras = policy, cameras  # only these cameras are rendered for it
-
-    def reset(self, layout):
-        self.policy.reset()
-
-    def act(self, obs, info):
-        return self.policy.act(obs["rgb"], obs["depth"], obs["goal"])
 
 
 def policy_files(run_dir: Path, names) -> dict[str, Path]:
@@ -244,92 +176,8 @@ def policy_files(run_dir: Path, names) -> dict[str, Path]:
     return {n: found[n] for n in names}
 
 
-def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backend: str = "torch",
-                precision: str = "fp32"):
-    if name == "expert":
-        return ExpertDriver(make_expert(expert_kind, path))
-    export_dir = path.parent / "export"
-    if name == "teacher":
-        teacher = load_teacher(path)
-        return TeacherDriver(TorchTeacherStream(teacher, max_depth) if backend == "torch" else
-                             OnnxTeacherPolicy(export_dir, max_depth, teacher.goal_history, precision))
-    model = load_student(path)[0]
-    if backend == "torch":
-        return StudentDriver(WindowPolicy(model, max_depth), model.cameras())
-    return StudentDriver(OnnxStudentPolicy(export_dir, name, model.modality, model.view, model.window, max_depth, precision),
-                         model.cameras())
-
-
-PUBLISHED_METHODS = {  # train_student.py --method: the rows of the paper's Table IV, on our data and protocol
-    "robosaga": "RoboSaGA (RGB single, saliency-guided augmentation)",
-    "visarl": "ViSaRL (RGB single, predicted saliency as a fourth channel)",
-    "cl4nav": "CL4Nav (RGB single, RGB-depth contrastive encoder, frozen)",
-}
-
-
-def student_method(modality: str, view: str, kd: str, encoder: str, encoder_training: str, augment: str,
-                   imagenet: bool = False) -> str:
-    """The row label of a student: what it sees, how it was trained (EfficientNet-Lite0 named, so that
-    its rows stand beside the small CNN's or the ResNet's)."""
-    if encoder == "none":
-        return "blind (goal history only)"
-    what = f"{modality.upper() if modality == 'rgb' else modality} {view}"
-    if (modality, view, kd, encoder_training) == ("rgb", "single", "infonce", "trained"):
-        label = "ours"
-    elif kd == "infonce":
-        label = f"{what}, InfoNCE to the teacher"
-    else:
-        label = f"{what}, imitation only"
-    if encoder_training != "trained":
-        label += ", encoder frozen at " + ("ImageNet weights" if encoder_training == "frozen-imagenet" else "random init")
-    if encoder == "efficientnet-lite0":
-        label += " (EfficientNet-Lite0" + ("" if encoder_training != "trained" else ", from ImageNet" if imagenet
-                                           else ", from scratch") + ")"
-    return label if augment == "none" else f"{label}, {augment} jitter"
-
-
-def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dict, meta_path: Path) -> dict:
-    """What a policy is (for the tables), after checking it was trained on this world's images."""
-    if name == "expert":
-        return {"kind": "expert", "method": f"expert ({expert_kind}, state)", "modality": "state", "view": "-", "kd": "-",
-                "encoder": "-", "ae_train": 0.0, "ae_test": 0.0, "parameters": None, "paper_row": None}
-    with user_errors():  # missing, truncated or trained on other images: one line naming the file
-        ckpt = load_checkpoint(path, name, "train_teacher.py" if name == "teacher" else "train_student.py")
-        check_trained_on(ckpt["dataset"], dataset_fields, CHECKED_FIELDS, str(path), f"the world evaluated here ({meta_path})")
-    margs, metrics = ckpt["model_args"], ckpt["metrics"]
-    params = sum(v.numel() for k, v in ckpt["model"].items() if not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
-    enc_params = sum(v.numel() for k, v in ckpt["model"].items()
-                     if k.startswith("encoder.") and not k.endswith(("running_mean", "running_var", "num_batches_tracked")))
-    if name == "teacher":
-        try:
-            history = teacher_goal_history(ckpt, path)
-        except ValueError as exc:
-            user_error(str(exc))
-        rounds = ckpt["args"].get("dagger_rounds", 0)
-        recipe = "the paper's: one goal, no DAgger" if (history, rounds) == (1, 0) else \
-            f"last {history} goals, {rounds} DAgger rounds"
-        return {"kind": "teacher", "method": f"omni-depth teacher ({margs['encoder']}, no LSTM; {recipe})",
-                "modality": "depth", "view": "omni", "kd": "-", "encoder": margs["encoder"], "goal_history": history,
-                "dagger_rounds": rounds, "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
-                "validation": metrics.get("validation"), "probe": metrics.get("probe"), "parameters": params,
-                "encoder_parameters": enc_params, "paper_row": None}
-    a = ckpt["args"]
-    kd, augment = a["kd"], a.get("augment", "none")
-    imagenet = starts_from_imagenet(margs["encoder"], a.get("pretrained"))
-    encoder_training = "trained" if not a.get("freeze_encoder") else "frozen-imagenet" if imagenet else "frozen-random"
-    published = a.get("method", "none")  # a published alternative to distillation (Table IV), or none
-    row = PAPER_ROWS.get((margs["modality"], margs["view"], kd, encoder_training)) if augment == "none" and \
-        margs["encoder"] != "none" and published == "none" else None
-    label = student_method(margs["modality"], margs["view"], kd, margs["encoder"], encoder_training, augment, imagenet)
-    return {"kind": "student", "method": PUBLISHED_METHODS.get(published, label), "published_method": published,
-            "modality": margs["modality"] if margs["encoder"] != "none" else "-", "view": margs["view"]
-            if margs["encoder"] != "none" else "-", "kd": kd, "augment": augment, "encoder_training": encoder_training,
-            "encoder": margs["encoder"], "ae_train": metrics["ae_train"], "ae_test": metrics["ae_test"],
-            "parameters": params, "encoder_parameters": enc_params, "paper_row": row}
-
-
 # ----------------------------------------------------------------------------------------------
-# Closed-loop rollouts in worker processes
+# The episodes each group drives (driven in rollout workers: common/rollouts.py)
 # ----------------------------------------------------------------------------------------------
 def evaluation_keys(pool: list[str], looks: list[str], layouts_per_look: int, episodes_per_scene: int,
                     own_looks: list[str] = ()) -> dict:
@@ -369,109 +217,6 @@ def shared_layout_options(index: int) -> dict:
     """The embedding analyses' layout `index`: one layout rendered under every scene."""
     return {"layout_seed": SHARED_LAYOUT_BASE + index, "scene": "lab", "goal_mode": ("static", "circle")[index % 2],
             "density": spread_density(index)}
-
-
-def time_to_goal(event: str, steps: int) -> float | None:
-    """Seconds to the goal of a successful episode of `steps` control steps; None otherwise."""
-    return steps / CONTROL_HZ if event == "success" else None
-
-
-def run_episode(env: NavEnv, driver, options: dict) -> dict:
-    obs, info = env.reset(seed=0, options=options)
-    driver.reset(env.layout)
-    start, goal_start = info["pose"].copy(), info["goal"].copy()  # what this policy was given (pairing)
-    poses, policy_ms = [info["pose"][:2].copy()], []
-    while True:
-        t0 = time.perf_counter()
-        action = driver.act(obs, info)
-        policy_ms.append(1000 * (time.perf_counter() - t0))
-        obs, _, terminated, truncated, info = env.step(action)
-        poses.append(info["pose"][:2].copy())
-        if terminated or truncated:
-            break
-    return {"event": info["event"], "collision": info["collision"], "steps": info["step"],
-            "time_to_goal": time_to_goal(info["event"], info["step"]),
-            "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses),
-            "start": start, "goal_start": goal_start}
-
-
-def _setup_worker(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str, precision: str) -> dict:
-    """A rollout worker's settings (common/workers.py); drivers and environments are made on first use."""
-    return dict(files=files, expert_kind=expert_kind, camera=camera, max_steps=max_steps, drivers={}, envs={},
-                backend=backend, precision=precision)
-
-
-def _episode_job(job):
-    worker = worker_state()
-    name, scene_index, scene, index = job
-    if name not in worker["drivers"]:
-        worker["drivers"][name] = load_driver(name, Path(worker["files"][name]), worker["expert_kind"],
-                                              worker["camera"]["max_depth"], worker["backend"], worker["precision"])
-    driver = worker["drivers"][name]
-    key = (driver.obs_mode, driver.cameras)  # one environment per rendering need, reused across episodes
-    if key not in worker["envs"]:
-        worker["envs"][key] = NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**worker["camera"]),
-                                     max_steps=worker["max_steps"], cameras=driver.cameras)
-    return job, run_episode(worker["envs"][key], driver, episode_options(scene_index, scene, index))
-
-
-# ----------------------------------------------------------------------------------------------
-# The episode store: a policy's episodes, kept for a later run with the same checkpoint, settings and code
-# ----------------------------------------------------------------------------------------------
-EPISODE_CODE = [Path(__file__)] + sorted((Path(__file__).parent / "common").glob("*.py"))  # what an episode runs
-
-
-def episode_fingerprint(name: str, path: Path, setup: dict) -> str:
-    """sha256 of everything an episode's outcome depends on besides its options: the policy's name and
-    checkpoint bytes, the settings the workers get (setup) and the code. Any change: the episodes run again."""
-    digest = hashlib.sha256(json.dumps({"name": name, **setup}, sort_keys=True).encode())
-    for f in ([path] if path.is_file() else []) + EPISODE_CODE:
-        digest.update(f.read_bytes())
-    return digest.hexdigest()
-
-
-def save_episodes(path: Path, fingerprint: str, stored: dict) -> None:
-    """stored: {(scene_index, scene, index): run_episode's dict} -> one .npz (no pickle), written atomically
-    (what was hit, run_episode's "collision": a name or None, as a string, "" for None)."""
-    if not stored:
-        return
-    keys, results = list(stored), list(stored.values())
-    arrays = {"fingerprint": np.array(fingerprint), "scene_index": np.array([k[0] for k in keys], np.int64),
-              "scene": np.array([k[1] for k in keys]), "index": np.array([k[2] for k in keys], np.int64),
-              "event": np.array([r["event"] for r in results]), "collision": np.array([r["collision"] or "" for r in results]),
-              "steps": np.array([r["steps"] for r in results], np.int64),
-              "distance_moved": np.array([r["distance_moved"] for r in results], np.float64),
-              "start": np.array([r["start"] for r in results], np.float64).reshape(len(keys), -1),
-              "goal_start": np.array([r["goal_start"] for r in results], np.float64).reshape(len(keys), -1)}
-    for field in ("path", "policy_ms"):  # ragged: concatenated, with each episode's length
-        parts = [np.asarray(r[field], np.float64) for r in results]
-        arrays[field] = np.concatenate(parts) if parts else np.zeros(0)
-        arrays[f"{field}_len"] = np.array([len(x) for x in parts], np.int64)
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    atomic_write_bytes(path, buffer.getvalue())
-
-
-def load_episodes(path: Path, fingerprint: str) -> dict:
-    """The episodes save_episodes wrote, as run_episode's dicts; none where the file is missing, unreadable
-    or was written for another fingerprint."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            if str(z["fingerprint"]) != fingerprint:
-                return {}
-            a = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
-        return {}
-    ragged = {f: np.split(a[f], np.cumsum(a[f"{f}_len"])[:-1]) if len(a[f"{f}_len"]) else [] for f in ("path", "policy_ms")}
-    stored = {}
-    for j, (scene_index, scene, index) in enumerate(zip(a["scene_index"], a["scene"], a["index"])):
-        event, steps = str(a["event"][j]), int(a["steps"][j])
-        stored[(int(scene_index), str(scene), int(index))] = {
-            "event": event, "collision": str(a["collision"][j]) or None, "steps": steps,
-            "time_to_goal": time_to_goal(event, steps), "distance_moved": float(a["distance_moved"][j]),
-            "policy_ms": list(ragged["policy_ms"][j]), "path": ragged["path"][j].reshape(-1, 2),
-            "start": a["start"][j], "goal_start": a["goal_start"][j]}
-    return stored
 
 
 # ----------------------------------------------------------------------------------------------
@@ -525,39 +270,6 @@ def success_matrix(episodes: dict, name: str, keys: list[tuple]) -> np.ndarray:
     return np.array([episodes[(name, *k)]["event"] == "success" for k in keys], dtype=np.float64)
 
 
-def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple]) -> list[np.ndarray]:
-    """For each other seed's run directory: (2, L) success of policies `names` on the episodes `keys`
-    (block, scene, i), read from its eval/episodes.csv; the episodes must be the same layouts."""
-    out = []
-    for seed_dir in seed_dirs:
-        path = Path(seed_dir) / "eval" / "episodes.csv"
-        if not path.is_file():
-            user_error(f"--pool-seed-dirs {seed_dir}: {path} missing (run evaluate.py --run-dir {seed_dir} "
-                       f"--policies {' '.join(names)} first)")
-        rows = {}
-        with open(path, newline="") as f:
-            for r in csv.DictReader(f):
-                rows[(r["policy"], int(r["layout_seed"]))] = r  # every episode has a layout of its own
-        found = sorted({p for p, _ in rows})
-        for name in names:
-            if not any(p == name for p, _ in rows):
-                user_error(f"--pool-seed-dirs {seed_dir}: policy {name!r} missing from {path} (it has "
-                           f"{found}); every seed must evaluate the same key pair")
-        matrix = []
-        for name in names:
-            row = []
-            for scene_index, scene, i in keys:
-                layout = episode_options(scene_index, scene, i)["layout_seed"]
-                r = rows.get((name, layout))
-                if r is None or r["scene"] != scene or int(r["episode"]) != i:
-                    user_error(f"--pool-seed-dirs {seed_dir}: {path} has no episode {i} of {name} in "
-                               f"{scene} on layout {layout}; evaluate every seed with the same protocol and flags")
-                row.append(r["event"] == "success")
-            matrix.append(row)
-        out.append(np.array(matrix, dtype=np.float64))
-    return out
-
-
 def pooled_pair(names: tuple[str, str], episodes: dict, keys: dict, pool_seed_dirs, draws: int, run_dir: Path,
                 layouts_per_look: int) -> dict:
     """Policy names[0] minus names[1] in success-rate points over this run's episodes and those of every
@@ -568,7 +280,7 @@ def pooled_pair(names: tuple[str, str], episodes: dict, keys: dict, pool_seed_di
 
     def pooled(group_keys):  # (S, 2, L) successes of (names[0], names[1]) over this run and every pooled seed
         mine = np.stack([success_matrix(episodes, n, group_keys) for n in names])  # (2, L)
-        return np.stack([mine] + pooled_seed_episodes(pool_seed_dirs, names, group_keys))
+        return np.stack([mine] + pooled_seed_episodes(pool_seed_dirs, names, group_keys, episode_options))
 
     def summary(success, effect):
         return {**effect, "per_seed_pts": [100 * float(d.mean()) for d in success[:, 0] - success[:, 1]],
@@ -731,10 +443,10 @@ if __name__ == "__main__":
     wanted = [(name, *key) for name in files for g in keys for key in keys[g]]
     jobs = [job for job in wanted if job not in episodes]
     if jobs:
-        with worker_pool(args.workers, _setup_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
-                         args.max_steps, args.backend, args.onnx_precision) as pool:
-            for job, result in tqdm(pool.imap_unordered(_episode_job, jobs, chunksize=4), total=len(jobs),
-                                    desc="[eval] episodes", disable=None):
+        with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"],
+                         camera, args.max_steps, args.backend, args.onnx_precision) as pool:
+            for job, result in tqdm(pool.imap_unordered(episode_job, [(job, episode_options(*job[1:])) for job in jobs],
+                                                        chunksize=4), total=len(jobs), desc="[eval] episodes", disable=None):
                 episodes[job] = result
     episodes = {job: episodes[job] for job in wanted}  # the store may hold episodes this run does not ask for
     print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / max(time.time() - t0, 1e-9):.1f} "
@@ -837,16 +549,7 @@ if __name__ == "__main__":
     probe = {}
     if models and args.probe_tuples > 0 and args.backend == "torch":  # what each embedding knows (common/probe.py)
         t0 = time.time()
-        picks = {"train": probe_picks(train_data, args.probe_tuples), "test": probe_picks(test_data, args.probe_tuples // 2)}
-        features = {"train": {}, "test": {}}
-        for split, data in (("train", train_data), ("test", test_data)):
-            for name, model in models.items():
-                if name == "teacher":
-                    f = teacher_features(model, data, picks[split], camera["max_depth"])
-                    features[split]["teacher z1"], features[split]["goal only"] = f["z1"], f["goal only"]
-                else:
-                    features[split][f"{name} z2"] = student_features(model, data, picks[split], camera["max_depth"])
-        probe = probe_embeddings(features["train"], features["test"], train_data, test_data, picks["train"], picks["test"])
+        probe = probe_policies(models, train_data, test_data, args.probe_tuples, camera["max_depth"])
         print(f"[eval] linear probe of {len(probe)} embeddings: {time.time() - t0:.0f} s")
     rgb_students = {n: m for n, m in models.items() if n != "teacher" and m.modality == "rgb" and m.view == "single"
                     and m.encoder.out_dim > 0}
@@ -870,16 +573,7 @@ if __name__ == "__main__":
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],
                                       "train_scenes": p["closed_loop"]["train_scenes"], "test_scenes": p["closed_loop"]["test_scenes"],
                                       "parameters": p["parameters"], "paper": p["paper_row"]} for n, p in described.items()]}}
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "start_x", "start_y", "start_yaw",
-                     "goal_x", "goal_y", "event", "steps", "distance_moved", "time_to_goal"])
-    for (name, scene_index, scene, i), r in sorted(episodes.items()):
-        o = episode_options(scene_index, scene, i)
-        writer.writerow([name, scene, i, o["layout_seed"], o["goal_mode"], *(f"{v:.6f}" for v in r["start"]),
-                         *(f"{v:.6f}" for v in r["goal_start"]), r["event"], r["steps"], f"{r['distance_moved']:.3f}",
-                         r["time_to_goal"]])
-    atomic_write_bytes(eval_dir / "episodes.csv", buffer.getvalue().encode())
+    write_episodes_csv(eval_dir / "episodes.csv", episodes, episode_options)
     atomic_write_json(eval_dir / "results.json", results)
     report = write_report(results, eval_dir / "REPORT.md")
     table = report[report.index("## Table III"):]

@@ -25,7 +25,8 @@ from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.student import StudentPolicy, WindowPolicy  # noqa: E402
 from common.world import CameraModel, p  # noqa: E402  (p: pybullet, imported without its banner)
-from evaluate import StudentDriver, episode_options  # noqa: E402
+from common.rollouts import StudentDriver  # noqa: E402
+from evaluate import episode_options  # noqa: E402
 
 
 def main():

@@ -132,3 +132,18 @@ def probe_embeddings(features_train: dict, features_test: dict, train_data, test
     groups = train_data.episode_of[train_idx]
     return {name: linear_probe(features_train[name], y_train, groups, features_test[name], y_test)
             for name in features_train}
+
+
+def probe_policies(models: dict, train_data, test_data, tuples: int, max_depth: float) -> dict:
+    """evaluate.py's probe: every policy's embedding (the teacher's z1 and its goal-only reference, each
+    student's z2) at `tuples` training tuples and half as many test tuples -> probe_embeddings' scores."""
+    picks = {"train": probe_picks(train_data, tuples), "test": probe_picks(test_data, tuples // 2)}
+    features = {"train": {}, "test": {}}
+    for split, data in (("train", train_data), ("test", test_data)):
+        for name, model in models.items():
+            if name == "teacher":
+                f = teacher_features(model, data, picks[split], max_depth)
+                features[split]["teacher z1"], features[split]["goal only"] = f["z1"], f["goal only"]
+            else:
+                features[split][f"{name} z2"] = student_features(model, data, picks[split], max_depth)
+    return probe_embeddings(features["train"], features["test"], train_data, test_data, picks["train"], picks["test"])

@@ -16,8 +16,10 @@ from common.geometry import LAYOUT_SEED_SPLITS
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TRAIN_SCENES, appearance_pool, appearance_seed,
                            check_training_scene, held_out_appearances, held_out_looks, validation_appearances)
 from common.stats import spearman, wilson_interval
-from evaluate import (SHARED_LAYOUT_BASE, episode_fingerprint, episode_options, evaluation_keys, load_episodes,
-                      paired_comparison, run_episode, save_episodes, shared_layout_options, summarize)
+from common.episode_store import episode_fingerprint, load_episodes, save_episodes
+from common.rollouts import run_episode
+from evaluate import (SHARED_LAYOUT_BASE, episode_options, evaluation_keys, paired_comparison, shared_layout_options,
+                      summarize)
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -290,7 +290,7 @@ def test_robosaga_visarl_and_cl4nav_rows_end_to_end(run_dir):
     # It exports (the predictor inside the encoder pass) and ONNX Runtime matches torch (export_onnx.py's parity check).
     stage_ok("export_onnx.py", "--run-dir", run_dir, "--policies", "rgb_single_visarl", "--latency-runs", "5", timeout=600)
     from common.dataset import load_meta
-    from evaluate import describe_policy
+    from common.policy_labels import describe_policy
     meta = load_meta(run_dir / "data" / "train")
     for name, method in (("rgb_single_robosaga", "RoboSaGA (RGB single, saliency-guided augmentation)"),
                          ("rgb_single_visarl", "ViSaRL (RGB single, predicted saliency as a fourth channel)"),

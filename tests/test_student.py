@@ -329,7 +329,7 @@ def test_cli_efficientnet_lite0_frozen_fine_tuned_and_from_scratch(run_dir):
     assert not torch.allclose(scratch.encoder._conv_stem.weight, packaged["_conv_stem.weight"])
     # The report's labels and the paper rows they stand beside (evaluate.py reads the checkpoints' own flags).
     from common.dataset import load_meta
-    from evaluate import describe_policy
+    from common.policy_labels import describe_policy
     meta = load_meta(run_dir / "data" / "train")
     for name, method, paper_row in (
             ("lite_frozen", "RGB single, imitation only, encoder frozen at ImageNet weights (EfficientNet-Lite0)",

@@ -1,0 +1,122 @@
+"""The policies as drivers, and closed-loop episodes in rollout workers: what evaluate.py drives (and the
+benchmarks time). A driver is reset(layout) and act(obs, info) -> action (3,) in [-1, 1]; load_driver
+makes one from a checkpoint (torch) or from its export (ONNX Runtime); run_episode drives one episode and
+returns what the evaluation and the episode store keep.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.env import CONTROL_HZ, NavEnv
+from common.expert import make_expert
+from common.onnx_policy import OnnxStudentPolicy, OnnxTeacherPolicy
+from common.student import WindowPolicy, load_student
+from common.teacher import TorchTeacherStream, load_teacher
+from common.workers import worker_state
+from common.world import NUM_CAMERAS, CameraModel
+
+
+class ExpertDriver:
+    obs_mode, cameras = "state", ()
+
+    def __init__(self, expert):
+        self.expert = expert
+
+    def reset(self, layout):
+        self.expert.reset(layout)
+
+    def act(self, obs, info):
+        return self.expert.act(obs, info["pose"], info["goal"])
+
+
+class TeacherDriver:
+    obs_mode, cameras = "images", tuple(range(NUM_CAMERAS))
+
+    def __init__(self, stream):  # a TorchTeacherStream or an OnnxTeacherPolicy: it keeps the goal history
+        self.stream = stream
+
+    def reset(self, layout):
+        self.stream.reset()
+
+    def act(self, obs, info):
+        return self.stream.act(obs["rgb"], obs["depth"], obs["goal"])
+
+
+class StudentDriver:
+    obs_mode = "images"
+
+    def __init__(self, policy, cameras: tuple[int, ...]):  # a WindowPolicy (torch) or an OnnxStudentPolicy
+        self.policy, self.cameras = policy, cameras  # only these cameras are rendered for it
+
+    def reset(self, layout):
+        self.policy.reset()
+
+    def act(self, obs, info):
+        return self.policy.act(obs["rgb"], obs["depth"], obs["goal"])
+
+
+def load_driver(name: str, path: Path, expert_kind: str, max_depth: float, backend: str = "torch",
+                precision: str = "fp32"):
+    if name == "expert":
+        return ExpertDriver(make_expert(expert_kind, path))
+    export_dir = path.parent / "export"
+    if name == "teacher":
+        teacher = load_teacher(path)
+        return TeacherDriver(TorchTeacherStream(teacher, max_depth) if backend == "torch" else
+                             OnnxTeacherPolicy(export_dir, max_depth, teacher.goal_history, precision))
+    model = load_student(path)[0]
+    if backend == "torch":
+        return StudentDriver(WindowPolicy(model, max_depth), model.cameras())
+    return StudentDriver(OnnxStudentPolicy(export_dir, name, model.modality, model.view, model.window, max_depth, precision),
+                         model.cameras())
+
+
+def time_to_goal(event: str, steps: int) -> float | None:
+    """Seconds to the goal of a successful episode of `steps` control steps; None otherwise."""
+    return steps / CONTROL_HZ if event == "success" else None
+
+
+def run_episode(env: NavEnv, driver, options: dict) -> dict:
+    obs, info = env.reset(seed=0, options=options)
+    driver.reset(env.layout)
+    start, goal_start = info["pose"].copy(), info["goal"].copy()  # what this policy was given (pairing)
+    poses, policy_ms = [info["pose"][:2].copy()], []
+    while True:
+        t0 = time.perf_counter()
+        action = driver.act(obs, info)
+        policy_ms.append(1000 * (time.perf_counter() - t0))
+        obs, _, terminated, truncated, info = env.step(action)
+        poses.append(info["pose"][:2].copy())
+        if terminated or truncated:
+            break
+    return {"event": info["event"], "collision": info["collision"], "steps": info["step"],
+            "time_to_goal": time_to_goal(info["event"], info["step"]),
+            "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses),
+            "start": start, "goal_start": goal_start}
+
+
+def setup_episode_worker(files: dict, expert_kind: str, camera: dict, max_steps: int, backend: str,
+                         precision: str) -> dict:
+    """A rollout worker's settings (common/workers.py); drivers and environments are made on first use."""
+    return dict(files=files, expert_kind=expert_kind, camera=camera, max_steps=max_steps, drivers={}, envs={},
+                backend=backend, precision=precision)
+
+
+def episode_job(job_and_options):
+    """(job (name, scene_index, scene, index), the episode's options) -> (job, run_episode's dict), in a worker
+    set up by setup_episode_worker: each policy's driver and each rendering need's environment made once."""
+    job, options = job_and_options
+    worker = worker_state()
+    name = job[0]
+    if name not in worker["drivers"]:
+        worker["drivers"][name] = load_driver(name, Path(worker["files"][name]), worker["expert_kind"],
+                                              worker["camera"]["max_depth"], worker["backend"], worker["precision"])
+    driver = worker["drivers"][name]
+    key = (driver.obs_mode, driver.cameras)  # one environment per rendering need, reused across episodes
+    if key not in worker["envs"]:
+        worker["envs"][key] = NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**worker["camera"]),
+                                     max_steps=worker["max_steps"], cameras=driver.cameras)
+    return job, run_episode(worker["envs"][key], driver, options)
