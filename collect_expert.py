@@ -35,9 +35,9 @@ from common.cli import args_summary, check_at_least, check_run_dir, parse_args, 
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
                             read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
-from common.expert import (EXPERT_KINDS, PATH_STATE_DIM, PlannerExpert, SACExpert, load_expert, make_expert,
-                           state_layout_signature)
-from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, Layout, spread_density
+from common.expert import (EXPERT_KINDS, PATH_STATE_DIM, PlannerExpert, SACExpert, detour_ratio, expert_summary,
+                           load_expert, make_expert, state_layout_signature)
+from common.geometry import DENSITY_RANGE, LAYOUT_SEED_SPLITS, spread_density
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.sac import ReplayBuffer, SACLearner, TrainingEnv, sample_mixed  # the learner's pieces (benchmarks time them)
 from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, check_training_scene
@@ -258,17 +258,6 @@ def _setup_worker(expert_kind: str, expert_path: str, env_kwargs: dict) -> dict:
             "env": NavEnv(camera=CameraModel(**camera) if camera else None, **env_kwargs)}
 
 
-DETOUR_THRESHOLD = 1.2  # geodesic / straight-line start distance above which the goal is "behind obstacles"
-
-
-def detour_ratio(layout: Layout, planner: PlannerExpert) -> float:
-    """How far around obstacles the goal is from the start: the geodesic distance on the planner's grid over
-    the straight-line distance, both at t = 0 (inf where the grid has no path)."""
-    planner.reset(layout)
-    start, goal = layout.start[:2], layout.goal.position(0.0)
-    return planner.geodesic_distance(start, goal) / max(float(np.linalg.norm(goal - start)), 1e-6)
-
-
 def _eval_job(job):
     worker = worker_state()
     options, noise_seed = job
@@ -287,32 +276,6 @@ def _record_job(job):
             "noise_seed": noise_seed, **result, "scenes": scenes}
     write_episode(split_dir, index, arrays, info)
     return index, result["steps"]
-
-
-def summarize(results: list[dict]) -> dict:
-    def rates(rs):
-        n = len(rs)
-        if n == 0:
-            return {"episodes": 0}
-        times = [r["time_to_goal"] for r in rs if r["time_to_goal"] is not None]
-        return {"episodes": n,
-                "success_rate": sum(r["event"] == "success" for r in rs) / n,
-                "collision_rate": sum(r["event"] == "collision" for r in rs) / n,
-                "timeout_rate": sum(r["event"] == "timeout" for r in rs) / n,
-                "mean_time_to_goal_s": float(np.mean(times)) if times else None,
-                "mean_distance_moved_m": float(np.mean([r["distance_moved"] for r in rs]))}
-    bands = [(0.05, 0.10), (0.10, 0.15), (0.15, 0.2001)]
-    out = {"all": rates(results)}
-    for mode in ("static", "circle"):
-        out[f"goal_{mode}"] = rates([r for r in results if r["goal_mode"] == mode])
-    for lo, hi in bands:
-        out[f"density_{lo:.2f}-{min(hi, 0.2):.2f}"] = rates([r for r in results if lo <= r["density"] < hi])
-    if all("detour" in r for r in results):  # evaluation episodes: goals behind obstacles apart
-        for mode in ("static", "circle"):
-            for label, behind in ((f"detour_at_most_{DETOUR_THRESHOLD}", False), (f"detour_over_{DETOUR_THRESHOLD}", True)):
-                out[f"goal_{mode}_{label}"] = rates([r for r in results if r["goal_mode"] == mode
-                                                     and (r["detour"] > DETOUR_THRESHOLD) == behind])
-    return out
 
 
 def evaluate_expert(kind: str, expert_path, args: Args, n: int, seed_base: int, progress=True) -> list[dict]:
@@ -350,7 +313,7 @@ def train_sac(args: Args, run_dir: Path) -> None:
         nonlocal best
         results = [rollout(val_env, SACExpert(actor, args.path_state), eval_episode_options(i, args.validation_episodes, val_seed_base))[0]
                    for i in range(args.validation_episodes)]
-        val = summarize(results)
+        val = expert_summary(results)
         recent = outcomes[-200:]
         row = {"minutes": round((time.time() - started) / 60, 2), "env_steps": global_step, "updates": sac.updates,
                "train_success_recent": round(recent.count("success") / max(len(recent), 1), 3),
@@ -603,7 +566,7 @@ if __name__ == "__main__":
                   "max_steps": args.eval_max_steps}
         kinds = [args.expert] + (["planner"] if args.eval_planner and args.expert != "planner" else [])
         for kind in kinds:
-            report[kind] = summarize(evaluate_expert(kind, expert_path, args, n, base))
+            report[kind] = expert_summary(evaluate_expert(kind, expert_path, args, n, base))
             s = report[kind]
             print(f"[eval] {kind}: success static {s['goal_static']['success_rate']:.3f}, "
                   f"circle {s['goal_circle']['success_rate']:.3f}, collision {s['all']['collision_rate']:.3f}")

@@ -27,7 +27,8 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from collect_expert import Args, eval_episode_options, rollout, summarize  # noqa: E402
+from collect_expert import Args, eval_episode_options, rollout  # noqa: E402
+from common.expert import expert_summary  # noqa: E402
 from common.sac import TrainingEnv  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
@@ -59,7 +60,7 @@ class ModelExpert:
 
 def success(env, expert, n: int, base: int, seed: int = 0) -> dict:
     """collect_expert.py's evaluation in this process: episode i on eval_episode_options(i, n, base)."""
-    return summarize([rollout(env, expert, eval_episode_options(i, n, base), noise_seed=seed * 100_003 + i)[0]
+    return expert_summary([rollout(env, expert, eval_episode_options(i, n, base), noise_seed=seed * 100_003 + i)[0]
                       for i in range(n)])
 
 

@@ -279,3 +279,46 @@ def make_expert(kind: str, expert_path=None):
     if kind == "planner":
         return PlannerExpert()
     raise ValueError(f"expert kind {kind!r} is not one of {EXPERT_KINDS}")
+
+
+# ----------------------------------------------------------------------------------------------
+# How an expert is judged (collect_expert.py's evaluation)
+# ----------------------------------------------------------------------------------------------
+DETOUR_THRESHOLD = 1.2  # geodesic / straight-line start distance above which the goal is "behind obstacles"
+
+
+def detour_ratio(layout: Layout, planner: PlannerExpert) -> float:
+    """How far around obstacles the goal is from the start: the geodesic distance on the planner's grid over
+    the straight-line distance, both at t = 0 (inf where the grid has no path)."""
+    planner.reset(layout)
+    start, goal = layout.start[:2], layout.goal.position(0.0)
+    return planner.geodesic_distance(start, goal) / max(float(np.linalg.norm(goal - start)), 1e-6)
+
+
+def expert_summary(results: list[dict]) -> dict:
+    """collect_expert.py's rates of an expert's evaluation episodes (success, collision, timeout, time to goal,
+    distance moved): over all, by goal mode, by density band, and by goal mode with the goal behind
+    obstacles (detour_ratio over DETOUR_THRESHOLD) or not."""
+    def rates(rs):
+        n = len(rs)
+        if n == 0:
+            return {"episodes": 0}
+        times = [r["time_to_goal"] for r in rs if r["time_to_goal"] is not None]
+        return {"episodes": n,
+                "success_rate": sum(r["event"] == "success" for r in rs) / n,
+                "collision_rate": sum(r["event"] == "collision" for r in rs) / n,
+                "timeout_rate": sum(r["event"] == "timeout" for r in rs) / n,
+                "mean_time_to_goal_s": float(np.mean(times)) if times else None,
+                "mean_distance_moved_m": float(np.mean([r["distance_moved"] for r in rs]))}
+    bands = [(0.05, 0.10), (0.10, 0.15), (0.15, 0.2001)]
+    out = {"all": rates(results)}
+    for mode in ("static", "circle"):
+        out[f"goal_{mode}"] = rates([r for r in results if r["goal_mode"] == mode])
+    for lo, hi in bands:
+        out[f"density_{lo:.2f}-{min(hi, 0.2):.2f}"] = rates([r for r in results if lo <= r["density"] < hi])
+    if all("detour" in r for r in results):  # evaluation episodes: goals behind obstacles apart
+        for mode in ("static", "circle"):
+            for label, behind in ((f"detour_at_most_{DETOUR_THRESHOLD}", False), (f"detour_over_{DETOUR_THRESHOLD}", True)):
+                out[f"goal_{mode}_{label}"] = rates([r for r in results if r["goal_mode"] == mode
+                                                     and (r["detour"] > DETOUR_THRESHOLD) == behind])
+    return out

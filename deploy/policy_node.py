@@ -239,11 +239,22 @@ def make_node():
     return PolicyNode
 
 
+def import_rclpy():
+    """rclpy, or the project's one-line error (exit 2) where ROS 2 is not installed."""
+    try:
+        import rclpy
+    except ModuleNotFoundError as exc:
+        print(f"error: {exc.name or 'rclpy'} is not installed: the ROS 2 entry points of deploy/ need it; install "
+              f"it with make ros (deploy/requirements-ros.txt) or source your ROS 2 setup", file=sys.stderr)
+        raise SystemExit(2)
+    return rclpy
+
+
 def main(argv=None) -> int:
     if any(a in ("-h", "--help") for a in (argv or [])[1:]):
         print(__doc__)
         return 0
-    import rclpy
+    rclpy = import_rclpy()
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
     # rclpy's own handlers would shut the context down on SIGINT before this code could publish the last zero

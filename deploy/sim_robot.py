@@ -113,7 +113,8 @@ def main(argv=None) -> int:
     parser.add_argument("--max-steps", type=int, default=0, help="episode time limit in control steps (0: evaluate.py's)")
     opts = parser.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    import rclpy
+    from policy_node import import_rclpy, make_node
+    rclpy = import_rclpy()  # the one-line error without ROS 2
     from rclpy.executors import SingleThreadedExecutor
 
     import evaluate
@@ -121,7 +122,6 @@ def main(argv=None) -> int:
     from common.env import NavEnv
     from common.scenes import HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_seed
     from common.world import CameraModel
-    from policy_node import make_node
 
     export_dir = Path(opts.export_dir)
     meta_path = export_dir / f"{opts.policy}_policy.json"

@@ -161,7 +161,7 @@ def test_cloning_pretraining_and_the_bc_term_pull_the_actor_to_the_planners_acti
 
 
 def test_detour_ratio_is_one_in_the_open_and_bounded_below_by_geometry_behind_a_wall():
-    from collect_expert import detour_ratio
+    from common.expert import detour_ratio
     from common.geometry import GoalMotion, Layout
     open_arena = Layout(seed=0, density=0.0, cylinders=np.zeros((0, 4)), boxes=np.zeros((0, 6)),
                         start=np.array([-1.0, -1.0, 0.0]), goal=GoalMotion(center=(1.2, 0.8)))

@@ -85,6 +85,31 @@ def test_the_readme_stays_short():
     assert len((ROOT / "README.md").read_text().splitlines()) <= 250
 
 
+STAGE_LINE_BUDGET = 600  # what a reader follows in one sitting (CleanRL's one-file algorithms: 300-500 lines)
+
+
+def test_every_stage_stays_within_its_line_budget():
+    """Each top-level script (the five stages, reproduce, summarize, study) within STAGE_LINE_BUDGET lines."""
+    over = {p.name: n for p in sorted(ROOT.glob("*.py")) if (n := len(p.read_text().splitlines())) > STAGE_LINE_BUDGET}
+    assert not over, f"over {STAGE_LINE_BUDGET} lines: {over}"
+
+
+def test_train_student_reaches_the_published_methods_through_one_seam():
+    """train_student.py reads as the paper's method: the Table IV rows' training (common/published.py) comes in
+    through PublishedMethod alone, and none of their parts (common/saliency.py's mixing and maps) is imported."""
+    import ast
+    tree = ast.parse((ROOT / "train_student.py").read_text())
+    imported = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            imported.setdefault(node.module, set()).update(a.name for a in node.names)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                imported.setdefault(a.name, set())
+    assert imported.get("common.published") == {"PublishedMethod"}, imported.get("common.published")
+    assert "common.saliency" not in imported and not {"published", "saliency"} & imported.get("common", set())
+
+
 def test_the_file_by_file_map_names_every_source_file():
     """docs/files.md says it describes the repository file by file: every script, every common/ module and
     every deploy/ file has its line there (a module added without one fails here)."""

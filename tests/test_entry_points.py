@@ -1,6 +1,7 @@
 """Every entry point answers --help (exit 0, a usage line, every flag's default), whatever its help
 strings hold: a bare '%' in a field's docstring once crashed argparse for collect_expert.py and
 export_onnx.py. Bad inputs, entry point by entry point: test_bad_input.py."""
+import os
 import re
 import subprocess
 import sys
@@ -67,3 +68,17 @@ def test_the_start_line_names_the_preset_and_only_the_changed_values():
     assert "--epochs" not in line and "config_train_teacher.json" in line
     plain = parse_args(train_teacher.Args, train_teacher.PRESETS, ["--preset", "smoke"])
     assert "no flags changed" in args_summary(plain, train_teacher.PRESETS, "train_teacher")
+
+
+@pytest.mark.parametrize("script,argv", [("deploy/policy_node.py", ["--ros-args", "-p", "export_dir:=runs/none"]),
+                                         ("deploy/sim_robot.py", ["--export-dir", "runs/none/export"])])
+def test_a_deploy_entry_point_without_ros_is_one_line(script, argv, tmp_path):
+    """Without ROS 2 (an rclpy that cannot be imported, first on the path), each deploy/ entry point says so in
+    one line naming make ros, exit 2, no traceback (whether or not this machine has ROS installed)."""
+    (tmp_path / "rclpy").mkdir()
+    (tmp_path / "rclpy" / "__init__.py").write_text("raise ModuleNotFoundError(\"No module named 'rclpy'\", name='rclpy')\n")
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, str(root / script), *argv], cwd=root, capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(tmp_path)}, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "rclpy is not installed" in out.stderr and "make ros" in out.stderr and "Traceback" not in out.stderr
