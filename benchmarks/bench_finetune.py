@@ -1,0 +1,65 @@
+"""Benchmark an ImageNet-initialised student with its last stages tuned over cached trunk maps
+(train_student.py --encoder efficientnet-lite0 --finetune-stages N) against the bare small-CNN student,
+whole students as docs/experiments/default_choice.md trains them: what fixes lite0-tuned's N there.
+
+    python benchmarks/bench_finetune.py --run-dir runs/cpu [--stages 3 2 1] [--validation-episodes 96]
+
+Prints one JSON line. In the same run, one after another on the same recording: the small-CNN student
+(the baseline, the cpu preset's encoder) and a Lite0 student for each N, each the imitation-only twin
+(--kd none: the encoder's cost is the same with distillation) with the comparison's closed-loop
+validation, trained in a scratch directory beside the run's data (the run directory is not written).
+Minutes per student (wall time of train_student.py, so the machine's other load counts: run it alone)
+and each against the baseline; `largest_within_3x`: the largest N whose ratio is at most 3. Takes about
+as long as 1 + len(--stages) students with validation (tens of minutes on the cpu preset).
+"""
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+from common.cli import OneLineParser, user_error  # noqa: E402
+
+
+def main() -> None:
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    parser.add_argument("--run-dir", default="runs/cpu", help="a run directory with a recording (data/)")
+    parser.add_argument("--stages", type=int, nargs="+", default=[3, 2, 1], help="the N of --finetune-stages to time")
+    parser.add_argument("--validation-episodes", type=int, default=96,
+                        help="each student's closed-loop validation episodes (default_choice.md's)")
+    parser.add_argument("--seed", type=int, default=1, help="the students' training seed")
+    opts = parser.parse_args()
+    run_dir = Path(opts.run_dir).resolve()
+    if not (run_dir / "data" / "train" / "meta.json").is_file():
+        user_error(f"--run-dir {opts.run_dir}: {run_dir / 'data' / 'train' / 'meta.json'} missing (record first: "
+                   f"python collect_expert.py --run-dir {opts.run_dir})")
+    if not all(1 <= n <= 7 for n in opts.stages):
+        user_error(f"--stages {opts.stages}: EfficientNet-Lite0 has stages 1 to 7")
+    variants = {"small_cnn": []} | {f"lite0-last{n}": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(n),
+                                                        "--lr-encoder", "1e-4"] for n in opts.stages}
+    minutes = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        for link in ("data", "expert.pt"):
+            if (run_dir / link).exists():
+                os.symlink(run_dir / link, Path(scratch) / link)
+        for name, flags in variants.items():
+            t0 = time.time()
+            out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "cpu", "--run-dir", scratch,
+                                  "--seed", str(opts.seed), "--kd", "none", "--name", name, "--validation-episodes",
+                                  str(opts.validation_episodes), *flags], cwd=ROOT, capture_output=True, text=True)
+            if out.returncode:
+                raise SystemExit(f"{name} failed:\n{out.stderr[-2000:]}")
+            minutes[name] = (time.time() - t0) / 60
+    ratios = {name: m / minutes["small_cnn"] for name, m in minutes.items() if name != "small_cnn"}
+    within = [n for n in opts.stages if ratios[f"lite0-last{n}"] <= 3.0]
+    print(json.dumps({"benchmark": "finetune", "run_dir": str(run_dir), "validation_episodes": opts.validation_episodes,
+                      "student_minutes": minutes, "vs_small_cnn": ratios,
+                      "largest_within_3x": max(within) if within else None}))
+
+
+if __name__ == "__main__":
+    main()
