@@ -31,7 +31,7 @@ import torch
 from tqdm import tqdm
 
 from common.checkpoint import load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, available_cores, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import (SCHEMA_VERSION, check_meta_compatible, complete_episodes, depth_to_mm, load_meta,
                             read_episode_info, remove_stale_temporaries, verify_episode, write_episode)
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED, STATE_DIM, NavEnv
@@ -59,7 +59,8 @@ class Args:
     phases: tuple[str, ...] = ("sac", "eval", "record")
     """which phases to run"""
     workers: int = 2
-    """parallel worker processes for evaluation and recording"""
+    """parallel worker processes for evaluation and recording (the cpu preset: the cores this process may use; the
+    recorded data are the same for any count)"""
     torch_threads: int = 2
     """torch intra-op threads for SAC updates (measured here: 2 threads take about 25% less time
     per update than 1 at width 128, batch 256)"""
@@ -191,7 +192,8 @@ PRESETS = {
                   hidden=32, validation_episodes=2, validation_interval=600, eval_episodes=4,
                   eval_max_steps=40, max_episode_steps=40, image_width=32, image_height=16,
                   train_tuples=60, test_tuples=30, workers=2, eval_planner=True, bc_pretrain_steps=50),
-    "cpu": dict(),  # one look per pose (K = 1: recipe P, docs/experiments/unit_of_appearance.md; K = 2 was Q's)
+    # one look per pose (K = 1: recipe P, docs/experiments/unit_of_appearance.md; K = 2 was Q's); workers: every core
+    "cpu": dict(workers=available_cores()),
     "paper": dict(total_env_steps=5_000_000, hidden=256, time_budget_minutes=600.0, num_envs=16, buffer_size=1_000_000,
                   updates_per_step=1.0, eval_episodes=400, image_width=360, image_height=180,
                   train_tuples=50_000, test_tuples=10_000, workers=os.cpu_count() or 2, torch_threads=4),
@@ -281,7 +283,7 @@ def _record_job(job):
 def evaluate_expert(kind: str, expert_path, args: Args, n: int, seed_base: int, progress=True) -> list[dict]:
     jobs = [(eval_episode_options(i, n, seed_base), args.seed * 100_003 + i) for i in range(n)]
     env_kwargs = dict(obs_mode="state", max_steps=args.eval_max_steps)
-    with worker_pool(args.workers, _setup_worker, kind, str(expert_path), env_kwargs) as pool:
+    with worker_pool(args.workers, _setup_worker, kind, str(expert_path), env_kwargs, jobs=n) as pool:
         return list(tqdm(pool.imap(_eval_job, jobs), total=n, desc=f"[eval] {kind}", disable=None if progress else True))
 
 

@@ -64,7 +64,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, available_cores, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.embeddings import (alignment_with_teacher, attention_figure, cross_appearance_retrieval, expert_trajectories,
                                scene_embeddings, similarity_summary, trajectory_embeddings)
@@ -128,7 +128,7 @@ class Args:
     bootstrap_draws: int = 4000
     """pigeonhole-bootstrap draws for the effect's interval"""
     workers: int = 2
-    """rollout processes"""
+    """rollout processes (the cpu preset: the cores this process may use; no episode depends on the count)"""
     torch_threads: int = 2
     """torch threads of the main process (the embedding analyses)"""
     backend: str = "torch"
@@ -146,7 +146,7 @@ PRESETS = {
     "smoke": dict(episodes_per_scene=2, held_out_looks=2, layouts_per_look=2, max_steps=30, similarity_trajectories=2,
                   similarity_steps=12, attention_samples=2, alignment_episodes=2, alignment_groups=2, probe_tuples=40,
                   bootstrap_draws=500, workers=2),
-    "cpu": dict(),
+    "cpu": dict(workers=available_cores()),
     "paper": dict(similarity_trajectories=8),
 }
 EVAL_SEED_BASE = LAYOUT_SEED_SPLITS["eval_closed_loop"][0]
@@ -444,7 +444,7 @@ if __name__ == "__main__":
     jobs = [job for job in wanted if job not in episodes]
     if jobs:
         with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"],
-                         camera, args.max_steps, args.backend, args.onnx_precision) as pool:
+                         camera, args.max_steps, args.backend, args.onnx_precision, jobs=len(jobs)) as pool:
             for job, result in tqdm(pool.imap_unordered(episode_job, [(job, episode_options(*job[1:])) for job in jobs],
                                                         chunksize=4), total=len(jobs), desc="[eval] episodes", disable=None):
                 episodes[job] = result

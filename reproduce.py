@@ -45,7 +45,7 @@ import collect_expert
 import evaluate
 import train_student
 import train_teacher
-from common.cli import OneLineParser
+from common.cli import OneLineParser, comparable
 from common.encoders import resolve_pretrained
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 
@@ -92,7 +92,7 @@ STAGES = ("collect", "train", "evaluate", "export")
 def expected_config(module, argv: list[str]) -> dict:
     """The config a stage would record for these flags (its Args after its presets), JSON-normalized."""
     args = module.parse_args(module.Args, module.PRESETS, argv)
-    return json.loads(json.dumps(dataclasses.asdict(args)))
+    return comparable(json.loads(json.dumps(dataclasses.asdict(args))))  # RESULT_NEUTRAL settings left out
 
 
 def recorded(path: Path):
@@ -220,7 +220,7 @@ class StageRunner:
         """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
         argv = self.common + ["--run-dir", str(stage_dir)] + flags
         want = expected_config(module, argv)
-        if all(p.exists() for p in outputs) and recorded(config_path) == want and complete() and \
+        if all(p.exists() for p in outputs) and comparable(recorded(config_path)) == want and complete() and \
                 min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
             return self.skip(label, f"done already ({config_path} matches)")
         self.stages.append(run_stage(label, [script] + argv, self.run_dir / "logs", self.tag))
@@ -232,7 +232,7 @@ class StageRunner:
         results = stage_dir / "eval" / "results.json"
         newest = max(p.stat().st_mtime for p in inputs)
         if results.is_file() and results.stat().st_mtime > newest and \
-                (recorded(results) or {}).get("config") == expected_config(evaluate, argv):
+                comparable((recorded(results) or {}).get("config")) == expected_config(evaluate, argv):
             return self.skip(label, "results are newer than every input")
         self.stages.append(run_stage(label, ["evaluate.py"] + argv, self.run_dir / "logs", self.tag))
 
@@ -316,24 +316,48 @@ def main(argv=None):
             "stages_without_measurement": [s["stage"] for s in stages if "wall_s" not in s],
             "stages": stages, **provenance(),
             "command": "python reproduce.py " + " ".join(argv if argv is not None else sys.argv[1:])}
+    cost["shares"] = stage_shares(stages)
     atomic_write_json(run_dir / "reproduce.json", cost)
+    print("[reproduce] where the stage time went: " + ", ".join(
+        f"{kind} {100 * share:.0f}% ({n} stage{'s' if n != 1 else ''})" for kind, (share, n) in cost["shares"].items())
+          + f" of {cost['pipeline_wall_s'] / 60:.1f} min")
     report_path = seed_dirs[first] / "eval" / "REPORT.md"
     if opts.until not in ("evaluate", "export") or not report_path.is_file():
         print(f"\n[reproduce] done in {total / 60:.1f} min (until {opts.until}); {run_dir / 'reproduce.json'}")
         return
     report = report_path.read_text()
     report = report.split("\n## What the reproduction took")[0].rstrip("\n")
-    rows = "\n".join(f"| {s['stage']} | {s.get('wall_s', '-')}{' (earlier run)' if s['skipped'] else ''} | "
+    whole = max(cost["pipeline_wall_s"], 1e-9)
+
+    def share(stage: dict) -> str:
+        return f"{100 * stage['wall_s'] / whole:.1f}%" if "wall_s" in stage else "-"
+    rows = "\n".join(f"| {s['stage']} | {s.get('wall_s', '-')}{' (earlier run)' if s['skipped'] else ''} | {share(s)} | "
                      f"{s.get('peak_rss_mb') or '-'} |" for s in stages)
     report += (f"\n\n## What the reproduction took\n\n`{cost['command']}`: {total / 60:.1f} min in this invocation; "
                f"{cost['pipeline_wall_s'] / 60:.1f} min for the whole pipeline (every stage's own measurement).\n\n"
-               f"| stage | wall s | peak RSS MB |\n|-|-|-|\n{rows}\n")
+               f"| stage | wall s | share | peak RSS MB |\n|-|-|-|-|\n{rows}\n")
     atomic_write_bytes(report_path, report.encode())
     if len(seed_dirs) > 1:
         seeds_summary(list(seed_dirs.values()), run_dir / "SEEDS.md")
     table = report[report.index("## Table III"):]
     print("\n" + table[:table.index("\n\n", table.index("|-|"))])
     print(f"\n[reproduce] done in {total / 60:.1f} min; the report: {report_path}")
+
+
+def stage_kind(label: str) -> str:
+    """A stage's kind for the time shares: collect, teachers, students, evaluations, export."""
+    return ("collect" if label.startswith("collect") else "teachers" if label.startswith("train_teacher") else
+            "evaluations" if label.startswith("evaluate") else "export" if label.startswith("export") else "students")
+
+
+def stage_shares(stages: list[dict]) -> dict:
+    """{kind: (its share of the stages' measured wall time, its stage count)}, the largest first."""
+    whole = sum(s.get("wall_s", 0.0) for s in stages) or 1e-9
+    kinds = {}
+    for s in stages:
+        t, n = kinds.get(stage_kind(s["stage"]), (0.0, 0))
+        kinds[stage_kind(s["stage"])] = (t + s.get("wall_s", 0.0), n + 1)
+    return {k: (t / whole, n) for k, (t, n) in sorted(kinds.items(), key=lambda kv: -kv[1][0])}
 
 
 def seeds_summary(seed_dirs: list[Path], path: Path) -> None:

@@ -35,7 +35,7 @@ from pathlib import Path
 import evaluate
 import reproduce
 import study
-from common.cli import OneLineParser, user_error
+from common.cli import OneLineParser, comparable, user_error
 from common.eval_report import PAPER_TABLE4, effect_text
 from common.io import atomic_write_bytes, atomic_write_json
 
@@ -193,6 +193,7 @@ def compare_configs(configs: dict, planned: dict) -> tuple[list[str], list[str]]
     """configs: {stage: the config it recorded}; planned: {stage: (its module, the argv it would run with now)}."""
     changes, added = [], {}
     for label, recorded in configs.items():
+        recorded = comparable(recorded)
         if label not in planned:
             changes.append(f"{label}: no longer run")
             continue

@@ -51,7 +51,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, available_cores, check_run_dir, parse_args, user_error, user_errors
 from common.distributed import barrier, finish, init, unwrap, wrap
 from common.dagger import STUDENT_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
@@ -177,7 +177,7 @@ class Args:
     max_train_samples: int = 0
     """use at most this many offline training tuples (0: all)"""
     workers: int = 2
-    """DAgger rollout processes"""
+    """DAgger and validation rollout processes (the cpu preset: the cores this process may use; no result depends on it)"""
     torch_threads: int = 2
     """torch intra-op threads"""
     device: str = "cpu"
@@ -205,7 +205,7 @@ PRESETS = {
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
     # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
     # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)
-    "cpu": dict(z_dim=256),
+    "cpu": dict(z_dim=256, workers=available_cores()),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
                   device="auto", action_loss="l2", precision="bf16", channels_last=True,

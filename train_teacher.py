@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from common.checkpoint import check_trained_on, load_checkpoint, save_checkpoint
-from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
+from common.cli import args_summary, available_cores, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dagger import TEACHER_SEED_BASE, closed_loop_validation, collect_round, round_statistics
 from common.dataset import EpisodeDataset, camera_from_meta
 from common.distributed import barrier, finish, init, shard, unwrap, wrap
@@ -105,7 +105,7 @@ class Args:
     probe_tuples: int = 3000
     """training tuples the z1 probe is fitted on (scored on up to half as many test tuples; 0: no probe)"""
     workers: int = 2
-    """rollout processes (DAgger, validation)"""
+    """rollout processes (DAgger, validation; the cpu preset: the cores this process may use; no result depends on it)"""
     torch_threads: int = 2
     """torch intra-op threads"""
     device: str = "cpu"
@@ -129,7 +129,8 @@ PRESETS = {
     # z1 = 256 matches the cpu student, whose LSTM at z = 1024 costs more than its encoder (paper: 1024). The goal
     # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation);
     # 540 steps a round (variant I of the paired-data comparison) restore the steps the paired recording halved.
-    "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96, dagger_steps=540),
+    "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96, dagger_steps=540,
+                workers=available_cores()),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
                   precision="bf16", channels_last=True, loader_workers=8,  # the GPU path (README: Paper scale)
                   goal_history=1, dagger_rounds=0, action_loss="l2"),  # the paper's teacher: one goal, no DAgger, L2

@@ -13,9 +13,28 @@ import contextlib
 import dataclasses
 import inspect
 import json
+import os
 import textwrap
 import typing
 from pathlib import Path
+
+# Settings no output depends on (the recorded data, the weights and every episode are the same for any
+# value: tests/test_workers.py): left out when a stage's recorded config is compared with what it would run now.
+RESULT_NEUTRAL = ("workers",)
+
+
+def available_cores() -> int:
+    """The cores this process may use (os.sched_getaffinity: a container's or taskset's limit; else
+    os.cpu_count()): the cpu preset's rollout workers, which --workers overrides."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def comparable(config: dict | None) -> dict | None:
+    """A recorded (or expected) config without the RESULT_NEUTRAL settings."""
+    return None if config is None else {k: v for k, v in config.items() if k not in RESULT_NEUTRAL}
 
 
 def _flag(name: str) -> str:
@@ -90,6 +109,9 @@ def parse_args(args_cls, presets: dict[str, dict], argv=None, description: str =
             convert = base[0] if base else kind
             parser.add_argument(_flag(f.name), default=default, type=convert, help=help_text)
     namespace = parser.parse_args(argv)
+    if "workers" in names and namespace.workers < 1:
+        user_error(f"--workers {namespace.workers}: must be >= 1 (rollout processes; the cpu preset uses the "
+                   f"{available_cores()} cores this process may use)")
     values = {k: (tuple(v) if isinstance(v, list) else v) for k, v in vars(namespace).items() if k in names}
     return args_cls(preset=namespace.preset, **{k: v for k, v in values.items() if k != "preset"})
 

@@ -119,7 +119,7 @@ def collect_round(kind: str, checkpoint: Path, round_dir: Path, round_index: int
     jobs = [(str(round_dir), seed_base, round_index, i, beta, seed * 1_000_003 + 1_000 * round_index + i, looks,
              per_episode) for i in range(episodes)]
     with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
-                     max_steps) as pool:
+                     max_steps, jobs=len(jobs)) as pool:
         return list(tqdm(pool.imap(_job, jobs), total=len(jobs), desc=f"[{tag}] round {round_index} (beta {beta:.2f})", disable=None))
 
 
@@ -163,7 +163,7 @@ def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_met
     by goal mode and by density band, plus the mean action error to the expert along its own path."""
     scenes = tuple(scenes)
     with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
-                     max_steps) as pool:
+                     max_steps, jobs=episodes) as pool:
         results = list(tqdm(pool.imap(_validation_job, [(i, scenes) for i in range(episodes)]), total=episodes,
                             desc=f"[{tag}] closed loop", disable=None))
     return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],

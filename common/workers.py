@@ -37,10 +37,19 @@ def worker_state() -> dict:
     return STATE
 
 
+CAPPED = set()  # (asked, jobs) already said
+
+
 @contextlib.contextmanager
-def worker_pool(workers: int, setup, *args):
+def worker_pool(workers: int, setup, *args, jobs: int | None = None):
     """A spawn Pool of `workers` processes, each set up by `setup(*args)` (a module-level function
-    returning a dict of objects, read in jobs through worker_state())."""
+    returning a dict of objects, read in jobs through worker_state()); no more processes than `jobs`,
+    where the caller knows how many (said once: the results do not depend on the count)."""
+    if jobs is not None and workers > max(jobs, 1):
+        if (workers, jobs) not in CAPPED:
+            print(f"[workers] {workers} workers for {jobs} jobs: using {max(jobs, 1)}", flush=True)
+            CAPPED.add((workers, jobs))
+        workers = max(jobs, 1)
     with mp.get_context("spawn").Pool(workers, _start, (setup, args)) as pool:
         try:
             yield pool

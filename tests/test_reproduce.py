@@ -15,7 +15,8 @@ import torch
 
 import numpy as np
 
-from reproduce import KEY_STUDENTS, STUDENTS, StageRunner, ensure_seed_dir, run_stage as reproduce_stage, seeds_summary
+from reproduce import (KEY_STUDENTS, STUDENTS, StageRunner, ensure_seed_dir, run_stage as reproduce_stage, seeds_summary,
+                       stage_kind)
 from stages import run_stage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,6 +70,14 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
         assert json.loads((run_dir / path).read_text())["provenance"]["commit"] == head, path
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
+    # Each kind of stage's share of the stage time, at the end and in reproduce.json, against the stages' own times.
+    by_kind = Counter()
+    for s in ran:
+        by_kind[stage_kind(s["stage"])] += s["wall_s"]
+    assert {k: v[0] for k, v in cost["shares"].items()} == pytest.approx(
+        {k: t / sum(by_kind.values()) for k, t in by_kind.items()}, abs=1e-6)
+    assert cost["shares"]["teachers"][1] == 2 and cost["shares"]["evaluations"][1] == 2
+    assert "[reproduce] where the stage time went: " in stdout
 
 
 @pytest.mark.slow
