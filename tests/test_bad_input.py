@@ -175,6 +175,10 @@ CASES = [
      "rgb_single_infonce_policy.json does not exist"),
     ("bench-paper-scale-workers-0", "benchmarks/bench_paper_scale.py", ["--workers", "0"], None, "--workers: 0"),
     ("bench-published-rounds-0", "benchmarks/bench_published.py", ["--rounds", "0"], None, "--rounds: 0"),
+    ("bench-finetune-no-recording", "benchmarks/bench_finetune.py", ["--run-dir", "RUN/nowhere"], None,
+     "nowhere/data/train/meta.json missing"),
+    ("bench-finetune-stage-8", "benchmarks/bench_finetune.py", ["--run-dir", "RUN", "--stages", "2", "8"], None,
+     "--stages [2, 8]"),
 ]
 
 
