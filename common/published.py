@@ -101,19 +101,19 @@ class PublishedMethod:
         (decided on the first tuples given, the offline data)."""
         if self.name != "visarl" or self.args.augment != "none":
             return
-        if self.cache_saliency is None:
+        first = self.cache_saliency is None  # the offline data: decide, and say so
+        if first:
             map_bytes = tuples["frames"].size * 4 // 3  # one float32 per pixel where the frames hold three uint8
             self.cache_saliency = map_bytes <= SALIENCY_CACHE_MAX_BYTES
             if not self.cache_saliency:
                 print(f"[student] visarl: the maps would take {map_bytes / 2**30:.1f} GiB; the predictor runs on every "
                       f"batch instead")
-            if self.cache_saliency:
-                t0 = time.time()
-                tuples["saliency"] = saliency_maps(model.encoder.predictor, tuples, max_depth)
+        if self.cache_saliency:
+            t0 = time.time()
+            tuples["saliency"] = saliency_maps(model.encoder.predictor, tuples, max_depth)
+            if first:
                 print(f"[student] visarl: saliency maps of {len(tuples['action'])} tuples computed once in "
                       f"{time.time() - t0:.0f} s")
-        elif self.cache_saliency:  # a DAgger round's tuples
-            tuples["saliency"] = saliency_maps(model.encoder.predictor, tuples, max_depth)
 
     def augment(self, model, frames: torch.Tensor, step: int, total_steps: int) -> torch.Tensor:
         """RoboSaGA's saliency-guided mixing of a batch after its warm-up (every other method: the frames as they are)."""

@@ -84,12 +84,22 @@ def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def point_names(point: str, seeds: list[int]) -> list[str]:
+    """The students of a point: ours and its twin on every seed."""
+    return [student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds]
+
+
+def in_record(record: dict, point: str, seeds: list[int]) -> bool:
+    """Whether every student of the point is in the record (nothing left to train)."""
+    return all(name in record["students"] for name in point_names(point, seeds))
+
+
 def point_students(record: dict, record_path: Path, point: str, flags: list[str], seeds: list[int],
                    prepare, point_dir: Path, logs: Path, device: str) -> tuple[dict, dict, dict]:
     """The point's ours and twin on every seed, from the record or trained (then recorded at once).
     -> (ours, the twin: {group: (seeds, episodes)}, {student: minutes})."""
     names = {(kd, seed): student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds}
-    if any(name not in record["students"] for name in names.values()):
+    if not in_record(record, point, seeds):
         prepare()
     for (kd, seed), name in names.items():
         if name in record["students"]:
@@ -155,9 +165,8 @@ def main() -> None:
                "phase": opts.phase, "points": {}}
     cells = {}
     for cell in CELLS:  # phase 1's rows: those asked for now, and every one the record already holds
-        names = [student_name(cell, kd, s) for kd in ("infonce", "none") for s in opts.seeds]
         asked = opts.phase == "recording" and cell in (opts.points or CELLS)
-        if asked or all(n in record["students"] for n in names):
+        if asked or in_record(record, cell, opts.seeds):
             cell_dir = run_dir / cell
             ours, base, minutes = point_students(
                 record, record_path, cell, [], opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d, logs),
@@ -175,10 +184,9 @@ def main() -> None:
         rows = {"small_cnn": cells[base_cell]}
         for encoder in list(ENCODERS)[1:]:
             point, cell_dir = f"{base_cell}-{encoder}", run_dir / base_cell
-            names = [student_name(point, kd, s) for kd in ("infonce", "none") for s in opts.seeds]
-            if encoder not in (opts.points or ENCODERS) and not all(n in record["students"] for n in names):
+            if not (encoder in (opts.points or ENCODERS) or in_record(record, point, opts.seeds)):
                 continue
-            if encoder == "lite0-tuned" and FINETUNE_STAGES is None and not all(n in record["students"] for n in names):
+            if encoder == "lite0-tuned" and FINETUNE_STAGES is None and not in_record(record, point, opts.seeds):
                 user_error("--phase encoder: lite0-tuned's number of fine-tuned stages is not fixed yet "
                            "(default_choice.md: benchmarks/bench_finetune.py first); run --points lite0-frozen")
             ours, base, minutes = point_students(
@@ -197,9 +205,7 @@ def main() -> None:
     chosen = pick(rows) if done else None
     rule = {"complete": done}
     if done:
-        rule.update(phase_pick=chosen)
-        if opts.phase == "encoder" or DEFAULT in cells:
-            rule.update(final_rule(rows, chosen, cells[DEFAULT]))
+        rule.update(phase_pick=chosen, **final_rule(rows, chosen, cells[DEFAULT]))  # both phases: A4-K1 has run
     summary["rule"] = rule
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)
