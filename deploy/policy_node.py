@@ -8,8 +8,12 @@ Runs `export_onnx.py`'s streaming step (`<policy>_step[_fp16].onnx`, described b
 through ONNX Runtime with numpy and OpenCV only: no torch, no code of this project at run time.
 
 Topics (ROS parameters, defaults in brackets):
-  image_topic ['camera/front/image_raw']  sensor_msgs/Image, rgb8 or bgr8, any size (resized, INTER_AREA,
-                                          to the size the policy was trained on): the front camera, subscribed
+  image_topic ['camera/front/image_raw']  sensor_msgs/Image in rgb8, bgr8, rgba8, bgra8, yuv422 (UYVY) or
+                                          yuv422_yuy2 (YUYV), or with image_transport:=compressed
+                                          sensor_msgs/CompressedImage, JPEG or PNG (image_transport's
+                                          "compressed" topic, e.g. .../image_raw/compressed); any size (resized,
+                                          INTER_AREA, to the size the policy was trained on; any other encoding:
+                                          a zero Twist and one log line naming it): the front camera, subscribed
                                           with image_qos ['sensor_data']: best effort, keep last 1, which
                                           receives from best-effort and reliable publishers alike (most camera
                                           drivers publish best effort); 'reliable' where a user needs it
@@ -19,7 +23,8 @@ Topics (ROS parameters, defaults in brackets):
   cmd_topic + '_stamped'                  geometry_msgs/TwistStamped, the same command stamped with the image
                                           it was computed from (what a lock-step simulator waits for)
 Parameters: export_dir (required), policy ['rgb_single_infonce'], precision ['fp32'], rate_hz [the
-policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1], image_qos ['sensor_data'].
+policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1], image_qos ['sensor_data'],
+image_transport ['raw'; or 'compressed'].
 The goal and command topics are reliable (keep last 10).
 
 Each tick (rate_hz): if the newest image is newer than the last one used, run the step on it and the
@@ -111,18 +116,44 @@ class StreamingStudent:
                 float(action[2]) * a["angular_rad_s"])
 
 
+# sensor_msgs/Image encodings this node reads -> (bytes per pixel, OpenCV's conversion to RGB; None: already RGB).
+# ROS's "yuv422" is UYVY byte order, "yuv422_yuy2" YUYV (sensor_msgs/image_encodings.h; cv_bridge converts them so).
+IMAGE_ENCODINGS = {"rgb8": (3, None), "bgr8": (3, cv2.COLOR_BGR2RGB), "rgba8": (4, cv2.COLOR_RGBA2RGB),
+                   "bgra8": (4, cv2.COLOR_BGRA2RGB), "yuv422": (2, cv2.COLOR_YUV2RGB_UYVY),
+                   "yuv422_yuy2": (2, cv2.COLOR_YUV2RGB_YUY2)}
+COMPRESSED_FORMATS = ("jpeg", "png")  # sensor_msgs/CompressedImage formats (image_transport's "compressed")
+
+
 def image_to_rgb(msg) -> np.ndarray:
-    """sensor_msgs/Image (rgb8 or bgr8, any row padding) -> (h, w, 3) uint8 RGB; ValueError otherwise."""
-    if msg.encoding not in ("rgb8", "bgr8"):
-        raise ValueError(f"image encoding {msg.encoding!r}: this node reads rgb8 or bgr8")
-    if msg.height == 0 or msg.width == 0 or msg.step < 3 * msg.width or len(msg.data) < msg.step * msg.height:
-        raise ValueError(f"image {msg.width}x{msg.height} with step {msg.step} and {len(msg.data)} bytes is inconsistent")
+    """sensor_msgs/Image in one of IMAGE_ENCODINGS (any row padding) -> (h, w, 3) uint8 RGB; ValueError
+    naming the encoding otherwise."""
+    if msg.encoding not in IMAGE_ENCODINGS:
+        raise ValueError(f"image encoding {msg.encoding!r}: this node reads {', '.join(IMAGE_ENCODINGS)}")
+    channels, conversion = IMAGE_ENCODINGS[msg.encoding]
+    if (msg.height == 0 or msg.width == 0 or msg.step < channels * msg.width or len(msg.data) < msg.step * msg.height
+            or (channels == 2 and msg.width % 2)):  # YUV 4:2:2 shares each chroma sample between two pixels
+        raise ValueError(f"{msg.encoding} image {msg.width}x{msg.height} with step {msg.step} and {len(msg.data)} "
+                         f"bytes is inconsistent")
     rows = np.frombuffer(bytes(msg.data), np.uint8)[:msg.step * msg.height].reshape(msg.height, msg.step)
-    image = rows[:, :3 * msg.width].reshape(msg.height, msg.width, 3)
-    return image[..., ::-1].copy() if msg.encoding == "bgr8" else image.copy()
+    image = rows[:, :channels * msg.width].reshape(msg.height, msg.width, channels)
+    return image.copy() if conversion is None else cv2.cvtColor(image, conversion)
+
+
+def compressed_to_rgb(msg) -> np.ndarray:
+    """sensor_msgs/CompressedImage, JPEG or PNG (its format field, as image_transport's compressed plugin writes
+    it: "jpeg", "rgb8; jpeg compressed bgr8", ...) -> (h, w, 3) uint8 RGB; ValueError naming the format otherwise."""
+    fmt = msg.format.lower()
+    if not any(name in fmt for name in COMPRESSED_FORMATS) or "compresseddepth" in fmt:
+        raise ValueError(f"compressed image format {msg.format!r}: this node reads {' or '.join(COMPRESSED_FORMATS)}")
+    # OpenCV decodes either into BGR; the plugin compresses colour images as bgr8 whatever the source encoding
+    bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"compressed image ({msg.format!r}, {len(msg.data)} bytes) could not be decoded")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
 IMAGE_QOS = ("sensor_data", "reliable")  # the image_qos parameter's values
+IMAGE_TRANSPORTS = ("raw", "compressed")  # the image_transport parameter's values
 STOP_ACK_S = 4.0  # how long the last zero Twist waits for its acknowledgements (Fast DDS's heartbeat period: 3 s)
 
 
@@ -143,7 +174,7 @@ def make_node():
     from geometry_msgs.msg import PointStamped, Twist, TwistStamped
     from rclpy.duration import Duration
     from rclpy.node import Node
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import CompressedImage, Image
 
     class PolicyNode(Node):
         def __init__(self, **overrides):
@@ -152,17 +183,22 @@ def make_node():
                 ("export_dir", ""), ("policy", "rgb_single_infonce"), ("precision", "fp32"),
                 ("image_topic", "camera/front/image_raw"), ("goal_topic", "goal"), ("cmd_topic", "cmd_vel"),
                 ("robot_frame", "base_link"), ("rate_hz", 0.0), ("stale_s", 0.5), ("goal_jump_m", 1.0), ("threads", 1),
-                ("image_qos", "sensor_data"))}
+                ("image_qos", "sensor_data"), ("image_transport", "raw"))}
             if not p["export_dir"]:
                 raise ValueError("parameter export_dir is required: the export directory of export_onnx.py "
                                  "(-p export_dir:=runs/cpu/export)")
             image_qos = image_qos_profile(p["image_qos"])
+            if p["image_transport"] not in IMAGE_TRANSPORTS:
+                raise ValueError(f"parameter image_transport {p['image_transport']!r}: expected one of "
+                                 f"{', '.join(IMAGE_TRANSPORTS)}")
+            compressed = p["image_transport"] == "compressed"
             self.student = StreamingStudent(p["export_dir"], p["policy"], p["precision"], int(p["threads"]))
             self.params = p
             rate = p["rate_hz"] or self.student.meta["control_hz"]
             self.cmd = self.create_publisher(Twist, p["cmd_topic"], 10)
             self.cmd_stamped = self.create_publisher(TwistStamped, p["cmd_topic"] + "_stamped", 10)
-            self.create_subscription(Image, p["image_topic"], self.on_image, image_qos)
+            self.decode = compressed_to_rgb if compressed else image_to_rgb
+            self.create_subscription(CompressedImage if compressed else Image, p["image_topic"], self.on_image, image_qos)
             self.create_subscription(PointStamped, p["goal_topic"], self.on_goal, 10)
             self.image, self.image_time, self.image_stamp = None, None, None
             self.goal, self.goal_time = None, None
@@ -170,7 +206,8 @@ def make_node():
             self.step_ms = []  # image-to-Twist time of each step (the benchmark reads it)
             self.timer = self.create_timer(1.0 / rate, self.tick)
             self.get_logger().info(
-                f"policy {p['policy']} ({p['precision']}) from {p['export_dir']}: {p['image_topic']} (QoS "
+                f"policy {p['policy']} ({p['precision']}) from {p['export_dir']}: {p['image_topic']} "
+                f"({'CompressedImage' if compressed else 'Image'}, QoS "
                 f"{p['image_qos']}: {image_qos.reliability.name.lower()}, keep last {image_qos.depth}) + "
                 f"{p['goal_topic']} (reliable) -> {p['cmd_topic']} (reliable) at {rate:g} Hz")
 
@@ -182,7 +219,7 @@ def make_node():
 
         def on_image(self, msg) -> None:
             try:
-                self.image = image_to_rgb(msg)
+                self.image = self.decode(msg)
             except ValueError as exc:
                 self.image = None
                 self.warn_once(str(exc))

@@ -167,6 +167,133 @@ def test_watchdog_bad_goals_and_encodings(export_dir, ros):
         image_to_rgb(Image(height=h, width=w, encoding="mono8", step=w, data=bytes(h * w)))
 
 
+def rendered_frames(export_dir: Path, count: int) -> list[np.ndarray]:
+    """`count` front-camera frames (h, w, 3) uint8 of a real episode at the policy's size, the robot turning in
+    place (a camera's frames, not noise: what JPEG is made for)."""
+    from common.dataset import camera_from_meta
+    from common.env import NavEnv
+    from common.world import CameraModel
+    meta = json.loads((export_dir / "rgb_single_none_policy.json").read_text())
+    env = NavEnv(obs_mode="images", camera=CameraModel(**camera_from_meta(meta["trained_on"])), max_steps=count + 1,
+                 cameras=(0,))
+    obs, _ = env.reset(seed=0, options={"layout_seed": 5, "scene": "lab"})
+    frames = []
+    for _ in range(count):
+        frames.append(np.ascontiguousarray(obs["rgb"][0]))
+        obs, *_ = env.step(np.array([0.0, 0.0, 0.5]))
+    env.close()
+    return frames
+
+
+JPEG_QUALITY = 95  # what compressed_image_transport publishes by default
+JPEG_ACTION_ERROR = 0.01  # the largest |action| difference JPEG may cause here (measured on the smoke student: 0.0005, with
+# a mean pixel error of 0.91 grey levels on these frames; 1% of the action range leaves room for other students)
+
+
+def test_every_camera_encoding_gives_the_rgb8_command(export_dir):
+    """The same frames in each encoding a camera driver sends give the rgb8 commands: exactly for rgba8, bgra8
+    (row padding included) and PNG; for yuv422 / yuv422_yuy2, exactly those of the frame the 4:2:2 samples
+    hold (OpenCV's conversion; within a few grey levels of the original, so the byte order is right); for JPEG
+    at quality 95, within JPEG_ACTION_ERROR of the rgb8 action. Another encoding or format: a ValueError naming it."""
+    import cv2
+    from policy_node import StreamingStudent, compressed_to_rgb, image_to_rgb
+    from sensor_msgs.msg import CompressedImage, Image
+    frames = rendered_frames(export_dir, 6)
+    h, w = frames[0].shape[:2]
+    student = StreamingStudent(export_dir, "rgb_single_none")
+
+    def actions(images) -> np.ndarray:
+        student.reset()
+        return np.array([student.act(student.preprocess(im), (1.2, -0.4)) for im in images])
+
+    def raw(array: np.ndarray, encoding: str, pad: int = 0) -> Image:
+        rows = array.reshape(h, -1)
+        rows = np.concatenate([rows, np.full((h, pad), 7, np.uint8)], 1) if pad else rows
+        return Image(height=h, width=w, encoding=encoding, step=rows.shape[1], data=rows.tobytes())
+
+    def compressed(image: np.ndarray, ext: str, fmt: str, params=()) -> CompressedImage:
+        ok, buffer = cv2.imencode(ext, cv2.cvtColor(image, cv2.COLOR_RGB2BGR), list(params))
+        assert ok
+        return CompressedImage(format=fmt, data=buffer.tobytes())
+
+    reference = actions(frames)
+    alpha = np.random.default_rng(3).integers(0, 256, (h, w, 1), dtype=np.uint8)
+    lossless = {"rgba8": lambda f: raw(np.concatenate([f, alpha], 2), "rgba8", pad=8),
+                "bgra8": lambda f: raw(np.concatenate([f[..., ::-1], alpha], 2), "bgra8"),
+                "bgr8": lambda f: raw(np.ascontiguousarray(f[..., ::-1]), "bgr8", pad=5)}
+    for encoding, make in lossless.items():
+        decoded = [image_to_rgb(make(f)) for f in frames]
+        assert all(np.array_equal(d, f) for d, f in zip(decoded, frames)), encoding
+        np.testing.assert_array_equal(actions(decoded), reference, err_msg=encoding)
+    png = [compressed_to_rgb(compressed(f, ".png", "rgb8; png compressed bgr8")) for f in frames]
+    assert all(np.array_equal(d, f) for d, f in zip(png, frames))
+    np.testing.assert_array_equal(actions(png), reference)
+    for encoding, to_yuv, from_yuv in (("yuv422", cv2.COLOR_RGB2YUV_UYVY, cv2.COLOR_YUV2RGB_UYVY),
+                                       ("yuv422_yuy2", cv2.COLOR_RGB2YUV_YUY2, cv2.COLOR_YUV2RGB_YUY2)):
+        samples = [cv2.cvtColor(f, to_yuv) for f in frames]  # (h, w, 2): what the camera driver sends
+        decoded = [image_to_rgb(raw(y, encoding)) for y in samples]
+        for d, y, f in zip(decoded, samples, frames):
+            np.testing.assert_array_equal(d, cv2.cvtColor(y, from_yuv))
+            assert np.abs(d.astype(int) - f).mean() < 4, (encoding, np.abs(d.astype(int) - f).mean())
+        np.testing.assert_array_equal(actions(decoded), actions([cv2.cvtColor(y, from_yuv) for y in samples]))
+    jpeg = [compressed_to_rgb(compressed(f, ".jpg", "rgb8; jpeg compressed bgr8", (cv2.IMWRITE_JPEG_QUALITY,
+                                                                                     JPEG_QUALITY))) for f in frames]
+    error = np.abs(actions(jpeg) - reference).max()
+    pixel_error = np.mean([np.abs(j.astype(int) - f).mean() for j, f in zip(jpeg, frames)])
+    print(f"JPEG q{JPEG_QUALITY}: mean pixel error {pixel_error:.2f}, largest action difference {error:.4f}")
+    assert 0 < pixel_error < 3 and 0 < error <= JPEG_ACTION_ERROR, (pixel_error, error)
+    with pytest.raises(ValueError, match="mono8"):
+        image_to_rgb(Image(height=h, width=w, encoding="mono8", step=w, data=bytes(h * w)))
+    with pytest.raises(ValueError, match="yuv422 image 5x2"):  # 4:2:2 needs an even width
+        image_to_rgb(Image(height=2, width=5, encoding="yuv422", step=10, data=bytes(20)))
+    with pytest.raises(ValueError, match="'16UC1; compressedDepth'"):
+        compressed_to_rgb(CompressedImage(format="16UC1; compressedDepth", data=b"x"))
+    with pytest.raises(ValueError, match="could not be decoded"):
+        compressed_to_rgb(CompressedImage(format="jpeg", data=b"not a jpeg"))
+
+
+def test_a_compressed_camera_drives_the_node(export_dir, ros):
+    """image_transport:=compressed: the node reads sensor_msgs/CompressedImage (PNG here) on image_topic, and its
+    first command is the exported step's on that frame."""
+    from geometry_msgs.msg import PointStamped, Twist
+    from policy_node import StreamingStudent, make_node
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CompressedImage
+    import cv2
+    frame = rendered_frames(export_dir, 1)[0]
+    node = make_node()(export_dir=str(export_dir), policy="rgb_single_none", image_transport="compressed",
+                       image_topic="camera/front/image_raw/compressed")
+    driver = Node("compressed_camera")
+    image_pub = driver.create_publisher(CompressedImage, "camera/front/image_raw/compressed", qos_profile_sensor_data)
+    goal_pub = driver.create_publisher(PointStamped, "goal", 10)
+    received = []
+    driver.create_subscription(Twist, "cmd_vel", lambda m: received.append((0.0, m.linear.x, m.linear.y, m.angular.z)), 10)
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    executor.add_node(driver)
+    data = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))[1].tobytes()
+    try:
+        spin_for(executor, 0.5)  # discovery
+        for k in range(15):
+            msg = CompressedImage(format="rgb8; png compressed bgr8", data=data)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = k // 10, (k % 10) * 100_000_000
+            goal = PointStamped()
+            goal.header.frame_id, goal.point.x, goal.point.y = "base_link", 1.5, 0.3
+            goal_pub.publish(goal)
+            image_pub.publish(msg)
+            spin_for(executor, 0.1)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        driver.destroy_node()
+    first = next(c for c in received if moving(c))
+    student = StreamingStudent(export_dir, "rgb_single_none")
+    expected = student.velocity(student.act(student.preprocess(frame), (1.5, 0.3)))
+    np.testing.assert_allclose(first[1:], expected, atol=1e-6)
+
+
 def driver_node(name: str, image_qos, received: list):
     """A camera and goal publisher written apart from the node (its QoS the caller's), and a reliable
     subscriber on cmd_vel appending (time, vx, vy, omega). -> (node, send(k, image))."""
@@ -267,12 +394,17 @@ def test_a_signal_stops_the_robot(export_dir, ros, signum):
         driver.destroy_node()
 
 
-def test_the_node_refuses_a_bad_export_directory_or_image_qos_in_one_line(tmp_path):
+def test_the_node_refuses_a_bad_export_directory_image_qos_or_transport_in_one_line(tmp_path):
     out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), "--ros-args", "-p",
                           f"export_dir:={tmp_path}", "-p", "image_qos:=fastest"], cwd=ROOT, capture_output=True,
                          text=True, timeout=120)
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert "image_qos 'fastest'" in out.stderr and "sensor_data, reliable" in out.stderr, out.stderr
+    out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), "--ros-args", "-p",
+                          f"export_dir:={tmp_path}", "-p", "image_transport:=theora"], cwd=ROOT, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "image_transport 'theora'" in out.stderr and "raw, compressed" in out.stderr, out.stderr
     for argv in (["--ros-args", "-p", f"export_dir:={tmp_path}"], []):
         out = subprocess.run([sys.executable, str(ROOT / "deploy" / "policy_node.py"), *argv], cwd=ROOT,
                              capture_output=True, text=True, timeout=120)
