@@ -185,7 +185,8 @@ class Args:
     precision: str = "fp32"
     """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
     channels_last: bool = False
-    """the encoder's convolutions in the NHWC memory layout (faster on GPUs)"""
+    """the encoder's convolutions in the NHWC memory layout (GPUs; on a CPU the small-CNN student's step 1.17x
+    faster: docs/benchmarks.md); the same arithmetic in another order of sums, so not bit-identical weights"""
     loader_workers: int = 0
     """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
@@ -201,11 +202,12 @@ class Args:
 PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
                   saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,
-                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
+                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1,
+                  channels_last=True),  # the cpu preset's layout, so that the tests run its code path
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
     # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
     # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)
-    "cpu": dict(z_dim=256, workers=available_cores()),
+    "cpu": dict(z_dim=256, workers=available_cores(), channels_last=True),  # NHWC: issue 46, docs/benchmarks.md
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
                   device="auto", action_loss="l2", precision="bf16", channels_last=True,

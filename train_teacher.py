@@ -113,7 +113,8 @@ class Args:
     precision: str = "fp32"
     """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
     channels_last: bool = False
-    """the encoder's convolutions in the NHWC memory layout (faster on GPUs)"""
+    """the encoder's convolutions in the NHWC memory layout (GPUs; on a CPU the teacher's step 1.45x faster:
+    docs/benchmarks.md); the same arithmetic in another order of sums, so not bit-identical weights"""
     loader_workers: int = 0
     """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
@@ -124,13 +125,14 @@ PRESETS = {
     # smoke: no DAgger or validation pools by default (seconds matter in the tests; tests/test_teacher.py runs
     # both through the CLI with --dagger-rounds and --validation-episodes)
     "smoke": dict(epochs=2, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, goal_history=3,
+                  channels_last=True,  # the cpu preset's layout, so that the tests run its code path
                   dagger_rounds=0, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, validation_episodes=0,
                   probe_tuples=40),
     # z1 = 256 matches the cpu student, whose LSTM at z = 1024 costs more than its encoder (paper: 1024). The goal
     # history and the DAgger rounds were chosen on validation layouts (README: Stage 2, variant G of the ablation);
     # 540 steps a round (variant I of the paired-data comparison) restore the steps the paired recording halved.
     "cpu": dict(z_dim=256, epochs=3, goal_history=5, dagger_rounds=4, dagger_episodes=96, dagger_steps=540,
-                workers=available_cores()),
+                workers=available_cores(), channels_last=True),  # NHWC: issue 46's profile, docs/benchmarks.md
     "paper": dict(encoder="resnet18", epochs=20, batch_size=64, lr_encoder=1e-5, lr_head=1e-4, device="auto",
                   precision="bf16", channels_last=True, loader_workers=8,  # the GPU path (README: Paper scale)
                   goal_history=1, dagger_rounds=0, action_loss="l2"),  # the paper's teacher: one goal, no DAgger, L2

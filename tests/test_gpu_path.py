@@ -1,6 +1,7 @@
 """The GPU path of the training stages, where it runs on a CPU: loader worker processes give the
 same batches as the single-process reader, bf16 autocast gives the fp32 step's loss to bf16's
-precision, channels-last convolutions give the same outputs, and the CLI flags run end to end
+precision, channels-last convolutions give the same outputs (and, as the cpu preset trains, the same step to
+rounding), and the CLI flags run end to end
 (tests/test_paired.py). CUDA itself, pinned memory and fp16 loss scaling need a GPU."""
 
 import numpy as np
@@ -75,3 +76,42 @@ def test_channels_last_gives_the_same_outputs():
         assert conv.weight.is_contiguous(memory_format=torch.channels_last) and not conv.weight.is_contiguous()
         out = nhwc(depth.contiguous(memory_format=torch.channels_last), goals)[0]
     torch.testing.assert_close(out, reference, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("network", ["teacher", "student"])
+def test_the_cpu_presets_nhwc_training_step_is_the_nchw_step_to_rounding(network):
+    """The cpu (and smoke) presets train in channels_last (issue 46: faster on a CPU too). One training-mode
+    step from the same weights on the same batch, converted as the stages convert model and input: the same
+    actions to 1e-5 and the same gradients to 1e-3 of the largest (the layout reorders the sums; batch norm's
+    backward subtracts large terms), against torch's default NCHW step."""
+    import train_student
+    from common.loader import to_device
+    assert train_teacher.PRESETS["cpu"]["channels_last"] and train_student.PRESETS["cpu"]["channels_last"]
+    assert train_teacher.PRESETS["smoke"]["channels_last"] and train_student.PRESETS["smoke"]["channels_last"]
+    g = torch.Generator().manual_seed(4)
+    if network == "teacher":
+        make = lambda: TeacherPolicy("small_cnn", 64, 16, 32, goal_history=3)  # noqa: E731
+        batch = (torch.rand(6, 1, 32, 256, generator=g), torch.randn(6, 3, 2, generator=g))
+    else:
+        make = lambda: StudentPolicy("rgb", "single", "small_cnn", z_dim=64, goal_dim=16, hidden=32, window=5)  # noqa: E731
+        batch = (torch.rand(6, 5, 3, 32, 64, generator=g), torch.randn(6, 5, 2, generator=g))
+    target = torch.rand(6, 3, generator=g) * 2 - 1
+    results = []
+    for channels_last in (False, True):
+        torch.manual_seed(0)
+        model = make().train()
+        if channels_last:
+            model = model.to(memory_format=torch.channels_last)
+        inputs = to_device(batch, torch.device("cpu"), channels_last)
+        action = model(*inputs)[0]
+        torch.nn.functional.mse_loss(action, target).backward()
+        results.append((action.detach(), {n: p.grad for n, p in model.named_parameters() if p.grad is not None}))
+    (ref_action, ref_grads), (action, grads) = results
+    if network == "teacher":  # the 4-D depth batch went in as NHWC, as the teacher's loader sends it
+        conv = next(m for m in make().to(memory_format=torch.channels_last).modules() if isinstance(m, torch.nn.Conv2d))
+        assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    torch.testing.assert_close(action, ref_action, atol=1e-5, rtol=1e-5)
+    assert ref_grads.keys() == grads.keys()
+    largest = max(float(v.abs().max()) for v in ref_grads.values())
+    for name, grad in grads.items():
+        torch.testing.assert_close(grad, ref_grads[name], atol=1e-3 * largest, rtol=0, msg=name)

@@ -45,6 +45,9 @@ FINETUNE_STAGES = None  # lite0-tuned's N: fixed by benchmarks/bench_finetune.py
 ENCODERS = {"small_cnn": [], "lite0-frozen": ["--encoder", "efficientnet-lite0", "--freeze-encoder"],
             "lite0-tuned": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(FINETUNE_STAGES),
                             "--lr-encoder", "1e-4"]}
+# Every student of the comparison in the memory layout its first students trained in (NCHW): the cpu preset's
+# NHWC (issue 46, after the design) sums in another order, so it would mix two arithmetics in one comparison.
+LAYOUT = ["--no-channels-last"]
 MARGIN = 5.0  # points of ours' validation-look SR the final pick must gain over today's default
 TIE = 0.5  # points within which two points tie (the cheaper wins)
 BUDGET_MINUTES = 100.0  # make reproduce alone with the pick
@@ -105,7 +108,7 @@ def point_students(record: dict, record_path: Path, point: str, flags: list[str]
         if name in record["students"]:
             continue
         started = time.time()
-        outcomes = train_student(point_dir, name, seed, kd, flags, logs, "default_choice", device)
+        outcomes = train_student(point_dir, name, seed, kd, [*LAYOUT, *flags], logs, "default_choice", device)
         record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
                                     "minutes": (time.time() - started) / 60, "commit": provenance()["commit"],
                                     "flags": flags, "teacher_sha256": file_sha256(point_dir / "teacher.pt")}
