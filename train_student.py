@@ -185,8 +185,7 @@ class Args:
     precision: str = "fp32"
     """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
     channels_last: bool = False
-    """the encoder's convolutions in the NHWC memory layout (GPUs; on a CPU the small-CNN student's step 1.17x
-    faster: docs/benchmarks.md); the same arithmetic in another order of sums, so not bit-identical weights"""
+    """convolutions in the NHWC layout (GPUs; CPUs too: docs/benchmarks.md); equal to NCHW to rounding, not bits"""
     loader_workers: int = 0
     """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
@@ -203,7 +202,7 @@ PRESETS = {
     "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
                   saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1,
-                  channels_last=True),  # the cpu preset's layout, so that the tests run its code path
+                  channels_last=True),  # the cpu preset's layout: the tests run its code path
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
     # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
     # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)

@@ -113,8 +113,7 @@ class Args:
     precision: str = "fp32"
     """the forward pass under autocast: fp32, bf16 (CPU or CUDA) or fp16 (CUDA, with loss scaling); losses in fp32"""
     channels_last: bool = False
-    """the encoder's convolutions in the NHWC memory layout (GPUs; on a CPU the teacher's step 1.45x faster:
-    docs/benchmarks.md); the same arithmetic in another order of sums, so not bit-identical weights"""
+    """convolutions in the NHWC layout (GPUs; CPUs too: docs/benchmarks.md); equal to NCHW to rounding, not bits"""
     loader_workers: int = 0
     """processes that read and preprocess batches ahead of the training step (0: in this process)"""
     resume: bool = False
