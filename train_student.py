@@ -199,10 +199,9 @@ class Args:
 
 
 PRESETS = {
-    "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48,
-                  saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,
-                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1,
-                  channels_last=True),  # the cpu preset's layout: the tests run its code path
+    "smoke": dict(epochs=1, batch_size=8, z_dim=64, goal_dim=16, hidden=32, max_train_samples=48, channels_last=True,
+                  saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,  # NHWC: as cpu
+                  dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
     # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
     # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)
