@@ -79,7 +79,7 @@ from common.probe import probe_policies
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_properties,
                             get_scene, held_out_appearances, held_out_looks)
 from common.stats import Z95, look_bootstrap, look_effect, paired_effect, sign_test, spearman, wilson_interval
-from common.rollouts import episode_job, setup_episode_worker
+from common.rollouts import episode_chunk_job, episode_chunks, setup_episode_worker
 from common.student import load_student
 from common.teacher import load_teacher
 from common.workers import worker_pool
@@ -129,6 +129,8 @@ class Args:
     """pigeonhole-bootstrap draws for the effect's interval"""
     workers: int = 2
     """rollout processes (the cpu preset: the cores this process may use; no episode depends on the count)"""
+    batch_episodes: int = 16
+    """a torch student's episodes driven together, one forward per step for all (1: one at a time; ~30 MB each)"""
     torch_threads: int = 2
     """torch threads of the main process (the embedding analyses)"""
     backend: str = "torch"
@@ -383,6 +385,8 @@ if __name__ == "__main__":
                    f"expected torch|onnx and fp32|fp16")
     if args.attention not in ("fullgrad", "grad-cam"):
         user_error(f"--attention {args.attention!r}: expected fullgrad or grad-cam")
+    if args.batch_episodes < 1:
+        user_error(f"--batch-episodes {args.batch_episodes}: at least 1 (1: one episode at a time)")
     if not 2 <= args.episodes_per_scene <= EPISODES_PER_SCENE_MAX:
         user_error(f"--episodes-per-scene {args.episodes_per_scene}: at least 2 layouts per scene (the "
                    f"paired statistics resample layouts) and at most {EPISODES_PER_SCENE_MAX}")
@@ -441,13 +445,17 @@ if __name__ == "__main__":
         for name in files:
             episodes |= {(name, *k): r for k, r in load_episodes(store / f"{name}.npz", fingerprints[name]).items()}
     wanted = [(name, *key) for name in files for g in keys for key in keys[g]]
-    jobs = [job for job in wanted if job not in episodes]
+    # The batches are cut from every wanted episode, so that a batch is the same whichever of its episodes the
+    # store holds: a chunk with one episode missing is driven whole.
+    chunks = [c for c in episode_chunks(wanted, args.batch_episodes) if any(job not in episodes for job in c)]
+    jobs = [job for c in chunks for job in c]
     if jobs:
         with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"],
-                         camera, args.max_steps, args.backend, args.onnx_precision, jobs=len(jobs)) as pool:
-            for job, result in tqdm(pool.imap_unordered(episode_job, [(job, episode_options(*job[1:])) for job in jobs],
-                                                        chunksize=4), total=len(jobs), desc="[eval] episodes", disable=None):
-                episodes[job] = result
+                         camera, args.max_steps, args.backend, args.onnx_precision, jobs=len(chunks)) as pool:
+            work = [[(job, episode_options(*job[1:])) for job in c] for c in chunks]
+            for done in tqdm(pool.imap_unordered(episode_chunk_job, work), total=len(work), desc="[eval] batches",
+                             disable=None):
+                episodes |= dict(done)
     episodes = {job: episodes[job] for job in wanted}  # the store may hold episodes this run does not ask for
     print(f"[eval] {len(jobs)} episodes in {time.time() - t0:.0f} s ({len(jobs) / max(time.time() - t0, 1e-9):.1f} "
           f"episodes/s); {len(episodes) - len(jobs)} read from {store} (same checkpoint, settings and code)")

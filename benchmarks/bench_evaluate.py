@@ -1,8 +1,9 @@
 """Benchmark closed-loop evaluation: episodes/s of an RGB single-view student driven as evaluate.py
-drives it (only camera 0 rendered), against the same episodes rendering all four cameras (what
-evaluation did before it rendered per policy), and against bare rendering of camera 0 alone.
+drives it (only camera 0 rendered, the episodes batched: one forward per step for all of them, and no
+expert state computed), against the same episodes one at a time with the expert state (before issue 46),
+rendering all four cameras too (before rendering per policy), and against bare rendering of camera 0 alone.
 
-    python benchmarks/bench_evaluate.py [--episodes 6] [--repeats 3]
+    python benchmarks/bench_evaluate.py [--episodes 16] [--repeats 3]
 
 Prints one JSON line. The student is the cpu preset's shape (small CNN, z = 256, T = 5) with random
 weights: speed does not depend on the weights, and a fixed step count per episode (--steps, every
@@ -25,13 +26,14 @@ from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
 from common.student import StudentPolicy, WindowPolicy  # noqa: E402
 from common.world import CameraModel, p  # noqa: E402  (p: pybullet, imported without its banner)
-from common.rollouts import StudentDriver  # noqa: E402
+from common.rollouts import StudentDriver, run_episode_batch  # noqa: E402
 from evaluate import episode_options  # noqa: E402
 
 
 def main():
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
-    parser.add_argument("--episodes", type=positive(int), default=6, help="episodes per round and variant")
+    parser.add_argument("--episodes", type=positive(int), default=16,
+                        help="episodes per round and variant (the batched variant drives them as one batch)")
     parser.add_argument("--steps", type=positive(int), default=100, help="control steps per episode (time limit)")
     parser.add_argument("--repeats", type=positive(int), default=3, help="interleaved timing rounds")
     args = parser.parse_args()
@@ -60,6 +62,15 @@ def main():
         world = env._world
         return elapsed, poses, world
 
+    envs = [NavEnv(obs_mode="images", camera=camera, max_steps=args.steps, cameras=(0,), observe_state=False)
+            for _ in options]
+
+    def drive_batched():  # evaluate.py's path: the episodes in lock step, one forward per step for all, no expert state
+        driver = StudentDriver(WindowPolicy(model, camera.max_depth), (0,))
+        t0 = time.perf_counter()
+        results = run_episode_batch(envs, driver, options)
+        return time.perf_counter() - t0, sum(r["steps"] for r in results)
+
     def bare(poses, world):  # camera 0 only, nothing else
         cam, scene = world.camera, world.scene
         t0 = time.perf_counter()
@@ -72,23 +83,31 @@ def main():
         return time.perf_counter() - t0
 
     drive((0,))  # warm-up
-    front, every, bare_s, steps = [], [], [], 0
+    drive_batched()
+    front, batched, every, bare_s, steps = [], [], [], [], 0
     for _ in range(args.repeats):
         elapsed, poses, world = drive((0,))
         front.append(elapsed)
         bare_s.append(bare(poses, world))
+        elapsed, batched_steps = drive_batched()
+        batched.append(elapsed)
         every.append(drive((0, 1, 2, 3))[0])
         steps = len(poses)
-    front_s, every_s, bare_med = (float(np.median(v)) for v in (front, every, bare_s))
+    # the same episodes, so the same steps (to a batched forward's rounding, which could end one a step apart)
+    front_s, batched_s, every_s, bare_med = (float(np.median(v)) for v in (front, batched, every, bare_s))
     print(json.dumps({
         "benchmark": "evaluate", "episodes": args.episodes, "steps_per_round": steps,
         "image": f"{camera.width}x{camera.height}", "student": "rgb single small_cnn z256 T5",
+        "episodes_per_s_batched": round(args.episodes / batched_s, 2),
         "episodes_per_s_front_camera_only": round(args.episodes / front_s, 2),
         "episodes_per_s_four_cameras": round(args.episodes / every_s, 2),
         "bare_render_camera0_steps_per_s": round(steps / bare_med, 1),
         "evaluation_steps_per_s": round(steps / front_s, 1),
         "speedup_front_only_vs_four_cameras": round(every_s / front_s, 2),
         "evaluation_vs_bare_render_time": round(front_s / bare_med, 2),
+        "batched_steps_per_round": batched_steps,
+        "speedup_batched_vs_one_at_a_time": round(front_s / steps / (batched_s / batched_steps), 2),
+        "evaluation_batched_vs_bare_render_time": round(batched_s / batched_steps / (bare_med / steps), 2),
         "rounds": args.repeats}))
 
 

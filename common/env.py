@@ -9,9 +9,10 @@ velocity is (vx, vy) * max_linear_speed (m/s, per axis) and omega * max_angular_
 
 Observation, by `obs_mode`:
 - 'state': the expert's state vector, float32 (STATE_DIM,), laid out as STATE_FIELDS.
-- 'images': a dict with 'state' as above, 'goal' (2,) float32 (the goal in the robot frame, m),
-  'rgb' (4, H, W, 3) uint8 and 'depth' (4, H, W) float32 m from the world's four cameras (only
-  those in `cameras` are rendered, the others are zero: a front-camera policy needs camera 0 alone).
+- 'images': a dict with 'state' as above (zeros with observe_state=False, for policies that never read
+  it), 'goal' (2,) float32 (the goal in the robot frame, m), 'rgb' (4, H, W, 3) uint8 and 'depth'
+  (4, H, W) float32 m from the world's four cameras (only those in `cameras` are rendered, the others
+  are zero: a front-camera policy needs camera 0 alone).
 
 `info` every step: 'event' (None while running, then 'success', 'collision' or 'timeout'),
 'collision' (None, 'obstacle' or 'boundary'), 'distance_moved' (m, path length so far),
@@ -107,7 +108,7 @@ class NavEnv(gym.Env):
                  layout_seed_range=(0, 2 ** 31 - 1), max_steps: int = 300, robot_radius: float = 0.15,
                  distance_reward_scale: float = 0.1, collision_penalty: float = 10.0,
                  max_linear_speed: float = MAX_LINEAR_SPEED, max_angular_speed: float = MAX_ANGULAR_SPEED,
-                 render_mode: str | None = None, cameras=(0, 1, 2, 3)):
+                 render_mode: str | None = None, cameras=(0, 1, 2, 3), observe_state: bool = True):
         if obs_mode not in ("state", "images"):
             raise ValueError(f"obs_mode {obs_mode!r} is not one of ('state', 'images')")
         if render_mode not in (None, "rgb_array"):
@@ -121,6 +122,9 @@ class NavEnv(gym.Env):
             raise ValueError(f"max_steps must be positive, got {max_steps}")
         self.obs_mode, self.render_mode = obs_mode, render_mode
         self.cameras = tuple(cameras)  # rendered in 'images' mode; the others' rgb and depth stay zero
+        # 'images' mode without the expert's state (its range scan is a tenth of a step): zeros, for drivers that
+        # never read it (the students and the teacher in evaluation); 'state' mode always computes it
+        self.observe_state = bool(observe_state) or obs_mode == "state"
         self.camera = camera or CameraModel()
         self.scenes, self.goal_modes = tuple(scenes), tuple(goal_modes)
         self.density, self.layout_seed_range = density, tuple(layout_seed_range)
@@ -155,7 +159,8 @@ class NavEnv(gym.Env):
 
     def _observation(self):
         goal_xy = self.goal_position()
-        state = expert_state(self.pose, goal_xy, self.layout.goal.velocity(self.time), self.layout)
+        state = (expert_state(self.pose, goal_xy, self.layout.goal.velocity(self.time), self.layout)
+                 if self.observe_state else np.zeros(STATE_DIM, np.float32))
         if self.obs_mode == "state":
             return state
         rgb, depth = self._world.render(self.pose, self.cameras)

@@ -274,3 +274,38 @@ class WindowPolicy(StreamingWindow):
     @torch.no_grad()
     def head(self, frame_embeddings: np.ndarray, goals: np.ndarray) -> np.ndarray:
         return self.model.head(torch.from_numpy(frame_embeddings), torch.from_numpy(goals))[0].numpy()
+
+
+class WindowBatch:
+    """Several episodes of one torch student in lock step (batched inference): per control step one encoder
+    pass over the newest frame of every live episode and one head pass over their windows, each episode's
+    window kept as StreamingWindow keeps it. The same arithmetic per episode as WindowPolicy.act, to float
+    rounding (a batch of N sums in another blocking than a batch of 1; tests/test_student.py: 1e-6).
+
+        batch = WindowBatch(policy, n); batch.reset(i); actions = batch.act(slots, rgbs, depths, goals)  # (len(slots), 3)
+    """
+
+    def __init__(self, policy: WindowPolicy, size: int):
+        self.policy = policy
+        self.embeddings, self.goals = [[] for _ in range(size)], [[] for _ in range(size)]
+
+    def reset(self, i: int) -> None:
+        self.embeddings[i], self.goals[i] = [], []
+
+    def act(self, slots: list[int], rgbs: list, depths: list, goals_local: list) -> np.ndarray:
+        """Episodes `slots`' observations (rgb (4, H, W, 3) uint8, depth (4, H, W) m, goal (2,) m each) -> (N, 3)."""
+        p, t = self.policy, self.policy.window
+        views = np.stack([select_views(rgb if p.modality == "rgb" else depth, p.modality, p.view)
+                          for rgb, depth in zip(rgbs, depths)])  # (N, V, H, W[, 3])
+        frames = preprocess_frames(views[:, None], p.modality, p.max_depth)[:, 0].numpy()  # (N, C, H, V*W)
+        embeddings, goals = p.encode(frames), preprocess_goal(np.stack(goals_local)).numpy()  # (N, V*D), (N, 2)
+        windows, goal_windows = [], []
+        for k, i in enumerate(slots):
+            embedding, goal = embeddings[k:k + 1], goals[k:k + 1]
+            if not self.goals[i]:  # the episode's first step pads the window with itself
+                self.embeddings[i], self.goals[i] = [embedding] * (t - 1), [goal] * t
+            self.goals[i] = self.goals[i][1:] + [goal]
+            windows.append(np.stack(self.embeddings[i] + [embedding], 1))  # (1, T, V*D)
+            goal_windows.append(np.stack(self.goals[i], 1))  # (1, T, 2)
+            self.embeddings[i] = (self.embeddings[i] + [embedding])[1:]
+        return p.head(np.concatenate(windows), np.concatenate(goal_windows)).astype(np.float32)

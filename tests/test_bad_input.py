@@ -130,6 +130,8 @@ CASES = [
      "teacher.pt: not EfficientNet-Lite0 ImageNet weights"),
     ("student-workers-0", "train_student.py", ["--run-dir", "RUN", "--workers", "0"], None, "--workers 0: must be >= 1"),
     ("evaluate-workers-negative", "evaluate.py", ["--run-dir", "RUN", "--workers", "-2"], None, "--workers -2: must be >= 1"),
+    ("evaluate-batch-episodes-0", "evaluate.py", ["--run-dir", "RUN", "--batch-episodes", "0"], None,
+     "--batch-episodes 0: at least 1"),
     ("student-finetune-stages-small-cnn", "train_student.py", ["--run-dir", "RUN", "--finetune-stages", "2"], None,
      "--finetune-stages 2: needs --encoder efficientnet-lite0 (got small_cnn)"),
     ("student-finetune-stages-8", "train_student.py", ["--run-dir", "RUN", "--encoder", "efficientnet-lite0",

@@ -76,6 +76,38 @@ def test_metrics_on_hand_made_episodes():
     assert s["time_to_goal_mean"] == pytest.approx(2.5) and s["success_ci95"] == pytest.approx(wilson_interval(1, 3))
 
 
+def test_batched_episodes_are_the_episodes_driven_one_at_a_time():
+    """run_episode_batch (one forward per step for every live episode) against run_episode with the same
+    student on the same layouts and looks: the same event and length, the paths equal to 1e-6 m (the only
+    difference is the float rounding of a batched forward). And the chunks follow the job list alone."""
+    from common.rollouts import StudentDriver, episode_chunks, run_episode_batch
+    from common.student import StudentPolicy, WindowPolicy
+    from common.world import CameraModel
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    camera = CameraModel(width=32, height=16)
+    options = [episode_options(0, "lab", i) for i in range(3)] + [episode_options(1, "night", 0)]
+    envs = [NavEnv(obs_mode="images", camera=camera, max_steps=40, cameras=(0,)) for _ in options]
+    alone = [run_episode(envs[0], StudentDriver(WindowPolicy(model, camera.max_depth), (0,)), o) for o in options]
+    together = run_episode_batch(envs, StudentDriver(WindowPolicy(model, camera.max_depth), (0,)), options)
+    assert len({r["steps"] for r in alone}) > 1  # episodes of different lengths share the batch
+    for a, b in zip(alone, together):
+        assert (a["event"], a["steps"], a["collision"]) == (b["event"], b["steps"], b["collision"])
+        np.testing.assert_allclose(b["path"], a["path"], atol=1e-6, rtol=0)
+        np.testing.assert_array_equal(b["start"], a["start"])
+        assert len(b["policy_ms"]) == b["steps"]
+    without_state = [NavEnv(obs_mode="images", camera=camera, max_steps=40, cameras=(0,), observe_state=False)
+                     for _ in options]  # as evaluate.py's workers make them: the student never reads the state
+    for a, b in zip(together, run_episode_batch(without_state, StudentDriver(WindowPolicy(model, camera.max_depth), (0,)),
+                                                options)):
+        assert (a["event"], a["steps"]) == (b["event"], b["steps"])
+        np.testing.assert_array_equal(a["path"], b["path"])
+    obs, _ = without_state[0].reset(seed=0, options=options[0])
+    assert not obs["state"].any() and obs["rgb"][0].any()
+    jobs = [("a", 0), ("a", 1), ("a", 2), ("b", 0), ("a", 3)]
+    assert episode_chunks(jobs, 2) == [[("a", 0), ("a", 1)], [("a", 2)], [("b", 0)], [("a", 3)]]
+
+
 def test_the_episode_store_gives_back_what_was_driven(tmp_path):
     """Real episodes (a crash, an arrival, a timeout) through save_episodes and load_episodes: every field
     as run_episode returned it; another fingerprint, or a damaged file, gives nothing back."""

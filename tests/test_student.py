@@ -122,6 +122,33 @@ def test_window_policy_equals_the_window_forward(modality, view):
 
 
 @pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
+def test_batched_windows_give_each_episodes_window_policy_actions(modality, view):
+    """WindowBatch (issue 46: one forward for many episodes) against a WindowPolicy per episode on the same
+    frames: episodes of different lengths starting at different steps (the padded start in the middle of
+    others' windows), one reset and restarted; the same actions to 1e-6."""
+    from common.student import WindowBatch
+    torch.manual_seed(0)
+    model = StudentPolicy(modality, view, z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    rng = np.random.default_rng(2)
+    steps, episodes = 7, 4
+    rgb = rng.integers(0, 256, (episodes, steps, 4, 16, 32, 3), dtype=np.uint8)
+    depth = rng.uniform(0.1, 6, (episodes, steps, 4, 16, 32)).astype(np.float32)
+    goals = rng.normal(size=(episodes, steps, 2)).astype(np.float32)
+    live_steps = {0: range(0, 7), 1: range(0, 3), 2: range(2, 7), 3: range(1, 5)}  # episode -> its steps
+    single = {i: WindowPolicy(model, 6.0) for i in range(episodes)}
+    batch = WindowBatch(WindowPolicy(model, 6.0), episodes)
+    for t in range(steps):
+        if t == 4:  # episode 0 restarts: a new window
+            single[0].reset()
+            batch.reset(0)
+        slots = [i for i in range(episodes) if t in live_steps[i]]
+        batched = batch.act(slots, [rgb[i, t] for i in slots], [depth[i, t] for i in slots], [goals[i, t] for i in slots])
+        assert batched.shape == (len(slots), 3)
+        for k, i in enumerate(slots):
+            np.testing.assert_allclose(batched[k], single[i].act(rgb[i, t], depth[i, t], goals[i, t]), atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
 def test_frozen_features_give_the_forward_on_frames(modality, view):
     """A frozen encoder's features computed once per frame (train_student.py's cached path) give the
     same actions and z2 as the forward on the frames themselves, window by window, each window in its
