@@ -15,10 +15,15 @@ normalized action and steps the world by one control period. Between episodes it
 longer than the node's stale_s, so the node restarts its window (its rule). Both nodes run in this
 process on one executor, talking through the middleware (Fast DDS; set ROS_AUTOMATIC_DISCOVERY_RANGE=
 LOCALHOST to keep the graph on this machine). Prints one JSON line per episode.
+
+--record BAG writes what the simulator sends (the images and goals) and receives (each frame's command, the
+TwistStamped it stepped with) into a ROS 2 bag (MCAP, or --record-storage sqlite3; the `rosbags` package,
+no ROS installation needed to read it), each message at its header stamp: frames are stamped on one
+timeline across episodes, k / 10 s, with 1 s between episodes, so a reader sees the stall the node sees.
+deploy/bag_to_dataset.py turns such a bag (or one recorded on a robot) into the project's dataset.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -37,7 +42,41 @@ def stamp_of(step: int):
     return Time(sec=step // 10, nanosec=(step % 10) * 100_000_000)
 
 
-def make_sim(env, export_meta: dict):
+EPISODE_GAP_FRAMES = 10  # between two episodes' stamps (1 s: longer than the node's stale_s, as the wall-clock stall)
+RECORDED = {"camera/front/image_raw": "sensor_msgs/msg/Image", "goal": "geometry_msgs/msg/PointStamped",
+            "cmd_vel_stamped": "geometry_msgs/msg/TwistStamped"}  # topic -> type, what --record writes
+
+
+class BagRecorder:
+    """A ROS 2 bag (rosbags' writer) in a temporary directory beside `path`, renamed to `path` by close():
+    an interrupted run leaves no bag that looks whole. write(topic, msg) at the message's header stamp."""
+
+    def __init__(self, path: Path, storage: str):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+        self.path, self.tmp = path, path.with_name(f".tmp_{path.name}_{os.getpid()}")
+        self.writer = Writer(self.tmp, version=9, storage_plugin={"mcap": StoragePlugin.MCAP,
+                                                                  "sqlite3": StoragePlugin.SQLITE3}[storage])
+        self.writer.open()
+        typestore = get_typestore(Stores.LATEST)
+        self.connections = {topic: self.writer.add_connection(topic, msgtype, typestore=typestore)
+                            for topic, msgtype in RECORDED.items()}
+
+    def write(self, topic: str, msg) -> None:
+        from rclpy.serialization import serialize_message
+        stamp = msg.header.stamp
+        self.writer.write(self.connections[topic], stamp.sec * 1_000_000_000 + stamp.nanosec, serialize_message(msg))
+
+    def close(self, complete: bool) -> None:
+        import shutil
+        self.writer.close()
+        if complete:
+            os.rename(self.tmp, self.path)
+        else:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+
+
+def make_sim(env, export_meta: dict, recorder: BagRecorder | None = None):
     from geometry_msgs.msg import PointStamped, TwistStamped
     from rclpy.node import Node
     from sensor_msgs.msg import Image
@@ -50,10 +89,14 @@ def make_sim(env, export_meta: dict):
             self.goal_pub = self.create_publisher(PointStamped, "goal", 10)
             self.create_subscription(TwistStamped, "cmd_vel_stamped", self.on_command, 10)
             self.commands = {}  # (sec, nanosec) -> (vx, vy, omega)
+            self.recorder, self.frame_offset = recorder, 0  # frames are stamped frame_offset + step
+            self.used = set()  # the frames whose command was taken (stamps are unique across episodes)
 
         def on_command(self, msg) -> None:
-            t = msg.twist
-            self.commands[(msg.header.stamp.sec, msg.header.stamp.nanosec)] = (t.linear.x, t.linear.y, t.angular.z)
+            t, key = msg.twist, (msg.header.stamp.sec, msg.header.stamp.nanosec)
+            if self.recorder is not None and key not in self.commands and key not in self.used:
+                self.recorder.write("cmd_vel_stamped", msg)  # the frame's command (the node repeats it each tick)
+            self.commands[key] = (t.linear.x, t.linear.y, t.angular.z)
 
         def publish(self, obs: dict, step: int) -> None:
             rgb = np.ascontiguousarray(obs["rgb"][0])  # the front camera (H, W, 3) uint8
@@ -65,6 +108,9 @@ def make_sim(env, export_meta: dict):
             goal.point.x, goal.point.y = float(obs["goal"][0]), float(obs["goal"][1])
             self.goal_pub.publish(goal)
             self.image_pub.publish(image)
+            if self.recorder is not None:
+                self.recorder.write("goal", goal)
+                self.recorder.write("camera/front/image_raw", image)
 
         def action_of(self, velocity) -> np.ndarray:
             a = self.meta["action"]
@@ -82,25 +128,28 @@ def drive(executor, sim, options: dict, timeout_s: float = 5.0) -> dict:
     sim.commands.clear()
     actions, step = [], 0
     while True:
-        sim.publish(obs, step)
-        key, deadline = (stamp_of(step).sec, stamp_of(step).nanosec), time.monotonic() + timeout_s
+        frame = sim.frame_offset + step
+        sim.publish(obs, frame)
+        key, deadline = (stamp_of(frame).sec, stamp_of(frame).nanosec), time.monotonic() + timeout_s
         while key not in sim.commands:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no command for frame {step} within {timeout_s} s: is the policy node running?")
             executor.spin_once(timeout_sec=0.01)
         action = sim.action_of(sim.commands.pop(key))
+        sim.used.add(key)
         actions.append(action)
         obs, _, terminated, truncated, info = sim.env.step(action)
         step += 1
         if terminated or truncated:
             break
+    sim.frame_offset += step + EPISODE_GAP_FRAMES
     return {"event": info["event"], "steps": info["step"], "distance_moved": round(float(info["distance_moved"]), 4),
             "actions": np.array(actions)}
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()),
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    from common.cli import OneLineParser
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--export-dir", required=True, help="export_onnx.py's directory (runs/NAME/export)")
     parser.add_argument("--policy", default="rgb_single_infonce", help="the exported student")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
@@ -111,7 +160,11 @@ def main(argv=None) -> int:
     parser.add_argument("--episode", type=int, default=0, help="the layout's index within the block")
     parser.add_argument("--episodes", type=int, default=1, help="how many consecutive layouts to drive")
     parser.add_argument("--max-steps", type=int, default=0, help="episode time limit in control steps (0: evaluate.py's)")
+    parser.add_argument("--record", default="", help="write the images, goals and commands into this ROS 2 bag (a new path)")
+    parser.add_argument("--record-storage", default="mcap", choices=["mcap", "sqlite3"], help="the bag's storage format")
     opts = parser.parse_args(argv)
+    if opts.record and os.path.exists(opts.record):
+        parser.error(f"--record {opts.record} exists: name a new bag (nothing is overwritten)")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     from policy_node import import_rclpy, make_node
     rclpy = import_rclpy()  # the one-line error without ROS 2
@@ -137,9 +190,11 @@ def main(argv=None) -> int:
                  else len(TRAIN_SCENES) + list(TEST_SCENES).index(opts.scene) if opts.scene in TEST_SCENES else 0)
     max_steps = opts.max_steps or evaluate.Args.max_steps
     env = NavEnv(obs_mode="images", camera=camera, max_steps=max_steps, cameras=(0,))
+    recorder = BagRecorder(Path(opts.record), opts.record_storage) if opts.record else None
     rclpy.init()
     policy = make_node()(export_dir=str(export_dir), policy=opts.policy, precision=opts.precision)
-    sim = make_sim(env, meta)()
+    sim = make_sim(env, meta, recorder)()
+    complete = False
     executor = SingleThreadedExecutor()
     executor.add_node(policy)
     executor.add_node(sim)
@@ -153,7 +208,10 @@ def main(argv=None) -> int:
             end = time.monotonic() + policy.params["stale_s"] + 0.2  # a stall: the node restarts its window
             while time.monotonic() < end:
                 executor.spin_once(timeout_sec=0.05)
+        complete = True
     finally:
+        if recorder is not None:
+            recorder.close(complete)
         policy.stop()
         env.close()
         executor.shutdown()

@@ -50,15 +50,18 @@ def in_process_episode(export_dir: Path, options: dict, max_steps: int):
     policy = OnnxStudentPolicy(export_dir, "rgb_single_none", "rgb", "single", meta["window"], camera.max_depth)
     env = NavEnv(obs_mode="images", camera=camera, max_steps=max_steps, cameras=(0,))
     obs, info = env.reset(seed=0, options=options)
-    actions = []
+    actions, frames, goals = [], [], []
     while True:
         action = policy.act(obs["rgb"], obs["depth"], obs["goal"])
         actions.append(action)
+        frames.append(obs["rgb"][0].copy())
+        goals.append(obs["goal"].copy())
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
     env.close()
-    return {"event": info["event"], "steps": info["step"], "actions": np.array(actions)}
+    return {"event": info["event"], "steps": info["step"], "actions": np.array(actions), "frames": np.array(frames),
+            "goals": np.array(goals)}
 
 
 def test_closed_loop_over_ros_equals_the_in_process_onnx_evaluation(export_dir, ros):
@@ -410,3 +413,84 @@ def test_the_node_refuses_a_bad_export_directory_image_qos_or_transport_in_one_l
                              capture_output=True, text=True, timeout=120)
         assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
         assert "export" in out.stderr and "Traceback" not in out.stderr
+
+
+def bag_to_dataset(*argv, cwd=ROOT):
+    return subprocess.run([sys.executable, str(ROOT / "deploy" / "bag_to_dataset.py"), *map(str, argv)], cwd=cwd,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("storage,episodes", [("mcap", 2), ("sqlite3", 1)])
+def test_a_recorded_bag_becomes_the_dataset_the_in_process_evaluation_drives(export_dir, tmp_path, storage, episodes):
+    """sim_robot.py --record over the localhost graph (its own process, the node beside it), then bag_to_dataset.py
+    on the bag: one dataset episode per driven episode, whose frames equal the in-process ONNX evaluation's frames
+    of the same layouts exactly, its goals and commands to 1e-6; the export replayed frame by frame on the dataset
+    gives the commands it sent (action error below 1e-10)."""
+    import evaluate
+    from common.dataset import EpisodeDataset
+    bag, out = tmp_path / f"drive_{storage}", tmp_path / f"data_{storage}"
+    run = subprocess.run([sys.executable, str(ROOT / "deploy" / "sim_robot.py"), "--export-dir", str(export_dir),
+                          "--policy", "rgb_single_none", "--scene", "proc-600000", "--episodes", str(episodes),
+                          "--max-steps", "25", "--record", str(bag), "--record-storage", storage],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert bag.is_dir() and not list(tmp_path.glob(".tmp_*"))
+    out_run = bag_to_dataset(bag, out, "--export-dir", export_dir, "--policy", "rgb_single_none")
+    assert out_run.returncode == 0, out_run.stderr
+    data = EpisodeDataset(out)
+    assert len(data.episodes) == episodes
+    for i, episode in enumerate(data.episodes):
+        reference = in_process_episode(export_dir, evaluate.episode_options(evaluate.LOOK_BLOCK, "proc-600000", i), 25)
+        assert episode["info"]["length"] == reference["steps"]
+        np.testing.assert_array_equal(np.asarray(episode["rgb"][:, 0]), reference["frames"])
+        assert not np.asarray(episode["depth_mm"]).any() and not np.asarray(episode["rgb"][:, 1:]).any()
+        np.testing.assert_allclose(episode["goal_local"], reference["goals"], atol=1e-6, rtol=0)
+        np.testing.assert_allclose(episode["action"], reference["actions"], atol=1e-6, rtol=0)
+    replayed = json.loads((out / "action_error.json").read_text())
+    assert len(replayed["episodes"]) == episodes and replayed["action_error"] < 1e-10, replayed
+    meta = json.loads((out / "meta.json").read_text())
+    assert "depth_mm.npy" in meta["absent"] and meta["source"]["topics"]["cmd"] == "cmd_vel_stamped"
+
+
+def test_a_bag_it_cannot_use_is_one_line_and_writes_nothing(export_dir, tmp_path):
+    """A missing topic, a topic of another type, a truncated file, and commands whose stamps match no image: one
+    line naming the topic or the file, exit 2, no dataset written. A bag or an output that exists: refused."""
+    from rclpy.serialization import serialize_message
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    from geometry_msgs.msg import PointStamped, TwistStamped
+    from sensor_msgs.msg import Image
+    bag = tmp_path / "offset"
+    writer = Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.open()
+    store = get_typestore(Stores.LATEST)
+    topics = {"camera/front/image_raw": "sensor_msgs/msg/Image", "goal": "geometry_msgs/msg/PointStamped",
+              "cmd_vel_stamped": "geometry_msgs/msg/TwistStamped"}
+    conn = {t: writer.add_connection(t, m, typestore=store) for t, m in topics.items()}
+    for k in range(5):  # the commands are stamped 50 ms after each image: no image has its command
+        msgs = {"camera/front/image_raw": Image(height=2, width=2, encoding="rgb8", step=6, data=bytes(12)),
+                "goal": PointStamped(), "cmd_vel_stamped": TwistStamped()}
+        for topic, msg in msgs.items():
+            ns = k * 100_000_000 + (50_000_000 if topic == "cmd_vel_stamped" else 0)
+            msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
+            writer.write(conn[topic], ns, serialize_message(msg))
+    writer.close()
+    truncated = tmp_path / "truncated"
+    truncated.mkdir()
+    for f in bag.iterdir():
+        data = f.read_bytes()
+        (truncated / f.name).write_bytes(data[:len(data) // 2] if f.suffix == ".mcap" else data)
+    cases = [((bag, "--image-topic", "front"), "no topic 'front' (--image-topic)"),
+             ((bag, "--goal-topic", "camera/front/image_raw"), "is sensor_msgs/msg/Image; --goal-topic needs"),
+             ((truncated,), "could not be read"),
+             ((bag,), "no image on 'camera/front/image_raw' has both a goal"),
+             ((tmp_path / "nothing",), "does not exist")]
+    for args, needle in cases:
+        out = tmp_path / "out"
+        result = bag_to_dataset(args[0], out, "--export-dir", export_dir, "--policy", "rgb_single_none", *args[1:])
+        lines = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and len(lines) == 1 and needle in lines[0], (needle, result.stderr)
+        assert not out.exists() and not list(tmp_path.glob(".tmp_*"))
+    (tmp_path / "taken").mkdir()
+    result = bag_to_dataset(bag, tmp_path / "taken", "--export-dir", export_dir, "--policy", "rgb_single_none")
+    assert result.returncode == 2 and "exists" in result.stderr and not any((tmp_path / "taken").iterdir())
