@@ -438,7 +438,7 @@ if __name__ == "__main__":
     t0 = time.time()
     store = eval_dir / "episodes"
     setup = dict(expert_kind=meta["expert"], camera=camera, max_steps=args.max_steps, backend=args.backend,
-                 precision=args.onnx_precision)
+                 precision=args.onnx_precision, batch_episodes=args.batch_episodes)  # a batch's size: its rounding
     fingerprints = {n: episode_fingerprint(n, p, setup) for n, p in files.items()}
     episodes = {}
     if args.reuse_episodes and args.backend == "torch":

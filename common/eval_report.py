@@ -159,7 +159,8 @@ def write_report(results: dict, path: Path) -> str:
                      f"{fmt(p['ae_test'], 4)} | {paper.get('ae_train', '-')} | {paper.get('ae_test', '-')} |")
     lines += ["", f"## Table III: navigation (seed {results['config']['seed']}, this run directory)", "",
               "SR held-out looks: [the interval with the look as the unit]; MD, collisions and policy time on the "
-              "held-out looks.", "",
+              "held-out looks (a torch student's episodes run batched: its time is its share of the batch's forward "
+              "per step, not a latency; export_onnx.py times the deployed step).", "",
               "| method | modality | view | SR training scenes | SR held-out looks | " + " | ".join(
                   f"SR {s}" for s in sc["named"]) + " | MD held-out (m) | collisions held-out | "
               "#params | policy time ms mean (p99) | paper row | paper SR | paper MD |",
