@@ -190,9 +190,9 @@ def main(argv=None) -> int:
                  else len(TRAIN_SCENES) + list(TEST_SCENES).index(opts.scene) if opts.scene in TEST_SCENES else 0)
     max_steps = opts.max_steps or evaluate.Args.max_steps
     env = NavEnv(obs_mode="images", camera=camera, max_steps=max_steps, cameras=(0,))
-    recorder = BagRecorder(Path(opts.record), opts.record_storage) if opts.record else None
     rclpy.init()
     policy = make_node()(export_dir=str(export_dir), policy=opts.policy, precision=opts.precision)
+    recorder = BagRecorder(Path(opts.record), opts.record_storage) if opts.record else None  # closed in finally
     sim = make_sim(env, meta, recorder)()
     complete = False
     executor = SingleThreadedExecutor()
