@@ -158,9 +158,9 @@ def episode_chunk_job(chunk):
     driver = worker["drivers"][name]
     key = (driver.obs_mode, driver.cameras)  # environments per rendering need, reused across chunks
     envs = worker["envs"].setdefault(key, [])
-    while len(envs) < (len(chunk) if batchable(driver) else 1):
-        envs.append(NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**worker["camera"]),  # the expert's state:
-                           max_steps=worker["max_steps"], cameras=driver.cameras, observe_state=False))  # its driver's
+    while len(envs) < (len(chunk) if batchable(driver) else 1):  # no expert state: only the expert reads it
+        envs.append(NavEnv(obs_mode=driver.obs_mode, camera=CameraModel(**worker["camera"]),  # ('state' mode: always)
+                           max_steps=worker["max_steps"], cameras=driver.cameras, observe_state=False))
     jobs, options = [job for job, _ in chunk], [o for _, o in chunk]
     if batchable(driver):
         return list(zip(jobs, run_episode_batch(envs[:len(chunk)], driver, options)))
