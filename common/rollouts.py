@@ -93,6 +93,12 @@ def run_episode(env: NavEnv, driver, options: dict) -> dict:
         poses.append(info["pose"][:2].copy())
         if terminated or truncated:
             break
+    return episode_result(info, policy_ms, poses, start, goal_start)
+
+
+def episode_result(info: dict, policy_ms: list, poses: list, start, goal_start) -> dict:
+    """What the evaluation and the episode store keep of a finished episode (its last info, its per-step policy
+    times and positions, the start pose and goal it was given)."""
     return {"event": info["event"], "collision": info["collision"], "steps": info["step"],
             "time_to_goal": time_to_goal(info["event"], info["step"]),
             "distance_moved": info["distance_moved"], "policy_ms": policy_ms, "path": np.array(poses),
@@ -128,11 +134,7 @@ def run_episode_batch(envs: list[NavEnv], driver: StudentDriver, options: list[d
             observations[i], _, terminated, truncated, infos[i] = envs[i].step(action)
             poses[i].append(infos[i]["pose"][:2].copy())
             if terminated or truncated:
-                info = infos[i]
-                results[i] = {"event": info["event"], "collision": info["collision"], "steps": info["step"],
-                              "time_to_goal": time_to_goal(info["event"], info["step"]),
-                              "distance_moved": info["distance_moved"], "policy_ms": policy_ms[i],
-                              "path": np.array(poses[i]), "start": starts[i][0], "goal_start": starts[i][1]}
+                results[i] = episode_result(infos[i], policy_ms[i], poses[i], *starts[i])
         live = [i for i in live if results[i] is None]
     return results
 

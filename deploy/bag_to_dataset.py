@@ -202,7 +202,7 @@ def main(argv=None) -> int:
             raise BagError(f"bag {bag}: no image on {opts.image_topic!r} has both a goal on {opts.goal_topic!r} at or "
                            f"before its stamp and a command on {opts.cmd_topic!r} ({len(messages['image'])} images, "
                            f"{len(messages['goal'])} goals, {len(messages['cmd'])} commands)")
-    except (BagError, ValueError) as exc:
+    except ValueError as exc:  # a BagError, or a frame the node could not read either
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     tmp = out.with_name(f".tmp_{out.name}_{os.getpid()}")  # renamed into place once whole: no half dataset
