@@ -3,14 +3,18 @@
 whole students as docs/experiments/default_choice.md trains them: what fixes lite0-tuned's N there.
 
     python benchmarks/bench_finetune.py --run-dir runs/cpu [--stages 3 2 1] [--validation-episodes 96]
+        [--validation-appearances 24] [--layout nchw]
 
 Prints one JSON line. In the same run, one after another on the same recording: the small-CNN student
 (the baseline, the cpu preset's encoder) and a Lite0 student for each N, each the imitation-only twin
 (--kd none: the encoder's cost is the same with distillation) with the comparison's closed-loop
 validation, trained in a scratch directory beside the run's data (the run directory is not written).
 Minutes per student (wall time of train_student.py, so the machine's other load counts: run it alone)
-and each against the baseline; `largest_within_3x`: the largest N whose ratio is at most 3. Takes about
-as long as 1 + len(--stages) students with validation (tens of minutes on the cpu preset).
+and each against the baseline; `largest_within_3x`: the largest N whose ratio is at most 3. The Ns are timed
+from the largest down and the search stops at the first within 3x (no smaller N can be the largest), so it
+takes as long as 2 to 1 + len(--stages) students with validation (tens of minutes on the cpu preset). The
+defaults are the comparison's students: its validation (96 episodes, 24 validation looks) and its layout
+(NCHW, default_choice.py's LAYOUT).
 """
 import json
 import os
@@ -31,6 +35,10 @@ def main() -> None:
     parser.add_argument("--stages", type=int, nargs="+", default=[3, 2, 1], help="the N of --finetune-stages to time")
     parser.add_argument("--validation-episodes", type=int, default=96,
                         help="each student's closed-loop validation episodes (default_choice.md's)")
+    parser.add_argument("--validation-appearances", type=int, default=24,
+                        help="each student's validation looks (default_choice.md's)")
+    parser.add_argument("--layout", default="nchw", choices=["nchw", "nhwc"],
+                        help="the students' training layout (nchw: --no-channels-last, default_choice.py's LAYOUT)")
     parser.add_argument("--seed", type=int, default=1, help="the students' training seed")
     opts = parser.parse_args()
     run_dir = Path(opts.run_dir).resolve()
@@ -39,8 +47,11 @@ def main() -> None:
                    f"python collect_expert.py --run-dir {opts.run_dir})")
     if not all(1 <= n <= 7 for n in opts.stages):
         user_error(f"--stages {opts.stages}: EfficientNet-Lite0 has stages 1 to 7")
+    stages = sorted(set(opts.stages), reverse=True)
     variants = {"small_cnn": []} | {f"lite0-last{n}": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(n),
-                                                        "--lr-encoder", "1e-4"] for n in opts.stages}
+                                                        "--lr-encoder", "1e-4"] for n in stages}
+    common = ["--validation-episodes", str(opts.validation_episodes), "--validation-appearances",
+              str(opts.validation_appearances), "--channels-last" if opts.layout == "nhwc" else "--no-channels-last"]
     minutes = {}
     with tempfile.TemporaryDirectory() as scratch:
         for link in ("data", "expert.pt"):
@@ -49,15 +60,19 @@ def main() -> None:
         for name, flags in variants.items():
             t0 = time.time()
             out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "cpu", "--run-dir", scratch,
-                                  "--seed", str(opts.seed), "--kd", "none", "--name", name, "--validation-episodes",
-                                  str(opts.validation_episodes), *flags], cwd=ROOT, capture_output=True, text=True)
+                                  "--seed", str(opts.seed), "--kd", "none", "--name", name, *common, *flags],
+                                 cwd=ROOT, capture_output=True, text=True)
             if out.returncode:
                 raise SystemExit(f"{name} failed:\n{out.stderr[-2000:]}")
             minutes[name] = (time.time() - t0) / 60
+            if name != "small_cnn" and minutes[name] <= 3.0 * minutes["small_cnn"]:
+                break  # the largest N within 3x: the smaller ones cannot be the answer
     ratios = {name: m / minutes["small_cnn"] for name, m in minutes.items() if name != "small_cnn"}
-    within = [n for n in opts.stages if ratios[f"lite0-last{n}"] <= 3.0]
+    within = [n for n in stages if ratios.get(f"lite0-last{n}", float("inf")) <= 3.0]
     print(json.dumps({"benchmark": "finetune", "run_dir": str(run_dir), "validation_episodes": opts.validation_episodes,
+                      "validation_appearances": opts.validation_appearances, "layout": opts.layout,
                       "student_minutes": minutes, "vs_small_cnn": ratios,
+                      "not_timed": [n for n in stages if f"lite0-last{n}" not in minutes],
                       "largest_within_3x": max(within) if within else None}))
 
 
