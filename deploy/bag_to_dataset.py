@@ -20,7 +20,11 @@ the recorded command, goal_local.npy the goal; a bag holds no depth, no pose and
 depth_mm.npy, pose.npy, goal_world.npy and state.npy are zeros, and meta.json says so (`absent`). Then runs
 the export's streaming step (the node's arithmetic, deploy/policy_node.StreamingStudent) over each episode
 and writes OUT/action_error.json: per episode the mean squared error of its normalised actions against the
-recorded commands, and overall. OUT must not exist; it is written beside it and renamed into place.
+recorded commands, and overall. With --checkpoint, the same for a torch student (train_student.py's .pt, an RGB
+front-camera one: the bag has no other view), by the offline path the project's AE takes (its windows over the
+dataset, common.student.dataset_windows, one batched forward): the sim-trained student's error on real driving
+before and after fine-tuning on it (train_student.py --init, docs/deploy.md). OUT must not exist; it is written
+beside it and renamed into place.
 """
 from __future__ import annotations
 
@@ -145,6 +149,7 @@ def write_dataset(tmp: Path, episodes: list[list[dict]], trained_on: dict, sourc
                   "executed_action": action, "rgb": rgb, "depth_mm": np.zeros((n, 4, h, w)),
                   "step": np.arange(n), "success": np.zeros(n, bool), "collision": np.zeros(n, bool)}
         write_episode(tmp, index, arrays, {"index": index, "split": "bag", "length": n, "scene": "bag",
+                                           "layout_seed": -1 - index,  # no simulated layout: each drive its own
                                            "first_stamp_ns": frames[0]["stamp"], "last_stamp_ns": frames[-1]["stamp"]})
 
 
@@ -167,6 +172,44 @@ def replay(out: Path, export_dir: Path, policy: str, precision: str) -> dict:
             "action_error": float(np.concatenate(errors).mean())}
 
 
+def checked_student(path: Path, trained_on: dict):
+    """A torch student that can be replayed on a bag's dataset (RGB, front camera, the export's image size)."""
+    from common.student import load_student
+    try:
+        model, ckpt = load_student(path)  # a missing or unreadable file: FileNotFoundError or ValueError, one line
+    except (TypeError, KeyError, RuntimeError) as exc:
+        raise BagError(f"--checkpoint {path}: not a student checkpoint (train_student.py's .pt): {exc}") from exc
+    if (model.modality, model.view) != ("rgb", "single"):
+        raise BagError(f"--checkpoint {path}: a {model.modality} {model.view} student; a bag holds the front camera's "
+                       f"RGB only (an rgb single student)")
+    size = (ckpt["dataset"]["image_width"], ckpt["dataset"]["image_height"])
+    if size != (trained_on["image_width"], trained_on["image_height"]):
+        raise BagError(f"--checkpoint {path}: trained on {size[0]}x{size[1]} images, the export's dataset is "
+                       f"{trained_on['image_width']}x{trained_on['image_height']}")
+    return model
+
+
+def checkpoint_error(out: Path, model, checkpoint: Path, batch: int = 256) -> dict:
+    """A torch student's actions on the dataset in `out` by the offline path (its windows over the episodes, as
+    the project's AE): per episode the MSE of its normalised actions against the recorded commands."""
+    import torch
+    from common.dataset import EpisodeDataset, camera_from_meta
+    from common.student import dataset_windows
+    data = EpisodeDataset(out)
+    max_depth = camera_from_meta(data.meta)["max_depth"]
+    actions = []
+    with torch.no_grad():
+        for start in range(0, len(data), batch):
+            frames, goals = dataset_windows(data, np.arange(start, min(start + batch, len(data))), "rgb", "single",
+                                            model.window, max_depth)  # (N, T, 3, H, W), (N, T, 2)
+            actions.append(model(frames, goals)[0].numpy())
+    squared = (np.concatenate(actions) - data.action) ** 2  # (N, 3), the episodes in order
+    bounds = np.cumsum([0] + [e["info"]["length"] for e in data.episodes])
+    return {"checkpoint": str(checkpoint), "action_error": float(squared.mean()),
+            "episodes": [{"episode": e["index"], "frames": int(b - a), "action_error": float(squared[a:b].mean())}
+                         for e, a, b in zip(data.episodes, bounds[:-1], bounds[1:])]}
+
+
 def main(argv=None) -> int:
     from common.cli import OneLineParser
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
@@ -175,6 +218,8 @@ def main(argv=None) -> int:
     parser.add_argument("--export-dir", required=True, help="export_onnx.py's directory: the image size and the replay")
     parser.add_argument("--policy", default="rgb_single_infonce", help="the exported student replayed on the frames")
     parser.add_argument("--precision", default="fp32", choices=["fp32", "fp16"])
+    parser.add_argument("--checkpoint", default=None,
+                        help="also a torch student's action error (train_student.py's .pt, RGB front camera)")
     parser.add_argument("--image-topic", default="camera/front/image_raw")
     parser.add_argument("--goal-topic", default="goal")
     parser.add_argument("--cmd-topic", default="cmd_vel_stamped", help="TwistStamped (matched by stamp) or Twist")
@@ -195,6 +240,7 @@ def main(argv=None) -> int:
     meta = json.loads(meta_path.read_text())
     topics = {"image": opts.image_topic, "goal": opts.goal_topic, "cmd": opts.cmd_topic}
     try:
+        student = checked_student(Path(opts.checkpoint), meta["trained_on"]) if opts.checkpoint else None
         messages = read_bag(bag, topics)
         episodes = frames_of(messages, meta["control_hz"], opts.stale_s, opts.goal_jump_m, MAX_LINEAR_SPEED,
                              MAX_ANGULAR_SPEED)
@@ -202,7 +248,7 @@ def main(argv=None) -> int:
             raise BagError(f"bag {bag}: no image on {opts.image_topic!r} has both a goal on {opts.goal_topic!r} at or "
                            f"before its stamp and a command on {opts.cmd_topic!r} ({len(messages['image'])} images, "
                            f"{len(messages['goal'])} goals, {len(messages['cmd'])} commands)")
-    except ValueError as exc:  # a BagError, or a frame the node could not read either
+    except (ValueError, FileNotFoundError) as exc:  # a BagError, a frame the node could not read either, a checkpoint
         print(f"error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2
     tmp = out.with_name(f".tmp_{out.name}_{os.getpid()}")  # renamed into place once whole: no half dataset
@@ -211,13 +257,16 @@ def main(argv=None) -> int:
         write_dataset(tmp, episodes, meta["trained_on"], {"bag": str(bag), "topics": topics, "stale_s": opts.stale_s,
                                                           "goal_jump_m": opts.goal_jump_m, "control_hz": meta["control_hz"]})
         result = replay(tmp, export_dir, opts.policy, opts.precision)
+        if student is not None:
+            result["torch_checkpoint"] = checkpoint_error(tmp, student, Path(opts.checkpoint))
         (tmp / "action_error.json").write_text(json.dumps(result, indent=1))
         os.rename(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     print(json.dumps({"dataset": str(out), "episodes": len(episodes), "frames": sum(map(len, episodes)),
-                      "policy": opts.policy, "action_error": result["action_error"]}))
+                      "policy": opts.policy, "action_error": result["action_error"],
+                      **({"checkpoint_action_error": result["torch_checkpoint"]["action_error"]} if student else {})}))
     return 0
 
 

@@ -435,7 +435,8 @@ def test_a_recorded_bag_becomes_the_dataset_the_in_process_evaluation_drives(exp
                          cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stdout + run.stderr
     assert bag.is_dir() and not list(tmp_path.glob(".tmp_*"))
-    out_run = bag_to_dataset(bag, out, "--export-dir", export_dir, "--policy", "rgb_single_none")
+    checkpoint = export_dir.parent / "rgb_single_none.pt"
+    out_run = bag_to_dataset(bag, out, "--export-dir", export_dir, "--policy", "rgb_single_none", "--checkpoint", checkpoint)
     assert out_run.returncode == 0, out_run.stderr
     data = EpisodeDataset(out)
     assert len(data.episodes) == episodes
@@ -450,11 +451,68 @@ def test_a_recorded_bag_becomes_the_dataset_the_in_process_evaluation_drives(exp
     assert len(replayed["episodes"]) == episodes and replayed["action_error"] < 1e-10, replayed
     meta = json.loads((out / "meta.json").read_text())
     assert "depth_mm.npy" in meta["absent"] and meta["source"]["topics"]["cmd"] == "cmd_vel_stamped"
+    # The torch checkpoint the export came from, by the offline path (its windows over the dataset): against a
+    # streaming torch replay in this process, episode by episode; and near zero, the commands being the export's.
+    from common.student import WindowPolicy, load_student
+    from common.dataset import camera_from_meta
+    policy = WindowPolicy(load_student(checkpoint)[0], camera_from_meta(meta)["max_depth"])
+    torch_replay = replayed["torch_checkpoint"]
+    assert [e["frames"] for e in torch_replay["episodes"]] == [e["info"]["length"] for e in data.episodes]
+    for episode, entry in zip(data.episodes, torch_replay["episodes"]):
+        policy.reset()
+        actions = np.array([policy.act(np.asarray(episode["rgb"][t]), np.zeros((4,) + episode["rgb"].shape[2:4]),
+                                       episode["goal_local"][t]) for t in range(episode["info"]["length"])])
+        reference = float(np.mean((actions - np.asarray(episode["action"])) ** 2))
+        assert abs(entry["action_error"] - reference) <= 1e-9 + 1e-4 * reference, (entry, reference)
+    assert torch_replay["action_error"] < 1e-8, torch_replay
+
+
+def test_a_student_fine_tunes_on_a_bag_from_its_checkpoint(export_dir, tmp_path):
+    """train_student.py --init on a bag's dataset (a driven sim_robot.py bag for data/train, another for data/test):
+    with no optimizer step the student is its --init checkpoint, bit for bit; with steps the weights move, the checkpoint
+    records where they started, and its test AE (train_student.py's) equals bag_to_dataset.py --checkpoint's action
+    error of it on the test bag. The teacher's loss, DAgger and the simulated validation are refused."""
+    import torch
+    run, checkpoint = tmp_path / "robot", export_dir.parent / "rgb_single_none.pt"
+    for split, scene in (("train", "proc-600000"), ("test", "proc-600001")):
+        bag = tmp_path / f"bag_{split}"
+        drive = subprocess.run([sys.executable, str(ROOT / "deploy" / "sim_robot.py"), "--export-dir", str(export_dir),
+                                "--policy", "rgb_single_none", "--scene", scene, "--episodes", "2", "--max-steps", "20",
+                                "--record", str(bag)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert drive.returncode == 0, drive.stdout + drive.stderr
+        made = bag_to_dataset(bag, run / "data" / split, "--export-dir", export_dir, "--policy", "rgb_single_none")
+        assert made.returncode == 0, made.stderr
+    tune = [sys.executable, "train_student.py", "--preset", "smoke", "--run-dir", str(run), "--kd", "none",
+            "--dagger-rounds", "0", "--init", str(checkpoint)]
+    same = subprocess.run([*tune, "--epochs", "0", "--name", "untouched"], cwd=ROOT, capture_output=True, text=True,
+                          timeout=300)
+    assert same.returncode == 0, same.stderr
+    start = torch.load(checkpoint, weights_only=True)["model"]
+    untouched = torch.load(run / "untouched.pt", weights_only=True)
+    assert all(torch.equal(untouched["model"][k], v) for k, v in start.items())
+    moved = subprocess.run([*tune, "--name", "tuned"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert moved.returncode == 0, moved.stderr
+    tuned = torch.load(run / "tuned.pt", weights_only=True)
+    assert tuned["args"]["init"] == str(checkpoint) and tuned["progress"]["step"] > 0
+    assert any(not torch.equal(tuned["model"][k], v) for k, v in start.items())
+    ae_test = json.loads((run / "tuned_metrics.json").read_text())["ae_test"]
+    check = bag_to_dataset(tmp_path / "bag_test", tmp_path / "check", "--export-dir", export_dir, "--policy",
+                           "rgb_single_none", "--checkpoint", run / "tuned.pt")
+    assert check.returncode == 0, check.stderr
+    offline = json.loads((tmp_path / "check" / "action_error.json").read_text())["torch_checkpoint"]["action_error"]
+    assert ae_test > 1e-9 and ae_test == pytest.approx(offline, rel=1e-4), (ae_test, offline)  # NHWC there, NCHW here
+    for extra in (["--kd", "infonce"], ["--dagger-rounds", "1"], ["--validation-episodes", "2"]):
+        refused = subprocess.run([*tune, *extra, "--name", "refused"], cwd=ROOT, capture_output=True, text=True,
+                                 timeout=300)
+        lines = refused.stderr.strip().splitlines()
+        assert refused.returncode == 2 and len(lines) == 1 and "a bag's dataset" in lines[0], (extra, refused.stderr)
+    assert not (run / "refused.pt").exists()
 
 
 def test_a_bag_it_cannot_use_is_one_line_and_writes_nothing(export_dir, tmp_path):
     """A missing topic, a topic of another type, a truncated file, and commands whose stamps match no image: one
     line naming the topic or the file, exit 2, no dataset written. A bag or an output that exists: refused."""
+    import torch
     from rclpy.serialization import serialize_message
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -475,7 +533,8 @@ def test_a_bag_it_cannot_use_is_one_line_and_writes_nothing(export_dir, tmp_path
             msg.header.stamp.sec, msg.header.stamp.nanosec = ns // 1_000_000_000, ns % 1_000_000_000
             writer.write(conn[topic], ns, serialize_message(msg))
     writer.close()
-    truncated = tmp_path / "truncated"
+    truncated, other = tmp_path / "truncated", tmp_path / "teacher_like.pt"
+    torch.save({"model_args": {"goal_history": 5}, "model": {}, "dataset": {}}, other)
     truncated.mkdir()
     for f in bag.iterdir():
         data = f.read_bytes()
@@ -484,7 +543,9 @@ def test_a_bag_it_cannot_use_is_one_line_and_writes_nothing(export_dir, tmp_path
              ((bag, "--goal-topic", "camera/front/image_raw"), "is sensor_msgs/msg/Image; --goal-topic needs"),
              ((truncated,), "could not be read"),
              ((bag,), "no image on 'camera/front/image_raw' has both a goal"),
-             ((tmp_path / "nothing",), "does not exist")]
+             ((tmp_path / "nothing",), "does not exist"),
+             ((bag, "--checkpoint", tmp_path / "none.pt"), "none.pt does not exist"),
+             ((bag, "--checkpoint", other), "not a student checkpoint")]
     for args, needle in cases:
         out = tmp_path / "out"
         result = bag_to_dataset(args[0], out, "--export-dir", export_dir, "--policy", "rgb_single_none", *args[1:])
