@@ -51,7 +51,8 @@ from common.losses import ACTION_LOSSES, action_loss
 from common.published import PublishedMethod  # the Table IV rows' training: the one seam (common/published.py)
 from common.scenes import validation_appearances
 from common.student import StudentPolicy, frozen_features
-from common.student_data import concat_tuples, load_tuples, make_batch, planned_batch, sample_batches, teacher_embeddings
+from common.student_data import (action_error, concat_tuples, load_tuples, planned_batch, sample_batches,
+                                 teacher_embeddings)
 from common.teacher import teacher_from_checkpoint, teacher_goal_history
 
 
@@ -248,19 +249,6 @@ def contrastive_masks(pose: torch.Tensor, layout: torch.Tensor, appearance: torc
 def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> float:
     """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1 (and stays there)."""
     return start + (end - start) * min(step / max(total_steps - 1, 1), 1.0)
-
-
-@torch.no_grad()
-def action_error(model, tuples: dict, window: int, max_depth: float, batch_size: int = 128) -> float:
-    """The project's AE: mean squared error of normalized actions over a whole split."""
-    model.eval()
-    total, device = 0.0, next(model.parameters()).device
-    for start in range(0, len(tuples["action"]), batch_size):
-        idx = np.arange(start, min(start + batch_size, len(tuples["action"])))
-        frames, goals, action, _ = make_batch(tuples, idx, window, model.modality, max_depth, device)
-        total += F.mse_loss(model(frames, goals)[0], action, reduction="sum").item()
-    model.train()
-    return total / tuples["action"].size
 
 
 # ----------------------------------------------------------------------------------------------

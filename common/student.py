@@ -188,19 +188,21 @@ class StudentPolicy(nn.Module):
         z_student = outputs[:, -1]  # the last step's output is z2
         return self.action_mlp(z_student), z_student
 
-    def forward(self, frames: torch.Tensor, goals: torch.Tensor):
-        """(B, T, C, H, V*W), (B, T, 2) -> action (B, 3), z2 (B, z_dim). Frames of 3 dimensions are a
-        frozen encoder's embeddings computed beforehand, (B, T, V*D): the encoder is skipped; of 6, the
-        frozen trunk's maps (B, T, V, C', H', W') (encode_trunk): only the tuned stages and the head run."""
+    def embed(self, frames: torch.Tensor) -> torch.Tensor:
+        """(B, T, C, H, V*W) frames -> (B, T, V*D) embeddings, each frame on its own. Frames of 3 dimensions
+        are a frozen encoder's embeddings computed beforehand, (B, T, V*D): returned as they are; of 6, the
+        frozen trunk's maps (B, T, V, C', H', W') (encode_trunk): only the tuned stages run."""
         if frames.dim() == 3:
-            return self.head(frames, goals)
-        if frames.dim() == 6:
-            b, t, v = frames.shape[:3]
-            embeddings = self.encoder.tail(frames.reshape(b * t * v, *frames.shape[3:]), self.trunk_end)
-            return self.head(embeddings.reshape(b, t, -1), goals)  # (B, T, V*D)
+            return frames
         b, t = frames.shape[:2]
-        embeddings = self.encode_frames(frames.reshape(b * t, *frames.shape[2:]))  # (B*T, V*D)
-        return self.head(embeddings.reshape(b, t, -1), goals)
+        if frames.dim() == 6:
+            v = frames.shape[2]
+            return self.encoder.tail(frames.reshape(b * t * v, *frames.shape[3:]), self.trunk_end).reshape(b, t, -1)
+        return self.encode_frames(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, -1)
+
+    def forward(self, frames: torch.Tensor, goals: torch.Tensor):
+        """(B, T, C, H, V*W) frames (or what embed takes instead), (B, T, 2) -> action (B, 3), z2 (B, z_dim)."""
+        return self.head(self.embed(frames), goals)
 
 
 def load_student(path) -> tuple[StudentPolicy, dict]:

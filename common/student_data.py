@@ -1,7 +1,8 @@
 """The student's data in memory: each split's tuples as arrays (the student's views only, in every
 appearance slot the recording pairs), the teacher's z1 of every tuple, the batches an epoch draws (paired
-or from one appearance), and windows as index arrays (never across an episode's start) turned into the
-student's input. train_student.py trains on them; the tests and benchmarks build batches with them.
+or from one appearance), windows as index arrays (never across an episode's start) turned into the
+student's input, and the action error of a student over them. train_student.py trains on them and reports its
+AE with them (deploy/bag_to_dataset.py too, on a robot's bag); the tests and benchmarks build batches with them.
 """
 from __future__ import annotations
 
@@ -117,3 +118,29 @@ def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_de
     if tuples.get("saliency") is not None:  # ViSaRL's maps, computed once (saliency_maps): (B, T, 4, H, W)
         x = torch.cat([x, torch.from_numpy(tuples["saliency"][windows, slot[:, None]])], dim=2)
     return x.to(device), goals.to(device), action, z
+
+
+@torch.no_grad()
+def squared_action_errors(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """(N, 3) squared errors of a student's normalized actions against the tuples' labels, each tuple's window in
+    its episode's own appearance. Every stored frame is embedded once (in eval mode a frame's embedding does not
+    depend on the window it is in), then the head runs over each tuple's window of them: the windowed forward's
+    numbers to float rounding (tests/test_metrics.py) with T times fewer encoder passes."""
+    was_training, device, n = model.training, next(model.parameters()).device, len(tuples["action"])
+    model.eval()
+    chunks = [np.arange(start, min(start + batch_size, n)) for start in range(0, n, batch_size)]
+    embeddings = torch.cat([model.embed(make_batch(tuples, idx, 1, model.modality, max_depth, device)[0])[:, 0]
+                            for idx in chunks])  # (N, V*D)
+    squared = []
+    for idx in chunks:
+        windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
+        goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2).to(device)
+        action_pred = model.head(embeddings[torch.from_numpy(windows).to(device)], goals)[0]  # (B, 3)
+        squared.append(((action_pred - torch.from_numpy(tuples["action"][idx]).to(device)) ** 2).cpu().numpy())
+    model.train(was_training)
+    return np.concatenate(squared)
+
+
+def action_error(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> float:
+    """The project's AE: the mean squared error of normalized actions over a whole split (squared_action_errors)."""
+    return float(squared_action_errors(model, tuples, window, max_depth, batch_size).mean(dtype=np.float64))

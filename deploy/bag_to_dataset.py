@@ -22,7 +22,7 @@ the export's streaming step (the node's arithmetic, deploy/policy_node.Streaming
 and writes OUT/action_error.json: per episode the mean squared error of its normalised actions against the
 recorded commands, and overall. With --checkpoint, the same for a torch student (train_student.py's .pt, an RGB
 front-camera one: the bag has no other view), by the offline path the project's AE takes (its windows over the
-dataset, common.student.dataset_windows, one batched forward): the sim-trained student's error on real driving
+dataset, common.student_data.squared_action_errors): the sim-trained student's error on real driving
 before and after fine-tuning on it (train_student.py --init, docs/deploy.md). OUT must not exist; it is written
 beside it and renamed into place.
 """
@@ -189,23 +189,16 @@ def checked_student(path: Path, trained_on: dict):
     return model
 
 
-def checkpoint_error(out: Path, model, checkpoint: Path, batch: int = 256) -> dict:
-    """A torch student's actions on the dataset in `out` by the offline path (its windows over the episodes, as
-    the project's AE): per episode the MSE of its normalised actions against the recorded commands."""
-    import torch
+def checkpoint_error(out: Path, model, checkpoint: Path) -> dict:
+    """A torch student's actions on the dataset in `out` by the project's AE path (common.student_data: its windows
+    over the episodes): per episode the MSE of its normalised actions against the recorded commands."""
     from common.dataset import EpisodeDataset, camera_from_meta
-    from common.student import dataset_windows
+    from common.student_data import load_tuples, squared_action_errors
     data = EpisodeDataset(out)
-    max_depth = camera_from_meta(data.meta)["max_depth"]
-    actions = []
-    with torch.no_grad():
-        for start in range(0, len(data), batch):
-            frames, goals = dataset_windows(data, np.arange(start, min(start + batch, len(data))), "rgb", "single",
-                                            model.window, max_depth)  # (N, T, 3, H, W), (N, T, 2)
-            actions.append(model(frames, goals)[0].numpy())
-    squared = (np.concatenate(actions) - data.action) ** 2  # (N, 3), the episodes in order
+    squared = squared_action_errors(model, load_tuples(data, "rgb", "single"), model.window,
+                                    camera_from_meta(data.meta)["max_depth"])  # (N, 3), the episodes in order
     bounds = np.cumsum([0] + [e["info"]["length"] for e in data.episodes])
-    return {"checkpoint": str(checkpoint), "action_error": float(squared.mean()),
+    return {"checkpoint": str(checkpoint), "action_error": float(squared.mean(dtype=np.float64)),
             "episodes": [{"episode": e["index"], "frames": int(b - a), "action_error": float(squared[a:b].mean())}
                          for e, a, b in zip(data.episodes, bounds[:-1], bounds[1:])]}
 

@@ -190,6 +190,7 @@ CASES = [
     ("bench-finetune-stage-8", "benchmarks/bench_finetune.py", ["--run-dir", "RUN", "--stages", "2", "8"], None,
      "--stages [2, 8]"),
     ("bench-channels-last-rounds-0", "benchmarks/bench_channels_last.py", ["--rounds", "0"], None, "--rounds: 0"),
+    ("bench-action-error-rounds-0", "benchmarks/bench_action_error.py", ["--rounds", "0"], None, "--rounds: 0"),
     ("profile-summary-missing", "benchmarks/profile_summary.py", ["RUN/no_profile.txt"], None,
      "no_profile.txt: No such file or directory"),
     ("profile-summary-not-raw", "benchmarks/profile_summary.py", ["RUN/data/train/meta.json"], None,

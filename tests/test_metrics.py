@@ -10,7 +10,7 @@ from common import stats
 from common.embeddings import alignment_scores
 from common.probe import linear_probe
 from common.student import StudentPolicy
-from train_student import action_error
+from common.student_data import action_error, make_batch
 
 
 def constant_student(value: torch.Tensor) -> StudentPolicy:
@@ -37,6 +37,26 @@ def test_action_error_of_a_constant_policy_is_its_mean_squared_distance_to_the_l
     assert torch.allclose(model(frames, torch.zeros(1, 3, 2))[0][0], value, atol=1e-6)  # constant, as built
     expected = float(((tuples["action"] - value.numpy()) ** 2).mean())  # over tuples and the 3 action components
     assert action_error(model, tuples, 3, 6.0, batch_size=8) == pytest.approx(expected, rel=1e-5)
+
+
+def test_the_action_error_embedding_each_frame_once_equals_the_windowed_forward():
+    """The AE embeds every stored frame once and runs the head over each window of them: against the student's
+    own forward over every window's frames (what training runs), on random frames, goals and labels, three
+    episodes, a window longer than the first episode, and in train mode before (the AE leaves the mode as it was)."""
+    rng = np.random.default_rng(3)
+    n, window = 29, 4
+    tuples = {"frames": rng.integers(0, 256, (n, 1, 1, 32, 64, 3), dtype=np.uint8), "goal": rng.normal(size=(n, 2)),
+              "action": rng.uniform(-1, 1, (n, 3)).astype(np.float32), "z_teacher": None,
+              "episode_start": np.repeat([0, 3, 15], [3, 12, 14])}
+    torch.manual_seed(3)
+    model = StudentPolicy("rgb", "single", "small_cnn", 16, 8, 8, window)
+    with torch.no_grad():
+        model.eval()
+        frames, goals, action, _ = make_batch(tuples, np.arange(n), window, "rgb", 6.0)
+        expected = float(((model(frames, goals)[0] - action) ** 2).mean())
+    model.train()
+    assert action_error(model, tuples, window, 6.0, batch_size=7) == pytest.approx(expected, rel=1e-5)
+    assert model.training
 
 
 def test_probe_r2_is_one_for_a_linear_function_and_about_zero_for_noise():
