@@ -88,7 +88,8 @@ def _setup_worker(kind: str, checkpoint: str, expert_kind: str, expert_path: str
     """A rollout worker's policy, expert and environment (common/workers.py)."""
     return {"policy": load_driving_policy(kind, checkpoint, camera["max_depth"]),
             "expert": make_expert(expert_kind, expert_path),
-            "env": NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps)}
+            "env": NavEnv(obs_mode="images", camera=CameraModel(**camera), max_steps=max_steps),
+            "camera": camera, "max_steps": max_steps, "expert_from": (expert_kind, expert_path)}
 
 
 def _job(job):
@@ -156,16 +157,68 @@ def _validation_job(job) -> dict:
             "action_error": float(np.mean((own - arrays["action"]) ** 2))}  # against the expert's labels on the way
 
 
+def validation_batch(envs: list[NavEnv], experts: list, policy, indices: list[int], scenes: tuple) -> list[dict]:
+    """_validation_job's episodes `indices` of a torch student at once, episode k in envs[k] (rendering only the
+    student's cameras), in lock step: one WindowBatch forward a step for every live episode, the expert labelling
+    each visited state. The same results as one at a time, to the float rounding of a batched forward
+    (tests/test_student.py)."""
+    from common.student import WindowBatch
+    batch, options = WindowBatch(policy, len(indices)), [validation_episode_options(i, scenes) for i in indices]
+    observations, infos, squared, results = [], [], [[] for _ in indices], [None] * len(indices)
+    for env, expert, index, o in zip(envs, experts, indices, options):
+        obs, info = env.reset(seed=index, options=o)
+        expert.reset(env.layout)
+        observations.append(obs)
+        infos.append(info)
+    live = list(range(len(indices)))
+    while live:
+        labels = [experts[k].act(observations[k]["state"], infos[k]["pose"], infos[k]["goal"]) for k in live]
+        actions = batch.act(live, [observations[k]["rgb"] for k in live], [observations[k]["depth"] for k in live],
+                            [observations[k]["goal"] for k in live])  # (N, 3)
+        for k, action, label in zip(live, actions, labels):
+            squared[k].append((action - label) ** 2)
+            observations[k], _, terminated, truncated, infos[k] = envs[k].step(action)
+            if terminated or truncated:
+                env, info = envs[k], infos[k]
+                results[k] = {"event": info["event"], "steps": info["step"], "policy_steps": info["step"],
+                              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene,
+                              "index": indices[k], "density": options[k]["density"],
+                              "action_error": float(np.mean(squared[k]))}
+        live = [k for k in live if results[k] is None]
+    return results
+
+
+VALIDATION_BATCH = 16  # a torch student's validation episodes driven together (cut from the job list, not by workers)
+
+
+def _validation_chunk(chunk) -> list[dict]:
+    """Validation episodes [(index, scenes)] in a worker: a torch student's batched (validation_batch, its own
+    environments and experts made on first use), any other policy's one at a time."""
+    from common.student import WindowPolicy
+    worker = worker_state()
+    if type(worker["policy"]) is not WindowPolicy:
+        return [_validation_job(job) for job in chunk]
+    while len(worker.setdefault("batch_envs", [])) < len(chunk):
+        worker["batch_envs"].append(NavEnv(obs_mode="images", camera=CameraModel(**worker["camera"]),
+                                           max_steps=worker["max_steps"], cameras=worker["policy"].model.cameras()))
+        worker.setdefault("batch_experts", []).append(make_expert(*worker["expert_from"]))
+    n = len(chunk)
+    return validation_batch(worker["batch_envs"][:n], worker["batch_experts"][:n], worker["policy"],
+                            [index for index, _ in chunk], chunk[0][1])
+
+
 def closed_loop_validation(kind: str, checkpoint: Path, episodes: int, train_meta: dict, camera: dict,
                            expert_path: Path, max_steps: int, workers: int, tag: str = "validation",
                            scenes=tuple(TRAIN_SCENES)) -> dict:
     """SR, collision and timeout rates of the policy alone on `episodes` validation layouts, overall,
     by goal mode and by density band, plus the mean action error to the expert along its own path."""
-    scenes = tuple(scenes)
+    scenes, jobs = tuple(scenes), [(i, tuple(scenes)) for i in range(episodes)]
+    size = VALIDATION_BATCH if kind == "student" else 1  # a student's WindowPolicy batches; the teacher's stream not
+    chunks = [jobs[start:start + size] for start in range(0, episodes, size)]
     with worker_pool(workers, _setup_worker, kind, str(checkpoint), train_meta["expert"], str(expert_path), camera,
-                     max_steps, jobs=episodes) as pool:
-        results = list(tqdm(pool.imap(_validation_job, [(i, scenes) for i in range(episodes)]), total=episodes,
-                            desc=f"[{tag}] closed loop", disable=None))
+                     max_steps, jobs=len(chunks)) as pool:
+        results = [r for done in tqdm(pool.imap(_validation_chunk, chunks), total=len(chunks),
+                                      desc=f"[{tag}] closed loop, {size} a batch", disable=None) for r in done]
     return {"episodes": episodes, "layout_seeds": [VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + episodes],
             "scenes": list(scenes), "outcomes": [r["event"] == "success" for r in results],
             **rates(results),

@@ -394,3 +394,29 @@ def test_bad_teachers_are_named(run_dir, tmp_path):
     out = train(empty, "--dagger-rounds", "0")
     assert out.returncode != 0 and "image_width = 999" in out.stderr and "image_width = 32" in out.stderr
     assert train(empty, "--kd", "none", "--dagger-rounds", "0").returncode == 0  # no teacher needed without KD
+
+
+def test_batched_validation_is_the_validation_one_episode_at_a_time():
+    """common.dagger.validation_batch (a torch student's validation episodes in lock step, one forward a step, only
+    its camera rendered) against the episodes one at a time as _validation_job drives them (dagger_rollout with
+    beta 0, all four cameras): the same events, lengths, layouts and looks, the action error along the way to float
+    rounding."""
+    from common.dagger import validation_batch, validation_episode_options
+    from common.scenes import TRAIN_SCENES
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    camera, scenes, indices = CameraModel(width=32, height=16), tuple(TRAIN_SCENES)[:2], [0, 1, 2, 3, 4]
+    env, alone = NavEnv(obs_mode="images", camera=camera, max_steps=150), []
+    for i in indices:
+        arrays, result = dagger_rollout(env, PlannerExpert(), WindowPolicy(model, camera.max_depth),
+                                        validation_episode_options(i, scenes), 0.0, i)
+        alone.append({**result, "action_error": float(np.mean((arrays["executed_action"] - arrays["action"]) ** 2))})
+    envs = [NavEnv(obs_mode="images", camera=camera, max_steps=150, cameras=(0,)) for _ in indices]
+    together = validation_batch(envs, [PlannerExpert() for _ in indices], WindowPolicy(model, camera.max_depth),
+                                indices, scenes)
+    assert len({r["steps"] for r in alone}) > 1  # episodes of different lengths share the batch
+    for i, a, b in zip(indices, alone, together):
+        assert b["index"] == i and b["density"] == validation_episode_options(i, scenes)["density"]
+        for key in ("event", "steps", "policy_steps", "layout_seed", "goal_mode", "scene"):
+            assert a[key] == b[key], (i, key)
+        assert b["action_error"] == pytest.approx(a["action_error"], rel=1e-5, abs=1e-9)
