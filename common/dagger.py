@@ -6,7 +6,10 @@ every visited state is recorded, in the dataset format of common/dataset.py, wit
 expert's label there and `executed_action` = what was driven. The episodes are fresh layouts from
 the training layout range, in the training scenes only (`check_training_scene`), static and
 circling goals alternating, densities spread over the training range. Rollouts run in worker
-processes, each loading the round's policy from its checkpoint (weights only).
+processes, each loading the round's policy from its checkpoint (weights only). The closed-loop
+validation below drives a torch student's episodes 16 at a time in lock step (validation_batch: one
+forward a step for all, only the student's camera rendered); the rounds, which record all four
+cameras for the dataset, and the teacher's validation drive one episode at a time.
 """
 from __future__ import annotations
 
