@@ -18,6 +18,7 @@ defaults are the comparison's students: its validation (96 episodes, 24 validati
 """
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -27,6 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from common.cli import OneLineParser, user_error  # noqa: E402
+from common.io import atomic_write_json  # noqa: E402
 
 
 def main() -> None:
@@ -40,6 +42,9 @@ def main() -> None:
     parser.add_argument("--layout", default="nchw", choices=["nchw", "nhwc"],
                         help="the students' training layout (nchw: --no-channels-last, default_choice.py's LAYOUT)")
     parser.add_argument("--seed", type=int, default=1, help="the students' training seed")
+    parser.add_argument("--keep", default=None,
+                        help="a directory to keep each timed student's checkpoint and metrics in (with its wall minutes "
+                             "as bench_wall_minutes): default_choice.py reads a kept student as one it trained")
     opts = parser.parse_args()
     run_dir = Path(opts.run_dir).resolve()
     if not (run_dir / "data" / "train" / "meta.json").is_file():
@@ -65,6 +70,12 @@ def main() -> None:
             if out.returncode:
                 raise SystemExit(f"{name} failed:\n{out.stderr[-2000:]}")
             minutes[name] = (time.time() - t0) / 60
+            if opts.keep:  # the student as train_student.py wrote it, and what it cost
+                keep = Path(opts.keep)
+                keep.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(Path(scratch) / f"{name}.pt", keep / f"{name}.pt")
+                metrics = json.loads((Path(scratch) / f"{name}_metrics.json").read_text())
+                atomic_write_json(keep / f"{name}_metrics.json", {**metrics, "bench_wall_minutes": minutes[name]})
             if name != "small_cnn" and minutes[name] <= 3.0 * minutes["small_cnn"]:
                 break  # the largest N within 3x: the smaller ones cannot be the answer
     ratios = {name: m / minutes["small_cnn"] for name, m in minutes.items() if name != "small_cnn"}

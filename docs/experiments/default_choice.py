@@ -56,6 +56,9 @@ BUDGET_MINUTES = 100.0  # make reproduce alone with the pick
 # students' time: depth single, blind, frozen ImageNet)
 REPRODUCE_FIXED_MINUTES = 3 * 15.0 + 20.0 + 2.0 + 2.5
 REPRODUCE_STUDENTS = 6 + 1.6
+# A student's minutes alone, by encoder (benchmarks/bench_finetune.py on the pick's recording, the machine otherwise
+# idle): the budget check's figure where measured; the record's minutes were taken beside tests and benchmarks
+ALONE_STUDENT_MINUTES: dict[str, float] = {}
 
 
 def record_of(path: Path) -> dict:
@@ -107,11 +110,15 @@ def point_students(record: dict, record_path: Path, point: str, flags: list[str]
     for (kd, seed), name in names.items():
         if name in record["students"]:
             continue
+        metrics_path = point_dir / f"{name}_metrics.json"  # a student benchmarks/bench_finetune.py --keep trained
+        kept = json.loads(metrics_path.read_text()).get("bench_wall_minutes") if metrics_path.is_file() else None
         started = time.time()
         outcomes = train_student(point_dir, name, seed, kd, [*LAYOUT, *flags], logs, "default_choice", device)
         record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
-                                    "minutes": (time.time() - started) / 60, "commit": provenance()["commit"],
-                                    "flags": flags, "teacher_sha256": file_sha256(point_dir / "teacher.pt")}
+                                    "minutes": kept if kept is not None else (time.time() - started) / 60,
+                                    "commit": provenance()["commit"], "flags": flags,
+                                    "teacher_sha256": file_sha256(point_dir / "teacher.pt"),
+                                    **({"trained_by": "benchmarks/bench_finetune.py --keep"} if kept is not None else {})}
         atomic_write_json(record_path, record)
     per = {kd: stack_seeds([{g: np.array(record["students"][names[kd, s]]["outcomes"][g], np.float64) for g in GROUPS}
                             for s in seeds]) for kd in ("infonce", "none")}
@@ -129,19 +136,21 @@ def pick(rows: dict) -> str | None:
     return min(tied, key=lambda k: (sum(rows[k]["student_minutes"].values()), list(rows).index(k)))
 
 
-def reproduce_minutes(row: dict) -> float:
-    """make reproduce's estimated minutes alone with a point's students (the cost model above)."""
+def reproduce_minutes(row: dict, encoder: str = "small_cnn") -> float:
+    """make reproduce's estimated minutes alone with a point's students (the cost model above): a student's
+    minutes alone where the benchmark measured its encoder, else the mean of the point's recorded ones."""
     minutes = list(row["student_minutes"].values())
-    return REPRODUCE_FIXED_MINUTES + REPRODUCE_STUDENTS * sum(minutes) / len(minutes)
+    student = ALONE_STUDENT_MINUTES.get(encoder, sum(minutes) / len(minutes))
+    return REPRODUCE_FIXED_MINUTES + REPRODUCE_STUDENTS * student
 
 
-def final_rule(rows: dict, chosen: str | None, default_row: dict) -> dict:
+def final_rule(rows: dict, chosen: str | None, default_row: dict, phase: str = "recording") -> dict:
     """Whether the phase's pick replaces today's default: >= MARGIN points of ours' validation-look SR over
     it and make reproduce estimated within BUDGET_MINUTES."""
     if chosen is None:
         return {"pick": None, "adopted": False, "why": "no point's validation-look effect is above zero"}
     gain = rows[chosen]["validation_appearances"]["sr_distilled"] - default_row["validation_appearances"]["sr_distilled"]
-    minutes = reproduce_minutes(rows[chosen])
+    minutes = reproduce_minutes(rows[chosen], chosen if phase == "encoder" else "small_cnn")
     adopted = gain >= MARGIN and minutes <= BUDGET_MINUTES
     return {"pick": chosen, "gain_over_default_pts": gain, "reproduce_minutes_estimate": minutes, "adopted": adopted,
             "why": f"{gain:+.1f} points of ours' validation-look SR over {DEFAULT} (needs >= {MARGIN:g}); make "
@@ -208,14 +217,14 @@ def main() -> None:
     chosen = pick(rows) if done else None
     rule = {"complete": done}
     if done:
-        rule.update(phase_pick=chosen, **final_rule(rows, chosen, cells[DEFAULT]))  # both phases: A4-K1 has run
+        rule.update(phase_pick=chosen, **final_rule(rows, chosen, cells[DEFAULT], opts.phase))  # A4-K1 has run
     summary["rule"] = rule
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)
     lines = table(rows, chosen or "")
     lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
-              + f" | {reproduce_minutes(r):.0f} |" for k, r in rows.items()]
+              + f" | {reproduce_minutes(r, k if opts.phase == 'encoder' else 'small_cnn'):.0f} |" for k, r in rows.items()]
     if done:
         verdict = (f"The rule (phase {opts.phase}): pick {chosen or 'none'}; "
                    + (f"{'adopted' if rule['adopted'] else 'not adopted'}: {rule['why']}." if "why" in rule else ""))
