@@ -11,14 +11,16 @@ Prints one JSON line. In the same run, one after another on the same recording: 
 validation, trained in a scratch directory beside the run's data (the run directory is not written).
 Minutes per student (wall time of train_student.py, so the machine's other load counts: run it alone)
 and each against the baseline; `largest_within_3x`: the largest N whose ratio is at most 3. The Ns are timed
-from the largest down and the search stops at the first within 3x (no smaller N can be the largest), so it
-takes as long as 2 to 1 + len(--stages) students with validation (tens of minutes on the cpu preset). The
+from the largest down and the search stops at the first within 3x (no smaller N can be the largest); a Lite0
+student still training at 3x the baseline's minutes is stopped there (it is not within 3x; reported under
+stopped_past_3x_minutes), so the search takes at most 1 + 3 x len(--stages) baseline students' time. The
 defaults are the comparison's students: its validation (96 episodes, 24 validation looks) and its layout
 (NCHW, default_choice.py's LAYOUT).
 """
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -57,18 +59,27 @@ def main() -> None:
                                                         "--lr-encoder", "1e-4"] for n in stages}
     common = ["--validation-episodes", str(opts.validation_episodes), "--validation-appearances",
               str(opts.validation_appearances), "--channels-last" if opts.layout == "nhwc" else "--no-channels-last"]
-    minutes = {}
+    minutes, stopped = {}, {}
     with tempfile.TemporaryDirectory() as scratch:
         for link in ("data", "expert.pt"):
             if (run_dir / link).exists():
                 os.symlink(run_dir / link, Path(scratch) / link)
         for name, flags in variants.items():
             t0 = time.time()
-            out = subprocess.run([sys.executable, str(ROOT / "train_student.py"), "--preset", "cpu", "--run-dir", scratch,
-                                  "--seed", str(opts.seed), "--kd", "none", "--name", name, *common, *flags],
-                                 cwd=ROOT, capture_output=True, text=True)
-            if out.returncode:
-                raise SystemExit(f"{name} failed:\n{out.stderr[-2000:]}")
+            limit = None if name == "small_cnn" else 3.0 * 60 * minutes["small_cnn"]  # past 3x the answer is known
+            student = subprocess.Popen([sys.executable, str(ROOT / "train_student.py"), "--preset", "cpu", "--run-dir",
+                                        scratch, "--seed", str(opts.seed), "--kd", "none", "--name", name, *common,
+                                        *flags], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                       start_new_session=True)  # its own process group: its rollout workers with it
+            try:
+                _, stderr = student.communicate(timeout=limit)
+            except subprocess.TimeoutExpired:
+                os.killpg(student.pid, signal.SIGKILL)
+                student.communicate()
+                stopped[name] = (time.time() - t0) / 60  # stopped at 3x the baseline: not within it
+                continue
+            if student.returncode:
+                raise SystemExit(f"{name} failed:\n{stderr[-2000:]}")
             minutes[name] = (time.time() - t0) / 60
             if opts.keep:  # the student as train_student.py wrote it, and what it cost
                 keep = Path(opts.keep)
@@ -83,7 +94,8 @@ def main() -> None:
     print(json.dumps({"benchmark": "finetune", "run_dir": str(run_dir), "validation_episodes": opts.validation_episodes,
                       "validation_appearances": opts.validation_appearances, "layout": opts.layout,
                       "student_minutes": minutes, "vs_small_cnn": ratios,
-                      "not_timed": [n for n in stages if f"lite0-last{n}" not in minutes],
+                      "stopped_past_3x_minutes": stopped,
+                      "not_timed": [n for n in stages if f"lite0-last{n}" not in minutes | stopped],
                       "largest_within_3x": max(within) if within else None}))
 
 
