@@ -160,8 +160,15 @@ def test_default_choice_picks_by_its_rule_from_the_record_and_only_when_a_phase_
     assert rule["phase_pick"] == "A64-K2" and rule["reproduce_minutes_estimate"] == pytest.approx(69.5 + 7.6 * 3.5)
     assert "**A64-K2**" in (run_dir / "SUMMARY_recording.md").read_text()
     write_point("A64-K2", 36, 24, minutes=5.0)  # the same SR at 5 minutes a student: make reproduce over 100
+    write_point("A64-K4", 36, 23, minutes=3.0)
+    rule = summary_after()["rule"]  # the phase's pick stays A64-K2; the final pick is the best within the budget
+    assert rule["phase_pick"] == "A64-K2" and rule["over_budget"] == ["A64-K2"]
+    assert rule["pick"] == "A64-K4" and rule["adopted"] and rule["reproduce_minutes_estimate"] <= 100
+    write_point("A64-K4", 36, 0)
+    write_point("A4-K2", 40, 0)  # nothing within the budget has an effect: the default stays
     rule = summary_after()["rule"]
-    assert rule["phase_pick"] == "A64-K2" and not rule["adopted"] and "needs <= 100" in rule["why"]
+    assert rule["phase_pick"] == "A64-K2" and rule["pick"] is None and not rule["adopted"]
+    write_point("A4-K2", 30, 24)
     write_point("A64-K2", 36, 24)
     write_point("A64-K4", 36, 0)
     write_point("A4-K2", 50, 2)  # ours 54.2%, 4.2 points over the default: picked in phase 1, not adopted

@@ -148,7 +148,8 @@ def final_rule(rows: dict, chosen: str | None, default_row: dict, phase: str = "
     """Whether the phase's pick replaces today's default: >= MARGIN points of ours' validation-look SR over
     it and make reproduce estimated within BUDGET_MINUTES."""
     if chosen is None:
-        return {"pick": None, "adopted": False, "why": "no point's validation-look effect is above zero"}
+        return {"pick": None, "adopted": False,
+                "why": "no point within the budget has a validation-look effect above zero"}
     gain = rows[chosen]["validation_appearances"]["sr_distilled"] - default_row["validation_appearances"]["sr_distilled"]
     minutes = reproduce_minutes(rows[chosen], chosen if phase == "encoder" else "small_cnn")
     adopted = gain >= MARGIN and minutes <= BUDGET_MINUTES
@@ -216,8 +217,11 @@ def main() -> None:
             summary["teachers"].setdefault(entry.get("teacher_sha256", "unrecorded"), []).append(name)
     chosen = pick(rows) if done else None
     rule = {"complete": done}
-    if done:
-        rule.update(phase_pick=chosen, **final_rule(rows, chosen, cells[DEFAULT], opts.phase))  # A4-K1 has run
+    if done:  # the final pick among the points within the budget (default_choice.md: the amendment before phase 2)
+        encoder_of = (lambda k: k) if opts.phase == "encoder" else (lambda k: "small_cnn")
+        within = {k: r for k, r in rows.items() if reproduce_minutes(r, encoder_of(k)) <= BUDGET_MINUTES}
+        rule.update(phase_pick=chosen, over_budget=sorted(set(rows) - set(within)),
+                    **final_rule(rows, pick(within) if within else None, cells[DEFAULT], opts.phase))  # A4-K1 has run
     summary["rule"] = rule
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)
@@ -226,8 +230,9 @@ def main() -> None:
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
               + f" | {reproduce_minutes(r, k if opts.phase == 'encoder' else 'small_cnn'):.0f} |" for k, r in rows.items()]
     if done:
-        verdict = (f"The rule (phase {opts.phase}): pick {chosen or 'none'}; "
-                   + (f"{'adopted' if rule['adopted'] else 'not adopted'}: {rule['why']}." if "why" in rule else ""))
+        verdict = (f"The rule (phase {opts.phase}): pick {chosen or 'none'}; within the budget "
+                   f"{rule['pick'] or 'none'} ({', '.join(rule['over_budget']) or 'no point'} over it), "
+                   f"{'adopted' if rule['adopted'] else 'not adopted'}: {rule['why']}.")
     else:
         verdict = f"Partial ({len(rows)} of the {len(every)} points): the rule is not applied yet."
     text = "\n".join(lines) + f"\n\n{verdict}\n"
