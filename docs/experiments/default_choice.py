@@ -41,7 +41,8 @@ CELLS = {"A4-K1": (4, 1), "A4-K2": (4, 2), "A64-K2": (64, 2), "A64-K1": (64, 1),
          "A64-K4": (64, 4), "A256-K4": (256, 4), "A256-K1": (256, 1), "A4-K4": (4, 4)}
 DEFAULT = "A4-K1"  # today's cpu default: the reproduction's own recording, the small CNN
 # phase 2's encoders: name -> the students' flags (small_cnn: the cell's own students)
-FINETUNE_STAGES = None  # lite0-tuned's N: fixed by benchmarks/bench_finetune.py (timing only) before it trains
+FINETUNE_STAGES = 1  # lite0-tuned's N, fixed by benchmarks/bench_finetune.py (timing only) before it trained:
+# N = 1 1.53x a small-CNN student, N = 2 and 3 past 3x (default_choice.md, the amendment)
 ENCODERS = {"small_cnn": [], "lite0-frozen": ["--encoder", "efficientnet-lite0", "--freeze-encoder"],
             "lite0-tuned": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(FINETUNE_STAGES),
                             "--lr-encoder", "1e-4"]}
@@ -58,7 +59,7 @@ REPRODUCE_FIXED_MINUTES = 3 * 15.0 + 20.0 + 2.0 + 2.5
 REPRODUCE_STUDENTS = 6 + 1.6
 # A student's minutes alone, by encoder (benchmarks/bench_finetune.py on the pick's recording, the machine otherwise
 # idle): the budget check's figure where measured; the record's minutes were taken beside tests and benchmarks
-ALONE_STUDENT_MINUTES: dict[str, float] = {}
+ALONE_STUDENT_MINUTES: dict[str, float] = {"small_cnn": 2.952, "lite0-tuned": 4.527}  # bench_finetune, A64-K2, 2026-12-22
 
 
 def record_of(path: Path) -> dict:
