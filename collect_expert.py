@@ -192,8 +192,10 @@ PRESETS = {
                   hidden=32, validation_episodes=2, validation_interval=600, eval_episodes=4,
                   eval_max_steps=40, max_episode_steps=40, image_width=32, image_height=16,
                   train_tuples=60, test_tuples=30, workers=2, eval_planner=True, bc_pretrain_steps=50),
-    # one look per pose (K = 1: recipe P, docs/experiments/unit_of_appearance.md; K = 2 was Q's); workers: every core
-    "cpu": dict(workers=available_cores()),
+    # 64 training looks (the 4 named and 60 procedural), each pose in 2 of them: the recording chosen on validation
+    # looks (docs/experiments/default_choice.md, phase 1: ours 67.7% there against 41.7% at the 4 named looks with
+    # one look per pose, the default before); workers: every core the process may use
+    "cpu": dict(train_appearances="named+proc:60", appearances_per_episode=2, workers=available_cores()),
     "paper": dict(total_env_steps=5_000_000, hidden=256, time_budget_minutes=600.0, num_envs=16, buffer_size=1_000_000,
                   updates_per_step=1.0, eval_episodes=400, image_width=360, image_height=180,
                   train_tuples=50_000, test_tuples=10_000, workers=os.cpu_count() or 2, torch_threads=4),

@@ -430,8 +430,11 @@ if __name__ == "__main__":
     keys = {g: k for g, k in keys.items() if k}  # 'extra' only with looks of your own
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
     all_scenes = [s for g in keys for s in scenes[g]]
-    # The embedding analyses render every pose under each of these (their cost grows with the count).
-    embedding_scenes = scenes["train"] + scenes["named"] + scenes["test"][:EMBEDDING_LOOKS]
+    # The embedding analyses render every pose under each of these (their cost grows with the count): the training
+    # pool's first four looks (the named training scenes in every pool the recording makes), the named test scenes
+    # and EMBEDDING_LOOKS held-out looks, whatever the pool's size.
+    embedding_train = [s for s in meta.get("scenes", TRAIN_SCENES) if s in scenes["train"]][:len(TRAIN_SCENES)]
+    embedding_scenes = embedding_train + scenes["named"] + scenes["test"][:EMBEDDING_LOOKS]
 
     # Closed loop: every policy on every (scene, episode), each episode its own layout, in parallel workers;
     # those an earlier run drove with the same checkpoint, settings and code are read from the episode store.
@@ -531,8 +534,8 @@ if __name__ == "__main__":
         embeddings, image_features = scene_embeddings(models, trajectories, embedding_scenes, CameraModel(**camera))
         trajectory_of = np.concatenate([np.full(len(t["pose"]), k) for k, t in enumerate(trajectories)])
         step_of = np.concatenate([np.arange(len(t["pose"])) for t in trajectories])
-        similarity = {n: similarity_summary(e, embedding_scenes, scenes["train"]) for n, e in embeddings.items()}
-        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, embedding_scenes, scenes["train"])
+        similarity = {n: similarity_summary(e, embedding_scenes, embedding_train) for n, e in embeddings.items()}
+        retrieval = {n: cross_appearance_retrieval(f, trajectory_of, step_of, embedding_scenes, embedding_train)
                      for n, f in image_features.items()}
         print(f"[eval] embeddings in {time.time() - t0:.0f} s; t-SNE ...", flush=True)
         plot_similarity(similarity, eval_dir / "embedding_similarity.png")

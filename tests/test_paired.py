@@ -13,7 +13,7 @@ from collect_expert import record_episode_options
 from common.dataset import EpisodeDataset, complete_episodes, depth_to_mm
 from common.geometry import make_layout
 from common.losses import action_loss
-from common.scenes import TRAIN_SCENES, appearance_pool, episode_appearances, validation_appearances
+from common.scenes import TEST_SCENES, TRAIN_SCENES, appearance_pool, episode_appearances, validation_appearances
 from common.world import CameraModel, World
 from common.student_data import appearance_code, sample_batches
 from train_student import contrastive_masks, info_nce, near_pairs
@@ -29,6 +29,18 @@ def stage(script, *argv):
 # ------------------------------------------------------------------------------------------------
 # Pools and which appearances an episode gets.
 # ------------------------------------------------------------------------------------------------
+def test_the_cpu_presets_recording_draws_its_looks_from_the_training_range_only():
+    """The cpu default (docs/experiments/default_choice.md): 64 training looks, the four named first, each pose in
+    two; none a validation look (the comparisons' choice was made on those) or a held-out one."""
+    import collect_expert
+    from common.cli import parse_args
+    args = parse_args(collect_expert.Args, collect_expert.PRESETS, ["--preset", "cpu"])
+    pool = appearance_pool(args.train_appearances)
+    assert (len(pool), args.appearances_per_episode, pool[:4]) == (64, 2, list(TRAIN_SCENES))
+    assert not set(pool) & (set(validation_appearances(400)) | set(TEST_SCENES))
+    assert all(int(s.split("-")[1]) < 400_000 for s in pool[4:])  # the training range of procedural looks
+
+
 def test_pools_and_episode_appearances():
     assert appearance_pool("named") == list(TRAIN_SCENES)
     assert appearance_pool("named:1") == ["lab"]
