@@ -45,8 +45,9 @@ def main() -> None:
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     parser.add_argument("--tuples", type=positive(int), default=4000, help="tuples in the split (the cpu test split: ~4000)")
     parser.add_argument("--rounds", type=positive(int), default=3, help="interleaved timing rounds (median reported)")
-    parser.add_argument("--encoder", default="small_cnn", choices=[e for e in ENCODERS if e != "none"])
-    parser.add_argument("--view", default="single", choices=VIEWS)
+    parser.add_argument("--encoder", default="small_cnn", choices=[e for e in ENCODERS if e != "none"],
+                        help="the student's encoder (random weights: the cost does not depend on them)")
+    parser.add_argument("--view", default="single", choices=VIEWS, help="the student's view")
     parser.add_argument("--threads", type=positive(int), default=2, help="torch threads")
     opts = parser.parse_args()
     torch.set_num_threads(opts.threads)

@@ -114,7 +114,7 @@ def test_student_limits_compares_each_point_with_d_and_applies_the_rule_only_whe
 def test_default_choice_picks_by_its_rule_from_the_record_and_only_when_a_phase_is_complete(tmp_path, monkeypatch,
                                                                                              capsys):
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from default_choice import CELLS, ENCODERS
+    from default_choice import ALONE_STUDENT_MINUTES, CELLS, ENCODERS
     record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "choice", reproduction(tmp_path)
     students = {}
 
@@ -129,9 +129,9 @@ def test_default_choice_picks_by_its_rule_from_the_record_and_only_when_a_phase_
                                                      "minutes": minutes, "commit": "x", "flags": []}
         record_path.write_text(json.dumps({"students": students}))
 
-    def summary_after(*argv):
+    def summary_after(*argv, alone=False):  # the budget from the record's minutes unless alone (the bench's figures)
         run_script("default_choice.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--record",
-                   record_path, "--draws", "200", *argv)
+                   record_path, "--draws", "200", *argv, *([] if alone else ["--record-minutes-only"]))
         phase = "encoder" if "encoder" in argv else "recording"
         return json.loads((run_dir / f"summary_{phase}.json").read_text())
 
@@ -164,6 +164,9 @@ def test_default_choice_picks_by_its_rule_from_the_record_and_only_when_a_phase_
     rule = summary_after()["rule"]  # the phase's pick stays A64-K2; the final pick is the best within the budget
     assert rule["phase_pick"] == "A64-K2" and rule["over_budget"] == ["A64-K2"]
     assert rule["pick"] == "A64-K4" and rule["adopted"] and rule["reproduce_minutes_estimate"] <= 100
+    rule = summary_after(alone=True)["rule"]  # a small-CNN student's minutes alone, the bench's: A64-K2 within it
+    assert rule["pick"] == "A64-K2" and rule["over_budget"] == [] and rule["reproduce_minutes_estimate"] == \
+        pytest.approx(69.5 + 7.6 * ALONE_STUDENT_MINUTES["small_cnn"])
     write_point("A64-K4", 36, 0)
     write_point("A4-K2", 40, 0)  # nothing within the budget has an effect: the default stays
     rule = summary_after()["rule"]

@@ -168,7 +168,11 @@ def main() -> None:
                              "is applied only once every point has run")
     parser.add_argument("--record", default="results/default_choice.json",
                         help="the committed record of every trained student's validation outcomes")
+    parser.add_argument("--record-minutes-only", action="store_true",
+                        help="the budget check from the record's minutes alone, not ALONE_STUDENT_MINUTES (the bench's)")
     opts, reproduction, run_dir, logs = study_dirs(parser)
+    if opts.record_minutes_only:
+        ALONE_STUDENT_MINUTES.clear()
     record_path = ROOT / opts.record
     record = record_of(record_path)
     every = list(CELLS) if opts.phase == "recording" else list(ENCODERS)
