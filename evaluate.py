@@ -431,7 +431,7 @@ if __name__ == "__main__":
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
     all_scenes = [s for g in keys for s in scenes[g]]
     # The embedding analyses render every pose under each of these (their cost grows with the count): the training
-    # pool's first four looks (the named training scenes in every pool the recording makes), the named test scenes
+    # pool's first four looks (the named training scenes, for the 'named...' pools), the named test scenes
     # and EMBEDDING_LOOKS held-out looks, whatever the pool's size.
     embedding_train = [s for s in meta.get("scenes", TRAIN_SCENES) if s in scenes["train"]][:len(TRAIN_SCENES)]
     embedding_scenes = embedding_train + scenes["named"] + scenes["test"][:EMBEDDING_LOOKS]
