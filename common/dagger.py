@@ -71,9 +71,14 @@ def dagger_rollout(env: NavEnv, expert, policy, options: dict, beta: float, seed
         frames["collision"].append(info["event"] == "collision")
         if terminated or truncated:
             break
-    result = {"event": info["event"], "steps": info["step"], "policy_steps": policy_steps,
-              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene}
-    return {k: np.array(v) for k, v in frames.items()}, result
+    return {k: np.array(v) for k, v in frames.items()}, rollout_result(env, info, policy_steps)
+
+
+def rollout_result(env: NavEnv, info: dict, policy_steps: int) -> dict:
+    """What a finished mixed-policy episode reports: its outcome, its length, the steps the policy drove, and its
+    layout, goal mode and look."""
+    return {"event": info["event"], "steps": info["step"], "policy_steps": policy_steps,
+            "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene}
 
 
 def load_driving_policy(kind: str, checkpoint: str, max_depth: float):
@@ -181,12 +186,9 @@ def validation_batch(envs: list[NavEnv], experts: list, policy, indices: list[in
         for k, action, label in zip(live, actions, labels):
             squared[k].append((action - label) ** 2)
             observations[k], _, terminated, truncated, infos[k] = envs[k].step(action)
-            if terminated or truncated:
-                env, info = envs[k], infos[k]
-                results[k] = {"event": info["event"], "steps": info["step"], "policy_steps": info["step"],
-                              "layout_seed": env.layout.seed, "goal_mode": env.layout.goal.mode, "scene": env.scene,
-                              "index": indices[k], "density": options[k]["density"],
-                              "action_error": float(np.mean(squared[k]))}
+            if terminated or truncated:  # beta = 0: the policy drove every step
+                results[k] = {**rollout_result(envs[k], infos[k], infos[k]["step"]), "index": indices[k],
+                              "density": options[k]["density"], "action_error": float(np.mean(squared[k]))}
         live = [k for k in live if results[k] is None]
     return results
 
