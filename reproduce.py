@@ -9,7 +9,8 @@ are already done.
 Seeds: the data and the expert are shared by all seeds. Every seed trains the teacher and the key
 pair (ours and the RGB single-view student trained alike without distillation); the first seed
 also trains the other rows and the controls (KEY_STUDENTS, OTHER_STUDENTS below; --extra-rows adds
-the two omni rows and the colour-jitter pair). The first seed trains in the run directory itself,
+the two omni rows, the colour-jitter pair and the ImageNet rows; --compare the published rows on
+every seed and the frozen ImageNet single-view row on the first). The first seed trains in the run directory itself,
 seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
 pair first, then every policy of the first seed, pooling the key pair's episodes over all seeds
 into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
@@ -69,12 +70,17 @@ OTHER_STUDENTS = {
 # (EfficientNet-Lite0 where the paper has ResNet-18) frozen with its BatchNorm statistics, single and
 # omni, beside the same encoder fine-tuned without distillation (issue 29's rate, 1e-4).
 LITE0 = ["--encoder", "efficientnet-lite0"]
+# With --compare (make compare), also on the first seed: the paper's "Finetuned: no" RGB single-view row, the
+# ImageNet encoder frozen, features cached (issue 45: every teacher-student figure beside the comparison).
+IMAGENET_STUDENTS = {
+    "rgb_single_lite0_frozen_none": ["--kd", "none", *LITE0, "--freeze-encoder"],
+}
 EXTRA_STUDENTS = {
     "depth_omni_none": ["--kd", "none", "--modality", "depth", "--view", "omni"],  # the paper's depth omni row (LSTM)
     "rgb_omni_none": ["--kd", "none", "--view", "omni"],
     "rgb_single_infonce_aug": ["--augment", "color"],
     "rgb_single_none_aug": ["--kd", "none", "--augment", "color"],
-    "rgb_single_lite0_frozen_none": ["--kd", "none", *LITE0, "--freeze-encoder"],
+    **IMAGENET_STUDENTS,
     "rgb_omni_lite0_frozen_none": ["--kd", "none", "--view", "omni", *LITE0, "--freeze-encoder"],
     "rgb_single_lite0_none": ["--kd", "none", *LITE0, "--lr-encoder", "1e-4"],
 }
@@ -185,6 +191,7 @@ def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, e
                            flags=seed_flags + weights, outputs=[seed_dir / "teacher.pt"],
                            config_path=seed_dir / "config_train_teacher.json", stage_dir=seed_dir, inputs=metas))
         students = {**KEY_STUDENTS, **(PUBLISHED_STUDENTS if compare else {}), **(OTHER_STUDENTS if seed == seeds[0] else {}),
+                    **(IMAGENET_STUDENTS if seed == seeds[0] and compare else {}),
                     **(EXTRA_STUDENTS if seed == seeds[0] and extra_rows else {})}
         for name, flags in students.items():
             row_weights = weights if "--encoder" not in flags else []  # the blind control has no encoder
@@ -251,7 +258,8 @@ def parse_args(argv=None):
                         help="also train and evaluate the RGB omni row and the colour-jitter pair (17 more minutes measured, cpu)")
     parser.add_argument("--compare", action="store_true",
                         help="also train the published rows of the paper's Table IV (RoboSaGA, ViSaRL, CL4Nav) on every "
-                             "seed and evaluate them beside ours (make compare; README: The published comparisons)")
+                             "seed, and on the first the frozen ImageNet (EfficientNet-Lite0) row, and evaluate them "
+                             "beside ours (make compare; README: The published comparisons)")
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth (ImageNet weights) for the teacher's and every student's "
                              "ResNet, or 'none' (from scratch); the paper preset needs one of the two")

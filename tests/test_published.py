@@ -400,3 +400,6 @@ def test_readme_table4_applies_the_rule_fixed_before_the_comparison_and_the_plan
     labels = {s["label"] for s in planned_training(base + " --compare", tmp_path)}
     assert {f"{n}_seed{s}" for n in methods for s in (1, 2)} <= labels
     assert not any(n in s["label"] for s in planned_training(base, tmp_path) for n in methods)
+    # and the frozen ImageNet row on the first seed only, with --compare.
+    assert "rgb_single_lite0_frozen_none_seed1" in labels and "rgb_single_lite0_frozen_none_seed2" not in labels
+    assert not any("lite0" in s["label"] for s in planned_training(base, tmp_path))
