@@ -17,8 +17,10 @@ $(VENV)/.installed: requirements.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements.txt
 	touch $@
 
+# One test process per core the process may use (pytest-xdist; a test file stays in one process, so that its
+# module fixtures are made once; the smoke recording is made once for all of them: tests/conftest.py).
 test: $(VENV)/.installed
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto --dist loadfile
 
 # The end-to-end runs of whole stages and chains through their CLIs (minutes each; pytest -m slow), which make
 # test leaves out to stay within 10 minutes. CI runs both (.ci/run).
