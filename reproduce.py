@@ -10,8 +10,8 @@ Seeds: the data and the expert are shared by all seeds. Every seed trains the te
 pair (ours and the RGB single-view student trained alike without distillation); the first seed
 also trains the other rows and the controls (KEY_STUDENTS, OTHER_STUDENTS below; --extra-rows adds
 the two omni rows, the colour-jitter pair and the ImageNet rows; --compare the published rows on
-every seed and the frozen ImageNet single-view row on the first). The first seed trains in the run directory itself,
-seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
+every seed and the frozen ImageNet single-view row on the first). The first seed trains in the run
+directory itself, seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
 pair first, then every policy of the first seed, pooling the key pair's episodes over all seeds
 into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
 holds each policy's mean +- std across the seeds that trained it.
@@ -255,7 +255,8 @@ def parse_args(argv=None):
     parser.add_argument("--expert", default="planner", choices=["planner", "sac"], help="the demonstrations' expert")
     parser.add_argument("--until", default="export", choices=STAGES, help="stop after this stage")
     parser.add_argument("--extra-rows", action="store_true",
-                        help="also train and evaluate the RGB omni row and the colour-jitter pair (17 more minutes measured, cpu)")
+                        help="also train and evaluate, on the first seed, the two omni rows, the colour-jitter pair and the "
+                             "ImageNet rows (EXTRA_STUDENTS; the fine-tuned Lite0 alone about 50 minutes on 2 cores)")
     parser.add_argument("--compare", action="store_true",
                         help="also train the published rows of the paper's Table IV (RoboSaGA, ViSaRL, CL4Nav) on every "
                              "seed, and on the first the frozen ImageNet (EfficientNet-Lite0) row, and evaluate them "
