@@ -137,22 +137,22 @@ def pick(rows: dict) -> str | None:
     return min(tied, key=lambda k: (sum(rows[k]["student_minutes"].values()), list(rows).index(k)))
 
 
-def reproduce_minutes(row: dict, encoder: str = "small_cnn") -> float:
+def reproduce_minutes(row: dict, encoder: str, alone: dict[str, float]) -> float:
     """make reproduce's estimated minutes alone with a point's students (the cost model above): a student's
-    minutes alone where the benchmark measured its encoder, else the mean of the point's recorded ones."""
+    minutes alone where the benchmark measured its encoder (`alone`), else the mean of the point's recorded ones."""
     minutes = list(row["student_minutes"].values())
-    student = ALONE_STUDENT_MINUTES.get(encoder, sum(minutes) / len(minutes))
+    student = alone.get(encoder, sum(minutes) / len(minutes))
     return REPRODUCE_FIXED_MINUTES + REPRODUCE_STUDENTS * student
 
 
-def final_rule(rows: dict, chosen: str | None, default_row: dict, phase: str = "recording") -> dict:
+def final_rule(rows: dict, chosen: str | None, default_row: dict, estimates: dict[str, float]) -> dict:
     """Whether the phase's pick replaces today's default: >= MARGIN points of ours' validation-look SR over
-    it and make reproduce estimated within BUDGET_MINUTES."""
+    it and make reproduce estimated (`estimates`, by point) within BUDGET_MINUTES."""
     if chosen is None:
         return {"pick": None, "adopted": False,
                 "why": "no point within the budget has a validation-look effect above zero"}
     gain = rows[chosen]["validation_appearances"]["sr_distilled"] - default_row["validation_appearances"]["sr_distilled"]
-    minutes = reproduce_minutes(rows[chosen], chosen if phase == "encoder" else "small_cnn")
+    minutes = estimates[chosen]
     adopted = gain >= MARGIN and minutes <= BUDGET_MINUTES
     return {"pick": chosen, "gain_over_default_pts": gain, "reproduce_minutes_estimate": minutes, "adopted": adopted,
             "why": f"{gain:+.1f} points of ours' validation-look SR over {DEFAULT} (needs >= {MARGIN:g}); make "
@@ -171,8 +171,7 @@ def main() -> None:
     parser.add_argument("--record-minutes-only", action="store_true",
                         help="the budget check from the record's minutes alone, not ALONE_STUDENT_MINUTES (the bench's)")
     opts, reproduction, run_dir, logs = study_dirs(parser)
-    if opts.record_minutes_only:
-        ALONE_STUDENT_MINUTES.clear()
+    alone = {} if opts.record_minutes_only else ALONE_STUDENT_MINUTES
     record_path = ROOT / opts.record
     record = record_of(record_path)
     every = list(CELLS) if opts.phase == "recording" else list(ENCODERS)
@@ -221,19 +220,20 @@ def main() -> None:
         if "_infonce_" in name:
             summary["teachers"].setdefault(entry.get("teacher_sha256", "unrecorded"), []).append(name)
     chosen = pick(rows) if done else None
+    # make reproduce's estimated minutes with each point's students (a phase-1 point's encoder is the small CNN)
+    estimates = {k: reproduce_minutes(r, k if opts.phase == "encoder" else "small_cnn", alone) for k, r in rows.items()}
     rule = {"complete": done}
     if done:  # the final pick among the points within the budget (default_choice.md: the amendment before phase 2)
-        encoder_of = (lambda k: k) if opts.phase == "encoder" else (lambda k: "small_cnn")
-        within = {k: r for k, r in rows.items() if reproduce_minutes(r, encoder_of(k)) <= BUDGET_MINUTES}
+        within = {k: r for k, r in rows.items() if estimates[k] <= BUDGET_MINUTES}
         rule.update(phase_pick=chosen, over_budget=sorted(set(rows) - set(within)),
-                    **final_rule(rows, pick(within) if within else None, cells[DEFAULT], opts.phase))  # A4-K1 has run
+                    **final_rule(rows, pick(within) if within else None, cells[DEFAULT], estimates))  # A4-K1 has run
     summary["rule"] = rule
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)
     lines = table(rows, chosen or "")
     lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
-              + f" | {reproduce_minutes(r, k if opts.phase == 'encoder' else 'small_cnn'):.0f} |" for k, r in rows.items()]
+              + f" | {estimates[k]:.0f} |" for k, r in rows.items()]
     if done:
         verdict = (f"The rule (phase {opts.phase}): pick {chosen or 'none'}; within the budget "
                    f"{rule['pick'] or 'none'} ({', '.join(rule['over_budget']) or 'no point'} over it), "
