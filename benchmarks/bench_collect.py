@@ -10,10 +10,12 @@ Prints one JSON line:
   same update with two separate critic networks (CleanRL's form) and the bare arithmetic (one
   forward+backward of the critics and of the actor through them) in the same run: ms per update
   of each, and the batched/separate speed-up;
-- record_tuples_per_s: recorded (state, 4 RGB + 4 depth, action) tuples per second through the
-  real worker pool (planner expert, cpu preset image size), against
-  workers x bare four-camera render rate measured in the same run (the ratio is the figure: what
-  the pipeline keeps of the render rate once it steps, plans, converts and writes to disk).
+- record_images_per_s: recorded four-camera images per second through the real worker pool (planner
+  expert, cpu preset image size and looks per pose: a pose in K looks is K images, one (state, 4 RGB +
+  4 depth, action) tuple and K - 1 paired RGB renders), against workers x bare four-camera render rate
+  measured in the same run, before and after (the ratio is the figure: what the pipeline keeps of the
+  render rate once it steps, plans, converts and writes to disk); record_poses_per_s counts poses.
+  --record-only skips the SAC figures.
 """
 import json
 import os
@@ -28,7 +30,7 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-from collect_expert import Args  # noqa: E402
+from collect_expert import PRESETS, Args  # noqa: E402
 from common.sac import ReplayBuffer, SACLearner, SoftQNetwork, soft_update  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.dataset import complete_episodes  # noqa: E402
@@ -138,18 +140,20 @@ def bare_render_rate(width: int, height: int, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def record_rate(workers: int, tuples: int, width: int, height: int) -> float:
+def record_rate(workers: int, tuples: int, width: int, height: int, per_episode: int) -> tuple[float, float]:
+    """collect_expert.py --phases record of `tuples` training images (poses x per_episode looks) through its
+    worker pool, process start included -> (poses per s, images per s: four-camera renders kept)."""
     run_dir = tempfile.mkdtemp(prefix="bench_collect_")
     try:
         cmd = [sys.executable, os.path.join(ROOT, "collect_expert.py"), "--run-dir", run_dir, "--expert", "planner",
                "--phases", "record", "--workers", str(workers), "--train-tuples", str(tuples), "--test-tuples", "1",
-               "--image-width", str(width), "--image-height", str(height)]
+               "--image-width", str(width), "--image-height", str(height),
+               "--appearances-per-episode", str(per_episode)]
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
         elapsed = time.perf_counter() - t0
-        recorded = sum(json.load(open(d / "episode.json"))["length"]
-                       for d in complete_episodes(os.path.join(run_dir, "data", "train")).values())
-        return recorded / elapsed
+        counts = json.load(open(os.path.join(run_dir, "data", "train", "meta.json")))["counts"]
+        return counts["tuples"] / elapsed, counts["images"] / elapsed
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
@@ -162,6 +166,10 @@ def main():
     parser.add_argument("--threads", type=positive(int), default=defaults.torch_threads, help="torch threads")
     parser.add_argument("--workers", type=positive(int), default=defaults.workers, help="recording worker processes")
     parser.add_argument("--record-tuples", type=positive(int), default=4000, help="tuples the recording benchmark writes")
+    parser.add_argument("--appearances-per-episode", type=positive(int),
+                        default=PRESETS["cpu"]["appearances_per_episode"],
+                        help="looks each recorded pose is rendered in (the cpu preset's default; 1: one image a pose)")
+    parser.add_argument("--record-only", action="store_true", help="time only the recording against the bare render")
     parser.add_argument("--seconds", type=positive(float), default=10.0, help="seconds each timed loop runs")
     parser.add_argument("--critics", type=positive(int), default=defaults.critics, help="critic ensemble size")
     parser.add_argument("--critic-layer-norm", action="store_true", help="LayerNorm in the critics")
@@ -169,18 +177,25 @@ def main():
     torch.set_num_threads(args.threads)
     sac_args = Args(hidden=args.hidden, batch_size=args.batch_size, critics=args.critics,
                     critic_layer_norm=args.critic_layer_norm)
-    steps_per_s, rb = env_rate(SACActor(STATE_DIM, 3, args.hidden), args.seconds)
-    updates = update_rates(sac_args, rb, args.seconds)
+    sac = {}
+    if not args.record_only:
+        steps_per_s, rb = env_rate(SACActor(STATE_DIM, 3, args.hidden), args.seconds)
+        sac = {"hidden": args.hidden, "batch_size": args.batch_size, "torch_threads": args.threads,
+               "critics": args.critics, "critic_layer_norm": args.critic_layer_norm,
+               "sac_env_steps_per_s": round(steps_per_s, 1), **update_rates(sac_args, rb, args.seconds)}
     render = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)
-    recorded = record_rate(args.workers, args.record_tuples, defaults.image_width, defaults.image_height)
+    poses, images = record_rate(args.workers, args.record_tuples, defaults.image_width, defaults.image_height,
+                                args.appearances_per_episode)
+    render_after = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)  # load drift
+    render = (render + render_after) / 2
     print(json.dumps({
-        "benchmark": "collect", "hidden": args.hidden, "batch_size": args.batch_size, "torch_threads": args.threads,
-        "critics": args.critics, "critic_layer_norm": args.critic_layer_norm,
-        "sac_env_steps_per_s": round(steps_per_s, 1), **updates,
+        "benchmark": "collect", **sac,
         "view_size": f"{defaults.image_width}x{defaults.image_height}", "workers": args.workers,
+        "appearances_per_episode": args.appearances_per_episode,
         "bare_four_camera_renders_per_s": round(render, 1),
-        "record_tuples_per_s": round(recorded, 1),
-        "record_over_workers_x_bare_render": round(recorded / (args.workers * render), 3),
+        "record_poses_per_s": round(poses, 1), "record_images_per_s": round(images, 1),
+        "record_images_over_workers_x_bare_render": round(images / (args.workers * render), 3),
+        "record_poses_over_workers_x_bare_render": round(poses / (args.workers * render), 3),
     }))
 
 

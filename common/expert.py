@@ -13,6 +13,7 @@ Stages that label data (collection, DAgger, evaluation) get one through `make_ex
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 import torch.nn as nn
@@ -20,6 +21,9 @@ import torch.nn as nn
 from common.checkpoint import load_checkpoint
 from common.env import ARENA_SCALE, MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
 from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell, points_to_cells
+
+_CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)  # the wavefront's 4- and 8-neighbour steps
+_SQUARE = np.ones((3, 3), np.uint8)
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 
@@ -141,25 +145,23 @@ class PlannerExpert:
         if key not in self._fields:
             free = self.grids[grid_index]
             field = np.full(free.shape, np.inf)
-            frontier = np.zeros(free.shape, bool)
-            frontier[goal_cell] = True
             field[goal_cell] = 0
+            unvisited = free.copy()
+            unvisited[goal_cell] = False
+            frontier = np.zeros(free.shape, np.uint8)
+            frontier[goal_cell] = 1
             distance = 0
-            while frontier.any():
+            while True:
                 distance += 1
-                grown = frontier.copy()  # 4-neighbour (cross) dilation
-                grown[1:] |= frontier[:-1]
-                grown[:-1] |= frontier[1:]
-                grown[:, 1:] |= frontier[:, :-1]
-                grown[:, :-1] |= frontier[:, 1:]
-                if distance % 2 == 0:  # alternating with 8-neighbour (square) steps gives the
-                    grown[1:, 1:] |= frontier[:-1, :-1]  # octagonal metric, within ~8% of Euclidean
-                    grown[:-1, :-1] |= frontier[1:, 1:]
-                    grown[1:, :-1] |= frontier[:-1, 1:]
-                    grown[:-1, 1:] |= frontier[1:, :-1]
-                new = grown & free & np.isinf(field)
+                # a 4-neighbour (cross) step, alternating with 8-neighbour (square) steps: the octagonal
+                # metric, within ~8% of Euclidean (OpenCV's dilation: the four or eight shifted copies at once)
+                grown = cv2.dilate(frontier, _SQUARE if distance % 2 == 0 else _CROSS).view(bool)
+                new = grown & unvisited
+                if not new.any():
+                    break
+                unvisited &= ~new
                 field[new] = distance
-                frontier = new
+                frontier = new.view(np.uint8)
             if len(self._fields) > 64:
                 self._fields.clear()
             self._fields[key] = field
@@ -189,6 +191,16 @@ class PlannerExpert:
         start = point_to_cell(a)
         away = (ix != start[0]) | (iy != start[1])
         return bool(free[ix[away], iy[away]].all())
+
+    def _lines_of_sight(self, free, a, ends) -> np.ndarray:
+        """_line_of_sight(free, a, b) for each b of ends (K, 2), the K segments' points in one pass -> (K,) bool."""
+        counts = [max(int(np.linalg.norm(b - a) / (GRID_RESOLUTION / 2)), 1) + 1 for b in ends]  # points a segment
+        steps = np.concatenate([np.linspace(0, 1, n) for n in counts])
+        points = a + steps[:, None] * (ends[np.repeat(np.arange(len(ends)), counts)] - a)
+        ix, iy = points_to_cells(points)
+        start = point_to_cell(a)
+        blocked = ((ix != start[0]) | (iy != start[1])) & ~free[ix, iy]
+        return np.add.reduceat(blocked.astype(np.int64), np.cumsum([0] + counts[:-1])) == 0
 
     def _cell_xy(self, cell) -> np.ndarray:
         return np.array([self.centers[cell[0]], self.centers[cell[1]]])
@@ -225,19 +237,20 @@ class PlannerExpert:
         free, field, robot_cell = self._plan(pose[:2], goal_xy)
         target = goal_xy
         if not self._line_of_sight(free, pose[:2], goal_xy):
-            cell = robot_cell
-            target = self._cell_xy(cell)
-            for step in range(int(2 * self.lookahead / GRID_RESOLUTION)):
+            path, cell = [], robot_cell  # the shortest path's cells downhill from the robot, within the lookahead
+            for _ in range(int(2 * self.lookahead / GRID_RESOLUTION)):
                 best = self._downhill(field, cell)
                 if field[best] >= field[cell]:
                     break
                 cell = best
                 point = self._cell_xy(cell)
-                first = step == 0  # always take the first downhill cell, so the robot moves on
-                if not first and (np.linalg.norm(point - pose[:2]) > self.lookahead
-                                  or not self._line_of_sight(free, pose[:2], point)):
+                if path and np.linalg.norm(point - pose[:2]) > self.lookahead:
                     break
-                target = point
+                path.append(point)
+            target = path[0] if path else self._cell_xy(robot_cell)  # the first downhill cell, so the robot moves on
+            if len(path) > 1:  # then each next one while in line of sight
+                in_sight = self._lines_of_sight(free, pose[:2], np.array(path[1:]))
+                target = path[int(np.argmin(in_sight)) if not in_sight.all() else len(path) - 1]
         self._last_target = (key, target)
         return target
 

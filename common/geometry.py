@@ -1,6 +1,6 @@
 """The arena's 2-D geometry: layouts, exact collision tests, range scans, and a grid planner.
 
-Everything here is plain numpy and needs no simulator, so state-only work (the SAC expert, the
+Everything here is plain numpy (and one OpenCV flood fill) and needs no simulator, so state-only work (the SAC expert, the
 planner, the environment's collision test) runs at thousands of steps per second. The PyBullet
 world (`common/world.py`) builds its 3-D bodies from the same `Layout`, and the tests check the
 analytic collision and ray-cast answers here against PyBullet's own on thousands of poses.
@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 ARENA_HALF = 2.0  # m; the arena interior is [-ARENA_HALF, ARENA_HALF]^2 (4 m x 4 m, paper IV-A)
@@ -110,13 +111,26 @@ def check_in_arena(xy, what: str = "pose") -> None:
 # ----------------------------------------------------------------------------------------------
 # Exact 2-D distances and ray casts
 # ----------------------------------------------------------------------------------------------
-def _to_box_frames(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """(N, 2) world points -> (N, Nb, 2) coordinates in each box's own frame."""
+def _to_box_frames(points: np.ndarray, boxes: np.ndarray, cos=None, sin=None) -> np.ndarray:
+    """(N, 2) world points -> (N, Nb, 2) coordinates in each box's own frame (cos, sin: of the boxes' yaws, (Nb,),
+    when the caller has them: computed once for all the boxes, so a subset of them gives the same numbers)."""
     delta = points[:, None, :] - boxes[None, :, :2]  # (N, Nb, 2)
-    cos, sin = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])  # (Nb,)
+    if cos is None:
+        cos, sin = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])  # (Nb,)
     local_x = delta[..., 0] * cos + delta[..., 1] * sin
     local_y = -delta[..., 0] * sin + delta[..., 1] * cos
     return np.stack([local_x, local_y], axis=-1)
+
+
+def _footprint_distances(points: np.ndarray, cylinders: np.ndarray, boxes: np.ndarray, box_cos, box_sin) -> np.ndarray:
+    """(N, 2) -> (N, Nc + Nb): signed distance to each given cylinder, then each given box (negative inside)."""
+    d_cyl = np.linalg.norm(points[:, None, :] - cylinders[None, :, :2], axis=-1) - cylinders[None, :, 2]
+    if len(boxes) == 0:
+        return d_cyl
+    q = np.abs(_to_box_frames(points, boxes, box_cos, box_sin)) - boxes[None, :, 2:4]  # (N, Nb, 2)
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    inside = np.minimum(np.max(q, axis=-1), 0.0)
+    return np.concatenate([d_cyl, outside + inside], axis=1)
 
 
 def obstacle_distances(points, layout: Layout) -> np.ndarray:
@@ -125,14 +139,8 @@ def obstacle_distances(points, layout: Layout) -> np.ndarray:
     points: (N, 2) -> (N, Nc + Nb), cylinders first, then boxes.
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    cyl = layout.cylinders
-    d_cyl = np.linalg.norm(points[:, None, :] - cyl[None, :, :2], axis=-1) - cyl[None, :, 2]
-    if len(layout.boxes) == 0:
-        return d_cyl
-    q = np.abs(_to_box_frames(points, layout.boxes)) - layout.boxes[None, :, 2:4]  # (N, Nb, 2)
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    inside = np.minimum(np.max(q, axis=-1), 0.0)
-    return np.concatenate([d_cyl, outside + inside], axis=1)
+    boxes = layout.boxes
+    return _footprint_distances(points, layout.cylinders, boxes, np.cos(boxes[:, 4]), np.sin(boxes[:, 4]))
 
 
 def obstacle_clearance(points, layout: Layout) -> np.ndarray:
@@ -244,12 +252,29 @@ def grid_centers(resolution: float = GRID_RESOLUTION) -> np.ndarray:
 
 def free_grid(layout: Layout, clearance: float, resolution: float = GRID_RESOLUTION) -> np.ndarray:
     """(n, n) bool, indexed [ix, iy]: True where the cell centre is at least `clearance` from
-    every obstacle and wall (the obstacle map inflated by `clearance`)."""
+    every obstacle and wall (the obstacle map inflated by `clearance`).
+
+    Each obstacle is measured only on the cells within its bounding circle's radius + clearance of its
+    centre (along each axis): farther cells are farther than clearance from it. The same numbers as
+    obstacle_clearance on every cell (tests/test_geometry.py), an eighth of the arithmetic."""
     c = grid_centers(resolution)
     xx, yy = np.meshgrid(c, c, indexing="ij")
-    points = np.stack([xx.ravel(), yy.ravel()], axis=-1)
-    ok = (obstacle_clearance(points, layout) >= clearance) & (wall_clearance(points) >= clearance)
-    return ok.reshape(len(c), len(c))
+    ok = (wall_clearance(np.stack([xx.ravel(), yy.ravel()], axis=-1)) >= clearance).reshape(len(c), len(c))
+    cyl, boxes = layout.cylinders, layout.boxes
+    cos, sin = np.cos(boxes[:, 4]), np.sin(boxes[:, 4])  # for all boxes at once, as obstacle_distances
+    reach = np.concatenate([cyl[:, 2], np.hypot(boxes[:, 2], boxes[:, 3])]) + clearance  # (Nc + Nb,)
+    centres = np.concatenate([cyl[:, :2], boxes[:, :2]])
+    for k, ((x, y), r) in enumerate(zip(centres, reach)):
+        x0, x1 = np.searchsorted(c, [x - r, x + r])  # the cells whose centre lies within r along x
+        y0, y1 = np.searchsorted(c, [y - r, y + r])
+        if x0 >= x1 or y0 >= y1:
+            continue
+        points = np.stack([xx[x0:x1, y0:y1].ravel(), yy[x0:x1, y0:y1].ravel()], axis=-1)
+        j = k - len(cyl)  # this obstacle's box index, if it is a box
+        d = (_footprint_distances(points, cyl[k:k + 1], boxes[:0], None, None) if j < 0 else
+             _footprint_distances(points, cyl[:0], boxes[j:j + 1], cos[j:j + 1], sin[j:j + 1]))
+        ok[x0:x1, y0:y1] &= (d[:, 0] >= clearance).reshape(x1 - x0, y1 - y0)
+    return ok
 
 
 def points_to_cells(xy: np.ndarray, resolution: float = GRID_RESOLUTION) -> tuple[np.ndarray, np.ndarray]:
@@ -298,6 +323,19 @@ def grid_path(free: np.ndarray, start_xy, goal_xy, resolution: float = GRID_RESO
         cells.append((int(flat // n), int(flat % n)))
     centers = grid_centers(resolution)
     return np.array([[centers[i], centers[j]] for i, j in reversed(cells)])
+
+
+def connected(free: np.ndarray, start_xy, goal_xy, resolution: float = GRID_RESOLUTION) -> bool:
+    """Whether grid_path(free, start_xy, goal_xy) finds a path, without searching for one: an OpenCV flood fill
+    of the free cells 4-connected to the start (a diagonal step of grid_path needs both cells beside it free,
+    so it can always be made as two side steps: the cells 8-connected that way are the 4-connected ones).
+    tests/test_geometry.py checks it against grid_path on random grids; make_layout's solvability test."""
+    start, goal = point_to_cell(start_xy, resolution), point_to_cell(goal_xy, resolution)
+    if not (free[start] and free[goal]):
+        return False
+    image = free.astype(np.uint8)  # rows ix, columns iy; OpenCV's seed point is (column, row)
+    cv2.floodFill(image, None, (start[1], start[0]), 2, flags=4)
+    return bool(image[goal] == 2)
 
 
 def solvability_clearance(robot_radius: float, resolution: float = GRID_RESOLUTION) -> float:
@@ -404,7 +442,7 @@ def make_layout(seed: int, density: float | None = None, goal_mode: str = "stati
                         boxes=np.array(boxes, dtype=np.float64).reshape(-1, 6),
                         start=start, goal=goal)
         free = free_grid(layout, solvability_clearance(robot_radius))
-        if grid_path(free, start_xy, goal.position(0.0)) is not None:
+        if connected(free, start_xy, goal.position(0.0)):
             return layout
     raise RuntimeError(f"no solvable layout for seed {seed} and density {density} "
                        f"after {max_redraws} draws")

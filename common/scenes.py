@@ -12,6 +12,7 @@ because PyBullet's `loadTexture` reads files.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -116,6 +117,7 @@ PROCEDURAL_PREFIX = "proc-"
 APPEARANCE_SEED_RANGES = {"train": (0, 500_000), "eval": (500_000, 1_000_000)}
 
 
+@lru_cache(maxsize=4096)  # a Scene is immutable; a recording names each of its pool's looks every episode
 def procedural_scene(appearance_seed: int) -> Scene:
     """A random look from an integer seed: random texture kinds, colours and light direction."""
     rng = np.random.default_rng([appearance_seed, 7919])

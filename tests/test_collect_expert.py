@@ -199,6 +199,83 @@ def test_path_features_point_at_the_goal_in_the_open_and_round_a_wall_behind_it(
     assert f[2] > (0.92 * 2 * np.hypot(1.0, 0.6) - 2.0) / ARENA_SCALE  # less the grid's slack
 
 
+def test_planner_target_equals_the_segment_by_segment_search_it_replaces():
+    """PlannerExpert.target checks the lines of sight of the path's cells in one pass (issue 46); the loop before
+    checked them one segment at a time and stopped at the first out of sight: the same target on driven poses."""
+    from common.geometry import GRID_RESOLUTION
+
+    def reference(planner, pose, goal_xy):  # the search as it was, segment by segment
+        free, field, robot_cell = planner._plan(pose[:2], goal_xy)
+        if planner._line_of_sight(free, pose[:2], goal_xy):
+            return goal_xy
+        cell = robot_cell
+        target = planner._cell_xy(cell)
+        for step in range(int(2 * planner.lookahead / GRID_RESOLUTION)):
+            best = planner._downhill(field, cell)
+            if field[best] >= field[cell]:
+                break
+            cell = best
+            point = planner._cell_xy(cell)
+            if step > 0 and (np.linalg.norm(point - pose[:2]) > planner.lookahead
+                             or not planner._line_of_sight(free, pose[:2], point)):
+                break
+            target = point
+        return target
+
+    env, planner, rng = NavEnv(), PlannerExpert(), np.random.default_rng(0)
+    hidden = 0
+    for i in range(6):
+        obs, info = env.reset(seed=i, options={"layout_seed": 2_000_000 + i, "density": 0.2,
+                                               "goal_mode": ("static", "circle")[i % 2]})
+        planner.reset(env.layout)
+        for _ in range(60):
+            pose, goal = info["pose"], info["goal"]
+            expected = reference(planner, pose, goal)
+            assert np.array_equal(planner.target(pose, goal), expected)
+            hidden += not np.array_equal(expected, goal)
+            segments = rng.uniform(-2, 2, (8, 2))  # and the batched lines of sight one by one
+            free = planner.grids[i % 3]
+            assert list(planner._lines_of_sight(free, pose[:2], segments)) == [
+                planner._line_of_sight(free, pose[:2], b) for b in segments]
+            obs, _, terminated, truncated, info = env.step(planner.act(obs, pose, goal) + rng.normal(0, 0.3, 3))
+            if terminated or truncated:
+                break
+    assert hidden > 20  # the goal out of sight often: the path search decided those targets
+
+
+def test_planner_wavefront_equals_the_shifted_copies_it_replaces():
+    """The distance field by OpenCV's dilation against the wavefront as it was (numpy's shifted copies, layer by
+    layer: 4 neighbours on odd steps, 8 on even ones), on random grids with goals at the edges and corners too."""
+    def reference(free, goal_cell):
+        field, frontier, distance = np.full(free.shape, np.inf), np.zeros(free.shape, bool), 0
+        frontier[goal_cell], field[goal_cell] = True, 0
+        while frontier.any():
+            distance += 1
+            grown = frontier.copy()
+            grown[1:] |= frontier[:-1]
+            grown[:-1] |= frontier[1:]
+            grown[:, 1:] |= frontier[:, :-1]
+            grown[:, :-1] |= frontier[:, 1:]
+            if distance % 2 == 0:
+                grown[1:, 1:] |= frontier[:-1, :-1]
+                grown[:-1, :-1] |= frontier[1:, 1:]
+                grown[1:, :-1] |= frontier[:-1, 1:]
+                grown[:-1, 1:] |= frontier[1:, :-1]
+            frontier = grown & free & np.isinf(field)
+            field[frontier] = distance
+        return field
+
+    rng, planner = np.random.default_rng(0), PlannerExpert()
+    for trial in range(30):
+        free = rng.random((80, 80)) < rng.uniform(0.55, 0.95)
+        goal = [(0, 0), (79, 40), (0, 79), tuple(rng.integers(0, 80, 2))][trial % 4]
+        free[goal] = True
+        planner.grids, planner._fields = [free], {}
+        field = planner._distance_field(0, goal)
+        assert np.array_equal(field, reference(free, goal)), trial
+        assert np.isfinite(field).sum() > 1
+
+
 def test_replay_buffer_keeps_the_newest_transitions():
     rb = ReplayBuffer(5, 2, 3, np.random.default_rng(0))
     for k in range(7):

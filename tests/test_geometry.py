@@ -71,6 +71,48 @@ def test_grid_path_reports_unreachable_goals():
     assert grid_path(free, (0.0, -1.0), (0.5, -1.5)) is not None
 
 
+def test_connected_agrees_with_the_grid_search_on_random_grids():
+    """make_layout's flood fill against grid_path's breadth-first search (8 neighbours, no corner cutting):
+    random grids near the percolation threshold, where corners and narrow gaps decide, and real layouts."""
+    from common.geometry import connected
+    rng = np.random.default_rng(0)
+    centers = np.linspace(-1.975, 1.975, 80)
+    verdicts = []
+    for trial in range(300):
+        free = rng.random((80, 80)) < rng.uniform(0.45, 0.75)
+        a, b = rng.integers(0, 80, (2, 2))
+        start, goal = (centers[a[0]], centers[a[1]]), (centers[b[0]], centers[b[1]])
+        expected = grid_path(free, start, goal) is not None
+        verdicts.append(expected)
+        assert connected(free, start, goal) == expected, trial
+    for seed in range(20):
+        layout = make_layout(seed, 0.2, "static")
+        free = free_grid(layout, solvability_clearance(ROBOT_RADIUS) + 0.1 * (seed % 3))
+        for start in rng.uniform(-1.9, 1.9, (5, 2)):
+            expected = grid_path(free, start, layout.goal.position(0.0)) is not None
+            verdicts.append(expected)
+            assert connected(free, start, layout.goal.position(0.0)) == expected
+    assert 0.1 < np.mean(verdicts) < 0.9  # both answers occur, often
+
+
+def test_free_grid_equals_the_clearance_of_every_cell():
+    """free_grid measures each obstacle only near it: the same cells as obstacle_clearance on the whole grid."""
+    from common.geometry import grid_centers
+    c = grid_centers()
+    xx, yy = np.meshgrid(c, c, indexing="ij")
+    points = np.stack([xx.ravel(), yy.ravel()], axis=-1)
+    blocked = []
+    for seed in range(40):
+        layout = make_layout(seed, [0.05, 0.12, 0.2][seed % 3], ("static", "circle")[seed % 2])
+        for clearance in (0.0, 0.16, 0.2, 0.27, solvability_clearance(ROBOT_RADIUS), 0.6):
+            reference = ((obstacle_clearance(points, layout) >= clearance)
+                         & (wall_clearance(points) >= clearance)).reshape(len(c), len(c))
+            free = free_grid(layout, clearance)
+            assert np.array_equal(free, reference), (seed, clearance)
+            blocked.append(1 - free.mean())
+    assert min(blocked) > 0.02 and np.median(blocked) < 0.8  # obstacles matter, and many cells stay free
+
+
 def test_circling_goal_moves_on_its_circle_and_keeps_clear():
     for seed in range(10):
         layout = make_layout(seed, 0.15, "circle")
