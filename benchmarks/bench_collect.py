@@ -1,7 +1,8 @@
 """Benchmark collect_expert.py's hot loops: SAC environment steps and gradient updates per second,
 and demonstration recording throughput against the bare render rate.
 
-    python benchmarks/bench_collect.py [--hidden 128] [--batch-size 256] [--workers 2] [--critics 2]
+    python benchmarks/bench_collect.py [--hidden 128] [--batch-size 256] [--workers N] [--critics 2]
+    python benchmarks/bench_collect.py --record-only [--record-poses 4000] [--appearances-per-episode 2]
 
 Prints one JSON line:
 - sac_env_steps_per_s: state-only NavEnv steps with the actor choosing actions (num_envs envs);
@@ -12,7 +13,8 @@ Prints one JSON line:
   of each, and the batched/separate speed-up;
 - record_images_per_s: recorded four-camera images per second through the real worker pool (planner
   expert, cpu preset image size and looks per pose: a pose in K looks is K images, one (state, 4 RGB +
-  4 depth, action) tuple and K - 1 paired RGB renders), against workers x bare four-camera render rate
+  4 depth, action) tuple and K - 1 paired RGB renders; the test split, one look a pose, in the cpu
+  preset's proportion, is counted too), against workers x bare four-camera render rate
   measured in the same run, before and after (the ratio is the figure: what the pipeline keeps of the
   render rate once it steps, plans, converts and writes to disk); record_poses_per_s counts poses.
   --record-only skips the SAC figures.
@@ -140,20 +142,23 @@ def bare_render_rate(width: int, height: int, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def record_rate(workers: int, tuples: int, width: int, height: int, per_episode: int) -> tuple[float, float]:
-    """collect_expert.py --phases record of `tuples` training images (poses x per_episode looks) through its
-    worker pool, process start included -> (poses per s, images per s: four-camera renders kept)."""
+def record_rate(workers: int, poses: int, width: int, height: int, per_episode: int) -> tuple[float, float]:
+    """collect_expert.py --phases record of about `poses` training poses in per_episode looks each and a test split
+    in the cpu preset's proportion (a sixth of the training images, one look a pose), through its worker pool,
+    process start included -> (poses per s, images per s: the four-camera renders kept), both splits counted."""
     run_dir = tempfile.mkdtemp(prefix="bench_collect_")
     try:
+        train_images = poses * per_episode
+        test_images = max(round(train_images * Args.test_tuples / Args.train_tuples), 1)
         cmd = [sys.executable, os.path.join(ROOT, "collect_expert.py"), "--run-dir", run_dir, "--expert", "planner",
-               "--phases", "record", "--workers", str(workers), "--train-tuples", str(tuples), "--test-tuples", "1",
-               "--image-width", str(width), "--image-height", str(height),
+               "--phases", "record", "--workers", str(workers), "--train-tuples", str(train_images),
+               "--test-tuples", str(test_images), "--image-width", str(width), "--image-height", str(height),
                "--appearances-per-episode", str(per_episode)]
         t0 = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
         elapsed = time.perf_counter() - t0
-        counts = json.load(open(os.path.join(run_dir, "data", "train", "meta.json")))["counts"]
-        return counts["tuples"] / elapsed, counts["images"] / elapsed
+        counts = [json.load(open(os.path.join(run_dir, "data", split, "meta.json")))["counts"] for split in ("train", "test")]
+        return sum(c["tuples"] for c in counts) / elapsed, sum(c["images"] for c in counts) / elapsed
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)
 
@@ -165,7 +170,8 @@ def main():
     parser.add_argument("--batch-size", type=positive(int), default=defaults.batch_size, help="SAC update batch")
     parser.add_argument("--threads", type=positive(int), default=defaults.torch_threads, help="torch threads")
     parser.add_argument("--workers", type=positive(int), default=defaults.workers, help="recording worker processes")
-    parser.add_argument("--record-tuples", type=positive(int), default=4000, help="tuples the recording benchmark writes")
+    parser.add_argument("--record-poses", type=positive(int), default=4000,
+                        help="training poses the recording benchmark drives (each in --appearances-per-episode looks)")
     parser.add_argument("--appearances-per-episode", type=positive(int),
                         default=PRESETS["cpu"]["appearances_per_episode"],
                         help="looks each recorded pose is rendered in (the cpu preset's default; 1: one image a pose)")
@@ -184,7 +190,7 @@ def main():
                "critics": args.critics, "critic_layer_norm": args.critic_layer_norm,
                "sac_env_steps_per_s": round(steps_per_s, 1), **update_rates(sac_args, rb, args.seconds)}
     render = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)
-    poses, images = record_rate(args.workers, args.record_tuples, defaults.image_width, defaults.image_height,
+    poses, images = record_rate(args.workers, args.record_poses, defaults.image_width, defaults.image_height,
                                 args.appearances_per_episode)
     render_after = bare_render_rate(defaults.image_width, defaults.image_height, args.seconds / 2)  # load drift
     render = (render + render_after) / 2

@@ -157,8 +157,7 @@ class NavEnv(gym.Env):
     def goal_position(self) -> np.ndarray:
         return self.layout.goal.position(self.time)
 
-    def _observation(self):
-        goal_xy = self.goal_position()
+    def _observation(self, goal_xy):
         state = (expert_state(self.pose, goal_xy, self.layout.goal.velocity(self.time), self.layout)
                  if self.observe_state else np.zeros(STATE_DIM, np.float32))
         if self.obs_mode == "state":
@@ -167,8 +166,7 @@ class NavEnv(gym.Env):
         goal_local = to_robot_frame(self.pose, goal_xy - self.pose[:2]).astype(np.float32)
         return {"state": state, "goal": goal_local, "rgb": rgb, "depth": depth}
 
-    def _info(self, event=None, hit=None) -> dict:
-        goal_xy = self.goal_position()
+    def _info(self, goal_xy, event=None, hit=None) -> dict:
         return {"event": event, "collision": hit, "distance_moved": self.distance_moved,
                 "goal_distance": float(np.linalg.norm(goal_xy - self.pose[:2])),
                 "pose": self.pose.copy(), "goal": goal_xy,
@@ -196,7 +194,8 @@ class NavEnv(gym.Env):
         if self.obs_mode == "images" or self.render_mode == "rgb_array":
             self._world = self._world or World(self.camera)
             self._world.load(self.layout, self.scene)
-        return self._observation(), self._info()
+        goal_xy = self.goal_position()
+        return self._observation(goal_xy), self._info(goal_xy)
 
     def step(self, action):
         if self.layout is None:
@@ -216,13 +215,14 @@ class NavEnv(gym.Env):
         self.distance_moved += float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
         self.pose = poses[-1]
         self.steps += 1
-        goal_distance = float(np.linalg.norm(self.goal_position() - self.pose[:2]))
+        goal_xy = self.goal_position()
+        goal_distance = float(np.linalg.norm(goal_xy - self.pose[:2]))
         success = hit is None and goal_distance <= GOAL_RADIUS
         reward = -self.distance_reward_scale * goal_distance - self.collision_penalty * (hit is not None)
         terminated = success or hit is not None
         truncated = not terminated and self.steps >= self.max_steps
         event = "success" if success else "collision" if hit else "timeout" if truncated else None
-        return self._observation(), float(reward), terminated, truncated, self._info(event, hit)
+        return self._observation(goal_xy), float(reward), terminated, truncated, self._info(goal_xy, event, hit)
 
     def render_appearances(self, poses, scenes) -> np.ndarray:
         """The four RGB views at each of `poses` (T, 3) under other appearances of the current layout:

@@ -288,26 +288,28 @@ class WindowBatch:
     """
 
     def __init__(self, policy: WindowPolicy, size: int):
-        self.policy = policy
-        self.embeddings, self.goals = [[] for _ in range(size)], [[] for _ in range(size)]
+        self.policy, self.size = policy, size
+        self.started = np.zeros(size, bool)  # whether episode i has had its first step
+        self.embeddings = None  # (size, T - 1, V*D) float32: each episode's last T - 1 embeddings, oldest first
+        self.goals = np.zeros((size, policy.window, 2), np.float32)  # (size, T, 2): its last T goals
 
     def reset(self, i: int) -> None:
-        self.embeddings[i], self.goals[i] = [], []
+        self.started[i] = False
 
     def act(self, slots: list[int], rgbs: list, depths: list, goals_local: list) -> np.ndarray:
         """Episodes `slots`' observations (rgb (4, H, W, 3) uint8, depth (4, H, W) m, goal (2,) m each) -> (N, 3)."""
-        p, t = self.policy, self.policy.window
+        p, t, slots = self.policy, self.policy.window, np.asarray(slots)
         views = np.stack([select_views(rgb if p.modality == "rgb" else depth, p.modality, p.view)
                           for rgb, depth in zip(rgbs, depths)])  # (N, V, H, W[, 3])
         frames = preprocess_frames(views[:, None], p.modality, p.max_depth)[:, 0].numpy()  # (N, C, H, V*W)
         embeddings, goals = p.encode(frames), preprocess_goal(np.stack(goals_local)).numpy()  # (N, V*D), (N, 2)
-        windows, goal_windows = [], []
-        for k, i in enumerate(slots):
-            embedding, goal = embeddings[k:k + 1], goals[k:k + 1]
-            if not self.goals[i]:  # the episode's first step pads the window with itself
-                self.embeddings[i], self.goals[i] = [embedding] * (t - 1), [goal] * t
-            self.goals[i] = self.goals[i][1:] + [goal]
-            windows.append(np.stack(self.embeddings[i] + [embedding], 1))  # (1, T, V*D)
-            goal_windows.append(np.stack(self.goals[i], 1))  # (1, T, 2)
-            self.embeddings[i] = (self.embeddings[i] + [embedding])[1:]
-        return p.head(np.concatenate(windows), np.concatenate(goal_windows)).astype(np.float32)
+        if self.embeddings is None:
+            self.embeddings = np.zeros((self.size, t - 1, embeddings.shape[1]), np.float32)
+        fresh = ~self.started[slots]  # an episode's first step pads its window with itself
+        self.embeddings[slots[fresh]] = embeddings[fresh, None]
+        self.goals[slots[fresh]] = goals[fresh, None]
+        self.started[slots] = True
+        self.goals[slots] = np.concatenate([self.goals[slots, 1:], goals[:, None]], 1)  # (N, T, 2)
+        windows = np.concatenate([self.embeddings[slots], embeddings[:, None]], 1)  # (N, T, V*D)
+        self.embeddings[slots] = windows[:, 1:]
+        return p.head(windows, self.goals[slots]).astype(np.float32)
