@@ -34,7 +34,7 @@ import torch.nn.functional as F
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import PRESETS, Args  # noqa: E402
 from common.sac import ReplayBuffer, SACLearner, SoftQNetwork, soft_update  # noqa: E402
-from common.cli import OneLineParser, positive  # noqa: E402
+from common.cli import OneLineParser, positive, user_error  # noqa: E402
 from common.dataset import complete_episodes  # noqa: E402
 from common.env import STATE_DIM, NavEnv  # noqa: E402
 from common.expert import SACActor  # noqa: E402
@@ -155,8 +155,11 @@ def record_rate(workers: int, poses: int, width: int, height: int, per_episode: 
                "--test-tuples", str(test_images), "--image-width", str(width), "--image-height", str(height),
                "--appearances-per-episode", str(per_episode)]
         t0 = time.perf_counter()
-        subprocess.run(cmd, check=True, capture_output=True)
+        done = subprocess.run(cmd, capture_output=True, text=True)
         elapsed = time.perf_counter() - t0
+        if done.returncode != 0:  # a bad value reaches collect_expert.py's own check: its one line, exit 2
+            last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
+            user_error(f"the recording failed: {last.removeprefix('error: ')}")
         counts = [json.load(open(os.path.join(run_dir, "data", split, "meta.json")))["counts"] for split in ("train", "test")]
         return sum(c["tuples"] for c in counts) / elapsed, sum(c["images"] for c in counts) / elapsed
     finally:

@@ -186,6 +186,9 @@ CASES = [
     ("bench-export-runs-0", "benchmarks/bench_export.py", ["--runs", "0"], None, "--runs: 0"),
     ("bench-sac-peer-minutes-0", "benchmarks/bench_sac_peer.py", ["--minutes", "0"], None, "--minutes: 0"),
     ("bench-collect-seconds-0", "benchmarks/bench_collect.py", ["--seconds", "0"], None, "--seconds: 0"),
+    ("bench-collect-looks-beyond-pool", "benchmarks/bench_collect.py",  # refused by the recording it starts
+     ["--record-only", "--seconds", "0.2", "--record-poses", "10", "--appearances-per-episode", "99"], None,
+     "the recording failed: --appearances-per-episode 99: must be in [1, 64]"),
     ("bench-ros-node-seconds-0", "benchmarks/bench_ros_node.py", ["--export-dir", "RUN", "--seconds", "0"], None,
      "--seconds: 0"),
     ("bench-ros-node-no-export", "benchmarks/bench_ros_node.py", ["--export-dir", "RUN/nothing"], None,
