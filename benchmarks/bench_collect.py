@@ -160,7 +160,8 @@ def record_rate(workers: int, poses: int, width: int, height: int, per_episode: 
         if done.returncode != 0:  # a bad value reaches collect_expert.py's own check: its one line, exit 2
             last = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
             user_error(f"the recording failed: {last.removeprefix('error: ')}")
-        counts = [json.load(open(os.path.join(run_dir, "data", split, "meta.json")))["counts"] for split in ("train", "test")]
+        counts = [json.load(open(os.path.join(run_dir, "data", split, "meta.json")))["counts"]
+                  for split in ("train", "test")]
         return sum(c["tuples"] for c in counts) / elapsed, sum(c["images"] for c in counts) / elapsed
     finally:
         shutil.rmtree(run_dir, ignore_errors=True)

@@ -1,9 +1,9 @@
 """The arena's 2-D geometry: layouts, exact collision tests, range scans, and a grid planner.
 
-Everything here is plain numpy (and one OpenCV flood fill) and needs no simulator, so state-only work (the SAC expert, the
-planner, the environment's collision test) runs at thousands of steps per second. The PyBullet
-world (`common/world.py`) builds its 3-D bodies from the same `Layout`, and the tests check the
-analytic collision and ray-cast answers here against PyBullet's own on thousands of poses.
+Everything here is plain numpy (and one OpenCV flood fill) and needs no simulator, so state-only work
+(the SAC expert, the planner, the environment's collision test) runs at thousands of steps per second.
+The PyBullet world (`common/world.py`) builds its 3-D bodies from the same `Layout`, and the tests check
+the analytic collision and ray-cast answers here against PyBullet's own on thousands of poses.
 
 Conventions (also in the README):
 - World frame: the arena is the square [-2, 2] x [-2, 2] m centred on the origin, z up; yaw is
@@ -255,8 +255,8 @@ def free_grid(layout: Layout, clearance: float, resolution: float = GRID_RESOLUT
     every obstacle and wall (the obstacle map inflated by `clearance`).
 
     Each obstacle is measured only on the cells within its bounding circle's radius + clearance of its
-    centre (along each axis): farther cells are farther than clearance from it. The same numbers as
-    obstacle_clearance on every cell (tests/test_geometry.py), an eighth of the arithmetic."""
+    centre (along each axis): farther cells are farther than clearance from it. The same grid as
+    obstacle_clearance on every cell gives (tests/test_geometry.py), with a fraction of the arithmetic."""
     c = grid_centers(resolution)
     xx, yy = np.meshgrid(c, c, indexing="ij")
     ok = (wall_clearance(np.stack([xx.ravel(), yy.ravel()], axis=-1)) >= clearance).reshape(len(c), len(c))
