@@ -294,10 +294,11 @@ if __name__ == "__main__":
         order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train))[:n_train], dist)
         t0 = time.time()
         loss = train_steps(train, order, f"epoch {epoch}")
+        train_s = time.time() - t0  # the optimizer steps alone (the AE below is timed apart)
         progress["epochs_done"] = epoch + 1
         if dist.is_main:
-            history.append({"phase": f"epoch {epoch}", "train_loss": loss,
-                            "samples_per_s": len(order) * dist.world_size / (time.time() - t0),
+            history.append({"phase": f"epoch {epoch}", "train_loss": loss, "train_seconds": train_s,
+                            "samples_per_s": len(order) * dist.world_size / train_s,
                             "ae_test": action_error(unwrap(model), test, 256, max_depth)})
             print(f"[teacher] {history[-1]}")
             checkpoint(last_path)
@@ -307,21 +308,26 @@ if __name__ == "__main__":
     round_dirs = [dagger_root / f"round_{k}" for k in range(progress["rounds_done"])]
     for k in range(progress["rounds_done"], args.dagger_rounds):
         round_dir, beta = dagger_root / f"round_{k}", args.dagger_beta * args.dagger_beta_decay ** k
+        t0 = time.time()
         if dist.is_main:
             checkpoint(last_path)  # the teacher that drives this round
             results = collect_round("teacher", last_path, round_dir, k, args.dagger_episodes, beta, args.seed,
                                     TEACHER_SEED_BASE, train.meta, camera, run_dir / "expert.pt", args.dagger_max_steps,
                                     args.workers, tag="teacher dagger")
         barrier(dist)
+        rollout_s = time.time() - t0
         round_dirs.append(round_dir)
         aggregate = Splits([train] + [EpisodeDataset(d) for d in round_dirs])
         order = np.random.default_rng([args.seed, 1_000 + k]).integers(
             0, len(aggregate), args.dagger_steps * args.batch_size * dist.world_size)
+        t0 = time.time()
         loss = train_steps(aggregate, shard(order, dist), f"dagger round {k}")
+        train_s = time.time() - t0
         progress["rounds_done"] = k + 1
         if dist.is_main:
-            dagger_stats.append({**round_statistics(k, beta, results), "aggregate_tuples": len(aggregate)})
-            history.append({"phase": f"dagger round {k}", "train_loss": loss,
+            dagger_stats.append({**round_statistics(k, beta, results), "aggregate_tuples": len(aggregate),
+                                 "rollout_seconds": rollout_s})
+            history.append({"phase": f"dagger round {k}", "train_loss": loss, "train_seconds": train_s,
                             "ae_test": action_error(unwrap(model), test, 256, max_depth)})
             print(f"[teacher] {dagger_stats[-1]} {history[-1]}")
             checkpoint(last_path)
@@ -359,6 +365,13 @@ if __name__ == "__main__":
             f"{n} {p['r2_mean']:.2f}" for n, p in metrics["probe"].items()))
     metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
     metrics["stage_seconds"] = time.time() - started
+    # Where the stage's time went (issue 46; a resumed run's phases include its earlier runs' epochs and rounds);
+    # "other": the AE passes after each epoch and round, the checkpoints and the final AE.
+    phases = {"training_steps": sum(h["train_seconds"] for h in history if "train_seconds" in h),
+              "dagger_rollouts": sum(d["rollout_seconds"] for d in dagger_stats if "rollout_seconds" in d),
+              "validation": metrics.get("validation", {}).get("seconds", 0.0), "probe": metrics.get("probe_seconds", 0.0)}
+    metrics["seconds_by_phase"] = {**phases, "other": metrics["stage_seconds"] - sum(phases.values())}
+    print("[teacher] seconds by phase: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["seconds_by_phase"].items()))
     checkpoint(run_dir / "teacher.pt", metrics)
     atomic_write_json(run_dir / "teacher_metrics.json", {**metrics, "provenance": provenance()})
     atomic_write_json(run_dir / "config_train_teacher.json", dataclasses.asdict(args))  # last: the run succeeded

@@ -10,7 +10,9 @@ weights: speed does not depend on the weights, and a fixed step count per episod
 episode truncated there) makes the work identical across variants. The bare baseline renders the
 same poses with p.getCameraImage for camera 0 only, nothing else, in the same process, interleaved
 with the variants so that load on this shared machine hits all alike; figures are medians over
-rounds and their ratios.
+rounds and their ratios. The batched step is also taken apart: the student's batched forward alone (the
+same calls on stored frames, no environment) against the bare render, so that 1 + that ratio is the
+floor no change to the environment can go below without a cheaper student.
 """
 import json
 import os
@@ -24,7 +26,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs, PRESETS as COLLECT_PRESETS  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
-from common.student import StudentPolicy, WindowPolicy  # noqa: E402
+from common.student import StudentPolicy, WindowBatch, WindowPolicy  # noqa: E402
 from common.world import CameraModel, p  # noqa: E402  (p: pybullet, imported without its banner)
 from common.rollouts import StudentDriver, run_episode_batch  # noqa: E402
 from evaluate import episode_options  # noqa: E402
@@ -71,6 +73,18 @@ def main():
         results = run_episode_batch(envs, driver, options)
         return time.perf_counter() - t0, sum(r["steps"] for r in results)
 
+    rng = np.random.default_rng(0)  # the student's inputs for its forward alone (its speed does not depend on them)
+    frames = rng.integers(0, 256, (args.steps, len(options), 4, camera.height, camera.width, 3), dtype=np.uint8)
+    goals = rng.uniform(-2, 2, (args.steps, len(options), 2)).astype(np.float32)
+    depth = np.zeros((4, camera.height, camera.width), np.float32)
+
+    def forward_only():  # the batched student alone: drive_batched's calls of one episode-length, no environment
+        batch, slots = WindowBatch(WindowPolicy(model, camera.max_depth), len(options)), list(range(len(options)))
+        t0 = time.perf_counter()
+        for step in range(args.steps):
+            batch.act(slots, list(frames[step]), [depth] * len(slots), list(goals[step]))
+        return time.perf_counter() - t0
+
     def bare(poses, world):  # camera 0 only, nothing else
         cam, scene = world.camera, world.scene
         t0 = time.perf_counter()
@@ -84,7 +98,8 @@ def main():
 
     drive((0,))  # warm-up
     drive_batched()
-    front, batched, every, bare_s, steps = [], [], [], [], 0
+    forward_only()
+    front, batched, every, bare_s, forward, steps = [], [], [], [], [], 0
     for _ in range(args.repeats):
         elapsed, poses, world = drive((0,))
         front.append(elapsed)
@@ -92,9 +107,12 @@ def main():
         elapsed, batched_steps = drive_batched()
         batched.append(elapsed)
         every.append(drive((0, 1, 2, 3))[0])
+        forward.append(forward_only())
         steps = len(poses)
     # the same episodes, so the same steps (to a batched forward's rounding, which could end one a step apart)
-    front_s, batched_s, every_s, bare_med = (float(np.median(v)) for v in (front, batched, every, bare_s))
+    front_s, batched_s, every_s, bare_med, forward_s = (float(np.median(v)) for v in (front, batched, every, bare_s, forward))
+    bare_step, batched_step = bare_med / steps, batched_s / batched_steps
+    forward_step = forward_s / (args.steps * len(options))  # per episode-step
     print(json.dumps({
         "benchmark": "evaluate", "episodes": args.episodes, "steps_per_round": steps,
         "image": f"{camera.width}x{camera.height}", "student": "rgb single small_cnn z256 T5",
@@ -107,7 +125,11 @@ def main():
         "evaluation_vs_bare_render_time": round(front_s / bare_med, 2),
         "batched_steps_per_round": batched_steps,
         "speedup_batched_vs_one_at_a_time": round(front_s / steps / (batched_s / batched_steps), 2),
-        "evaluation_batched_vs_bare_render_time": round(batched_s / batched_steps / (bare_med / steps), 2),
+        "evaluation_batched_vs_bare_render_time": round(batched_step / bare_step, 2),
+        # the batched step taken apart: the render (1 by definition), the student's forward alone, the rest
+        # (the environment's Python, the resets, the renderer's own conversions): 1 + forward is the floor
+        "student_forward_batched_vs_bare_render_time": round(forward_step / bare_step, 2),
+        "rest_of_batched_step_vs_bare_render_time": round((batched_step - forward_step) / bare_step - 1, 2),
         "rounds": args.repeats}))
 
 

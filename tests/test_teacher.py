@@ -223,6 +223,10 @@ def test_cli_goal_history_dagger_validation_and_probe(run_dir, tmp_path):
     assert [sum(d["tuples_added"] for d in metrics["dagger"][:k + 1]) for k in range(2)] == \
         [sum(len(r) for r in rounds[:k + 1]) for k in range(2)]
     assert metrics["dagger"][1]["aggregate_tuples"] == len(EpisodeDataset(run / "data" / "train")) + sum(map(len, rounds))
+    phases = metrics["seconds_by_phase"]  # disjoint phases within the stage, each of them timed
+    assert all(phases[k] > 0 for k in ("training_steps", "dagger_rollouts", "validation", "probe")) and phases["other"] >= 0
+    assert phases["dagger_rollouts"] == sum(d["rollout_seconds"] for d in metrics["dagger"])
+    assert sum(phases.values()) == pytest.approx(metrics["stage_seconds"])
     v = metrics["validation"]
     assert v["episodes"] == 4 and v["by_goal_mode"]["static"]["n"] == v["by_goal_mode"]["circle"]["n"] == 2
     assert sum(b["n"] for b in v["by_density"].values()) == 4

@@ -1,0 +1,101 @@
+"""Benchmark how close the networks' own arithmetic runs to this machine's matrix-multiply rate: the floor under
+issue 46's teacher and evaluation targets.
+
+    python benchmarks/bench_arithmetic.py [--rounds 5]
+
+Prints one JSON line. Two workloads of the cpu preset's shapes, with random weights and inputs (speed does not
+depend on them): the teacher's training step as train_teacher.py runs it (channels_last, batch 64 of omni depth
+1 x 32 x 256, 5 goals, z1 = 256: forward, MSE loss, backward, Adam; 2 torch threads, the stage's), and the
+evaluation's batched student forward as WindowBatch makes it each control step (the small CNN on 16 newest RGB
+frames 3 x 32 x 64, then the goal MLP, the LSTM and the action MLP over 16 windows of T = 5; 1 thread, an
+evaluation worker's). Each workload's floating-point operations are counted by torch's FlopCounterMode (its
+convolutions, matrix multiplies and LSTM gates' matmuls, forward and backward; element-wise work uncounted), and
+its GFLOP/s is set against the bare baseline: a square float32 matrix multiply (1024 x 1024) at the same thread
+count, timed alternately with it in the same run. Medians over rounds.
+"""
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from collect_expert import Args as CollectArgs  # noqa: E402
+from common.cli import OneLineParser, positive  # noqa: E402
+from common.student import StudentPolicy  # noqa: E402
+from common.teacher import TeacherPolicy  # noqa: E402
+from train_teacher import Args as TeacherArgs, PRESETS as TEACHER_PRESETS  # noqa: E402
+
+
+def flops_of(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def seconds_per_call(fn, calls: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    return (time.perf_counter() - t0) / calls
+
+
+def main():
+    parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
+    parser.add_argument("--rounds", type=positive(int), default=5, help="interleaved timing rounds (median reported)")
+    parser.add_argument("--calls", type=positive(int), default=10, help="calls of each workload per round")
+    parser.add_argument("--episodes", type=positive(int), default=16, help="the evaluation's episodes a batch")
+    args = parser.parse_args()
+    camera, teacher_args = CollectArgs(), TeacherArgs(**TEACHER_PRESETS["cpu"])
+    h, w = camera.image_height, camera.image_width
+    torch.manual_seed(0)
+
+    teacher = TeacherPolicy(teacher_args.encoder, teacher_args.z_dim, teacher_args.goal_dim, teacher_args.hidden,
+                            goal_history=teacher_args.goal_history).to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(teacher.parameters(), lr=1e-4)
+    b = teacher_args.batch_size
+    depth = torch.rand(b, 1, h, 4 * w).contiguous(memory_format=torch.channels_last)  # (B, 1, H, 4W)
+    goals, action = torch.randn(b, teacher_args.goal_history, 2), torch.rand(b, 3) * 2 - 1
+
+    def teacher_step():  # train_teacher.py's step (fp32)
+        loss = F.mse_loss(teacher(depth, goals)[0], action)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    student = StudentPolicy("rgb", "single", "small_cnn", z_dim=256).eval()  # the cpu preset's key pair's shape
+    n = args.episodes
+    frames, windows, window_goals = torch.randn(n, 3, h, w), torch.randn(n, student.window, 256), torch.randn(n, 5, 2)
+
+    @torch.no_grad()
+    def student_forward():  # WindowBatch.act's two passes: the newest frames' embeddings, the head over the windows
+        student.encode_frames(frames)
+        student.head(windows, window_goals)
+
+    square = torch.randn(1024, 1024)
+    matmul_flops = 2 * 1024 ** 3
+    workloads = {"teacher_training_step": (teacher_step, teacher_args.torch_threads),
+                 "student_batched_forward": (student_forward, 1)}
+    out = {"benchmark": "arithmetic", "view_size": f"{w}x{h}", "teacher_batch": b, "student_episodes": n,
+           "rounds": args.rounds}
+    for name, (fn, threads) in workloads.items():
+        torch.set_num_threads(threads)
+        flops = flops_of(fn)
+        fn(), square @ square  # warm-up
+        rates, peaks = [], []
+        for _ in range(args.rounds):
+            rates.append(flops / seconds_per_call(fn, args.calls))
+            peaks.append(matmul_flops / seconds_per_call(lambda: square @ square, args.calls))
+        rate, peak = float(np.median(rates)), float(np.median(peaks))
+        out[name] = {"torch_threads": threads, "gflop_per_call": round(flops / 1e9, 3),
+                     "ms_per_call": round(1000 * flops / rate, 2), "gflop_per_s": round(rate / 1e9, 1),
+                     "matmul_1024_gflop_per_s": round(peak / 1e9, 1), "fraction_of_matmul_rate": round(rate / peak, 3)}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
