@@ -290,6 +290,7 @@ if __name__ == "__main__":
 
     n_train = min(len(train), args.max_train_samples) if args.max_train_samples else len(train)
     started = time.time()
+    earlier_phases, earlier_rounds = len(history), len(dagger_stats)  # a resumed run's: timed by its earlier runs
     for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
         order = shard(np.random.default_rng([args.seed, epoch]).permutation(len(train))[:n_train], dist)
         t0 = time.time()
@@ -365,10 +366,10 @@ if __name__ == "__main__":
             f"{n} {p['r2_mean']:.2f}" for n, p in metrics["probe"].items()))
     metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
     metrics["stage_seconds"] = time.time() - started
-    # Where the stage's time went (issue 46; a resumed run's phases include its earlier runs' epochs and rounds);
+    # Where this run's time went (issue 46; a resumed run's earlier epochs and rounds are not in its stage_seconds);
     # "other": the AE passes after each epoch and round, the checkpoints and the final AE.
-    phases = {"training_steps": sum(h["train_seconds"] for h in history if "train_seconds" in h),
-              "dagger_rollouts": sum(d["rollout_seconds"] for d in dagger_stats if "rollout_seconds" in d),
+    phases = {"training_steps": sum(h["train_seconds"] for h in history[earlier_phases:]),
+              "dagger_rollouts": sum(d["rollout_seconds"] for d in dagger_stats[earlier_rounds:]),
               "validation": metrics.get("validation", {}).get("seconds", 0.0), "probe": metrics.get("probe_seconds", 0.0)}
     metrics["seconds_by_phase"] = {**phases, "other": metrics["stage_seconds"] - sum(phases.values())}
     print("[teacher] seconds by phase: " + ", ".join(f"{k} {v:.1f}" for k, v in metrics["seconds_by_phase"].items()))

@@ -12,7 +12,8 @@ same poses with p.getCameraImage for camera 0 only, nothing else, in the same pr
 with the variants so that load on this shared machine hits all alike; figures are medians over
 rounds and their ratios. The batched step is also taken apart: the student's batched forward alone (the
 same calls on stored frames, no environment) against the bare render, so that 1 + that ratio is the
-floor no change to the environment can go below without a cheaper student.
+floor no change to the environment can go below without a cheaper student; and of it the two network passes
+alone, on tensors made once (the rest of the forward: preprocessing the frames, keeping the windows).
 """
 import json
 import os
@@ -26,7 +27,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 from collect_expert import Args as CollectArgs, PRESETS as COLLECT_PRESETS  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.env import NavEnv  # noqa: E402
-from common.student import StudentPolicy, WindowBatch, WindowPolicy  # noqa: E402
+from common.student import StudentPolicy, WindowBatch, WindowPolicy, preprocess_frames  # noqa: E402
 from common.world import CameraModel, p  # noqa: E402  (p: pybullet, imported without its banner)
 from common.rollouts import StudentDriver, run_episode_batch  # noqa: E402
 from evaluate import episode_options  # noqa: E402
@@ -85,6 +86,19 @@ def main():
             batch.act(slots, list(frames[step]), [depth] * len(slots), list(goals[step]))
         return time.perf_counter() - t0
 
+    inputs = preprocess_frames(frames[0, :, None, :1], "rgb", camera.max_depth)[:, 0]  # (N, 3, H, W): one step's
+    with torch.no_grad():
+        width = model.encode_frames(inputs).shape[1]  # V*D
+    windows, window_goals = torch.zeros(len(options), model.window, width), torch.zeros(len(options), model.window, 2)
+
+    @torch.no_grad()
+    def networks_only():  # the forward's two network passes alone, on tensors made once: no preprocessing or windows
+        t0 = time.perf_counter()
+        for _ in range(args.steps):
+            model.encode_frames(inputs)
+            model.head(windows, window_goals)
+        return time.perf_counter() - t0
+
     def bare(poses, world):  # camera 0 only, nothing else
         cam, scene = world.camera, world.scene
         t0 = time.perf_counter()
@@ -99,7 +113,8 @@ def main():
     drive((0,))  # warm-up
     drive_batched()
     forward_only()
-    front, batched, every, bare_s, forward, steps = [], [], [], [], [], 0
+    networks_only()
+    front, batched, every, bare_s, forward, networks, steps = [], [], [], [], [], [], 0
     for _ in range(args.repeats):
         elapsed, poses, world = drive((0,))
         front.append(elapsed)
@@ -108,11 +123,14 @@ def main():
         batched.append(elapsed)
         every.append(drive((0, 1, 2, 3))[0])
         forward.append(forward_only())
+        networks.append(networks_only())
         steps = len(poses)
     # the same episodes, so the same steps (to a batched forward's rounding, which could end one a step apart)
-    front_s, batched_s, every_s, bare_med, forward_s = (float(np.median(v)) for v in (front, batched, every, bare_s, forward))
+    front_s, batched_s, every_s, bare_med, forward_s, networks_s = (
+        float(np.median(v)) for v in (front, batched, every, bare_s, forward, networks))
     bare_step, batched_step = bare_med / steps, batched_s / batched_steps
     forward_step = forward_s / (args.steps * len(options))  # per episode-step
+    networks_step = networks_s / (args.steps * len(options))
     print(json.dumps({
         "benchmark": "evaluate", "episodes": args.episodes, "steps_per_round": steps,
         "image": f"{camera.width}x{camera.height}", "student": "rgb single small_cnn z256 T5",
@@ -129,6 +147,8 @@ def main():
         # the batched step taken apart: the render (1 by definition), the student's forward alone, the rest
         # (the environment's Python, the resets, the renderer's own conversions): 1 + forward is the floor
         "student_forward_batched_vs_bare_render_time": round(forward_step / bare_step, 2),
+        # of it the two network passes alone; the rest of the forward: preprocessing the frames, keeping the windows
+        "of_which_networks_alone_vs_bare_render_time": round(networks_step / bare_step, 2),
         "rest_of_batched_step_vs_bare_render_time": round((batched_step - forward_step) / bare_step - 1, 2),
         "rounds": args.repeats}))
 

@@ -190,8 +190,10 @@ def test_cli_trains_resumes_and_round_trips(run_dir):
     assert action.shape == (3, 3) and z.shape == (3, 64)
     out = train(run_dir, "--resume", "--epochs", "3", "--dagger-rounds", "0")  # one more epoch after the two done
     assert out.returncode == 0, out.stderr[-2000:]
-    history = json.loads((run_dir / "teacher_metrics.json").read_text())["history"]
-    assert [row["phase"] for row in history] == ["epoch 0", "epoch 1", "epoch 2"]
+    metrics = json.loads((run_dir / "teacher_metrics.json").read_text())
+    assert [row["phase"] for row in metrics["history"]] == ["epoch 0", "epoch 1", "epoch 2"]
+    phases = metrics["seconds_by_phase"]  # this run's: the resumed epoch's steps, not the two before
+    assert phases["training_steps"] == metrics["history"][2]["train_seconds"] and phases["other"] >= 0
 
 
 def test_cli_trains_an_imagenet_initialized_depth_teacher(run_dir, tmp_path):
