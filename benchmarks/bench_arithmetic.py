@@ -9,9 +9,10 @@ depend on them): the teacher's training step as train_teacher.py runs it (channe
 evaluation's batched student forward as WindowBatch makes it each control step (the small CNN on 16 newest RGB
 frames 3 x 32 x 64, then the goal MLP, the LSTM and the action MLP over 16 windows of T = 5; 1 thread, an
 evaluation worker's). Each workload's floating-point operations are counted by torch's FlopCounterMode (its
-convolutions, matrix multiplies and LSTM gates' matmuls, forward and backward; element-wise work uncounted), and
-its GFLOP/s is set against the bare baseline: a square float32 matrix multiply (1024 x 1024) at the same thread
-count, timed alternately with it in the same run. Medians over rounds.
+convolutions and matrix multiplies, forward and backward), plus the LSTM's gate matmuls by their formula, which the
+counter misses on the CPU; element-wise work is not counted. Its GFLOP/s is set against the bare baseline: a square
+float32 matrix multiply (1024 x 1024) at the same thread count, timed alternately with it in the same run. Medians
+over rounds.
 """
 import json
 import os
@@ -31,10 +32,23 @@ from common.teacher import TeacherPolicy  # noqa: E402
 from train_teacher import Args as TeacherArgs, PRESETS as TEACHER_PRESETS  # noqa: E402
 
 
-def flops_of(fn) -> int:
+def flops_of(fn, model: torch.nn.Module) -> int:
+    """fn's FLOPs: FlopCounterMode's, plus model's LSTMs' gate matmuls, which it does not count on the CPU (aten.lstm
+    is one fused op there): 2 x 4H x (I + H) a time step and sequence, each layer (forward passes only)."""
+    lstm = [0]
+
+    def count(module, inputs, _):
+        batch, steps = inputs[0].shape[:2] if module.batch_first else inputs[0].shape[1::-1]
+        sizes = [module.input_size] + [module.hidden_size * (2 if module.bidirectional else 1)] * (module.num_layers - 1)
+        directions = 2 if module.bidirectional else 1
+        lstm[0] += sum(2 * 4 * module.hidden_size * (i + module.hidden_size) for i in sizes) * directions * batch * steps
+
+    hooks = [m.register_forward_hook(count) for m in model.modules() if isinstance(m, torch.nn.LSTM)]
     with FlopCounterMode(display=False) as counter:
         fn()
-    return counter.get_total_flops()
+    for h in hooks:
+        h.remove()
+    return counter.get_total_flops() + lstm[0]
 
 
 def seconds_per_call(fn, calls: int) -> float:
@@ -78,13 +92,13 @@ def main():
 
     square = torch.randn(1024, 1024)
     matmul_flops = 2 * 1024 ** 3
-    workloads = {"teacher_training_step": (teacher_step, teacher_args.torch_threads),
-                 "student_batched_forward": (student_forward, 1)}
+    workloads = {"teacher_training_step": (teacher_step, teacher, teacher_args.torch_threads),
+                 "student_batched_forward": (student_forward, student, 1)}
     out = {"benchmark": "arithmetic", "view_size": f"{w}x{h}", "teacher_batch": b, "student_episodes": n,
            "rounds": args.rounds}
-    for name, (fn, threads) in workloads.items():
+    for name, (fn, model, threads) in workloads.items():
         torch.set_num_threads(threads)
-        flops = flops_of(fn)
+        flops = flops_of(fn, model)
         fn(), square @ square  # warm-up
         rates, peaks = [], []
         for _ in range(args.rounds):

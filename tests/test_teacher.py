@@ -1,5 +1,6 @@
 """The encoders and the quad-split teacher, and train_teacher.py through its CLI."""
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -215,8 +216,10 @@ def test_cli_goal_history_dagger_validation_and_probe(run_dir, tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     (run / "data").symlink_to(run_dir / "data")
+    wall_started = time.monotonic()
     out = train(run, "--goal-history", "3", "--dagger-rounds", "2", "--dagger-episodes", "2", "--validation-episodes", "4",
                 "--probe-tuples", "40")
+    wall_seconds = time.monotonic() - wall_started  # the process's whole life: the stage's phases fit within it
     assert out.returncode == 0, out.stderr[-2000:]
     metrics = json.loads((run / "teacher_metrics.json").read_text())
     assert load_teacher(run / "teacher.pt").goal_history == 3 and metrics["goal_history"] == 3
@@ -228,7 +231,8 @@ def test_cli_goal_history_dagger_validation_and_probe(run_dir, tmp_path):
     phases = metrics["seconds_by_phase"]  # disjoint phases within the stage, each of them timed
     assert all(phases[k] > 0 for k in ("training_steps", "dagger_rollouts", "validation", "probe")) and phases["other"] >= 0
     assert phases["dagger_rollouts"] == sum(d["rollout_seconds"] for d in metrics["dagger"])
-    assert sum(phases.values()) == pytest.approx(metrics["stage_seconds"])
+    assert phases["training_steps"] == pytest.approx(sum(h["train_seconds"] for h in metrics["history"]))
+    assert sum(phases.values()) == pytest.approx(metrics["stage_seconds"]) and metrics["stage_seconds"] < wall_seconds
     v = metrics["validation"]
     assert v["episodes"] == 4 and v["by_goal_mode"]["static"]["n"] == v["by_goal_mode"]["circle"]["n"] == 2
     assert sum(b["n"] for b in v["by_density"].values()) == 4
