@@ -13,7 +13,8 @@ with the variants so that load on this shared machine hits all alike; figures ar
 rounds and their ratios. The batched step is also taken apart: the student's batched forward alone (the
 same calls on stored frames, no environment) against the bare render, so that 1 + that ratio is the
 floor no change to the environment can go below without a cheaper student; and of it the two network passes
-alone, on tensors made once (the rest of the forward: preprocessing the frames, keeping the windows).
+alone, on tensors made once (the rest of the forward: preprocessing the frames, keeping the windows); and of the
+rest of the step, the episodes' resets (each spread over its episode's steps).
 """
 import json
 import os
@@ -74,6 +75,12 @@ def main():
         results = run_episode_batch(envs, driver, options)
         return time.perf_counter() - t0, sum(r["steps"] for r in results)
 
+    def resets_only():  # the batched path's episode resets alone: one each, as run_episode_batch starts them
+        t0 = time.perf_counter()
+        for env, o in zip(envs, options):
+            env.reset(seed=0, options=o)
+        return time.perf_counter() - t0
+
     rng = np.random.default_rng(0)  # the student's inputs for its forward alone (its speed does not depend on them)
     frames = rng.integers(0, 256, (args.steps, len(options), 4, camera.height, camera.width, 3), dtype=np.uint8)
     goals = rng.uniform(-2, 2, (args.steps, len(options), 2)).astype(np.float32)
@@ -114,7 +121,7 @@ def main():
     drive_batched()
     forward_only()
     networks_only()
-    front, batched, every, bare_s, forward, networks, steps = [], [], [], [], [], [], 0
+    front, batched, every, bare_s, forward, networks, resets, steps = [], [], [], [], [], [], [], 0
     for _ in range(args.repeats):
         elapsed, poses, world = drive((0,))
         front.append(elapsed)
@@ -124,10 +131,11 @@ def main():
         every.append(drive((0, 1, 2, 3))[0])
         forward.append(forward_only())
         networks.append(networks_only())
+        resets.append(resets_only())
         steps = len(poses)
     # the same episodes, so the same steps (to a batched forward's rounding, which could end one a step apart)
-    front_s, batched_s, every_s, bare_med, forward_s, networks_s = (
-        float(np.median(v)) for v in (front, batched, every, bare_s, forward, networks))
+    front_s, batched_s, every_s, bare_med, forward_s, networks_s, resets_s = (
+        float(np.median(v)) for v in (front, batched, every, bare_s, forward, networks, resets))
     bare_step, batched_step = bare_med / steps, batched_s / batched_steps
     forward_step = forward_s / (args.steps * len(options))  # per episode-step
     networks_step = networks_s / (args.steps * len(options))
@@ -150,6 +158,8 @@ def main():
         # of it the two network passes alone; the rest of the forward: preprocessing the frames, keeping the windows
         "of_which_networks_alone_vs_bare_render_time": round(networks_step / bare_step, 2),
         "rest_of_batched_step_vs_bare_render_time": round((batched_step - forward_step) / bare_step - 1, 2),
+        # of the rest, the episodes' resets, spread over their steps
+        "of_which_resets_vs_bare_render_time": round(resets_s / batched_steps / bare_step, 2),
         "rounds": args.repeats}))
 
 
