@@ -21,14 +21,13 @@ import time
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from bench_channels_last import networks, prepared, step  # noqa: E402  (this script's folder is on the path)
 from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
-from common.teacher import TeacherPolicy  # noqa: E402
 from train_teacher import Args as TeacherArgs, PRESETS as TEACHER_PRESETS  # noqa: E402
 
 
@@ -68,22 +67,18 @@ def main():
     h, w = camera.image_height, camera.image_width
     torch.manual_seed(0)
 
-    teacher = TeacherPolicy(teacher_args.encoder, teacher_args.z_dim, teacher_args.goal_dim, teacher_args.hidden,
-                            goal_history=teacher_args.goal_history).to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(teacher.parameters(), lr=1e-4)
-    b = teacher_args.batch_size
-    depth = torch.rand(b, 1, h, 4 * w).contiguous(memory_format=torch.channels_last)  # (B, 1, H, 4W)
-    goals, action = torch.randn(b, teacher_args.goal_history, 2), torch.rand(b, 3) * 2 - 1
+    make_teacher, batch = networks(w, h)["teacher"]  # bench_channels_last.py's teacher and batch, its layout now
+    teacher, optimizer, inputs = prepared(make_teacher, batch, channels_last=True)
+    b = len(batch[0])
 
     def teacher_step():  # train_teacher.py's step (fp32)
-        loss = F.mse_loss(teacher(depth, goals)[0], action)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
+        step(teacher, optimizer, inputs)
 
     student = StudentPolicy("rgb", "single", "small_cnn", z_dim=256).eval()  # the cpu preset's key pair's shape
     n = args.episodes
-    frames, windows, window_goals = torch.randn(n, 3, h, w), torch.randn(n, student.window, 256), torch.randn(n, 5, 2)
+    frames, window_goals = torch.randn(n, 3, h, w), torch.randn(n, student.window, 2)
+    with torch.no_grad():
+        windows = torch.randn(n, student.window, student.encode_frames(frames).shape[1])  # (N, T, V*D)
 
     @torch.no_grad()
     def student_forward():  # WindowBatch.act's two passes: the newest frames' embeddings, the head over the windows

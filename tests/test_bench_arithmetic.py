@@ -1,11 +1,13 @@
 """benchmarks/bench_arithmetic.py's FLOP count against an independent reference: an LSTM unrolled by hand."""
 import importlib.util
+import sys
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from stages import ROOT
 
+sys.path.insert(0, str(ROOT / "benchmarks"))  # as when it runs as a script: it imports bench_channels_last.py
 spec = importlib.util.spec_from_file_location("bench_arithmetic", ROOT / "benchmarks" / "bench_arithmetic.py")
 bench_arithmetic = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(bench_arithmetic)
