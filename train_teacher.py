@@ -367,7 +367,8 @@ if __name__ == "__main__":
     metrics["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
     metrics["stage_seconds"] = time.time() - started
     # Where this run's time went (issue 46; a resumed run's earlier epochs and rounds are not in its stage_seconds);
-    # "other": the AE passes after each epoch and round, the checkpoints and the final AE.
+    # "other": the AE passes and checkpoints after each epoch and round, and the final AE (a round's rollouts include
+    # saving the teacher that drives them).
     phases = {"training_steps": sum(h["train_seconds"] for h in history[earlier_phases:]),
               "dagger_rollouts": sum(d["rollout_seconds"] for d in dagger_stats[earlier_rounds:]),
               "validation": metrics.get("validation", {}).get("seconds", 0.0), "probe": metrics.get("probe_seconds", 0.0)}
