@@ -14,7 +14,7 @@ Topics (ROS parameters, defaults in brackets):
                                           "compressed" topic, e.g. .../image_raw/compressed); any size (resized,
                                           INTER_AREA, to the size the policy was trained on; any other encoding:
                                           a zero Twist and one log line naming it): the front camera, subscribed
-                                          with image_qos ['sensor_data']: best effort, keep last 1, which
+                                          with image_qos ['sensor_data']: best effort, keep last 5, which
                                           receives from best-effort and reliable publishers alike (most camera
                                           drivers publish best effort); 'reliable' where a user needs it
   goal_topic  ['goal']                    geometry_msgs/PointStamped in the robot frame (header.frame_id =
@@ -26,6 +26,15 @@ Parameters: export_dir (required), policy ['rgb_single_infonce'], precision ['fp
 policy's control rate, 10], stale_s [0.5], goal_jump_m [1.0], threads [1], image_qos ['sensor_data'],
 image_transport ['raw'; or 'compressed'].
 The goal and command topics are reliable (keep last 10).
+
+Full-size frames: Fast DDS's default shared-memory segment (512 KB) is smaller than a 640x480 frame, and a
+best-effort frame that does not fit is lost whole, never resent. The node loads deploy/fastdds_large_images.xml
+(a larger segment) unless FASTDDS_DEFAULT_PROFILES_FILE is set or a DEFAULT_FASTDDS_PROFILES.xml lies in the
+working directory; the camera driver's process needs the same profile, for it is the sender's segment that
+holds a frame (docs/deploy.md). The node counts the frames it gets against the rate their stamps show and
+the samples the middleware reports lost in transport (the loss, where the middleware keeps a count: Fast DDS
+does; the stamps cannot tell a lost frame from one the camera never sent), says once, in one line, when frames
+are being lost and what to do, and at exit logs how many frames came and how many were lost.
 
 Each tick (rate_hz): if the newest image is newer than the last one used, run the step on it and the
 newest goal, and publish; otherwise publish the last command again (the window only advances on a new
@@ -42,9 +51,11 @@ base controller that holds its last command is left holding a stop.
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import cv2
@@ -152,20 +163,106 @@ def compressed_to_rgb(msg) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+TRANSPORT_PROFILE = Path(__file__).resolve().parent / "fastdds_large_images.xml"
+PROFILE_VARIABLE = "FASTDDS_DEFAULT_PROFILES_FILE"  # read once, when a process makes its first participant
+PROFILE_IN_CWD = "DEFAULT_FASTDDS_PROFILES.xml"  # what Fast DDS loads from the working directory otherwise
+
+
+def use_large_image_transport(environ=os.environ) -> str:
+    """Before rclpy.init(): point Fast DDS at deploy/fastdds_large_images.xml (a shared-memory segment that holds
+    full-size frames) unless the user chose a profile (PROFILE_VARIABLE set, or PROFILE_IN_CWD in the working
+    directory) or another middleware (RMW_IMPLEMENTATION). -> the line the start log says it with."""
+    rmw = environ.get("RMW_IMPLEMENTATION") or "rmw_fastrtps_cpp"
+    if not rmw.startswith("rmw_fastrtps"):
+        return f"RMW_IMPLEMENTATION {rmw}: the Fast DDS profile does not apply (docs/deploy.md: other middlewares)"
+    if environ.get(PROFILE_VARIABLE):
+        return f"Fast DDS profile {environ[PROFILE_VARIABLE]} ({PROFILE_VARIABLE}, the user's)"
+    if Path(PROFILE_IN_CWD).is_file():
+        return f"Fast DDS profile {Path(PROFILE_IN_CWD).resolve()} (the working directory's)"
+    environ[PROFILE_VARIABLE] = str(TRANSPORT_PROFILE)
+    return f"Fast DDS profile {TRANSPORT_PROFILE} (full-size frames; the camera driver needs it too: docs/deploy.md)"
+
+
+class FrameCount:
+    """The camera's frames as the node gets them, against the rate their stamps show, and the samples the
+    middleware reports lost in transport (a best-effort sample lost is never resent).
+
+    The stamps' period is the median gap between consecutive frames (of the last RECENT); a gap of k periods
+    (rounded) is k - 1 frames missing, unless it is longer than stale_s (a stall, which the node reports as
+    one). The stamps cannot tell a frame lost in transport from one the camera never sent (a driver behind its
+    nominal rate, a frame it dropped itself) and undercount where half the frames or more are lost; the
+    middleware's count (Fast DDS keeps one) is exact and counts even where no frame arrives. So the loss is the
+    middleware's count where it keeps one (middleware_counts), the stamps' where it does not; the stamps' count is
+    reported at exit either way. check() says once, when a window of WINDOW_S has seen at least MIN_FRAMES frames
+    sent and lost at least LOSS_FRAMES of them and LOSS_FRACTION."""
+    RECENT, WINDOW_S, MIN_FRAMES, LOSS_FRAMES, LOSS_FRACTION = 256, 10.0, 20, 3, 0.05
+
+    def __init__(self, stale_s: float, middleware_counts: bool = True):
+        self.stale_ns, self.middleware_counts = stale_s * 1e9, middleware_counts
+        self.gaps = deque(maxlen=self.RECENT)  # ns between consecutive stamps
+        self.last_ns, self.warned, self.window_start = None, False, None
+        self.total = {"received": 0, "missing_by_stamps": 0, "lost_in_transport": 0}
+        self.window = dict(self.total)
+
+    def _count(self, key: str, n: int) -> None:
+        self.total[key] += n
+        self.window[key] += n
+
+    def period_ns(self) -> float | None:
+        return float(np.median(self.gaps)) if len(self.gaps) >= 3 else None
+
+    def frame(self, stamp_ns: int) -> None:
+        self._count("received", 1)
+        if self.last_ns is not None and 0 < stamp_ns - self.last_ns <= self.stale_ns:
+            self.gaps.append(stamp_ns - self.last_ns)
+            period = self.period_ns()
+            if period is not None:
+                self._count("missing_by_stamps", max(0, round(self.gaps[-1] / period) - 1))
+        self.last_ns = stamp_ns
+
+    def lost(self, count: int) -> None:
+        """The middleware's lost samples (rclpy's message_lost event: total_count_change)."""
+        self._count("lost_in_transport", count)
+
+    def check(self, now: float) -> str | None:
+        """Each tick: the warning's numbers, once per node, where this window is losing frames; else None."""
+        if self.window_start is None:
+            self.window_start = now
+        elif now - self.window_start > self.WINDOW_S:
+            self.window_start, self.window = now, dict.fromkeys(self.total, 0)
+            return None
+        lost = self.window["lost_in_transport" if self.middleware_counts else "missing_by_stamps"]
+        sent = lost + self.window["received"]
+        if self.warned or sent < self.MIN_FRAMES or lost < max(self.LOSS_FRAMES, self.LOSS_FRACTION * sent):
+            return None
+        self.warned = True
+        if self.middleware_counts:
+            return f"{lost} of the last {sent} frames lost in transport (the middleware's count)"
+        period = self.period_ns()
+        return (f"{lost} of the last {sent} frames missing by their stamps" +
+                (f" (a {1e9 / period:.0f} Hz camera" if period else " (") + "; this middleware counts no lost samples)")
+
+
 IMAGE_QOS = ("sensor_data", "reliable")  # the image_qos parameter's values
 IMAGE_TRANSPORTS = ("raw", "compressed")  # the image_transport parameter's values
 STOP_ACK_S = 4.0  # how long the last zero Twist waits for its acknowledgements (Fast DDS's heartbeat period: 3 s)
 
 
-def image_qos_profile(name: str):
-    """image_qos -> the image subscription's QoSProfile: 'sensor_data' (best effort, volatile, keep last 1) or
-    'reliable' (keep last 1); ValueError for any other name."""
+IMAGE_DEPTH = 5  # frames the image subscription keeps until the node takes them (the sensor-data profile's depth)
+
+
+def image_qos_profile(name: str, depth: int = IMAGE_DEPTH):
+    """image_qos -> the image subscription's QoSProfile: 'sensor_data' (best effort, volatile, keep last `depth`) or
+    'reliable' (keep last `depth`); ValueError for any other name. The node takes every frame and acts on the newest
+    at each tick; with keep last 1, a frame was overwritten by the next one whenever the node's process waited for
+    a core for one camera period (30 ms at 30 Hz; measured: 2-7% of 30 Hz frames with both cores busy,
+    docs/benchmarks.md), which its loss count could not tell from a frame lost in transport."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
     if name not in IMAGE_QOS:
         raise ValueError(f"parameter image_qos {name!r}: expected one of {', '.join(IMAGE_QOS)}")
     if name == "reliable":
-        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=qos_profile_sensor_data.reliability,
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=qos_profile_sensor_data.reliability,
                       durability=qos_profile_sensor_data.durability)
 
 
@@ -173,6 +270,7 @@ def make_node():
     """The PolicyNode class (built here so that importing this file needs no ROS)."""
     from geometry_msgs.msg import PointStamped, Twist, TwistStamped
     from rclpy.duration import Duration
+    from rclpy.event_handler import SubscriptionEventCallbacks, UnsupportedEventTypeError
     from rclpy.node import Node
     from sensor_msgs.msg import CompressedImage, Image
 
@@ -198,7 +296,14 @@ def make_node():
             self.cmd = self.create_publisher(Twist, p["cmd_topic"], 10)
             self.cmd_stamped = self.create_publisher(TwistStamped, p["cmd_topic"] + "_stamped", 10)
             self.decode = compressed_to_rgb if compressed else image_to_rgb
-            self.create_subscription(CompressedImage if compressed else Image, p["image_topic"], self.on_image, image_qos)
+            self.frames = FrameCount(p["stale_s"])
+            image_type = CompressedImage if compressed else Image
+            try:  # the middleware's count of samples lost in transport, where it keeps one (Fast DDS does)
+                self.create_subscription(image_type, p["image_topic"], self.on_image, image_qos, event_callbacks=
+                                         SubscriptionEventCallbacks(message_lost=self.on_lost))
+            except UnsupportedEventTypeError:
+                self.frames.middleware_counts = False
+                self.create_subscription(image_type, p["image_topic"], self.on_image, image_qos)
             self.create_subscription(PointStamped, p["goal_topic"], self.on_goal, 10)
             self.image, self.image_time, self.image_stamp = None, None, None
             self.goal, self.goal_time = None, None
@@ -217,7 +322,11 @@ def make_node():
             self.stalled = True
             self.student.reset()  # the window restarts when the stream resumes
 
+        def on_lost(self, info) -> None:
+            self.frames.lost(info.total_count_change)
+
         def on_image(self, msg) -> None:
+            self.frames.frame(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
             try:
                 self.image = self.decode(msg)
             except ValueError as exc:
@@ -250,6 +359,13 @@ def make_node():
 
         def tick(self) -> None:
             now, stale = time.monotonic(), self.params["stale_s"]
+            losing = self.frames.check(now)
+            if losing:
+                self.get_logger().warning(
+                    f"camera frames are being lost on {self.params['image_topic']}: {losing}; a best-effort frame "
+                    f"larger than the sender's shared-memory segment is dropped whole: give the camera driver's "
+                    f"process the transport profile ({PROFILE_VARIABLE}={TRANSPORT_PROFILE} in its environment) or "
+                    f"subscribe with -p image_transport:=compressed (docs/deploy.md: Full-size frames)")
             if self.image is None or self.goal is None or now - self.image_time > stale or now - self.goal_time > stale:
                 self.warn_once("no image" if self.image is None or now - self.image_time > stale else "no goal")
                 self.last_velocity = (0.0, 0.0, 0.0)
@@ -296,6 +412,7 @@ def main(argv=None) -> int:
     from rclpy.signals import SignalHandlerOptions
     # rclpy's own handlers would shut the context down on SIGINT before this code could publish the last zero
     # Twist; with them off, a signal only asks the spin loop below to end, and the context stays valid.
+    transport = use_large_image_transport()  # before the first participant: Fast DDS reads it then
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     signals = []
     for signum in (signal.SIGINT, signal.SIGTERM):
@@ -306,6 +423,7 @@ def main(argv=None) -> int:
         print("error: " + " ".join(str(exc).split()), file=sys.stderr)
         rclpy.try_shutdown()
         return 2
+    node.get_logger().info(f"transport: {transport}")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -316,6 +434,10 @@ def main(argv=None) -> int:
             acked = node.stop()
             node.get_logger().info(f"{signals[0] if signals else 'shutdown'}: zero Twist sent on "
                                    f"{node.params['cmd_topic']}" + (", acknowledged" if acked else f" (not acknowledged within {STOP_ACK_S:g} s)"))
+            frames = node.frames.total
+            node.get_logger().info(f"camera: {frames['received']} frames received, " + (
+                f"{frames['lost_in_transport']} lost in transport (the middleware's count), " if
+                node.frames.middleware_counts else "") + f"{frames['missing_by_stamps']} missing by their stamps")
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

@@ -14,7 +14,8 @@ cmd_vel_stamped; the node publishes the same command as a Twist on cmd_vel), tur
 normalized action and steps the world by one control period. Between episodes it stops publishing for
 longer than the node's stale_s, so the node restarts its window (its rule). Both nodes run in this
 process on one executor, talking through the middleware (Fast DDS; set ROS_AUTOMATIC_DISCOVERY_RANGE=
-LOCALHOST to keep the graph on this machine). Prints one JSON line per episode.
+LOCALHOST to keep the graph on this machine), with deploy/fastdds_large_images.xml as the node loads it
+(unless FASTDDS_DEFAULT_PROFILES_FILE is set). Prints one JSON line per episode.
 
 --record BAG writes what the simulator sends (the images and goals) and receives (each frame's command, the
 TwistStamped it stepped with) into a ROS 2 bag (MCAP, or --record-storage sqlite3; the `rosbags` package,
@@ -166,8 +167,9 @@ def main(argv=None) -> int:
     if opts.record and os.path.exists(opts.record):
         parser.error(f"--record {opts.record} exists: name a new bag (nothing is overwritten)")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from policy_node import import_rclpy, make_node
+    from policy_node import import_rclpy, make_node, use_large_image_transport
     rclpy = import_rclpy()  # the one-line error without ROS 2
+    use_large_image_transport()  # before rclpy.init: the node's Fast DDS profile, unless the user set one
     from rclpy.executors import SingleThreadedExecutor
 
     import evaluate
