@@ -4,15 +4,15 @@
     python benchmarks/bench_ros_transport.py --segments-mb 4 8 --runs 1 --busy 0
 
 A camera process (tests/ros_camera.py: sensor-data QoS, best effort, keep last 5, as camera drivers publish)
-streams --frames frames at --rate Hz to a bare subscription with the node's image QoS (best effort, keep last 5;
---depth to change it) in another process, both on this host, both given deploy/fastdds_large_images.xml with its shared-memory segment set to
-each size of --segments-mb, as docs/deploy.md tells a robot; the baseline is the same pair with Fast DDS's
-defaults (a 512 KB segment), in the same run. Each case runs --runs times idle and --runs times with --busy
-processes spinning beside it (a robot's computer is not idle). Prints one JSON line: per case the fraction of
-the frames sent that arrived and the samples the middleware counted lost in transport (a frame can also be
-overwritten in the subscriber's history by newer ones while its process waits for a core: not a transport
-loss, and --depth 1 shows it), the smallest segment that delivered every frame of every size in every run, and the
-smallest that lost none in transport.
+streams --frames frames at --rate Hz to a bare subscription with the node's image QoS (best effort, keep last
+5; --depth to change it) in another process, both on this host, both given deploy/fastdds_large_images.xml
+with its shared-memory segment set to each size of --segments-mb, as docs/deploy.md tells a robot; the
+baseline is the same pair with Fast DDS's defaults (a 512 KB segment), in the same run. Each case runs --runs
+times idle and --runs times with --busy processes spinning beside it (a robot's computer is not idle). Prints
+one JSON line: per case the fraction of the frames sent that arrived and the samples the middleware counted
+lost in transport (a frame can also be overwritten in the subscriber's history by newer ones while its
+process waits for a core: not a transport loss; --depth 1 shows it), the smallest segment that delivered
+every frame of every size in every run, and the smallest that lost none in transport.
 Needs deploy/requirements-ros.txt (make ros).
 """
 from __future__ import annotations
@@ -96,7 +96,7 @@ def one_run(profile: Path | None, width: int, height: int, rate: float, frames: 
 
 def main() -> None:
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
-    parser.add_argument("--segments-mb", type=positive(float), nargs="+", default=[1, 2, 3, 4, 6, 8],
+    parser.add_argument("--segments-mb", type=positive(float), nargs="+", default=[2, 3, 4, 8, 16],
                         help="the shared-memory segment sizes to try (MiB)")
     parser.add_argument("--sizes", nargs="+", default=["640x480", "1280x720"], help="frame sizes, WIDTHxHEIGHT (bgr8)")
     parser.add_argument("--rate", type=positive(float), default=30.0, help="the camera's frame rate (Hz)")

@@ -18,8 +18,8 @@ stamps are then the sender's own clock: teleop_twist_keyboard, nav2, a robot's b
 takes `stamp` where most frames have a command with their stamp, `time` otherwise, and says which. The
 command is normalised by the robot's speed limits (common.env, as the dataset's action). An episode ends where
 the node restarts its window: a gap longer than --stale-s between two frames, or the goal jumping by more than
---goal-jump-m. A frame with no command is left out and an episode shorter than the student's window is
-dropped, each said on stderr; where nothing is left, one line and exit 2.
+--goal-jump-m. A frame with no command (or before the first goal) is left out and an episode shorter than
+the student's window is dropped, each said on stderr; where nothing is left, one line and exit 2.
 
 Writes OUT in the dataset format (docs/dataset.md) at the size the exported policy was trained on (INTER_AREA,
 as the node resizes): rgb.npy's camera 0 is the frame (cameras 1-3 zero), action.npy and executed_action.npy
@@ -61,14 +61,11 @@ def warn(text: str) -> None:
     print(f"warning: {text}", file=sys.stderr, flush=True)
 
 
-def nanoseconds(stamp) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def read_bag(path: Path, topics: dict, keep_images: set | None = None) -> dict:
     """topics {'image', 'goal', 'cmd': topic} -> {role: [(stamp ns, bag time ns, message, msgtype, index)]}, each
     role's messages in bag order (index: the position among them). An image's message is kept only where its
     index is in keep_images (None for the others: a full-size camera's frames would not fit in memory)."""
+    from policy_node import nanoseconds
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
     allowed = {"image": IMAGE_TYPES, "goal": GOAL_TYPES, "cmd": COMMAND_TYPES}
@@ -317,9 +314,9 @@ def main(argv=None) -> int:
                            f"{counts['frames_without_goal']} came before any goal on {opts.goal_topic!r} (the bag "
                            f"has {len(messages['image'])} images, {len(messages['goal'])} goals, "
                            f"{len(messages['cmd'])} commands)")
-        if counts["frames_without_command"]:
-            warn(f"{counts['frames_without_command']} of {counts['frames_taken']} frames taken have no command "
-                 f"(--match {counts['command_match']}): left out")
+        if counts["frames_without_command"] or counts["frames_without_goal"]:
+            warn(f"of {counts['frames_taken']} frames taken, {counts['frames_without_goal']} came before any goal and "
+                 f"{counts['frames_without_command']} have no command (--match {counts['command_match']}): left out")
         short = [len(e) for e in episodes if len(e) < meta["window"]]
         if len(short) == len(episodes):
             raise BagError(f"bag {bag}: every episode is shorter than the student's window of {meta['window']} "

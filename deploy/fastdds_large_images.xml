@@ -1,6 +1,6 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  Fast DDS transports for full-size camera frames on one host (docs/deploy.md, "Full-size frames").
+  Fast DDS transports for full-size camera frames on one host (docs/deploy.md, "Full-size camera frames").
 
   Fast DDS's default shared-memory segment is 512 KB, smaller than one 640x480 frame (900 KB in bgr8); a
   best-effort sample that does not fit is lost, and never resent (ros2/rmw_fastrtps issue 739). This profile

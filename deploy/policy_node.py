@@ -163,6 +163,11 @@ def compressed_to_rgb(msg) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
+def nanoseconds(stamp) -> int:
+    """A ROS time (builtin_interfaces/Time: a header's stamp) in ns."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 TRANSPORT_PROFILE = Path(__file__).resolve().parent / "fastdds_large_images.xml"
 PROFILE_VARIABLE = "FASTDDS_DEFAULT_PROFILES_FILE"  # read once, when a process makes its first participant
 PROFILE_IN_CWD = "DEFAULT_FASTDDS_PROFILES.xml"  # what Fast DDS loads from the working directory otherwise
@@ -246,8 +251,6 @@ class FrameCount:
 IMAGE_QOS = ("sensor_data", "reliable")  # the image_qos parameter's values
 IMAGE_TRANSPORTS = ("raw", "compressed")  # the image_transport parameter's values
 STOP_ACK_S = 4.0  # how long the last zero Twist waits for its acknowledgements (Fast DDS's heartbeat period: 3 s)
-
-
 IMAGE_DEPTH = 5  # frames the image subscription keeps until the node takes them (the sensor-data profile's depth)
 
 
@@ -326,7 +329,7 @@ def make_node():
             self.frames.lost(info.total_count_change)
 
         def on_image(self, msg) -> None:
-            self.frames.frame(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
+            self.frames.frame(nanoseconds(msg.header.stamp))
             try:
                 self.image = self.decode(msg)
             except ValueError as exc:
@@ -363,9 +366,10 @@ def make_node():
             if losing:
                 self.get_logger().warning(
                     f"camera frames are being lost on {self.params['image_topic']}: {losing}; a best-effort frame "
-                    f"larger than the sender's shared-memory segment is dropped whole: give the camera driver's "
-                    f"process the transport profile ({PROFILE_VARIABLE}={TRANSPORT_PROFILE} in its environment) or "
-                    f"subscribe with -p image_transport:=compressed (docs/deploy.md: Full-size frames)")
+                    f"too large for the sender's buffers (Fast DDS: its shared-memory segment) is dropped whole: give "
+                    f"the camera driver's process the transport profile ({PROFILE_VARIABLE}={TRANSPORT_PROFILE} in "
+                    f"its environment) or subscribe with -p image_transport:=compressed (docs/deploy.md: Full-size "
+                    f"camera frames)")
             if self.image is None or self.goal is None or now - self.image_time > stale or now - self.goal_time > stale:
                 self.warn_once("no image" if self.image is None or now - self.image_time > stale else "no goal")
                 self.last_velocity = (0.0, 0.0, 0.0)
@@ -410,9 +414,9 @@ def main(argv=None) -> int:
     rclpy = import_rclpy()
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
+    transport = use_large_image_transport()  # before the first participant: Fast DDS reads it then
     # rclpy's own handlers would shut the context down on SIGINT before this code could publish the last zero
     # Twist; with them off, a signal only asks the spin loop below to end, and the context stays valid.
-    transport = use_large_image_transport()  # before the first participant: Fast DDS reads it then
     rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     signals = []
     for signum in (signal.SIGINT, signal.SIGTERM):

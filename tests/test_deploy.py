@@ -756,6 +756,8 @@ def test_a_bag_it_cannot_use_is_one_line_and_writes_nothing(export_dir, tmp_path
              ((truncated,), "could not be read"),
              ((bag, "--match", "stamp"), "no command on 'cmd_vel_stamped' carries the stamp of an image taken"),
              ((bag, "--command-within-s", "0.01"), "no command on 'cmd_vel_stamped' was received within 0.01 s"),
+             ((bag, "--command-within-s", "0"), "--command-within-s 0.0: must be > 0"),
+             ((bag, "--match", "nearest"), "invalid choice: 'nearest'"),
              ((tmp_path / "nothing",), "does not exist"),
              ((bag, "--checkpoint", tmp_path / "none.pt"), "none.pt does not exist"),
              ((bag, "--checkpoint", other), "not a student checkpoint")]
