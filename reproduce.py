@@ -46,9 +46,10 @@ import collect_expert
 import evaluate
 import train_student
 import train_teacher
-from common.cli import OneLineParser, comparable
+from common.cli import OneLineParser, positive
 from common.encoders import resolve_pretrained
 from common.io import atomic_write_bytes, atomic_write_json, provenance
+from common.runner import StageRunner, default_jobs, expected_config, recorded, run_stage  # noqa: F401 (study.py's)
 
 ROOT = Path(__file__).resolve().parent
 # The key comparison (README: Results): ours against the RGB single-view student trained alike
@@ -95,19 +96,6 @@ STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on it
 STAGES = ("collect", "train", "evaluate", "export")
 
 
-def expected_config(module, argv: list[str]) -> dict:
-    """The config a stage would record for these flags (its Args after its presets), JSON-normalized."""
-    args = module.parse_args(module.Args, module.PRESETS, argv)
-    return comparable(json.loads(json.dumps(dataclasses.asdict(args))))  # RESULT_NEUTRAL settings left out
-
-
-def recorded(path: Path):
-    try:
-        return json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-
-
 def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> bool:
     """Whether the train and test splits (their meta.json files) reached their budgets: meta.json is
     written when recording starts, its counts (images = poses x appearances per pose) when it ends."""
@@ -116,52 +104,16 @@ def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> b
     return counts[0] >= train_tuples and counts[1] >= test_tuples
 
 
-def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce") -> dict:
-    """Run one stage under GNU time (wall time, peak RSS); its output goes to the terminal and a log."""
-    log_dir.mkdir(parents=True, exist_ok=True)
-    time_file = log_dir / f"{label}.time"
-    command = [sys.executable, *argv]
-    if Path("/usr/bin/time").is_file():
-        command = ["/usr/bin/time", "-v", "-o", str(time_file)] + command
-    print(f"\n[{tag}] {label}: {' '.join(argv)}", flush=True)
-    commit = provenance()["commit"]  # the code the stage runs, read before it starts
-    t0 = time.time()
-    with open(log_dir / f"{label}.log", "w") as log:
-        process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        for line in process.stdout:
-            sys.stdout.write(line)
-            log.write(line)
-        rc = process.wait()
-    wall = time.time() - t0
-    peak = time_file_cost(time_file).get("peak_rss_mb")
-    if rc != 0:
-        raise SystemExit(f"[{tag}] {label} failed (exit {rc}); its output is in {log_dir / (label + '.log')}")
-    return {"stage": label, "skipped": False, "wall_s": round(wall, 1), "peak_rss_mb": peak, "commit": commit}
-
-
-def time_file_cost(path: Path) -> dict:
-    """What GNU time wrote for one stage run (logs/<stage>.time): {'wall_s', 'peak_rss_mb'}, {} if absent.
-    It is the stage's own record, so it outlives an invocation killed before it wrote its cost file."""
-    text = path.read_text() if path.is_file() else ""
-    cost = {}
-    if match := re.search(r"Maximum resident set size \(kbytes\): (\d+)", text):
-        cost["peak_rss_mb"] = round(int(match.group(1)) / 1024)
-    if match := re.search(r"Elapsed \(wall clock\) time \(h:mm:ss or m:ss\): ([\d:.]+)", text):
-        seconds = 0.0
-        for part in match.group(1).split(":"):
-            seconds = 60 * seconds + float(part)
-        cost["wall_s"] = round(seconds, 1)
-    return cost
-
-
 def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
+    """run_dir/seed_s with links to the shared recording and expert (made before the recording is: a link to
+    what does not exist yet is one to what the collect stage will write)."""
     seed_dir = seed_dir_of(run_dir, seed)
     if seed_dir == run_dir:
         return run_dir
     seed_dir.mkdir(parents=True, exist_ok=True)
     for shared in ("data", "expert.pt"):
         link = seed_dir / shared
-        if (run_dir / shared).exists() and not link.exists():
+        if not link.is_symlink() and not link.exists():
             link.symlink_to(Path("..") / shared)
     return seed_dir
 
@@ -203,47 +155,6 @@ def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, e
     return stages
 
 
-class StageRunner:
-    """Runs the stages of one run directory in order, or skips those already done, and keeps what
-    each cost (`stages`). A skipped stage keeps what it cost when it ran (from the previous
-    reproduce.json), so that reproduce.json always holds the whole pipeline's cost, however many
-    invocations it took. Used by reproduce.py and study.py."""
-
-    def __init__(self, run_dir: Path, common: list[str], cost_file: str = "reproduce.json", tag: str = "reproduce"):
-        self.run_dir, self.common, self.stages, self.tag = run_dir, common, [], tag
-        self.earlier = {s["stage"]: s for s in (recorded(run_dir / cost_file) or {}).get("stages", [])
-                        if not s.get("skipped") or "wall_s" in s}
-
-    def skip(self, label: str, why: str) -> None:
-        """A skipped stage keeps its cost from the previous cost file, or, where the invocation that ran it
-        was killed before writing one, from what GNU time wrote when it ran (logs/<stage>.time; no commit)."""
-        print(f"[{self.tag}] {label}: {why}, skipped")
-        kept = {k: v for k, v in self.earlier.get(label, {}).items() if k in ("wall_s", "peak_rss_mb", "commit")}
-        if "wall_s" not in kept:
-            kept = time_file_cost(self.run_dir / "logs" / f"{label}.time")
-        self.stages.append({"stage": label, "skipped": True, **kept})
-
-    def stage(self, label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
-        """Run a stage unless its outputs exist, are newer than its inputs, and its config matches."""
-        argv = self.common + ["--run-dir", str(stage_dir)] + flags
-        want = expected_config(module, argv)
-        if all(p.exists() for p in outputs) and comparable(recorded(config_path)) == want and complete() and \
-                min(p.stat().st_mtime for p in outputs) >= max([p.stat().st_mtime for p in inputs] + [0]):
-            return self.skip(label, f"done already ({config_path} matches)")
-        self.stages.append(run_stage(label, [script] + argv, self.run_dir / "logs", self.tag))
-
-    def evaluation(self, label, stage_dir, flags, inputs):
-        """evaluate.py in stage_dir, unless its results are newer than every input (checkpoints, pooled
-        seeds' episodes) and were written with the same config."""
-        argv = self.common + ["--run-dir", str(stage_dir)] + flags
-        results = stage_dir / "eval" / "results.json"
-        newest = max(p.stat().st_mtime for p in inputs)
-        if results.is_file() and results.stat().st_mtime > newest and \
-                comparable((recorded(results) or {}).get("config")) == expected_config(evaluate, argv):
-            return self.skip(label, "results are newer than every input")
-        self.stages.append(run_stage(label, ["evaluate.py"] + argv, self.run_dir / "logs", self.tag))
-
-
 def parse_args(argv=None):
     """reproduce.py's options (summarize.py reads a recorded command back with it)."""
     parser = OneLineParser(description=" ".join(__doc__.split("\n\n")[0].split()))
@@ -261,6 +172,10 @@ def parse_args(argv=None):
                         help="also train the published rows of the paper's Table IV (RoboSaGA, ViSaRL, CL4Nav) on every "
                              "seed, and on the first the frozen ImageNet (EfficientNet-Lite0) row, and evaluate them "
                              "beside ours (make compare; README: The published comparisons)")
+    parser.add_argument("--jobs", type=positive(int), default=default_jobs(),
+                        help="stages at once, each as soon as the stages it reads from are done (default: the cores this "
+                             "process may use, halved: each training stage runs 2 torch threads, fixed on every "
+                             "machine so that no weight depends on it)")
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth (ImageNet weights) for the teacher's and every student's "
                              "ResNet, or 'none' (from scratch); the paper preset needs one of the two")
@@ -279,44 +194,45 @@ def main(argv=None):
     run_dir.mkdir(parents=True, exist_ok=True)
     common = ["--preset", opts.preset]
     started = time.time()
-    runner = StageRunner(run_dir, common)
-    stage, stages = runner.stage, runner.stages
+    runner = StageRunner(run_dir, common, jobs=opts.jobs)  # holds run_dir: a second runner there is refused
+    stages = runner.stages
 
     # Stages 1-3: the expert and the recording (shared by all seeds), then on every seed the teacher
     # and the key pair, on the first seed the other rows (training_stages, below).
     collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained,
                                          opts.compare)
-    stage(**collect)
+    runner.stage(**collect)
     seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}  # linking the shared data
     first = opts.seeds[0]
     for planned in training if opts.until != "collect" else ():
-        stage(**planned)
+        runner.stage(**planned)
+    checkpoints = {seed: [p for t in training if t["stage_dir"] == seed_dirs[seed] for p in t["outputs"]
+                          if p.suffix == ".pt"] for seed in opts.seeds}
 
-    # Stage 4: the other seeds' key pair first, then the first seed's every policy, pooling the
-    # key pair's episodes over all seeds (evaluate.py --pool-seed-dirs). Reruns whenever a
-    # checkpoint (or a pooled seed's episodes) is newer than the results, or the config differs.
-    def evaluate_seed(seed, seed_dir, flags, inputs):
-        runner.evaluation(f"evaluate_seed{seed}", seed_dir, ["--seed", str(seed)] + flags, inputs)
-
+    # Stage 4: the other seeds' key pair, then the first seed's every policy, pooling the key pair's
+    # episodes over all seeds (evaluate.py --pool-seed-dirs). Reruns whenever a checkpoint (or a
+    # pooled seed's episodes) is newer than the results, or the config differs.
     if opts.until in ("evaluate", "export"):
         others = [s for s in opts.seeds if s != first]
         pooled_rows = [*KEY_STUDENTS, *(PUBLISHED_STUDENTS if opts.compare else {})]
         for seed in others:
-            evaluate_seed(seed, seed_dirs[seed], ["--policies", *pooled_rows],
-                          [seed_dirs[seed] / f"{n}.pt" for n in pooled_rows])
+            runner.evaluation(f"evaluate_seed{seed}", seed_dirs[seed], ["--seed", str(seed), "--policies", *pooled_rows],
+                              [seed_dirs[seed] / f"{n}.pt" for n in pooled_rows])
         pooled = [str(seed_dirs[s]) for s in others]
-        evaluate_seed(first, seed_dirs[first], ["--pool-seed-dirs", *pooled] if pooled else [],
-                      list(seed_dirs[first].glob("*.pt")) + [seed_dirs[s] / "eval" / "episodes.csv" for s in others])
-    # Stage 5: export ours and the teacher of the first seed.
+        runner.evaluation(f"evaluate_seed{first}", seed_dirs[first],
+                          ["--seed", str(first)] + (["--pool-seed-dirs", *pooled] if pooled else []),
+                          sorted(set(checkpoints[first]) | set(seed_dirs[first].glob("*.pt")))  # and any earlier row's
+                          + [seed_dirs[s] / "eval" / "episodes.csv" for s in others])
+    # Stage 5: export ours and the teacher of the first seed (only these checkpoints decide whether it is stale).
     if opts.until == "export":
         seed_dir = seed_dirs[first]
-        latency = seed_dir / "export" / "latency.json"
-        exported = ["rgb_single_infonce", "teacher"]  # only these checkpoints decide whether the export is stale
-        if latency.is_file() and latency.stat().st_mtime > max((seed_dir / f"{n}.pt").stat().st_mtime for n in exported):
-            runner.skip(f"export_onnx_seed{first}", "latency.json is newer than the exported checkpoints")
-        else:
-            stages.append(run_stage(f"export_onnx_seed{first}", ["export_onnx.py"] + common + [
-                "--run-dir", str(seed_dir), "--policies", *exported], run_dir / "logs"))
+        latency, exported = seed_dir / "export" / "latency.json", ["rgb_single_infonce", "teacher"]
+        inputs = [seed_dir / f"{n}.pt" for n in exported]
+        runner.command(f"export_onnx_seed{first}", ["export_onnx.py"] + common + [
+            "--run-dir", str(seed_dir), "--policies", *exported], inputs, [latency],
+            lambda: "latency.json is newer than the exported checkpoints" if latency.is_file() and
+            latency.stat().st_mtime > max(p.stat().st_mtime for p in inputs) else None)
+    runner.run()  # every stage once its inputs are ready, --jobs at once
 
     total = time.time() - started
     cost = {"preset": opts.preset, "seeds": opts.seeds, "expert": opts.expert, "until": opts.until,

@@ -47,7 +47,8 @@ from common.figures import save_figure
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, VALIDATION_APPEARANCE_START
 from common.stats import look_effect, paired_effect
-from reproduce import StageRunner, recorded, recorded_enough
+from common.runner import StageRunner, default_jobs, recorded
+from reproduce import recorded_enough
 
 STUDENTS = {"rgb_single_infonce": [], "rgb_single_none": ["--kd", "none"]}  # ours, imitation only (same data, recipe)
 OURS, BASELINE = STUDENTS
@@ -263,6 +264,9 @@ def parse_args(argv=None):
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth for the teacher's and the students' ResNets, or 'none' (the "
                              "paper preset needs one of the two; as reproduce.py)")
+    parser.add_argument("--jobs", type=positive(int), default=default_jobs(),
+                        help="stages at once, each as soon as the stages it reads from are done (default: the cores "
+                             "this process may use, halved, as reproduce.py)")
     parser.add_argument("--summary-only", action="store_true",
                         help="run no stage: recompute STUDY.md, study.png and study.json from the finished runs")
     parser.add_argument("--bootstrap-draws", type=positive(int), default=4000, help="for every interval")
@@ -339,7 +343,7 @@ def main(argv=None):
             user_error(f"study.py --summary-only: {run_dir / 'study_cost.json'} missing or unreadable (run the study first)")
         return summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, cost["command"])
     run_dir.mkdir(parents=True, exist_ok=True)
-    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study")
+    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study", jobs=opts.jobs)
     started = time.time()
     # The teacher reads the reference recording, each A's seed directories their A's recording and the teacher.
     (run_dir / "teacher").mkdir(exist_ok=True)
@@ -357,6 +361,7 @@ def main(argv=None):
             runner.evaluation(stage["label"], stage["stage_dir"], stage["flags"], stage["inputs"])
         else:
             runner.stage(**stage)
+    runner.run()  # every stage once its inputs are ready, --jobs at once
 
     # 5. The table, the figure, the report: recomputed from every run's eval/ files.
     cost = {"preset": opts.preset, "appearances": appearances, "seeds": seeds, "sizes": opts.sizes,

@@ -11,9 +11,11 @@ import argparse
 import ast
 import contextlib
 import dataclasses
+import fcntl
 import inspect
 import json
 import os
+import sys
 import textwrap
 import typing
 from pathlib import Path
@@ -152,7 +154,48 @@ def user_errors():
         user_error(str(exc))
 
 
+RUNNER_LOCK = ".runner.lock"  # in a run directory while a runner (reproduce.py, study.py) writes it
+RUNNER_ENV = "OMNI_DISTILL_RUNNER"  # the runner's pid, in the environment of the stages it starts
+
+
+def _holder(lock: Path) -> str | None:
+    """Who holds the runner's lock file (an flock the operating system releases when its holder ends, however
+    it ends): its line 'pid N: command', or None where nobody holds it."""
+    with open(lock, "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            return f.read().strip() or "another process"
+    return None
+
+
+def hold_run_dir(run_dir):
+    """For a runner, before its first stage: the run directory's lock, or the one-line error (exit 2) naming the
+    process that holds it. -> the open lock file: keep it (the lock lasts as long as this process)."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    f = open(run_dir / RUNNER_LOCK, "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        user_error(f"{run_dir} is being written by another runner ({f.read().strip() or 'another process'}): one "
+                   f"runner a run directory; wait for it or stop it")
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()}: {' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}\n")
+    f.flush()
+    return f
+
+
 def check_run_dir(path) -> None:
-    """--run-dir must name a directory (or nothing yet, for a stage that creates it)."""
+    """--run-dir must name a directory (or nothing yet, for a stage that creates it), and not one that a runner
+    is writing (it, or a directory above it), unless this stage is that runner's."""
     if Path(path).exists() and not Path(path).is_dir():
         user_error(f"--run-dir {path} is a file, not a directory: name a run directory (e.g. runs/cpu)")
+    for folder in [Path(path).absolute(), *Path(path).absolute().parents]:
+        lock = folder / RUNNER_LOCK
+        if lock.is_file() and (holder := _holder(lock)) and not holder.startswith(f"pid {os.environ.get(RUNNER_ENV)}:"):
+            user_error(f"--run-dir {path}: a runner is writing {folder} ({holder}); wait for it, or run this stage "
+                       f"elsewhere")

@@ -185,6 +185,27 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
     assert json.loads((run_dir / "config_blind_none.json").read_text())["epochs"] == 1
 
 
+@pytest.mark.slow
+def test_the_chain_with_three_jobs_gives_the_same_weights_and_episodes(smoke_run, tmp_path):
+    """The smoke chain again with --jobs 3 (stages side by side, in another order): every checkpoint equal tensor
+    by tensor and episodes.csv equal line by line to the one-job chain's; reproduce.json says what ran beside what."""
+    run_dir, _ = smoke_run
+    parallel = tmp_path / "parallel"
+    out = reproduce(parallel, "--seeds", "1", "2", "--jobs", "3")
+    assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
+    checkpoints = sorted(p.relative_to(run_dir) for p in run_dir.rglob("*.pt") if not p.is_symlink())
+    assert len(checkpoints) >= len(STUDENTS) + len(KEY_STUDENTS) + 2
+    for name in checkpoints:
+        one, three = (torch.load(d / name, weights_only=True)["model"] for d in (run_dir, parallel))
+        assert one.keys() == three.keys() and all(torch.equal(one[k], three[k]) for k in one), name
+    for episodes in ("eval/episodes.csv", "seed_2/eval/episodes.csv"):
+        assert (run_dir / episodes).read_text() == (parallel / episodes).read_text(), episodes
+    cost = json.loads((parallel / "reproduce.json").read_text())
+    ran = [s for s in cost["stages"] if not s["skipped"]]
+    assert any(s["beside"] for s in ran) and all(s["threads"] == 2 for s in ran if s["stage"] != "export_onnx_seed1")
+    assert "starting beside" in out.stdout
+
+
 @pytest.mark.skipif(not Path("/usr/bin/time").is_file(), reason="GNU time is not installed")
 def test_a_stage_whose_invocation_was_killed_keeps_its_cost_from_gnu_times_record(tmp_path):
     """An invocation killed before it wrote reproduce.json loses nothing: the next one skips the stage
