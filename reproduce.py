@@ -104,16 +104,17 @@ def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> b
     return counts[0] >= train_tuples and counts[1] >= test_tuples
 
 
-def ensure_seed_dir(run_dir: Path, seed: int) -> Path:
-    """run_dir/seed_s with links to the shared recording and expert (made before the recording is: a link to
-    what does not exist yet is one to what the collect stage will write)."""
+def ensure_seed_dir(run_dir: Path, seed: int, sac_expert: bool = False) -> Path:
+    """run_dir/seed_s with links to the shared recording, and to expert.pt where it exists or the collect stage
+    will write it (sac_expert): the links are made before the recording is, for what it will write."""
     seed_dir = seed_dir_of(run_dir, seed)
     if seed_dir == run_dir:
         return run_dir
     seed_dir.mkdir(parents=True, exist_ok=True)
     for shared in ("data", "expert.pt"):
         link = seed_dir / shared
-        if not link.is_symlink() and not link.exists():
+        wanted = shared == "data" or sac_expert or (run_dir / shared).exists()
+        if wanted and not link.is_symlink() and not link.exists():
             link.symlink_to(Path("..") / shared)
     return seed_dir
 
@@ -202,7 +203,7 @@ def main(argv=None):
     collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained,
                                          opts.compare)
     runner.stage(**collect)
-    seed_dirs = {seed: ensure_seed_dir(run_dir, seed) for seed in opts.seeds}  # linking the shared data
+    seed_dirs = {seed: ensure_seed_dir(run_dir, seed, opts.expert == "sac") for seed in opts.seeds}  # the shared data
     first = opts.seeds[0]
     for planned in training if opts.until != "collect" else ():
         runner.stage(**planned)
