@@ -189,15 +189,10 @@ def parse_args(argv=None):
     return opts
 
 
-def main(argv=None):
-    opts = parse_args(argv)
-    run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    common = ["--preset", opts.preset]
-    started = time.time()
-    runner = StageRunner(run_dir, common, jobs=opts.jobs)  # holds run_dir: a second runner there is refused
-    stages = runner.stages
-
+def plan_reproduction(runner: StageRunner, opts, run_dir: Path) -> tuple[dict, int]:
+    """Every stage of the reproduction into runner's plan, with the files each reads and writes (the stage
+    graph: common/runner.py). -> ({seed: its directory}, the first seed)."""
+    common = runner.common
     # Stages 1-3: the expert and the recording (shared by all seeds), then on every seed the teacher
     # and the key pair, on the first seed the other rows (training_stages, below).
     collect, *training = training_stages(run_dir, opts.preset, opts.seeds, opts.expert, opts.extra_rows, opts.pretrained,
@@ -233,6 +228,19 @@ def main(argv=None):
             "--run-dir", str(seed_dir), "--policies", *exported], inputs, [latency],
             lambda: "latency.json is newer than the exported checkpoints" if latency.is_file() and
             latency.stat().st_mtime > max(p.stat().st_mtime for p in inputs) else None)
+    return seed_dirs, first
+
+
+def main(argv=None):
+    opts = parse_args(argv)
+    run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    common = ["--preset", opts.preset]
+    started = time.time()
+    runner = StageRunner(run_dir, common, jobs=opts.jobs)  # holds run_dir: a second runner there is refused
+    stages = runner.stages
+
+    seed_dirs, first = plan_reproduction(runner, opts, run_dir)
     runner.run()  # every stage once its inputs are ready, --jobs at once
 
     total = time.time() - started

@@ -174,11 +174,15 @@ class StageRunner:
         """Plan any other stage (the export): its command, what it reads and writes, when it is done already."""
         self.plan.append(Planned(label, argv, list(inputs), list(outputs), done, threads, workers))
 
+    def dependencies(self) -> dict[str, set[str]]:
+        """{stage: the stages writing one of its inputs}: the graph."""
+        writes = {p.resolve(): s.label for s in self.plan for p in s.outputs}
+        return {s.label: {writes[p.resolve()] for p in s.inputs if p.resolve() in writes} - {s.label} for s in self.plan}
+
     def run(self) -> None:
         """Every planned stage, each once the stages writing its inputs have finished, at most `jobs` at once; in
         the plan's order among those ready. SystemExit at the end where a stage failed (its dependants not run)."""
-        writes = {p.resolve(): s.label for s in self.plan for p in s.outputs}
-        needs = {s.label: {writes[p.resolve()] for p in s.inputs if p.resolve() in writes} - {s.label} for s in self.plan}
+        needs = self.dependencies()
         pending, running, finished, failed, blocked = list(self.plan), {}, set(), {}, {}
         started = time.time()
         while pending or running:
