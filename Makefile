@@ -9,6 +9,9 @@ SMOKE_SEEDS ?= 1 2
 EXPERT ?= planner
 PRETRAINED ?=
 PRESET ?= cpu
+# The runner's flags for reproduce, compare and study: RUNNER_FLAGS="--jobs 8", or on a cluster
+# RUNNER_FLAGS="--launcher slurm --slurm-partition cpu --jobs 24" (docs/stages.md: On a cluster).
+RUNNER_FLAGS ?=
 
 .PHONY: test test-slow test-paper test-gpu test-ros ros reproduce compare results results-study study smoke bench preview clean
 
@@ -50,13 +53,13 @@ test-ros: $(VENV)/.ros-installed
 # The main command: the whole pipeline on the cpu preset in runs/cpu, three training seeds (README: Results).
 # On a GPU: make reproduce PRESET=paper PRETRAINED=resnet18.pth (README: Paper scale).
 reproduce: $(VENV)/.installed
-	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) $(if $(PRETRAINED),--pretrained $(PRETRAINED)) $(RUNNER_FLAGS)
 
 # The paper's Table IV: make reproduce plus RoboSaGA, ViSaRL and CL4Nav on every seed, evaluated beside ours
 # (in runs/$(PRESET): the stages make reproduce already ran are skipped, and the evaluations read the unchanged
 # policies' episodes from eval/episodes/). README: The published comparisons.
 compare: $(VENV)/.installed
-	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) --compare $(if $(PRETRAINED),--pretrained $(PRETRAINED))
+	$(PY) reproduce.py --preset $(PRESET) --run-dir runs/$(PRESET) --seeds $(SEEDS) --expert $(EXPERT) --compare $(if $(PRETRAINED),--pretrained $(PRETRAINED)) $(RUNNER_FLAGS)
 
 # After make reproduce: its summary into results/$(PRESET).json (committed), and README.md's results block and
 # docs/results.md rendered from it (summarize.py; `python summarize.py --check` says whether they are current).
@@ -65,7 +68,7 @@ results: $(VENV)/.installed
 
 # The appearance study (README: The appearance study): A in 1 4 16 64 training appearances, 3 seeds, in runs/study.
 study: $(VENV)/.installed
-	$(PY) study.py --preset $(PRESET) --seeds $(SEEDS)
+	$(PY) study.py --preset $(PRESET) --seeds $(SEEDS) $(RUNNER_FLAGS)
 
 # After make study: its summary into results/study.json (committed), and the study's blocks in README.md and
 # docs/experiments/appearance_study.md rendered from it.

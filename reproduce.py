@@ -49,7 +49,8 @@ import train_teacher
 from common.cli import OneLineParser, positive
 from common.encoders import resolve_pretrained
 from common.io import atomic_write_bytes, atomic_write_json, provenance
-from common.runner import StageRunner, default_jobs, expected_config, recorded, run_stage  # noqa: F401 (study.py's)
+from common.runner import (StageRunner, add_launcher_flags, check_launcher, default_jobs, expected_config,  # noqa: F401
+                           make_executor, recorded, run_stage)
 
 ROOT = Path(__file__).resolve().parent
 # The key comparison (README: Results): ours against the RGB single-view student trained alike
@@ -177,6 +178,7 @@ def parse_args(argv=None):
                         help="stages at once, each as soon as the stages it reads from are done (default: the cores this "
                              "process may use, halved: each training stage runs 2 torch threads, fixed on every "
                              "machine so that no weight depends on it)")
+    add_launcher_flags(parser)
     parser.add_argument("--pretrained", default="",
                         help="a torchvision ResNet .pth (ImageNet weights) for the teacher's and every student's "
                              "ResNet, or 'none' (from scratch); the paper preset needs one of the two")
@@ -186,6 +188,7 @@ def parse_args(argv=None):
                        opts.preset)
     if len(set(opts.seeds)) != len(opts.seeds) or min(opts.seeds) < 1:
         parser.error(f"--seeds {opts.seeds}: distinct positive integers")
+    check_launcher(parser, opts)
     return opts
 
 
@@ -234,10 +237,11 @@ def plan_reproduction(runner: StageRunner, opts, run_dir: Path) -> tuple[dict, i
 def main(argv=None):
     opts = parse_args(argv)
     run_dir = Path(opts.run_dir or f"runs/{opts.preset}")
+    executor = make_executor(opts, run_dir)  # refused before anything is written where submitit or SLURM is missing
     run_dir.mkdir(parents=True, exist_ok=True)
     common = ["--preset", opts.preset]
     started = time.time()
-    runner = StageRunner(run_dir, common, jobs=opts.jobs)  # holds run_dir: a second runner there is refused
+    runner = StageRunner(run_dir, common, jobs=opts.jobs, executor=executor)  # holds run_dir: one runner there
     stages = runner.stages
 
     seed_dirs, first = plan_reproduction(runner, opts, run_dir)

@@ -47,7 +47,7 @@ from common.figures import save_figure
 from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, VALIDATION_APPEARANCE_START
 from common.stats import look_effect, paired_effect
-from common.runner import StageRunner, default_jobs, recorded
+from common.runner import StageRunner, add_launcher_flags, check_launcher, default_jobs, make_executor, recorded
 from reproduce import recorded_enough
 
 STUDENTS = {"rgb_single_infonce": [], "rgb_single_none": ["--kd", "none"]}  # ours, imitation only (same data, recipe)
@@ -267,6 +267,7 @@ def parse_args(argv=None):
     parser.add_argument("--jobs", type=positive(int), default=default_jobs(),
                         help="stages at once, each as soon as the stages it reads from are done (default: the cores "
                              "this process may use, halved, as reproduce.py)")
+    add_launcher_flags(parser)
     parser.add_argument("--summary-only", action="store_true",
                         help="run no stage: recompute STUDY.md, study.png and study.json from the finished runs")
     parser.add_argument("--bootstrap-draws", type=positive(int), default=4000, help="for every interval")
@@ -285,6 +286,7 @@ def parse_args(argv=None):
     if opts.sizes["episodes_per_scene"] < 2:
         parser.error(f"--episodes-per-scene {opts.sizes['episodes_per_scene']}: at least 2 (the intervals resample layouts)")
     opts.run_dir = Path(opts.run_dir or ("runs/study" if opts.preset == "cpu" else f"runs/study_{opts.preset}"))
+    check_launcher(parser, opts)
     return opts
 
 
@@ -342,8 +344,10 @@ def main(argv=None):
         if cost is None:
             user_error(f"study.py --summary-only: {run_dir / 'study_cost.json'} missing or unreadable (run the study first)")
         return summarize(run_dir, appearances, seeds, opts.bootstrap_draws, cost, cost["command"])
+    executor = make_executor(opts, run_dir)  # refused before anything is written where submitit or SLURM is missing
     run_dir.mkdir(parents=True, exist_ok=True)
-    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study", jobs=opts.jobs)
+    runner = StageRunner(run_dir, ["--preset", opts.preset], cost_file="study_cost.json", tag="study", jobs=opts.jobs,
+                         executor=executor)
     started = time.time()
     # The teacher reads the reference recording, each A's seed directories their A's recording and the teacher.
     (run_dir / "teacher").mkdir(exist_ok=True)

@@ -24,6 +24,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import threading
@@ -31,7 +32,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from common.cli import RUNNER_ENV, available_cores, comparable, hold_run_dir
+from common.cli import RUNNER_ENV, available_cores, comparable, hold_run_dir, user_error
 from common.io import provenance
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,6 +67,12 @@ def time_file_cost(path: Path) -> dict:
     return cost
 
 
+def timed(argv: list[str], time_file: Path) -> list[str]:
+    """The stage's command (a script and its flags) under GNU time where the machine has it."""
+    command = [sys.executable, *argv]
+    return ["/usr/bin/time", "-v", "-o", str(time_file)] + command if Path("/usr/bin/time").is_file() else command
+
+
 class Running:
     """One stage's subprocess under GNU time (wall time, peak RSS), its output copied into logs/<label>.log (and
     to this terminal with echo) by a thread, as it comes."""
@@ -73,13 +80,11 @@ class Running:
     def __init__(self, label: str, argv: list[str], log_dir: Path, tag: str, echo: bool):
         log_dir.mkdir(parents=True, exist_ok=True)
         self.label, self.log_path, self.time_file = label, log_dir / f"{label}.log", log_dir / f"{label}.time"
-        command = [sys.executable, *argv]
-        if Path("/usr/bin/time").is_file():
-            command = ["/usr/bin/time", "-v", "-o", str(self.time_file)] + command
         print(f"\n[{tag}] {label}: {' '.join(argv)}", flush=True)
         self.commit = provenance()["commit"]  # the code the stage runs, read before it starts
         self.t0 = time.time()
-        self.process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        self.process = subprocess.Popen(timed(argv, self.time_file), cwd=ROOT, stdout=subprocess.PIPE,
+                                        stderr=subprocess.STDOUT, text=True,
                                         env={**os.environ, RUNNER_ENV: str(os.getpid())})
         self.copier = threading.Thread(target=self._copy, args=(echo,), daemon=True)
         self.copier.start()
@@ -98,6 +103,91 @@ class Running:
         self.copier.join()
         return {"stage": self.label, "skipped": False, "wall_s": round(time.time() - self.t0, 1),
                 "peak_rss_mb": time_file_cost(self.time_file).get("peak_rss_mb"), "commit": self.commit}
+
+
+def run_logged(command: list[str], log_path: str, runner_pid: int) -> int:
+    """A submitit job's body (on a SLURM node, or a local subprocess): the stage's command, its output into its
+    log. -> its exit status. Importable by name, so that the job pickles no code of its own."""
+    with open(log_path, "w") as log:
+        return subprocess.run(command, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+                              env={**os.environ, RUNNER_ENV: str(runner_pid)}).returncode
+
+
+class Submitted:
+    """One stage as one submitit job (SLURM, or submitit's local executor: the same code path without SLURM),
+    submitted when the stages writing its inputs are done; its output in logs/<label>.log."""
+
+    def __init__(self, label: str, argv: list[str], log_dir: Path, tag: str, executor):
+        log_dir.mkdir(parents=True, exist_ok=True)
+        self.label, self.log_path, self.time_file = label, log_dir / f"{label}.log", log_dir / f"{label}.time"
+        self.commit, self.t0 = provenance()["commit"], time.time()
+        executor.update_parameters(name=label)
+        self.job = executor.submit(run_logged, timed(argv, self.time_file), str(self.log_path), os.getpid())
+        print(f"[{tag}] {label}: submitted as job {self.job.job_id}: {' '.join(argv)}", flush=True)
+
+    def poll(self) -> int | None:
+        if not self.job.done():
+            return None
+        try:
+            return self.job.result()
+        except Exception as exc:  # submitit's UncompletedJobError: killed, out of time or memory, node lost
+            with open(self.log_path, "a") as log:
+                log.write(f"\n[runner] job {self.job.job_id} ended without a result: {exc}\n")
+            return -1
+
+    def cost(self) -> dict:
+        return {"stage": self.label, "skipped": False, "wall_s": round(time.time() - self.t0, 1),
+                "peak_rss_mb": time_file_cost(self.time_file).get("peak_rss_mb"), "commit": self.commit,
+                "job_id": str(self.job.job_id)}
+
+
+LAUNCHERS = ("subprocess", "submitit-local", "slurm")  # --launcher
+
+
+def add_launcher_flags(parser) -> None:
+    """--launcher and the SLURM flags, for reproduce.py and study.py."""
+    parser.add_argument("--launcher", default="subprocess", choices=LAUNCHERS,
+                        help="how each stage runs: a subprocess here; one job through submitit on SLURM (slurm); or "
+                             "submitit's local executor, the same code path without SLURM (submitit-local)")
+    parser.add_argument("--slurm-partition", default=None, help="--launcher slurm: the partition")
+    parser.add_argument("--slurm-time-min", type=int, default=None,
+                        help="--launcher slurm or submitit-local: each stage's time limit in minutes (default 240)")
+    parser.add_argument("--slurm-cpus", type=int, default=None,
+                        help="--launcher slurm: CPUs a stage (default 2: a training stage's torch threads)")
+
+
+def check_launcher(parser, opts) -> None:
+    """parse_args' part: the one-line error for a SLURM flag without --launcher slurm, or a bad value (only the
+    flags: summarize.py reads a recorded command back on any machine)."""
+    given = [f for f in ("slurm_partition", "slurm_time_min", "slurm_cpus") if getattr(opts, f) is not None]
+    allowed = {"slurm": set(given), "submitit-local": {"slurm_time_min"}}.get(opts.launcher, set())
+    if set(given) - allowed:
+        flag = sorted(set(given) - allowed)[0]
+        parser.error(f"--{flag.replace('_', '-')} needs --launcher slurm (it is {opts.launcher})")
+    for flag in ("slurm_time_min", "slurm_cpus"):
+        if getattr(opts, flag) is not None and getattr(opts, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} {getattr(opts, flag)}: must be >= 1")
+
+
+def make_executor(opts, run_dir: Path):
+    """The launcher's submitit executor, or None for --launcher subprocess; the one-line error where submitit is
+    not installed or SLURM's sbatch is not on this machine. Its jobs (logs/submitit/<job id>/) import
+    common.runner by name: this checkout goes on their PYTHONPATH."""
+    if opts.launcher == "subprocess":
+        return None
+    try:
+        import submitit
+    except ModuleNotFoundError:
+        user_error(f"--launcher {opts.launcher} needs submitit, which is not installed (pip install -r requirements.txt)")
+    if opts.launcher == "slurm" and not shutil.which("sbatch"):
+        user_error("--launcher slurm: no sbatch on this machine's PATH (run it on the cluster's login node; "
+                   "--launcher submitit-local runs the same jobs here)")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])])
+    executor = submitit.AutoExecutor(folder=run_dir / "logs" / "submitit" / "%j",
+                                     cluster="slurm" if opts.launcher == "slurm" else "local")
+    executor.update_parameters(timeout_min=opts.slurm_time_min or 240, cpus_per_task=opts.slurm_cpus or 2,
+                               **({"slurm_partition": opts.slurm_partition} if opts.slurm_partition else {}))
+    return executor
 
 
 def run_stage(label: str, argv: list[str], log_dir: Path, tag: str = "reproduce") -> dict:
@@ -127,9 +217,10 @@ class StageRunner:
     file), so that reproduce.json always holds the whole pipeline's cost, however many invocations it took."""
 
     def __init__(self, run_dir: Path, common: list[str], cost_file: str = "reproduce.json", tag: str = "reproduce",
-                 jobs: int = 1):
+                 jobs: int = 1, executor=None):
         self.lock = hold_run_dir(run_dir)  # held as long as this runner: a second one here is refused
         self.run_dir, self.common, self.stages, self.tag, self.jobs = run_dir, common, [], tag, jobs
+        self.executor = executor  # submitit's (make_executor), or None: each stage a subprocess here
         self.plan: list[Planned] = []
         self.earlier = {s["stage"]: s for s in (recorded(run_dir / cost_file) or {}).get("stages", [])
                         if not s.get("skipped") or "wall_s" in s}
@@ -204,8 +295,11 @@ class StageRunner:
                     continue
                 if running:
                     print(f"[{self.tag}] {stage.label}: starting beside {', '.join(sorted(running))}", flush=True)
-                running[stage.label] = (stage, Running(stage.label, stage.argv, self.run_dir / "logs", self.tag,
-                                                       echo=self.jobs == 1), time.time() - started)
+                logs = self.run_dir / "logs"
+                running[stage.label] = (stage, Running(stage.label, stage.argv, logs, self.tag, echo=self.jobs == 1)
+                                        if self.executor is None else
+                                        Submitted(stage.label, stage.argv, logs, self.tag, self.executor),
+                                        time.time() - started)
             time.sleep(POLL_S if running else 0)
             for label, (stage, proc, start_s) in list(running.items()):
                 rc = proc.poll()

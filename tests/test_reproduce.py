@@ -186,12 +186,15 @@ def test_rerun_skips_finished_stages_and_redoes_changed_and_failed_ones(smoke_ru
 
 
 @pytest.mark.slow
-def test_the_chain_with_three_jobs_gives_the_same_weights_and_episodes(smoke_run, tmp_path):
-    """The smoke chain again with --jobs 3 (stages side by side, in another order): every checkpoint equal tensor
-    by tensor and episodes.csv equal line by line to the one-job chain's; reproduce.json says what ran beside what."""
+@pytest.mark.parametrize("launch", [["--jobs", "3"], ["--jobs", "2", "--launcher", "submitit-local"]],
+                         ids=["jobs-3", "submitit-local"])
+def test_the_chain_side_by_side_gives_the_same_weights_and_episodes(smoke_run, tmp_path, launch):
+    """The smoke chain again with --jobs 3 (stages side by side, in another order), and as submitit jobs (the SLURM
+    code path, on submitit's local executor): every checkpoint equal tensor by tensor and episodes.csv equal line by
+    line to the one-job chain's; reproduce.json says what ran beside what."""
     run_dir, _ = smoke_run
     parallel = tmp_path / "parallel"
-    out = reproduce(parallel, "--seeds", "1", "2", "--jobs", "3")
+    out = reproduce(parallel, "--seeds", "1", "2", *launch)
     assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
     checkpoints = sorted(p.relative_to(run_dir) for p in run_dir.rglob("*.pt") if not p.is_symlink())
     assert len(checkpoints) >= len(STUDENTS) + len(KEY_STUDENTS) + 2

@@ -72,6 +72,24 @@ def test_stages_start_when_their_inputs_exist_and_overlap_only_with_jobs(tmp_pat
         assert all(s["end_s"] >= s["start_s"] for s in costs.values())
 
 
+def test_the_same_graph_through_submitits_local_executor(tmp_path):
+    """--launcher submitit-local: each stage one submitit job (the code path SLURM takes, without SLURM), submitted
+    once the stages writing its inputs are done; a failed job stops its dependants and no other."""
+    from types import SimpleNamespace
+    from common.runner import make_executor
+    opts = SimpleNamespace(launcher="submitit-local", slurm_time_min=5, slurm_cpus=None, slurm_partition=None)
+    runner = StageRunner(tmp_path, [], jobs=2, executor=make_executor(opts, tmp_path))
+    diamond(runner, tmp_path, fail_b=True)
+    with pytest.raises(SystemExit) as failure:
+        runner.run()
+    assert "b failed" in str(failure.value) and "not run for it: d" in str(failure.value)
+    t = {label: times(tmp_path, label) for label in "ace"}
+    assert t["c"]["start"] >= t["a"]["end"] and not any(v["missing_inputs"] for v in t.values())
+    costs = {s["stage"]: s for s in runner.stages}
+    assert set(costs) == set("ace") and all(s["job_id"] for s in costs.values())
+    assert all((tmp_path / "logs" / "submitit" / costs[k]["job_id"]).is_dir() for k in costs)
+
+
 def test_a_failed_stage_stops_its_dependants_and_no_other(tmp_path, capsys):
     runner = StageRunner(tmp_path, [], jobs=2)
     diamond(runner, tmp_path, fail_b=True)
