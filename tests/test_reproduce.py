@@ -209,6 +209,31 @@ def test_the_chain_side_by_side_gives_the_same_weights_and_episodes(smoke_run, t
     assert "starting beside" in out.stdout
 
 
+@pytest.mark.slow
+def test_a_killed_runner_leaves_its_run_directory_free_and_resumes_with_finished_stages_skipped(tmp_path):
+    """reproduce.py killed (SIGKILL to its process group, stages and all) once the recording and a teacher have
+    finished: the lock went with it, and the next invocation skips both (their cost from GNU time's records) and
+    runs the rest."""
+    import os
+    import signal
+    run_dir = tmp_path / "run"
+    runner = subprocess.Popen([sys.executable, "reproduce.py", "--preset", "smoke", "--run-dir", str(run_dir), "--seeds",
+                               "1"], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline, timed = time.time() + 600, run_dir / "logs" / "train_teacher_seed1.time"
+    while not (timed.is_file() and "Elapsed" in timed.read_text()):  # GNU time's record, once the teacher ended
+        assert runner.poll() is None and time.time() < deadline, "the teacher never finished"
+        time.sleep(0.2)
+    os.killpg(runner.pid, signal.SIGKILL)
+    runner.wait()
+    assert not (run_dir / "reproduce.json").exists()
+    out = reproduce(run_dir, "--seeds", "1")
+    assert out.returncode == 0, (out.stdout[-3000:], out.stderr[-3000:])
+    stages = {s["stage"]: s for s in json.loads((run_dir / "reproduce.json").read_text())["stages"]}
+    assert stages["collect_expert"]["skipped"] and stages["train_teacher_seed1"]["skipped"]
+    assert stages["train_teacher_seed1"]["wall_s"] > 0  # kept from logs/train_teacher_seed1.time
+    assert not stages["evaluate_seed1"]["skipped"] and not stages["export_onnx_seed1"]["skipped"]
+
+
 @pytest.mark.skipif(not Path("/usr/bin/time").is_file(), reason="GNU time is not installed")
 def test_a_stage_whose_invocation_was_killed_keeps_its_cost_from_gnu_times_record(tmp_path):
     """An invocation killed before it wrote reproduce.json loses nothing: the next one skips the stage
