@@ -160,8 +160,13 @@ RUNNER_ENV = "OMNI_DISTILL_RUNNER"  # the runner's pid, in the environment of th
 
 def _holder(lock: Path) -> str | None:
     """Who holds the runner's lock file (an flock the operating system releases when its holder ends, however
-    it ends): its line 'pid N: command', or None where nobody holds it."""
-    with open(lock, "a+") as f:
+    it ends): its line 'pid N: command', or None where nobody holds it (or it cannot be opened to tell: a
+    read-only run directory, which no runner writes)."""
+    try:
+        f = open(lock, "a+")
+    except OSError:
+        return None
+    with f:
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -46,10 +46,14 @@ def recorded(path: Path):
         return None
 
 
+def config_of(args) -> dict:
+    """A stage's parsed Args as the config it records, JSON-normalized, RESULT_NEUTRAL settings left out."""
+    return comparable(json.loads(json.dumps(dataclasses.asdict(args))))
+
+
 def expected_config(module, argv: list[str]) -> dict:
-    """The config a stage would record for these flags (its Args after its presets), JSON-normalized."""
-    args = module.parse_args(module.Args, module.PRESETS, argv)
-    return comparable(json.loads(json.dumps(dataclasses.asdict(args))))  # RESULT_NEUTRAL settings left out
+    """The config a stage would record for these flags (its Args after its presets)."""
+    return config_of(module.parse_args(module.Args, module.PRESETS, argv))
 
 
 def time_file_cost(path: Path) -> dict:
@@ -237,7 +241,8 @@ class StageRunner:
     def stage(self, label, script, module, flags, outputs, config_path, stage_dir, inputs=(), complete=lambda: True):
         """Plan a stage, done already where its outputs exist, are newer than its inputs, and its config matches."""
         argv = self.common + ["--run-dir", str(stage_dir)] + flags
-        want, args = expected_config(module, argv), module.parse_args(module.Args, module.PRESETS, argv)
+        args = module.parse_args(module.Args, module.PRESETS, argv)
+        want = config_of(args)
 
         def done():
             if all(p.exists() for p in outputs) and comparable(recorded(config_path)) == want and complete() and \
@@ -251,8 +256,8 @@ class StageRunner:
         pooled seeds' episodes) and were written with the same config."""
         import evaluate
         argv = self.common + ["--run-dir", str(stage_dir)] + flags
-        results, want = stage_dir / "eval" / "results.json", expected_config(evaluate, argv)
         args = evaluate.parse_args(evaluate.Args, evaluate.PRESETS, argv)
+        results, want = stage_dir / "eval" / "results.json", config_of(args)
 
         def done():
             if results.is_file() and results.stat().st_mtime > max(p.stat().st_mtime for p in inputs) and \
