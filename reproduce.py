@@ -16,6 +16,11 @@ pair first, then every policy of the first seed, pooling the key pair's episodes
 into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
 holds each policy's mean +- std across the seeds that trained it.
 
+The stages run as a graph (common/runner.py): each starts once the stages writing its inputs are done,
+--jobs at once (the cores halved: every training stage keeps its 2 torch threads on any machine, so no weight
+depends on --jobs), or as SLURM jobs through submitit (--launcher slurm; docs/stages.md). One runner a run
+directory: a second one there, or a stage started by hand in it, is refused in one line.
+
 A stage is skipped when its outputs exist and the config it recorded equals the one it would run
 with now (same preset, same flags); otherwise it runs again (and later stages with it). Stages
 remove their config when they start and write it after they succeed, so a killed or failed run
@@ -31,11 +36,8 @@ one flag away (`--expert sac`, or `make reproduce EXPERT=sac`).
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
-import re
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -43,7 +45,6 @@ from pathlib import Path
 import numpy as np
 
 import collect_expert
-import evaluate
 import train_student
 import train_teacher
 from common.cli import OneLineParser, positive
