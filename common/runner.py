@@ -305,6 +305,9 @@ class StageRunner:
                                         if self.executor is None else
                                         Submitted(stage.label, stage.argv, logs, self.tag, self.executor),
                                         time.time() - started)
+            if not running and pending and all(not needs[p.label] <= finished for p in pending):
+                raise SystemExit(f"[{self.tag}] no stage can start: {', '.join(p.label for p in pending)} wait on each "
+                                 f"other's outputs (a cycle in the plan)")
             time.sleep(POLL_S if running else 0)
             for label, (stage, proc, start_s) in list(running.items()):
                 rc = proc.poll()

@@ -111,6 +111,14 @@ def test_a_stage_done_already_is_skipped_when_it_becomes_ready(tmp_path):
     assert asked == [True] and [s["stage"] for s in runner.stages if s["skipped"]] == ["b"]
 
 
+def test_a_cycle_in_the_plan_is_one_line_not_a_hang(tmp_path):
+    runner = StageRunner(tmp_path, [], jobs=2)
+    plan(runner, tmp_path, "x", 0.1, reads=["y"])
+    plan(runner, tmp_path, "y", 0.1, reads=["x"])
+    with pytest.raises(SystemExit, match="no stage can start: x, y wait on each other's outputs"):
+        runner.run()
+
+
 RUNNER = textwrap.dedent("""\
     import sys, time
     sys.path.insert(0, {root!r})
