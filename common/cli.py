@@ -158,21 +158,26 @@ RUNNER_LOCK = ".runner.lock"  # in a run directory while a runner (reproduce.py,
 RUNNER_ENV = "OMNI_DISTILL_RUNNER"  # the runner's pid, in the environment of the stages it starts
 
 
+def _locked_by(f) -> str | None:
+    """Try the runner's lock on the open lock file f (an flock the operating system releases when its holder ends,
+    however it ends): None where this process now holds it, else the holder's line 'pid N: command'."""
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        return f.read().strip() or "another process"
+    return None
+
+
 def _holder(lock: Path) -> str | None:
-    """Who holds the runner's lock file (an flock the operating system releases when its holder ends, however
-    it ends): its line 'pid N: command', or None where nobody holds it (or it cannot be opened to tell: a
+    """Who holds the runner's lock file: its line, or None where nobody does (or it cannot be opened to tell: a
     read-only run directory, which no runner writes)."""
     try:
         f = open(lock, "a+")
     except OSError:
         return None
-    with f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            return f.read().strip() or "another process"
-    return None
+    with f:  # closing it releases the lock where this process just took it
+        return _locked_by(f)
 
 
 def hold_run_dir(run_dir):
@@ -181,12 +186,9 @@ def hold_run_dir(run_dir):
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     f = open(run_dir / RUNNER_LOCK, "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        f.seek(0)
-        user_error(f"{run_dir} is being written by another runner ({f.read().strip() or 'another process'}): one "
-                   f"runner a run directory; wait for it or stop it")
+    if holder := _locked_by(f):
+        user_error(f"{run_dir} is being written by another runner ({holder}): one runner a run directory; wait for "
+                   f"it or stop it")
     f.seek(0)
     f.truncate()
     f.write(f"pid {os.getpid()}: {' '.join([Path(sys.argv[0]).name, *sys.argv[1:]])}\n")

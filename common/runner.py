@@ -77,6 +77,13 @@ def timed(argv: list[str], time_file: Path) -> list[str]:
     return ["/usr/bin/time", "-v", "-o", str(time_file)] + command if Path("/usr/bin/time").is_file() else command
 
 
+def stage_cost(run) -> dict:
+    """A finished stage's cost (Running's or Submitted's): its wall time from its start, GNU time's peak memory,
+    the commit it ran."""
+    return {"stage": run.label, "skipped": False, "wall_s": round(time.time() - run.t0, 1),
+            "peak_rss_mb": time_file_cost(run.time_file).get("peak_rss_mb"), "commit": run.commit}
+
+
 class Running:
     """One stage's subprocess under GNU time (wall time, peak RSS), its output copied into logs/<label>.log (and
     to this terminal with echo) by a thread, as it comes."""
@@ -105,8 +112,7 @@ class Running:
 
     def cost(self) -> dict:
         self.copier.join()
-        return {"stage": self.label, "skipped": False, "wall_s": round(time.time() - self.t0, 1),
-                "peak_rss_mb": time_file_cost(self.time_file).get("peak_rss_mb"), "commit": self.commit}
+        return stage_cost(self)
 
 
 def run_logged(command: list[str], log_path: str, runner_pid: int) -> int:
@@ -140,9 +146,7 @@ class Submitted:
             return -1
 
     def cost(self) -> dict:
-        return {"stage": self.label, "skipped": False, "wall_s": round(time.time() - self.t0, 1),
-                "peak_rss_mb": time_file_cost(self.time_file).get("peak_rss_mb"), "commit": self.commit,
-                "job_id": str(self.job.job_id)}
+        return {**stage_cost(self), "job_id": str(self.job.job_id)}
 
 
 LAUNCHERS = ("subprocess", "submitit-local", "slurm")  # --launcher
