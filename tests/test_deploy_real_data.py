@@ -85,7 +85,8 @@ def test_full_size_frames_over_best_effort_reach_the_node(export_dir, ros):
             for rate, qos in ((15, "sensor_data"), (30, "sensor_data"), (30, "default")):
                 before = len(echoed)
                 sent = camera(executor, profile=True, width=width, height=height, rate=rate, frames=3 * rate, qos=qos)
-                used = [t for t in dict.fromkeys(echoed[before:]) if t in set(sent)]  # in the order used
+                sent_now = set(sent)
+                used = [t for t in dict.fromkeys(echoed[before:]) if t in sent_now]  # in the order used
                 sent_total += len(sent)
                 # The node acts on frames of this stream, each newer than the last (how many depends on how often
                 # its 10 Hz tick got a core, so it is not counted here: that every frame arrived is, at exit).
