@@ -70,7 +70,7 @@ from common.embeddings import (alignment_with_teacher, attention_figure, cross_a
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
 from common.figures import plot_effect, plot_look_effects, plot_similarity, plot_trajectories, plot_tsne
-from common.geometry import LAYOUT_SEED_SPLITS, spread_density
+from common.geometry import LAYOUT_SEED_SPLITS, make_layout, spread_density
 from common.episode_store import (episode_fingerprint, load_episodes, pooled_seed_episodes, save_episodes,
                                   write_episodes_csv)
 from common.io import atomic_write_json, provenance
@@ -79,7 +79,9 @@ from common.probe import probe_policies
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_properties,
                             get_scene, held_out_appearances, held_out_looks)
 from common.stats import Z95, look_bootstrap, look_effect, paired_effect, sign_test, spearman, wilson_interval
-from common.rollouts import episode_chunk_job, episode_chunks, setup_episode_worker
+from common.collisions import collision_geometry, collision_summary, contact_point
+from common.rollouts import episode_chunk_job, episode_chunks, recorded_chunk_job, setup_episode_worker
+from common.videos import policy_column, side_by_side, write_mp4
 from common.student import load_student
 from common.teacher import load_teacher
 from common.workers import worker_pool
@@ -138,6 +140,17 @@ class Args:
     export_onnx.py; results go to eval_onnx/ instead of eval/)"""
     onnx_precision: str = "fp32"
     """with --backend onnx: fp32 or fp16 files"""
+    videos: int = 0
+    """MP4s of the first N episodes of each filmed policy in each filmed group, under eval/videos/ (common/videos.py)"""
+    video_policies: tuple[str, ...] = ()
+    """the policies --videos films (empty: every evaluated one)"""
+    video_groups: tuple[str, ...] = ()
+    """the groups --videos and --paired-videos film: train (training looks, new layouts), test (the held-out
+    looks), named (night, desert), extra (your own looks); empty: every group this run has"""
+    paired_videos: int = 0
+    """the first N episodes of each filmed group with ours and its imitation-only twin side by side, one MP4 each"""
+    videos_failures: int = 0
+    """the first N held-out episodes ours fails, each beside what the twin and the teacher did there"""
     reuse_episodes: bool = True
     """read a policy's episodes from eval/episodes/<name>.npz, written by an earlier run, where its checkpoint,
     the episode settings and the code (evaluate.py, common/) are byte for byte the same, instead of driving them
@@ -377,6 +390,93 @@ def looks_analysis(described: dict, episodes: dict, keys: dict, effect: dict | N
             "correlations": correlations, "chance_rho_5pct": Z95 / math.sqrt(max(len(looks) - 1, 1))}
 
 
+# ----------------------------------------------------------------------------------------------
+# Where each policy's collisions were (common/collisions.py), and videos of the scored episodes
+# ----------------------------------------------------------------------------------------------
+def collisions_by_group(described: dict, episodes: dict, keys: dict, camera: dict, default_window: int) -> dict:
+    """{policy: {group: collision_summary}}: the contact's bearing and whether the front camera saw it, for
+    every collision of every policy (T: the student's own window, the key student's for the others)."""
+    layouts = {}
+    out = {}
+    for name, p in described.items():
+        out[name] = {}
+        for g, group_keys in keys.items():
+            geometries = []
+            for k in group_keys:
+                r = episodes[(name, *k)]
+                if r["event"] != "collision":
+                    continue
+                o = episode_options(*k)
+                if o["layout_seed"] not in layouts:
+                    layouts[o["layout_seed"]] = make_layout(o["layout_seed"], o["density"], o["goal_mode"])
+                geometries.append(collision_geometry(r["pose"], r["action"], layouts[o["layout_seed"]], r["collision"],
+                                                     camera["hfov_deg"], p.get("window", default_window)))
+            out[name][f"{g}_scenes"] = collision_summary(geometries, len(group_keys))
+    return out
+
+
+def video_plan(args, described: dict, episodes: dict, keys: dict) -> list[dict]:
+    """The videos asked for, in order: [{file, kind (single, paired, failure), group, key, policies}]; named by
+    policy (or paired, failure), group, look and layout (the episode's index in its look)."""
+    by_method = {p["method"]: n for n, p in described.items()}
+    plan = []
+    for g in args.video_groups or tuple(keys):
+        for name in (args.video_policies or tuple(described)) if args.videos else ():
+            plan += [{"kind": "single", "group": g, "key": k, "policies": [name]} for k in keys[g][:args.videos]]
+        plan += [{"kind": "paired", "group": g, "key": k, "policies": [by_method[m] for m in KEY_PAIR]}
+                 for k in keys[g][:args.paired_videos]]
+    if args.videos_failures:
+        ours, twin = (by_method[m] for m in KEY_PAIR)
+        failed = [k for k in keys["test"] if episodes[(ours, *k)]["event"] != "success"][:args.videos_failures]
+        plan += [{"kind": "failure", "group": "test", "key": k, "policies": [ours, twin] + (["teacher"] if "teacher"
+                  in described else [])} for k in failed]
+    for v in plan:
+        _, scene, i = v["key"]
+        v["file"] = f"{v['policies'][0] if v['kind'] == 'single' else v['kind']}_{v['group']}_{scene}_layout{i}.mp4"
+    return plan
+
+
+def film(plan: list[dict], args, files: dict, described: dict, meta: dict, camera: dict, episodes: dict,
+         chunks: list, video_dir: Path) -> list[dict]:
+    """Drive the planned videos' episodes again from their options, each in the chunk it was scored in (a
+    batched student's chunk whole: the same batch, the same rounding), check each against the scored episode,
+    and write the MP4s (common/videos.py). Returns the videos' index (results.json "videos")."""
+    t0 = time.time()
+    needed = {(name, *v["key"]) for v in plan for name in v["policies"]}
+    work = [([(job, episode_options(*job[1:])) for job in c], [job for job in c if job in needed])
+            for c in chunks if any(job in needed for job in c)]
+    recorded = {}
+    with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
+                     args.max_steps, args.backend, args.onnx_precision, jobs=len(work)) as pool:
+        for done in pool.imap_unordered(recorded_chunk_job, work):
+            recorded |= {job: rest for job, *rest in done}
+    index = []
+    for v in plan:
+        columns, same = [], True
+        _, scene, i = v["key"]
+        for name in v["policies"]:
+            result, frames, layout, (sees, cameras) = recorded[(name, *v["key"])]
+            scored = episodes[(name, *v["key"])]
+            if (result["event"], result["steps"]) != (scored["event"], scored["steps"]) or \
+                    not np.array_equal(result["path"], scored["path"]):
+                same = False
+                print(f"[eval] warning: {v['file']}: {name}'s episode driven again ({result['event']} at step "
+                      f"{result['steps']}) is not the one scored ({scored['event']} at step {scored['steps']})")
+            contact = contact_point(result["pose"][-1, :2], layout, result["collision"]) if result["collision"] else None
+            columns.append(policy_column(result, frames, f"{name}: {described[name]['method']}",
+                                         f"{scene}, layout {i} ({v['group']})", layout, CameraModel(**camera), sees,
+                                         cameras, contact))
+        frames = side_by_side(columns)
+        write_mp4(video_dir / v["file"], frames)
+        index.append({"file": f"videos/{v['file']}", "kind": v["kind"], "group": v["group"], "scene": scene,
+                      "layout": i, "layout_seed": episode_options(*v["key"])["layout_seed"],
+                      "events": {n: episodes[(n, *v["key"])]["event"] for n in v["policies"]}, "frames": len(frames),
+                      "same_as_scored": same})
+    print(f"[eval] {len(index)} videos ({sum(len(w[0]) for w in work)} episodes driven again) in "
+          f"{time.time() - t0:.0f} s: {video_dir}")
+    return index
+
+
 if __name__ == "__main__":
     import sys
     args = parse_args(Args, PRESETS, description=" ".join(__doc__.split("\n\n")[0].split()))
@@ -423,11 +523,27 @@ if __name__ == "__main__":
             if missing:
                 user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
                            f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
-    print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
-    # The training group: new layouts in the appearances the data was recorded in (meta "scenes").
     keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), looks, args.layouts_per_look, args.episodes_per_scene,
                            own_looks)
     keys = {g: k for g, k in keys.items() if k}  # 'extra' only with looks of your own
+    for flag in ("videos", "paired_videos", "videos_failures"):
+        if getattr(args, flag) < 0:
+            user_error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected 0 (none) or more episodes")
+    unknown = [n for n in args.video_policies if n not in files]
+    if unknown:
+        user_error(f"--video-policies {unknown}: not among this run's evaluated policies {sorted(files)}")
+    missing_groups = [g for g in args.video_groups if g not in keys]
+    if missing_groups:
+        user_error(f"--video-groups {missing_groups}: this run has episodes in {sorted(keys)} (extra: with "
+                   f"--test-appearance-seeds)")
+    pair_methods = {p["method"] for p in described.values()}
+    if (args.paired_videos or args.videos_failures) and not all(m in pair_methods for m in KEY_PAIR):
+        user_error(f"--paired-videos / --videos-failures need {list(KEY_PAIR)} among the evaluated policies (found "
+                   f"{sorted(pair_methods)})")
+    if (args.videos or args.paired_videos or args.videos_failures) and args.backend != "torch":
+        user_error("--videos, --paired-videos and --videos-failures film the torch policies: drop --backend onnx")
+    print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
+    # The training group (keys, above): new layouts in the appearances the data was recorded in (meta "scenes").
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
     all_scenes = [s for g in keys for s in scenes[g]]
     # The embedding analyses render every pose under each of these (their cost grows with the count): the training
@@ -450,7 +566,8 @@ if __name__ == "__main__":
     wanted = [(name, *key) for name in files for g in keys for key in keys[g]]
     # The batches are cut from every wanted episode, so that a batch is the same whichever of its episodes the
     # store holds: a chunk with one episode missing is driven whole.
-    chunks = [c for c in episode_chunks(wanted, args.batch_episodes) if any(job not in episodes for job in c)]
+    all_chunks = episode_chunks(wanted, args.batch_episodes)
+    chunks = [c for c in all_chunks if any(job not in episodes for job in c)]
     jobs = [job for c in chunks for job in c]
     if jobs:
         with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"],
@@ -467,6 +584,9 @@ if __name__ == "__main__":
         for name in {job[0] for job in jobs}:
             save_episodes(store / f"{name}.npz", fingerprints[name], {k[1:]: r for k, r in episodes.items() if k[0] == name})
 
+    plan = video_plan(args, described, episodes, keys)
+    videos = film(plan, args, files, described, meta, camera, episodes, all_chunks, eval_dir / "videos") if plan else []
+
     for name, p in described.items():
         mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}
         p["closed_loop"] = {f"{g}_scenes": summarize(rs) for g, rs in mine.items()}
@@ -477,6 +597,8 @@ if __name__ == "__main__":
         p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
                                                                       if episode_options(*k)["goal_mode"] == mode])
                                             for g in scenes for mode in ("static", "circle")}
+    ours_window = next((p["window"] for p in described.values() if p["method"] == "ours"), 5)
+    collisions = collisions_by_group(described, episodes, keys, camera, ours_window)
     effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
                                  args.layouts_per_look)
     by_look = looks_analysis(described, episodes, keys, effect)
@@ -579,6 +701,7 @@ if __name__ == "__main__":
                "distillation_effect": effect, "by_look": by_look, "published_comparison": table4,
                "paired": paired, "paired_with_without_kd": matched, "embedding_similarity": similarity,
                "retrieval": retrieval, "alignment_with_teacher": alignment, "probe": probe, "figures": figures,
+               "collisions": collisions, "videos": videos,
                "tables": {"table2": [{"name": n, **{k: p[k] for k in ("method", "modality", "view", "kd", "ae_train", "ae_test")},
                                       "paper": p["paper_row"]} for n, p in described.items()],
                           "table3": [{"name": n, "method": p["method"], "modality": p["modality"], "view": p["view"],

@@ -21,6 +21,7 @@ from common.rollouts import time_to_goal
 
 ROOT = Path(__file__).resolve().parents[1]
 EPISODE_CODE = [ROOT / "evaluate.py"] + sorted((ROOT / "common").glob("*.py"))  # what an episode runs
+RAGGED = ("pose", "goal", "action", "policy_ms")  # per step: (steps + 1, 3), (steps + 1, 2), (steps, 3), (steps,)
 
 
 def episode_fingerprint(name: str, path: Path, setup: dict) -> str:
@@ -45,7 +46,7 @@ def save_episodes(path: Path, fingerprint: str, stored: dict) -> None:
               "distance_moved": np.array([r["distance_moved"] for r in results], np.float64),
               "start": np.array([r["start"] for r in results], np.float64).reshape(len(keys), -1),
               "goal_start": np.array([r["goal_start"] for r in results], np.float64).reshape(len(keys), -1)}
-    for field in ("path", "policy_ms"):  # ragged: concatenated, with each episode's length
+    for field in RAGGED:  # ragged: concatenated, with each episode's length (poses, goals, actions: rows)
         parts = [np.asarray(r[field], np.float64) for r in results]
         arrays[field] = np.concatenate(parts) if parts else np.zeros(0)
         arrays[f"{field}_len"] = np.array([len(x) for x in parts], np.int64)
@@ -64,14 +65,15 @@ def load_episodes(path: Path, fingerprint: str) -> dict:
             a = {k: z[k] for k in z.files}
     except (OSError, ValueError, KeyError, zipfile.BadZipFile):
         return {}
-    ragged = {f: np.split(a[f], np.cumsum(a[f"{f}_len"])[:-1]) if len(a[f"{f}_len"]) else [] for f in ("path", "policy_ms")}
+    ragged = {f: np.split(a[f], np.cumsum(a[f"{f}_len"])[:-1]) if len(a[f"{f}_len"]) else [] for f in RAGGED}
     stored = {}
     for j, (scene_index, scene, index) in enumerate(zip(a["scene_index"], a["scene"], a["index"])):
         event, steps = str(a["event"][j]), int(a["steps"][j])
         stored[(int(scene_index), str(scene), int(index))] = {
             "event": event, "collision": str(a["collision"][j]) or None, "steps": steps,
             "time_to_goal": time_to_goal(event, steps), "distance_moved": float(a["distance_moved"][j]),
-            "policy_ms": list(ragged["policy_ms"][j]), "path": ragged["path"][j].reshape(-1, 2),
+            "policy_ms": list(ragged["policy_ms"][j]), "path": ragged["pose"][j][:, :2], "pose": ragged["pose"][j],
+            "goal": ragged["goal"][j], "action": ragged["action"][j].reshape(-1, 3),
             "start": a["start"][j], "goal_start": a["goal_start"][j]}
     return stored
 

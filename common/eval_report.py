@@ -69,6 +69,30 @@ PAPER_CORRESPONDENCE = {
 }
 
 
+def collision_section(results: dict) -> list[str]:
+    """Where each policy's collisions were (common/collisions.py), training looks and held-out looks."""
+    if not results.get("collisions"):
+        return []
+    pol = results["policies"]
+    lines = ["", "## Where the collisions were (common/collisions.py)", "",
+             "Every collision's contact point (the nearest point of what was hit) relative to the heading: inside the "
+             "front camera's field of view at contact, or beside it; whether that point was in view in any frame of "
+             "the student's last window (T frames) or of the last 2 s; whether the last command drove forward. "
+             "Geometry only (occlusion not checked).", "",
+             "| method | group | collisions / episodes | in view at contact | beside | seen in last T | seen in last 2 s "
+             "| driving forward | abs. bearing quartiles (deg) |", "|-|-|-|-|-|-|-|-|-|"]
+    for name, groups in results["collisions"].items():
+        for g in ("train_scenes", "test_scenes"):
+            c = groups.get(g)
+            if not c or not c["collisions"]:
+                continue
+            q = c["abs_bearing_quartiles_deg"]
+            lines.append(f"| {pol[name]['method']} | {g.split('_')[0]} | {c['collisions']} / {c['episodes']} | "
+                         f"{c['in_view_at_contact']} | {c['beside_at_contact']} | {c['in_view_in_window']} | "
+                         f"{c['in_view_in_recent']} | {c['moving_forward']} | {q[0]:.0f} / {q[1]:.0f} / {q[2]:.0f} |")
+    return lines
+
+
 def look_section(results: dict) -> list[str]:
     """What varies by look: the per-look effect's spread, the hardest looks, the property correlations."""
     by_look, effect = results.get("by_look"), results.get("distillation_effect")
@@ -209,6 +233,7 @@ def write_report(results: dict, path: Path) -> str:
             lines.append(f"| {pol[name]['method']} | {c['episodes']} | {c['both']} | {c['only_ours']} | "
                          f"{c['only_baseline']} | {effect_text(c['effect'])} | {c['effect']['p_value']:.3f} |")
     lines += look_section(results)
+    lines += collision_section(results)
     lines += ["", "## By appearance (SR %, Wilson 95% interval)", ""] + appearance_table(pol, sc["all"])
     lines += ["", "## By goal motion (SR %)", "", "| method | training, static | training, circling | held-out, static | "
               "held-out, circling |", "|-|-|-|-|-|"]
@@ -270,6 +295,16 @@ def write_report(results: dict, path: Path) -> str:
                   "| embedding | dim | R^2 mean | " + " | ".join(first["r2"]) + " |", "|-|-|-|" + "-|" * len(first["r2"])]
         for name, r in results["probe"].items():
             lines.append(f"| {name} | {r['dim']} | {r['r2_mean']:.2f} | " + " | ".join(f"{v:.2f}" for v in r["r2"].values()) + " |")
+    if results.get("videos"):
+        lines += ["", "## Videos (evaluate.py --videos, --paired-videos, --videos-failures)", "",
+                  "Each the scored episode driven again from its options (checked: same event, steps and path). A "
+                  "column per policy: what it saw, the map (its path, the commanded velocity, the contact point).", "",
+                  "| video | kind | group | look, layout | outcomes | frames |", "|-|-|-|-|-|-|"]
+        for v in results["videos"]:
+            outcomes = ", ".join(f"{pol[n]['method']}: {e}" for n, e in v["events"].items())
+            lines.append(f"| [{v['file'].split('/')[-1]}]({v['file']}) | {v['kind']} | {v['group']} | {v['scene']}, "
+                         f"{v['layout']} | {outcomes}{'' if v['same_as_scored'] else ' (NOT the scored episode)'} | "
+                         f"{v['frames']} |")
     lines += ["", "## Figures", ""]
     for title, file in results["figures"].items():
         lines += [f"### {title}", "", f"![{title}]({file})", ""]

@@ -255,14 +255,20 @@ class World:
 CAMERA_COLORS_BGR = ((0, 0, 230), (0, 170, 0), (200, 120, 0), (0, 160, 230))
 
 
+def map_pixel(xy, size: int) -> tuple[int, int]:
+    """The (column, row) of world point xy (m) on a (size, size) top_down_map: +x right, +y up."""
+    scale = size / (2 * ARENA_HALF)
+    return int(round((xy[0] + ARENA_HALF) * scale)), int(round((ARENA_HALF - xy[1]) * scale))
+
+
 def top_down_map(layout: Layout, pose, goal_xy, camera: CameraModel, size: int = 400,
-                 trajectories: dict | None = None) -> np.ndarray:
-    """(size, size, 3) BGR map of the arena: obstacles, robot, camera frusta, goal (and its
-    circle), and optional {name: (N, 2) xy} trajectories. +x points right, +y up."""
+                 trajectories: dict | None = None, cameras=tuple(range(NUM_CAMERAS))) -> np.ndarray:
+    """(size, size, 3) BGR map of the arena: obstacles, robot, the frusta of `cameras`, goal (and
+    its circle), and optional {name: (N, 2) xy} trajectories. +x points right, +y up (map_pixel)."""
     scale = size / (2 * ARENA_HALF)
 
     def px(xy):
-        return (int(round((xy[0] + ARENA_HALF) * scale)), int(round((ARENA_HALF - xy[1]) * scale)))
+        return map_pixel(xy, size)
 
     img = np.full((size, size, 3), 245, np.uint8)
     cv2.rectangle(img, (0, 0), (size - 1, size - 1), (40, 40, 40), 3)
@@ -281,8 +287,8 @@ def top_down_map(layout: Layout, pose, goal_xy, camera: CameraModel, size: int =
         cv2.putText(img, name, (8, 18 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.45, color, 1, cv2.LINE_AA)
     x, y, yaw = pose
     half_fov = math.radians(camera.hfov_deg) / 2
-    for k, offset in enumerate(CAMERA_YAW_OFFSETS_DEG):
-        heading = yaw + math.radians(offset)
+    for k in cameras:
+        heading = yaw + math.radians(CAMERA_YAW_OFFSETS_DEG[k])
         ends = [px((x + 0.7 * math.cos(heading + s * half_fov), y + 0.7 * math.sin(heading + s * half_fov)))
                 for s in (-1, 1)]
         overlay = img.copy()

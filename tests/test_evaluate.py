@@ -5,6 +5,7 @@ import json
 from collections import defaultdict
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -122,8 +123,9 @@ def test_the_episode_store_gives_back_what_was_driven(tmp_path):
     for key, r in driven.items():
         for field in ("event", "collision", "steps", "time_to_goal", "distance_moved"):
             assert back[key][field] == r[field], (key, field)
-        for field in ("policy_ms", "path", "start", "goal_start"):
+        for field in ("policy_ms", "path", "pose", "goal", "action", "start", "goal_start"):
             np.testing.assert_array_equal(np.asarray(back[key][field]), np.asarray(r[field]))
+        assert r["pose"].shape == (r["steps"] + 1, 3) and r["action"].shape == (r["steps"], 3)
     assert summarize(list(back.values())) == summarize(list(driven.values()))
     assert load_episodes(path, "e" * 64) == {} and load_episodes(tmp_path / "none.npz", "f" * 64) == {}
     path.write_bytes(path.read_bytes()[:100])
@@ -415,6 +417,46 @@ def test_a_second_run_reads_every_episode_from_the_store(run_dir, evaluated):
     for name, p in fresh["policies"].items():
         assert again["policies"][name]["closed_loop"] == p["closed_loop"], name
     assert again["distillation_effect"] == fresh["distillation_effect"]
+
+
+@pytest.mark.slow
+def test_videos_are_the_scored_episodes(run_dir, evaluated):
+    """--videos, --paired-videos and --videos-failures after the fixture's run: each video's episodes are driven
+    again in the chunks they were scored in, and are the stored ones (same event, steps and path); the MP4 has
+    one frame per control step of its longest episode plus the first; REPORT.md links every video."""
+    eval_dir, fresh = evaluated
+    out = evaluate(run_dir, "--videos", "1", "--video-policies", "teacher", "expert", "--video-groups", "test",
+                   "--paired-videos", "2", "--videos-failures", "1", "--similarity-trajectories", "0",
+                   "--alignment-groups", "0", "--attention-samples", "0", "--probe-tuples", "0")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "[eval] 0 episodes in" in out.stdout  # the scores are the stored episodes
+    results = json.loads((eval_dir / "results.json").read_text())
+    videos = results["videos"]
+    rows = {(r["policy"], r["scene"], int(r["episode"])): r for r in read_episodes(eval_dir / "episodes.csv")}
+    look = results["scenes"]["test"][0]
+    ours_failed = [(r["scene"], int(r["episode"])) for k, r in rows.items()
+                   if k[0] == "rgb_single_infonce" and r["scene"] in results["scenes"]["test"] and r["event"] != "success"]
+    assert [(v["kind"], v["scene"], v["layout"]) for v in videos] == \
+        [("single", look, 0), ("single", look, 0), ("paired", look, 0), ("paired", look, 1)] + \
+        [("failure", s, i) for s, i in sorted(ours_failed, key=lambda k: (results["scenes"]["test"].index(k[0]), k[1]))[:1]]
+    report = (eval_dir / "REPORT.md").read_text()
+    for v in videos:
+        assert v["same_as_scored"], v
+        assert all(rows[(n, v["scene"], v["layout"])]["event"] == e for n, e in v["events"].items())
+        steps = max(int(rows[(n, v["scene"], v["layout"])]["steps"]) for n in v["events"])
+        capture = cv2.VideoCapture(str(eval_dir / v["file"]))
+        count = 0
+        while capture.read()[0]:
+            count += 1
+        capture.release()
+        assert count == v["frames"] == steps + 1, v
+        assert v["file"] in report
+    assert set(videos[2]["events"]) == {"rgb_single_infonce", "rgb_single_none"}
+    assert set(results["collisions"]) == set(fresh["policies"])
+    for name, groups in results["collisions"].items():
+        collided = sum(r["event"] == "collision" for k, r in rows.items() if k[0] == name and r["scene"] in
+                       results["scenes"]["test"])
+        assert groups["test_scenes"]["collisions"] == collided, name
 
 
 @pytest.mark.slow
