@@ -13,47 +13,39 @@ Writes: runs/NAME/eval/results.json (every number, `distillation_effect` among t
         beside ours where one corresponds), eval/episodes.csv (one row per episode and policy),
         eval/*.png (trajectories, the effect, embedding similarity, t-SNE, attention), eval/episodes/<name>.npz
         (each policy's episodes, which a later run with the same checkpoint, settings and code reads
-        instead of driving them again: --reuse-episodes, on by default).
+        instead of driving them again: --reuse-episodes, on by default), eval/videos/*.mp4 (if asked).
 Next:   python export_onnx.py --run-dir runs/NAME
 
-The protocol (docs/experiments/unit_of_appearance.md). The held-out claim is about a new look
-drawn from the procedural generator, a new layout, a new training seed, so the look is the unit:
-the verdict's group ('test') is `--held-out-looks` (60) procedural looks proc-600000 ... from the
-reserved evaluation appearance range (common/scenes.py; no training stage may draw from it),
-`--layouts-per-look` (4) layouts each. Beside it, never pooled into it: the named test scenes
-`night` and `desert` (hand-designed, not a sample: a row each), the user's own
-`--test-appearance-seeds` (a group of their own), and the training appearances on new layouts (the
-data's pool, meta.json "scenes"; a larger pool is cycled through four blocks of layouts, the same
-layouts whatever the pool: evaluation_keys). Layouts: every (scene, episode) has a layout of its
-own, from the evaluation layout-seed range (disjoint from every layout used in training), so N
-episodes are N layouts; every policy, and every seed's policies, drive exactly the same episodes
-(pairing). Static and circling goals alternate, densities spread over the training range. Each
-policy drives as on a robot: the expert from its state, the teacher from the omni depth, a student
-from its own window of the last T frames (one encoder pass per step); the world renders only the
-cameras the policy uses. Success: within 0.3 m of the goal without a collision. MD: the path
-length driven until the episode ended. SR intervals are Wilson 95% intervals over layouts, and for
-the held-out looks also with the look as the unit.
+The protocol (docs/experiments/unit_of_appearance.md). The held-out claim is about a new look drawn from the
+procedural generator, a new layout, a new training seed, so the look is the unit: the verdict's group ('test') is
+`--held-out-looks` (60) procedural looks proc-600000 ... from the reserved evaluation appearance range
+(common/scenes.py; no training stage may draw from it), `--layouts-per-look` (4) layouts each. Beside it, never
+pooled into it: the named test scenes `night` and `desert` (hand-designed, not a sample: a row each), the user's own
+`--test-appearance-seeds` (a group of their own), and the training appearances on new layouts (the data's pool,
+meta.json "scenes"; a larger pool is cycled through four blocks of layouts, the same layouts whatever the pool:
+evaluation_keys). Layouts: every (scene, episode) has a layout of its own, from the evaluation layout-seed range
+(disjoint from every layout used in training), so N episodes are N layouts; every policy, and every seed's policies,
+drive exactly the same episodes (pairing). Static and circling goals alternate, densities spread over the training
+range. Each policy drives as on a robot: the expert from its state, the teacher from the omni depth, a student from
+its own window of the last T frames (one encoder pass per step); the world renders only the cameras the policy uses.
+Success: within 0.3 m of the goal without a collision. MD: the path length driven until the episode ended. SR
+intervals are Wilson 95% intervals over layouts, and for the held-out looks also with the look as the unit.
 
-The distillation effect (`distillation_effect` in results.json): ours (RGB single view + InfoNCE)
-minus the RGB single-view student trained alike without distillation, in success-rate points,
-over every (seed, look, layout); for the held-out looks the 95% interval resamples seeds and looks
-(each drawn look with its layouts) and the permutation test flips looks; for each named test scene,
-the user's looks and the training scenes, seeds and layouts (common/stats.py); and the smallest
-effect the design could detect. `by_look`: each look's SR and effect, the looks where each policy
-fails most, and rank correlations with the looks' properties (figure effect_by_look.png).
+The distillation effect (`distillation_effect` in results.json): ours (RGB single view + InfoNCE) minus the RGB
+single-view student trained alike without distillation, in success-rate points, over every (seed, look, layout); for
+the held-out looks the 95% interval resamples seeds and looks (each drawn look with its layouts) and the permutation
+test flips looks; for each named test scene, the user's looks and the training scenes, seeds and layouts
+(common/stats.py); and the smallest effect the design could detect. `by_look`: each look's SR and effect, the looks
+where each policy fails most, rank correlations with the looks' properties.
 
-Embeddings (common/embeddings.py): the cross-scene similarity and t-SNE use a few expert
-trajectories on shared layouts rendered under the training scenes, the named test scenes and the
-first six held-out looks (the paper's IV-B); cross-appearance
-retrieval asks whether a pose's nearest image features in another scene are the same pose's;
-the z2-vs-z1 alignment is measured in random groups of 32 tuples from 32 distinct episodes in
-three splits: recorded training tuples, new layouts in the training appearances, new layouts in
-held-out appearances. The figures are drawn by common/figures.py, REPORT.md is written by
-common/eval_report.py.
+Embeddings (common/embeddings.py): similarity, t-SNE and cross-appearance retrieval of expert trajectories on
+shared layouts rendered under the training scenes, the named test scenes and six held-out looks (paper IV-B); the
+z2-vs-z1 alignment in three splits. Collisions (common/collisions.py, results.json "collisions"): each one's contact
+bearing and whether the front camera saw it. Videos (--videos, --paired-videos, --videos-failures: eval/videos/,
+common/videos.py): the scored episodes driven again. Figures: common/figures.py; REPORT.md: common/eval_report.py.
 """
 from __future__ import annotations
 
-import csv
 import dataclasses
 import math
 import time
@@ -70,8 +62,8 @@ from common.embeddings import (alignment_with_teacher, attention_figure, cross_a
                                scene_embeddings, similarity_summary, trajectory_embeddings)
 from common.eval_report import effect_text, write_report
 from common.figures import plot_effect, plot_look_effects, plot_similarity, plot_trajectories, plot_tsne
-from common.geometry import LAYOUT_SEED_SPLITS, make_layout, spread_density
-from common.episode_store import (episode_fingerprint, load_episodes, pooled_seed_episodes, save_episodes,
+from common.geometry import LAYOUT_SEED_SPLITS, spread_density
+from common.episode_store import (episode_fingerprint, load_episodes, policies_in, pooled_seed_episodes, save_episodes,
                                   write_episodes_csv)
 from common.io import atomic_write_json, provenance
 from common.policy_labels import CHECKED_FIELDS, describe_policy
@@ -79,9 +71,9 @@ from common.probe import probe_policies
 from common.scenes import (APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, TEST_SCENES, TRAIN_SCENES, appearance_properties,
                             get_scene, held_out_appearances, held_out_looks)
 from common.stats import Z95, look_bootstrap, look_effect, paired_effect, sign_test, spearman, wilson_interval
-from common.collisions import collision_geometry, collision_summary, contact_point
-from common.rollouts import episode_chunk_job, episode_chunks, recorded_chunk_job, setup_episode_worker
-from common.videos import policy_column, side_by_side, write_mp4
+from common.collisions import collisions_by_group
+from common.rollouts import episode_chunk_job, episode_chunks, setup_episode_worker
+from common.videos import check_video_flags, film, video_plan
 from common.student import load_student
 from common.teacher import load_teacher
 from common.workers import worker_pool
@@ -141,12 +133,11 @@ class Args:
     onnx_precision: str = "fp32"
     """with --backend onnx: fp32 or fp16 files"""
     videos: int = 0
-    """MP4s of the first N episodes of each filmed policy in each filmed group, under eval/videos/ (common/videos.py)"""
+    """MP4s of each filmed policy's first N episodes in each filmed group, in eval/videos/ (common/videos.py)"""
     video_policies: tuple[str, ...] = ()
     """the policies --videos films (empty: every evaluated one)"""
     video_groups: tuple[str, ...] = ()
-    """the groups --videos and --paired-videos film: train (training looks, new layouts), test (the held-out
-    looks), named (night, desert), extra (your own looks); empty: every group this run has"""
+    """the groups filmed: train, test (held-out looks), named, extra (your looks); empty: every group of the run"""
     paired_videos: int = 0
     """the first N episodes of each filmed group with ours and its imitation-only twin side by side, one MP4 each"""
     videos_failures: int = 0
@@ -333,15 +324,6 @@ def distillation_effect(described: dict, episodes: dict, keys: dict, pool_seed_d
                        layouts_per_look)
 
 
-def policies_in(seed_dir) -> set:
-    """The policies a pooled seed directory's eval/episodes.csv holds (none when it has no episodes.csv)."""
-    path = Path(seed_dir) / "eval" / "episodes.csv"
-    if not path.is_file():
-        return set()
-    with open(path, newline="") as f:
-        return {r["policy"] for r in csv.DictReader(f)}
-
-
 def published_comparison(described: dict, effect: dict | None, episodes: dict, keys: dict, pool_seed_dirs,
                          draws: int, run_dir: Path, layouts_per_look: int) -> dict:
     """The paper's Table IV on our protocol: each published method's row (train_student.py --method) against
@@ -388,93 +370,6 @@ def looks_analysis(described: dict, episodes: dict, keys: dict, effect: dict | N
     hardest = {m: [{"scene": looks[i], "sr": v[i]} for i in np.argsort(v, kind="stable")[:5]] for m, v in per_look.items()}
     return {"looks": looks, "properties": properties, "sr_per_look": per_look, "hardest": hardest,
             "correlations": correlations, "chance_rho_5pct": Z95 / math.sqrt(max(len(looks) - 1, 1))}
-
-
-# ----------------------------------------------------------------------------------------------
-# Where each policy's collisions were (common/collisions.py), and videos of the scored episodes
-# ----------------------------------------------------------------------------------------------
-def collisions_by_group(described: dict, episodes: dict, keys: dict, camera: dict, default_window: int) -> dict:
-    """{policy: {group: collision_summary}}: the contact's bearing and whether the front camera saw it, for
-    every collision of every policy (T: the student's own window, the key student's for the others)."""
-    layouts = {}
-    out = {}
-    for name, p in described.items():
-        out[name] = {}
-        for g, group_keys in keys.items():
-            geometries = []
-            for k in group_keys:
-                r = episodes[(name, *k)]
-                if r["event"] != "collision":
-                    continue
-                o = episode_options(*k)
-                if o["layout_seed"] not in layouts:
-                    layouts[o["layout_seed"]] = make_layout(o["layout_seed"], o["density"], o["goal_mode"])
-                geometries.append(collision_geometry(r["pose"], r["action"], layouts[o["layout_seed"]], r["collision"],
-                                                     camera["hfov_deg"], p.get("window", default_window)))
-            out[name][f"{g}_scenes"] = collision_summary(geometries, len(group_keys))
-    return out
-
-
-def video_plan(args, described: dict, episodes: dict, keys: dict) -> list[dict]:
-    """The videos asked for, in order: [{file, kind (single, paired, failure), group, key, policies}]; named by
-    policy (or paired, failure), group, look and layout (the episode's index in its look)."""
-    by_method = {p["method"]: n for n, p in described.items()}
-    plan = []
-    for g in args.video_groups or tuple(keys):
-        for name in (args.video_policies or tuple(described)) if args.videos else ():
-            plan += [{"kind": "single", "group": g, "key": k, "policies": [name]} for k in keys[g][:args.videos]]
-        plan += [{"kind": "paired", "group": g, "key": k, "policies": [by_method[m] for m in KEY_PAIR]}
-                 for k in keys[g][:args.paired_videos]]
-    if args.videos_failures:
-        ours, twin = (by_method[m] for m in KEY_PAIR)
-        failed = [k for k in keys["test"] if episodes[(ours, *k)]["event"] != "success"][:args.videos_failures]
-        plan += [{"kind": "failure", "group": "test", "key": k, "policies": [ours, twin] + (["teacher"] if "teacher"
-                  in described else [])} for k in failed]
-    for v in plan:
-        _, scene, i = v["key"]
-        v["file"] = f"{v['policies'][0] if v['kind'] == 'single' else v['kind']}_{v['group']}_{scene}_layout{i}.mp4"
-    return plan
-
-
-def film(plan: list[dict], args, files: dict, described: dict, meta: dict, camera: dict, episodes: dict,
-         chunks: list, video_dir: Path) -> list[dict]:
-    """Drive the planned videos' episodes again from their options, each in the chunk it was scored in (a
-    batched student's chunk whole: the same batch, the same rounding), check each against the scored episode,
-    and write the MP4s (common/videos.py). Returns the videos' index (results.json "videos")."""
-    t0 = time.time()
-    needed = {(name, *v["key"]) for v in plan for name in v["policies"]}
-    work = [([(job, episode_options(*job[1:])) for job in c], [job for job in c if job in needed])
-            for c in chunks if any(job in needed for job in c)]
-    recorded = {}
-    with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
-                     args.max_steps, args.backend, args.onnx_precision, jobs=len(work)) as pool:
-        for done in pool.imap_unordered(recorded_chunk_job, work):
-            recorded |= {job: rest for job, *rest in done}
-    index = []
-    for v in plan:
-        columns, same = [], True
-        _, scene, i = v["key"]
-        for name in v["policies"]:
-            result, frames, layout, (sees, cameras) = recorded[(name, *v["key"])]
-            scored = episodes[(name, *v["key"])]
-            if (result["event"], result["steps"]) != (scored["event"], scored["steps"]) or \
-                    not np.array_equal(result["path"], scored["path"]):
-                same = False
-                print(f"[eval] warning: {v['file']}: {name}'s episode driven again ({result['event']} at step "
-                      f"{result['steps']}) is not the one scored ({scored['event']} at step {scored['steps']})")
-            contact = contact_point(result["pose"][-1, :2], layout, result["collision"]) if result["collision"] else None
-            columns.append(policy_column(result, frames, f"{name}: {described[name]['method']}",
-                                         f"{scene}, layout {i} ({v['group']})", layout, CameraModel(**camera), sees,
-                                         cameras, contact))
-        frames = side_by_side(columns)
-        write_mp4(video_dir / v["file"], frames)
-        index.append({"file": f"videos/{v['file']}", "kind": v["kind"], "group": v["group"], "scene": scene,
-                      "layout": i, "layout_seed": episode_options(*v["key"])["layout_seed"],
-                      "events": {n: episodes[(n, *v["key"])]["event"] for n in v["policies"]}, "frames": len(frames),
-                      "same_as_scored": same})
-    print(f"[eval] {len(index)} videos ({sum(len(w[0]) for w in work)} episodes driven again) in "
-          f"{time.time() - t0:.0f} s: {video_dir}")
-    return index
 
 
 if __name__ == "__main__":
@@ -526,22 +421,7 @@ if __name__ == "__main__":
     keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), looks, args.layouts_per_look, args.episodes_per_scene,
                            own_looks)
     keys = {g: k for g, k in keys.items() if k}  # 'extra' only with looks of your own
-    for flag in ("videos", "paired_videos", "videos_failures"):
-        if getattr(args, flag) < 0:
-            user_error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected 0 (none) or more episodes")
-    unknown = [n for n in args.video_policies if n not in files]
-    if unknown:
-        user_error(f"--video-policies {unknown}: not among this run's evaluated policies {sorted(files)}")
-    missing_groups = [g for g in args.video_groups if g not in keys]
-    if missing_groups:
-        user_error(f"--video-groups {missing_groups}: this run has episodes in {sorted(keys)} (extra: with "
-                   f"--test-appearance-seeds)")
-    pair_methods = {p["method"] for p in described.values()}
-    if (args.paired_videos or args.videos_failures) and not all(m in pair_methods for m in KEY_PAIR):
-        user_error(f"--paired-videos / --videos-failures need {list(KEY_PAIR)} among the evaluated policies (found "
-                   f"{sorted(pair_methods)})")
-    if (args.videos or args.paired_videos or args.videos_failures) and args.backend != "torch":
-        user_error("--videos, --paired-videos and --videos-failures film the torch policies: drop --backend onnx")
+    check_video_flags(args, files, described, keys, KEY_PAIR)
     print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
     # The training group (keys, above): new layouts in the appearances the data was recorded in (meta "scenes").
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
@@ -569,9 +449,10 @@ if __name__ == "__main__":
     all_chunks = episode_chunks(wanted, args.batch_episodes)
     chunks = [c for c in all_chunks if any(job not in episodes for job in c)]
     jobs = [job for c in chunks for job in c]
+    pool_args = (args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
+                 args.max_steps, args.backend, args.onnx_precision)  # the rollout workers (common/workers.py)
     if jobs:
-        with worker_pool(args.workers, setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"],
-                         camera, args.max_steps, args.backend, args.onnx_precision, jobs=len(chunks)) as pool:
+        with worker_pool(*pool_args, jobs=len(chunks)) as pool:
             work = [[(job, episode_options(*job[1:])) for job in c] for c in chunks]
             for done in tqdm(pool.imap_unordered(episode_chunk_job, work), total=len(work), desc="[eval] batches",
                              disable=None):
@@ -584,8 +465,9 @@ if __name__ == "__main__":
         for name in {job[0] for job in jobs}:
             save_episodes(store / f"{name}.npz", fingerprints[name], {k[1:]: r for k, r in episodes.items() if k[0] == name})
 
-    plan = video_plan(args, described, episodes, keys)
-    videos = film(plan, args, files, described, meta, camera, episodes, all_chunks, eval_dir / "videos") if plan else []
+    plan = video_plan(args, described, episodes, keys, KEY_PAIR)  # the videos asked for (common/videos.py)
+    videos = film(plan, described, episodes, all_chunks, episode_options, eval_dir / "videos", camera, pool_args) \
+        if plan else []
 
     for name, p in described.items():
         mine = {g: [episodes[(name, *k)] for k in keys[g]] for g in scenes}
@@ -597,8 +479,8 @@ if __name__ == "__main__":
         p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
                                                                       if episode_options(*k)["goal_mode"] == mode])
                                             for g in scenes for mode in ("static", "circle")}
-    ours_window = next((p["window"] for p in described.values() if p["method"] == "ours"), 5)
-    collisions = collisions_by_group(described, episodes, keys, camera, ours_window)
+    collisions = collisions_by_group(described, episodes, keys, episode_options, camera["hfov_deg"],  # T: ours' window
+                                     next((p["window"] for p in described.values() if p["method"] == "ours"), 5))
     effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
                                  args.layouts_per_look)
     by_look = looks_analysis(described, episodes, keys, effect)
@@ -634,11 +516,8 @@ if __name__ == "__main__":
         figures["The effect look by look (held-out looks, sorted; the named test scenes beside them)"] = "effect_by_look.png"
 
     # Trajectories of every policy on one static and one circling episode of the first held-out scene.
-    shown = []
-    for k in keys["test"][:2]:
-        i = k[2]
-        shown.append((f"{k[1]}, episode {i} ({episode_options(*k)['goal_mode']} goal)", episode_options(*k),
-                      {n: (episodes[(n, *k)]["path"], episodes[(n, *k)]["event"]) for n in files}))
+    shown = [(f"{k[1]}, episode {k[2]} ({episode_options(*k)['goal_mode']} goal)", episode_options(*k),
+              {n: (episodes[(n, *k)]["path"], episodes[(n, *k)]["event"]) for n in files}) for k in keys["test"][:2]]
     plot_trajectories(shown, eval_dir / "trajectories.png")
     figures["Trajectories (held-out appearance)"] = "trajectories.png"
 

@@ -96,6 +96,9 @@ PUBLISHED_STUDENTS = {  # each with the variant its tuning on validation looks c
 }
 STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
 STAGES = ("collect", "train", "evaluate", "export")
+# The first seed's evaluation films a few held-out episodes (eval/videos/, linked from REPORT.md): ours beside its
+# twin in the first two, and the first two that ours fails beside the twin and the teacher (evaluate.py --videos).
+FIRST_SEED_VIDEOS = ["--paired-videos", "2", "--video-groups", "test", "--videos-failures", "2"]
 
 
 def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> bool:
@@ -220,7 +223,7 @@ def plan_reproduction(runner: StageRunner, opts, run_dir: Path) -> tuple[dict, i
                               [seed_dirs[seed] / f"{n}.pt" for n in pooled_rows])
         pooled = [str(seed_dirs[s]) for s in others]
         runner.evaluation(f"evaluate_seed{first}", seed_dirs[first],
-                          ["--seed", str(first)] + (["--pool-seed-dirs", *pooled] if pooled else []),
+                          ["--seed", str(first)] + (["--pool-seed-dirs", *pooled] if pooled else []) + FIRST_SEED_VIDEOS,
                           sorted(set(checkpoints[first]) | set(seed_dirs[first].glob("*.pt")))  # and any earlier row's
                           + [seed_dirs[s] / "eval" / "episodes.csv" for s in others])
     # Stage 5: export ours and the teacher of the first seed (only these checkpoints decide whether it is stale).

@@ -38,6 +38,7 @@ import study
 from common.cli import OneLineParser, comparable, user_error
 from common.eval_report import PAPER_TABLE4, effect_text
 from common.io import atomic_write_bytes, atomic_write_json
+from common.videos import gif_from_mp4
 
 ROOT = Path(__file__).resolve().parent
 KEY_PAIR = tuple(reproduce.KEY_STUDENTS)  # (ours, its imitation-only twin)
@@ -127,7 +128,36 @@ def summarize_run(run_dir: Path) -> dict:
         "pipeline_wall_s": cost["pipeline_wall_s"],
         "peak_rss_mb": max((s.get("peak_rss_mb") or 0) for s in cost["stages"]),
         "configs": configs,
+        "collisions": {name: c["test_scenes"] for name, c in (results.get("collisions") or {}).items()},
+        "videos": results.get("videos") or [],
+        "paired_held_out": {k: results["paired"][KEY_PAIR[1]][k] for k in ("episodes", "only_ours", "only_baseline")}
+        if KEY_PAIR[1] in results.get("paired", {}) else None,
     }
+
+
+def pick_picture(summary: dict) -> dict | None:
+    """The README's picture: of the first seed's filmed held-out episodes with ours beside its twin (paired, then
+    the failures), the first where their outcomes differ; where none differs, the first paired one."""
+    filmed = [v for v in summary["videos"] if v["group"] == "test" and set(KEY_PAIR) <= set(v["events"])]
+    differ = [v for v in filmed if v["events"][KEY_PAIR[0]] != v["events"][KEY_PAIR[1]]]
+    return (differ or [v for v in filmed if v["kind"] == "paired"] or [None])[0]
+
+
+def render_picture(summary: dict | None) -> str:
+    """README.md's picture block: the GIF and a caption that says how its episode was chosen."""
+    shown = (summary or {}).get("picture")
+    if not shown:
+        return "No picture yet: `make reproduce`, then `make results` (docs/figures/cpu/drive.gif).\n"
+    ours, twin = (shown["events"][n] for n in KEY_PAIR)
+    rule = ("the first filmed held-out episode where their outcomes differ" if ours != twin else
+            "the first filmed held-out episode: no filmed one has different outcomes")
+    paired = summary["paired_held_out"]
+    counts = (f" Over this seed's {paired['episodes']} held-out episodes ours alone succeeds in {paired['only_ours']}, "
+              f"the twin alone in {paired['only_baseline']}." if paired else "")
+    return (f"![ours beside its imitation-only twin in a held-out look](docs/figures/cpu/{PICTURE})\n\n"
+            f"*Seed {summary['seeds'][0]}, held-out look `{shown['scene']}`, layout {shown['layout']} ({rule}): ours "
+            f"(left) {ours}, the imitation-only twin {twin}.{counts} Each column: the front camera as the policy saw "
+            f"it, the map (path, commanded velocity, contact point); `make reproduce`, `make results`.*\n")
 
 
 def verdict(e: dict, better: str, worse: str) -> str:
@@ -185,7 +215,8 @@ def changed_defaults(summary: dict) -> tuple[list[str], list[str]]:
                for s in planned_training(summary["command"], run_dir)}
     others = [str(reproduce.seed_dir_of(run_dir, s)) for s in seeds[1:]]
     planned[f"evaluate_seed{seeds[0]}"] = (evaluate, ["--preset", preset, "--run-dir", str(reproduce.seed_dir_of(
-        run_dir, seeds[0])), "--seed", str(seeds[0])] + (["--pool-seed-dirs", *others] if others else []))
+        run_dir, seeds[0])), "--seed", str(seeds[0])] + (["--pool-seed-dirs", *others] if others else [])
+        + reproduce.FIRST_SEED_VIDEOS)
     return compare_configs(summary["configs"], planned)
 
 
@@ -304,6 +335,22 @@ def render_doc(summary: dict) -> str:
               "|-|" + "-|" * len(next(iter(corr["rho"].values())))]
     lines += [f"| {prop} | " + " | ".join("-" if v is None else f"{v:+.2f}" for v in row.values()) + " |"
               for prop, row in corr["rho"].items()]
+    if summary.get("collisions"):
+        lines += ["", f"## Where the collisions were (held-out looks, seed {summary['seeds'][0]}; common/collisions.py)", "",
+                  "The contact point relative to the heading: inside the front camera's 110 degrees at contact or "
+                  "beside it, and whether it was in view in the student's last window or the last 2 s.", "",
+                  "| policy | collisions / episodes | in view at contact | beside | seen in last T | seen in last 2 s | "
+                  "driving forward | abs. bearing quartiles (deg) |", "|-|-|-|-|-|-|-|-|"]
+        for name, c in summary["collisions"].items():
+            q = c["abs_bearing_quartiles_deg"]
+            lines.append(f"| {summary['policies'][name]['method']} | {c['collisions']} / {c['episodes']} | "
+                         f"{c['in_view_at_contact']} | {c['beside_at_contact']} | {c['in_view_in_window']} | "
+                         f"{c['in_view_in_recent']} | {c['moving_forward']} | "
+                         + (" / ".join(f"{x:.0f}" for x in q) if q else "-") + " |")
+    if summary.get("videos"):
+        lines += ["", "## Videos (seed 1, in the run directory's eval/videos/)", ""]
+        lines += [f"- `{v['file']}`: {v['kind']}, `{v['scene']}` layout {v['layout']}: "
+                  + ", ".join(f"{n} {e}" for n, e in v["events"].items()) for v in summary["videos"]]
     lines += ["", "## Latency of the export (median ms, this machine)", "", "| policy | form | backend | precision | p50 ms |",
               "|-|-|-|-|-|"]
     lines += [f"| {x['policy']} | {x['form']} | {x['backend']} | {x['precision']} | {x['p50_ms']:.2f} |"
@@ -390,6 +437,7 @@ def render_study_doc_block(summary: dict, changes: tuple | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+PICTURE = "drive.gif"  # the README's picture (docs/figures/cpu/), from the first seed's filmed episodes
 FIGURES = {"distillation_effect.png": "The distillation effect in every group, pooled over seeds",
            "effect_by_look.png": "The effect look by look (held-out looks, sorted; the named test scenes beside them)",
            "attention.png": "Attention on held-out test frames (RGB single-view students)"}
@@ -435,6 +483,12 @@ def main(argv=None) -> int:
             if source.is_file():
                 atomic_write_bytes(figures / name, source.read_bytes())
                 summary["figures"][name] = title
+        shown = pick_picture(summary)
+        if shown and opts.preset == "cpu":  # the README's picture, from the video of that episode
+            seed_dir = reproduce.seed_dir_of(Path(opts.run_dir), summary["seeds"][0])
+            made = gif_from_mp4(seed_dir / "eval" / shown["file"], figures / PICTURE)
+            summary["picture"] = {**shown, "gif": made}
+            print(f"[summarize] {figures / PICTURE}: {made['bytes'] / 1e6:.2f} MB, {made['frames']} frames")
         results_path.parent.mkdir(exist_ok=True)
         atomic_write_json(results_path, summary)
         print(f"[summarize] {results_path}")
@@ -446,6 +500,7 @@ def main(argv=None) -> int:
     if opts.preset == "cpu":  # the published comparison's block, beside the README's description of the rows
         wanted[readme] = replace_block(wanted[readme], "table4", render_table4(summary) if summary else TABLE4_NOT_YET,
                                        readme)
+        wanted[readme] = replace_block(wanted[readme], "picture", render_picture(summary), readme)
     sources = {readme: [results_path.name], doc: [results_path.name]}  # what each rendering is made from
     study_path = root / "results" / "study.json"
     if opts.study_dir:

@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from common.env import CONTROL_HZ
-from common.geometry import ARENA_HALF, Layout, closest_obstacle_points, wall_clearance, wrap_angle
+from common.geometry import ARENA_HALF, Layout, closest_obstacle_points, make_layout, wrap_angle
 
 RECENT_S = 2.0  # "moments ago": the last 2 s of observations
 FORWARD_DEG = 45.0  # a command within this of straight ahead is driving forward
@@ -82,3 +82,26 @@ def collision_summary(geometries: list[dict], episodes: int) -> dict:
             "in_view_in_recent": sum(g["in_view_in_recent"] for g in geometries),
             "moving_forward": sum(g["moving_forward"] for g in geometries),
             "abs_bearing_quartiles_deg": quartiles}
+
+
+def collisions_by_group(described: dict, episodes: dict, keys: dict, options_of, hfov_deg: float,
+                        default_window: int) -> dict:
+    """evaluate.py's {policy: {'<group>_scenes': collision_summary}}: every collision of every policy in every
+    group (episodes {(policy, *key)}: run_episode's dicts; options_of(*key): the episode's layout options), T
+    the student's own window, `default_window` (the key student's) for the others."""
+    layouts, out = {}, {}
+    for name, p in described.items():
+        out[name] = {}
+        for g, group_keys in keys.items():
+            geometries = []
+            for k in group_keys:
+                r = episodes[(name, *k)]
+                if r["event"] != "collision":
+                    continue
+                o = options_of(*k)
+                if o["layout_seed"] not in layouts:
+                    layouts[o["layout_seed"]] = make_layout(o["layout_seed"], o["density"], o["goal_mode"])
+                geometries.append(collision_geometry(r["pose"], r["action"], layouts[o["layout_seed"]], r["collision"],
+                                                     hfov_deg, p.get("window", default_window)))
+            out[name][f"{g}_scenes"] = collision_summary(geometries, len(group_keys))
+    return out

@@ -125,3 +125,12 @@ def pooled_seed_episodes(seed_dirs, names: tuple[str, str], keys: list[tuple], o
             matrix.append(row)
         out.append(np.array(matrix, dtype=np.float64))
     return out
+
+
+def policies_in(seed_dir) -> set:
+    """The policies a pooled seed directory's eval/episodes.csv holds (none when it has no episodes.csv)."""
+    path = Path(seed_dir) / "eval" / "episodes.csv"
+    if not path.is_file():
+        return set()
+    with open(path, newline="") as f:
+        return {r["policy"] for r in csv.DictReader(f)}

@@ -18,12 +18,17 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from common.cli import user_error
+from common.collisions import contact_point
 from common.env import CONTROL_HZ
+from common.rollouts import recorded_chunk_job
+from common.workers import worker_pool
 from common.world import CameraModel, map_pixel, top_down_map
 
 CAPTION_H = 56  # px: three lines of text above each column
@@ -164,3 +169,132 @@ def write_mp4(path: Path, frames: list[np.ndarray], fps: float = CONTROL_HZ) -> 
     finally:
         writer.release()
     os.replace(partial, path)
+
+
+def read_mp4(path: Path) -> list[np.ndarray]:
+    """Every frame of a video file, BGR."""
+    capture = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        frames.append(frame)
+    capture.release()
+    return frames
+
+
+def gif_from_mp4(mp4: Path, gif: Path, max_bytes: int = 2_000_000) -> dict:
+    """An animated GIF of a video for a README, at most `max_bytes`: every k-th frame (shown for k control
+    periods, so it plays in real time), scaled down, the smallest k and the largest scale that fit. Written to
+    a temporary file and renamed; returns what was chosen."""
+    frames = read_mp4(mp4)
+    if not frames:
+        raise ValueError(f"{mp4}: no frames could be read")
+    partial = gif.with_name(f".{gif.stem}.partial.gif")
+    gif.parent.mkdir(parents=True, exist_ok=True)
+    for every, scale in ((1, 1.0), (2, 1.0), (2, 0.8), (3, 0.8), (3, 0.65), (4, 0.5)):
+        picked = frames[::every] + ([frames[-1]] if (len(frames) - 1) % every else [])  # the end (its event) kept
+        size = (int(frames[0].shape[1] * scale) // 2 * 2, int(frames[0].shape[0] * scale) // 2 * 2)
+        animation = cv2.Animation()
+        animation.frames = [cv2.resize(f, size, interpolation=cv2.INTER_AREA) for f in picked]
+        animation.durations = [int(1000 * every / CONTROL_HZ)] * len(picked)
+        animation.durations[-1] = 2000  # hold the end
+        animation.loop_count = 0  # for ever
+        if not cv2.imwriteanimation(str(partial), animation):
+            raise RuntimeError(f"OpenCV could not write {partial}")
+        if partial.stat().st_size <= max_bytes:
+            break
+    else:
+        partial.unlink()
+        raise ValueError(f"{mp4}: no GIF of it fits {max_bytes} bytes")
+    nbytes = partial.stat().st_size
+    os.replace(partial, gif)
+    return {"every_kth_frame": every, "scale": scale, "frames": len(picked), "bytes": nbytes, "size": list(size)}
+
+
+# ----------------------------------------------------------------------------------------------
+# evaluate.py's videos: its flags, and the scored episodes driven again
+# ----------------------------------------------------------------------------------------------
+def check_video_flags(args, files: dict, described: dict, keys: dict, key_pair: tuple[str, str]) -> None:
+    """evaluate.py's --videos, --video-policies, --video-groups, --paired-videos, --videos-failures against the run
+    (its policies `files`, their labels, its groups `keys`): one line and exit 2 before anything is written."""
+    for flag in ("videos", "paired_videos", "videos_failures"):
+        if getattr(args, flag) < 0:
+            user_error(f"--{flag.replace('_', '-')} {getattr(args, flag)}: expected 0 (none) or more episodes")
+    unknown = [n for n in args.video_policies if n not in files]
+    if unknown:
+        user_error(f"--video-policies {unknown}: not among this run's evaluated policies {sorted(files)}")
+    missing_groups = [g for g in args.video_groups if g not in keys]
+    if missing_groups:
+        user_error(f"--video-groups {missing_groups}: this run has episodes in {sorted(keys)} (extra: with "
+                   f"--test-appearance-seeds)")
+    methods = {p["method"] for p in described.values()}
+    if (args.paired_videos or args.videos_failures) and not all(m in methods for m in key_pair):
+        user_error(f"--paired-videos / --videos-failures need {list(key_pair)} among the evaluated policies (found "
+                   f"{sorted(methods)})")
+    if (args.videos or args.paired_videos or args.videos_failures) and args.backend != "torch":
+        user_error("--videos, --paired-videos and --videos-failures film the torch policies: drop --backend onnx")
+
+
+def video_plan(args, described: dict, episodes: dict, keys: dict, key_pair: tuple[str, str]) -> list[dict]:
+    """evaluate.py's videos, in order: [{file, kind (single, paired, failure), group, key, policies}]; named by
+    policy (or paired, failure), group, look and layout (the episode's index in its look). key_pair: the methods
+    of ours and its imitation-only twin; a failure is ours' in the held-out looks ('test'), the teacher beside."""
+    by_method = {p["method"]: n for n, p in described.items()}
+    plan = []
+    for g in args.video_groups or tuple(keys):
+        for name in (args.video_policies or tuple(described)) if args.videos else ():
+            plan += [{"kind": "single", "group": g, "key": k, "policies": [name]} for k in keys[g][:args.videos]]
+        plan += [{"kind": "paired", "group": g, "key": k, "policies": [by_method[m] for m in key_pair]}
+                 for k in keys[g][:args.paired_videos]]
+    if args.videos_failures:
+        ours, twin = (by_method[m] for m in key_pair)
+        failed = [k for k in keys["test"] if episodes[(ours, *k)]["event"] != "success"][:args.videos_failures]
+        plan += [{"kind": "failure", "group": "test", "key": k, "policies": [ours, twin] + (["teacher"] if "teacher"
+                  in described else [])} for k in failed]
+    for v in plan:
+        _, scene, i = v["key"]
+        v["file"] = f"{v['policies'][0] if v['kind'] == 'single' else v['kind']}_{v['group']}_{scene}_layout{i}.mp4"
+    return plan
+
+
+def film(plan: list[dict], described: dict, episodes: dict, chunks: list, options_of, video_dir: Path, camera: dict,
+         pool_args: tuple) -> list[dict]:
+    """Drive the planned videos' episodes (video_plan) again from their options (options_of(*key)), each
+    in the chunk it was scored in (chunks: the evaluation's; a batched student's chunk whole: the same batch, the
+    same rounding), in rollout workers (pool_args: common/workers.worker_pool's); check each against the scored
+    episode; write the MP4s. Returns the videos' index (results.json "videos")."""
+    t0 = time.time()
+    needed = {(name, *v["key"]) for v in plan for name in v["policies"]}
+    work = [([(job, options_of(*job[1:])) for job in c], [job for job in c if job in needed])
+            for c in chunks if any(job in needed for job in c)]
+    recorded = {}
+    with worker_pool(*pool_args, jobs=len(work)) as pool:
+        for done in pool.imap_unordered(recorded_chunk_job, work):
+            recorded |= {job: rest for job, *rest in done}
+    index = []
+    for v in plan:
+        columns, same = [], True
+        _, scene, i = v["key"]
+        for name in v["policies"]:
+            result, frames, layout, (sees, cameras) = recorded[(name, *v["key"])]
+            scored = episodes[(name, *v["key"])]
+            if (result["event"], result["steps"]) != (scored["event"], scored["steps"]) or \
+                    not np.array_equal(result["path"], scored["path"]):
+                same = False
+                print(f"[eval] warning: {v['file']}: {name}'s episode driven again ({result['event']} at step "
+                      f"{result['steps']}) is not the one scored ({scored['event']} at step {scored['steps']})")
+            contact = contact_point(result["pose"][-1, :2], layout, result["collision"]) if result["collision"] else None
+            columns.append(policy_column(result, frames, f"{name}: {described[name]['method']}",
+                                         f"{scene}, layout {i} ({v['group']})", layout, CameraModel(**camera), sees,
+                                         cameras, contact))
+        frames = side_by_side(columns)
+        write_mp4(video_dir / v["file"], frames)
+        index.append({"file": f"videos/{v['file']}", "kind": v["kind"], "group": v["group"], "scene": scene,
+                      "layout": i, "layout_seed": options_of(*v["key"])["layout_seed"],
+                      "events": {n: episodes[(n, *v["key"])]["event"] for n in v["policies"]}, "frames": len(frames),
+                      "same_as_scored": same})
+    print(f"[eval] {len(index)} videos ({sum(len(w[0]) for w in work)} episodes driven again) in "
+          f"{time.time() - t0:.0f} s: {video_dir}")
+    return index
