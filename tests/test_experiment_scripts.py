@@ -198,3 +198,44 @@ def test_a_missing_reproduction_is_one_line_and_exit_2(tmp_path, monkeypatch, ca
     err = capsys.readouterr().err
     assert exit_.value.code == 2 and len(err.strip().splitlines()) == 1
     assert err.startswith("error: --reproduction ") and "teacher.pt missing" in err
+
+
+def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_when_complete(tmp_path, monkeypatch):
+    """student_gap.py on a record built so that the answer is known: the twin succeeds in episodes [0, 30) of 96
+    in both groups, ours in [0, 30 + extra); a point's students take `minutes` each (D: 4)."""
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from student_gap import POINTS
+    record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "gap", reproduction(tmp_path)
+    students = {}
+
+    def write_point(point, extra, minutes=4.0, twin=30):
+        for kd, n in (("infonce", twin + extra), ("none", twin)):
+            for seed in (1, 2):
+                hits = [int(i < n) for i in range(EPISODES)]
+                students[f"{point}_{kd}_s{seed}"] = {"outcomes": {"training_appearances": hits,
+                                                                  "validation_appearances": hits},
+                                                     "minutes": minutes, "commit": "x", "flags": POINTS[point]}
+        record_path.write_text(json.dumps({"students": students}))
+
+    def summary_after(*points):
+        run_script("student_gap.py", monkeypatch, "--reproduction", repro, "--run-dir", run_dir, "--record", record_path,
+                   "--draws", "200", "--points", *points)
+        return json.loads((run_dir / "summary.json").read_text())
+
+    write_point("D", 24)   # ours 56.2%, +25 points over the twin
+    write_point("T10", 36, minutes=5.2)  # ours 68.8%: +12.5 points over D; make reproduce 30.5 + 14.3 x 1.3 = 49.1 min
+    summary = summary_after("D", "T10")  # both in the record: nothing trains
+    assert not summary["rule"]["complete"] and summary["reproduce_minutes_estimate"]["T10"] == pytest.approx(49.09)
+    assert summary["points"]["T10"]["validation_appearances"]["sr_distilled"] == pytest.approx(100 * 66 / 96)
+    assert "Partial (2 of the 7 phase-1 points)" in (run_dir / "SUMMARY.md").read_text()
+    write_point("dagger-8x32", 48, minutes=12.0)  # the best SR, but make reproduce 30.5 + 14.3 x 3 = 73.4 min
+    write_point("epochs-4", 0, twin=90)  # ours 93.8%, but its twin as well: no effect, not eligible
+    for point in ("dagger-4x32", "epochs-2", "T20"):
+        write_point(point, 24)
+    rule = summary_after(*POINTS)["rule"]
+    assert (rule["complete"], rule["pick"], rule["adopted"]) == (True, "T10", True)
+    assert rule["over_budget"] == ["dagger-8x32"] and rule["gain_over_default_pts"] == pytest.approx(100 * 12 / 96)
+    write_point("T10", 28, minutes=5.2)  # ours 60.4%: 4.2 points over D, under the 5-point margin
+    rule = summary_after(*POINTS)["rule"]
+    assert (rule["pick"], rule["adopted"]) == ("T10", False)
+    assert "not adopted: +4.2 points" in (run_dir / "SUMMARY.md").read_text()

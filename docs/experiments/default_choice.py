@@ -19,17 +19,12 @@ every point of the phase has run.
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import sys
-import time
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (GROUPS, ROOT, link, run, stack_seeds, student_name, study_dirs,  # noqa: E402
-                               study_parser, summarise, table, train_student)
+from validation_points import (ROOT, in_record, link, pick, point_students, record_of, run,  # noqa: E402
+                               study_dirs, study_parser, summarise, table)
 
 from common.cli import user_error  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
@@ -62,18 +57,6 @@ REPRODUCE_STUDENTS = 6 + 1.6
 ALONE_STUDENT_MINUTES: dict[str, float] = {"small_cnn": 2.952, "lite0-tuned": 4.527}  # bench_finetune, A64-K2, 2026-12-22
 
 
-def record_of(path: Path) -> dict:
-    """The committed record: {'students': {name: {'outcomes': {group: [0/1]}, 'minutes', 'commit'}}}."""
-    if not path.is_file():
-        return {"students": {}}
-    try:
-        record = json.loads(path.read_text())
-        assert isinstance(record["students"], dict)
-    except (ValueError, KeyError, AssertionError, TypeError):
-        user_error(f"--record {path}: not a default_choice record (expected JSON with a 'students' object)")
-    return record
-
-
 def prepare_cell(cell: str, reproduction: Path, cell_dir: Path, logs: Path) -> None:
     """The cell's run directory: its recording (recorded here unless it is the reproduction's) and the teacher."""
     cell_dir.mkdir(parents=True, exist_ok=True)
@@ -85,56 +68,6 @@ def prepare_cell(cell: str, reproduction: Path, cell_dir: Path, logs: Path) -> N
     a, k = CELLS[cell]
     run([sys.executable, *RECORD, "--run-dir", str(cell_dir), "--train-appearances", POOLS[a],
          "--appearances-per-episode", str(k)], logs / f"collect_{cell}.log", "default_choice")
-
-
-def file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def point_names(point: str, seeds: list[int]) -> list[str]:
-    """The students of a point: ours and its twin on every seed."""
-    return [student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds]
-
-
-def in_record(record: dict, point: str, seeds: list[int]) -> bool:
-    """Whether every student of the point is in the record (nothing left to train)."""
-    return all(name in record["students"] for name in point_names(point, seeds))
-
-
-def point_students(record: dict, record_path: Path, point: str, flags: list[str], seeds: list[int],
-                   prepare, point_dir: Path, logs: Path, device: str) -> tuple[dict, dict, dict]:
-    """The point's ours and twin on every seed, from the record or trained (then recorded at once).
-    -> (ours, the twin: {group: (seeds, episodes)}, {student: minutes})."""
-    names = {(kd, seed): student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds}
-    if not in_record(record, point, seeds):
-        prepare()
-    for (kd, seed), name in names.items():
-        if name in record["students"]:
-            continue
-        metrics_path = point_dir / f"{name}_metrics.json"  # a student benchmarks/bench_finetune.py --keep trained
-        kept = json.loads(metrics_path.read_text()).get("bench_wall_minutes") if metrics_path.is_file() else None
-        started = time.time()
-        outcomes = train_student(point_dir, name, seed, kd, [*LAYOUT, *flags], logs, "default_choice", device)
-        record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
-                                    "minutes": kept if kept is not None else (time.time() - started) / 60,
-                                    "commit": provenance()["commit"], "flags": flags,
-                                    "teacher_sha256": file_sha256(point_dir / "teacher.pt"),
-                                    **({"trained_by": "benchmarks/bench_finetune.py --keep"} if kept is not None else {})}
-        atomic_write_json(record_path, record)
-    per = {kd: stack_seeds([{g: np.array(record["students"][names[kd, s]]["outcomes"][g], np.float64) for g in GROUPS}
-                            for s in seeds]) for kd in ("infonce", "none")}
-    return per["infonce"], per["none"], {n: record["students"][n]["minutes"] for n in names.values()}
-
-
-def pick(rows: dict) -> str | None:
-    """The design's rule within a phase: the highest validation-look SR of ours among the points whose
-    validation-look effect is above zero; within TIE points, the fewer student minutes. None: no such point."""
-    eligible = [k for k, r in rows.items() if r["validation_appearances"]["effect"]["effect_pts"] > 0]
-    if not eligible:
-        return None
-    best = max(rows[k]["validation_appearances"]["sr_distilled"] for k in eligible)
-    tied = [k for k in eligible if rows[k]["validation_appearances"]["sr_distilled"] >= best - TIE]
-    return min(tied, key=lambda k: (sum(rows[k]["student_minutes"].values()), list(rows).index(k)))
 
 
 def reproduce_minutes(row: dict, encoder: str, alone: dict[str, float]) -> float:
@@ -186,11 +119,11 @@ def main() -> None:
         if asked or in_record(record, cell, opts.seeds):
             cell_dir = run_dir / cell
             ours, base, minutes = point_students(
-                record, record_path, cell, [], opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d, logs),
-                cell_dir, logs, opts.device)
+                record, record_path, cell, LAYOUT, opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d, logs),
+                cell_dir, logs, opts.device, "default_choice")
             cells[cell] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
     recording_done = set(cells) == set(CELLS)
-    recording_pick = pick(cells) if recording_done else None
+    recording_pick = pick(cells, TIE) if recording_done else None
     if opts.phase == "recording":
         rows, done = cells, recording_done
     else:
@@ -207,8 +140,9 @@ def main() -> None:
                 user_error("--phase encoder: lite0-tuned's number of fine-tuned stages is not fixed yet "
                            "(default_choice.md: benchmarks/bench_finetune.py first); run --points lite0-frozen")
             ours, base, minutes = point_students(
-                record, record_path, point, ENCODERS[encoder], opts.seeds,
-                lambda c=base_cell, d=cell_dir: prepare_cell(c, reproduction, d, logs), cell_dir, logs, opts.device)
+                record, record_path, point, [*LAYOUT, *ENCODERS[encoder]], opts.seeds,
+                lambda c=base_cell, d=cell_dir: prepare_cell(c, reproduction, d, logs), cell_dir, logs, opts.device,
+                "default_choice")
             rows[encoder] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
         summary["recording"] = base_cell
         done = set(rows) == set(ENCODERS)
@@ -219,14 +153,14 @@ def main() -> None:
     for name, entry in record["students"].items():
         if "_infonce_" in name:
             summary["teachers"].setdefault(entry.get("teacher_sha256", "unrecorded"), []).append(name)
-    chosen = pick(rows) if done else None
+    chosen = pick(rows, TIE) if done else None
     # make reproduce's estimated minutes with each point's students (a phase-1 point's encoder is the small CNN)
     estimates = {k: reproduce_minutes(r, k if opts.phase == "encoder" else "small_cnn", alone) for k, r in rows.items()}
     rule = {"complete": done}
     if done:  # the final pick among the points within the budget (default_choice.md: the amendment before phase 2)
         within = {k: r for k, r in rows.items() if estimates[k] <= BUDGET_MINUTES}
         rule.update(phase_pick=chosen, over_budget=sorted(set(rows) - set(within)),
-                    **final_rule(rows, pick(within) if within else None, cells[DEFAULT], estimates))  # A4-K1 has run
+                    **final_rule(rows, pick(within, TIE) if within else None, cells[DEFAULT], estimates))  # A4-K1 has run
     summary["rule"] = rule
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / f"summary_{opts.phase}.json", summary)

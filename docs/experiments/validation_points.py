@@ -11,6 +11,7 @@ retrained (the file is the record); an interrupted one starts again.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import subprocess
@@ -23,7 +24,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from common.cli import user_error  # noqa: E402
-from common.io import atomic_write_json  # noqa: E402
+from common.io import atomic_write_json, provenance  # noqa: E402
 from common.stats import look_effect, paired_effect  # noqa: E402
 
 VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
@@ -156,3 +157,70 @@ def table(rows: dict, chosen: str) -> list[str]:
                       " / ".join(f"{x:.0f}" for x in g["sr_imitation_per_seed"]), interval(g["effect"])]
         lines.append(f"| {'**' + k + '**' if k == chosen else k} | " + " | ".join(cells) + " |")
     return lines
+
+
+# ----------------------------------------------------------------------------------------------
+# A comparison's record of trained students (default_choice.py, student_gap.py)
+# ----------------------------------------------------------------------------------------------
+def record_of(path: Path) -> dict:
+    """A comparison's committed record (default_choice.py, student_gap.py): {'students': {name: {'outcomes':
+    {group: [0/1]}, 'minutes', 'commit', 'flags', 'teacher_sha256'}}}; a student in it is never trained again."""
+    if not path.is_file():
+        return {"students": {}}
+    try:
+        record = json.loads(path.read_text())
+        assert isinstance(record["students"], dict)
+    except (ValueError, KeyError, AssertionError, TypeError):
+        user_error(f"--record {path}: not a comparison's record (expected JSON with a 'students' object)")
+    return record
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def point_names(point: str, seeds: list[int]) -> list[str]:
+    """The students of a point: ours and its twin on every seed."""
+    return [student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds]
+
+
+def in_record(record: dict, point: str, seeds: list[int]) -> bool:
+    """Whether every student of the point is in the record (nothing left to train)."""
+    return all(name in record["students"] for name in point_names(point, seeds))
+
+
+def point_students(record: dict, record_path: Path, point: str, flags: list[str], seeds: list[int],
+                   prepare, point_dir: Path, logs: Path, device: str, tag: str) -> tuple[dict, dict, dict]:
+    """The point's ours and twin on every seed (train_student.py `flags`), from the record or trained (then
+    recorded at once); prepare() makes the point's run directory first where any is missing.
+    -> (ours, the twin: {group: (seeds, episodes)}, {student: minutes})."""
+    names = {(kd, seed): student_name(point, kd, seed) for kd in ("infonce", "none") for seed in seeds}
+    if not in_record(record, point, seeds):
+        prepare()
+    for (kd, seed), name in names.items():
+        if name in record["students"]:
+            continue
+        metrics_path = point_dir / f"{name}_metrics.json"  # a student benchmarks/bench_finetune.py --keep trained
+        kept = json.loads(metrics_path.read_text()).get("bench_wall_minutes") if metrics_path.is_file() else None
+        started = time.time()
+        outcomes = train_student(point_dir, name, seed, kd, flags, logs, tag, device)
+        record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
+                                    "minutes": kept if kept is not None else (time.time() - started) / 60,
+                                    "commit": provenance()["commit"], "flags": flags,
+                                    "teacher_sha256": file_sha256(point_dir / "teacher.pt"),
+                                    **({"trained_by": "benchmarks/bench_finetune.py --keep"} if kept is not None else {})}
+        atomic_write_json(record_path, record)
+    per = {kd: stack_seeds([{g: np.array(record["students"][names[kd, s]]["outcomes"][g], np.float64) for g in GROUPS}
+                            for s in seeds]) for kd in ("infonce", "none")}
+    return per["infonce"], per["none"], {n: record["students"][n]["minutes"] for n in names.values()}
+
+
+def pick(rows: dict, tie: float = 0.5) -> str | None:
+    """The comparisons' rule within a phase: the highest validation-look SR of ours among the points whose
+    validation-look effect is above zero; within `tie` points, the fewer student minutes. None: no such point."""
+    eligible = [k for k, r in rows.items() if r["validation_appearances"]["effect"]["effect_pts"] > 0]
+    if not eligible:
+        return None
+    best = max(rows[k]["validation_appearances"]["sr_distilled"] for k in eligible)
+    tied = [k for k in eligible if rows[k]["validation_appearances"]["sr_distilled"] >= best - tie]
+    return min(tied, key=lambda k: (sum(rows[k]["student_minutes"].values()), list(rows).index(k)))

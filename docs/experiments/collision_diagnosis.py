@@ -1,0 +1,163 @@
+"""Where the students collide (issue 56, its diagnosis): a reproduction's seed-1 policies on validation looks
+and layouts only, every collision's geometry (common/collisions.py), a figure, and a few failure videos.
+
+    python docs/experiments/collision_diagnosis.py --reproduction runs/cpu
+
+Drives ours, its imitation-only twin, the depth single-view student and the omni-depth teacher of the
+reproduction's first seed on train_student.py's validation episodes (`--validation-episodes 96
+--validation-appearances 24`: 96 validation layouts, episode i in validation look i mod 24), in evaluate.py's
+rollout workers, 16 a batch in the validation's order (so each student's outcomes are its metrics file's, where
+it was validated with those flags). For every collision: the contact's bearing from the heading, whether the
+point was inside the front camera's 110 degrees at contact, in the last T frames (the student's window) and in
+the last 2 s, and the last command's direction. Writes results/collision_diagnosis.json (committed),
+docs/figures/collision_diagnosis.png and, under the reproduction's collision_diagnosis/videos/, the first
+--videos collisions of ours beside the view (contact outside the front view), each beside the twin and the
+teacher on the same episode (common/videos.py).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT))
+from common.cli import available_cores, user_error  # noqa: E402
+from common.collisions import collision_geometry, collision_summary, contact_point  # noqa: E402
+from common.dagger import VALIDATION_BATCH, validation_episode_options  # noqa: E402
+from common.dataset import EpisodeDataset, camera_from_meta  # noqa: E402
+from common.geometry import make_layout  # noqa: E402
+from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
+from common.rollouts import episode_chunk_job, recorded_chunk_job, setup_episode_worker  # noqa: E402
+from common.scenes import validation_appearances  # noqa: E402
+from common.student import load_student  # noqa: E402
+from common.videos import policy_column, side_by_side, write_mp4  # noqa: E402
+from common.workers import worker_pool  # noqa: E402
+from common.world import CameraModel  # noqa: E402
+
+POLICIES = {"rgb_single_infonce": "ours", "rgb_single_none": "RGB single, imitation only",
+            "depth_single_none": "depth single, imitation only", "teacher": "omni-depth teacher"}
+MAX_STEPS = 300  # the cpu preset's episode limit (evaluate.py --max-steps)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory (seed 1)")
+    parser.add_argument("--episodes", type=int, default=96, help="validation episodes per policy")
+    parser.add_argument("--looks", type=int, default=24, help="validation looks they cycle through")
+    parser.add_argument("--videos", type=int, default=3, help="ours' first collisions beside the view, filmed")
+    parser.add_argument("--out", default="results/collision_diagnosis.json", help="the summary (committed)")
+    parser.add_argument("--figure", default="docs/figures/collision_diagnosis.png", help="the figure (committed)")
+    opts = parser.parse_args()
+    if opts.episodes < 1 or opts.looks < 1 or opts.videos < 0:
+        user_error(f"--episodes {opts.episodes} / --looks {opts.looks} / --videos {opts.videos}: expected >= 1, >= 1, >= 0")
+    run = (ROOT / opts.reproduction).resolve()
+    files = {n: run / f"{n}.pt" for n in POLICIES}
+    missing = [str(p) for p in files.values() if not p.is_file()]
+    if missing:
+        user_error(f"--reproduction {opts.reproduction}: {missing} missing (run make reproduce first)")
+    meta = EpisodeDataset(run / "data" / "train").meta
+    camera = camera_from_meta(meta)
+    looks = tuple(validation_appearances(opts.looks))
+    options = [validation_episode_options(i, looks) for i in range(opts.episodes)]
+    windows = {n: load_student(p)[0].window for n, p in files.items() if n != "teacher"}
+    window = windows["rgb_single_infonce"]  # T for the teacher's rows: ours' window
+    jobs = {n: [(n, 0, o["scene"], i) for i, o in enumerate(options)] for n in files}
+    chunks = [jobs[n][s:s + VALIDATION_BATCH] for n in files for s in range(0, opts.episodes, VALIDATION_BATCH)]
+    pool_args = (available_cores(), setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
+                 MAX_STEPS, "torch", "fp32")
+    with worker_pool(*pool_args, jobs=len(chunks)) as pool:
+        episodes = {job: r for done in pool.imap_unordered(episode_chunk_job, [[(j, options[j[3]]) for j in c]
+                                                                               for c in chunks]) for job, r in done}
+    layouts = {i: make_layout(o["layout_seed"], o["density"], o["goal_mode"]) for i, o in enumerate(options)}
+    rows, summary = {}, {}
+    for name in files:
+        geometries = []
+        for job in jobs[name]:
+            r = episodes[job]
+            if r["event"] == "collision":
+                g = collision_geometry(r["pose"], r["action"], layouts[job[3]], r["collision"], camera["hfov_deg"],
+                                       windows.get(name, window))
+                geometries.append({**g, "episode": job[3], "scene": job[2], "steps": r["steps"]})
+        rows[name] = geometries
+        outcomes = [episodes[job]["event"] for job in jobs[name]]
+        summary[name] = {"method": POLICIES[name], "success_rate": outcomes.count("success") / len(outcomes),
+                         "timeouts": outcomes.count("timeout"), "window": windows.get(name, window),
+                         "outcomes": [e == "success" for e in outcomes], **collision_summary(geometries, len(outcomes))}
+    # Both directions of the key pair's difference, episode by episode: which collisions distillation removed.
+    ours, twin = (np.array(summary[n]["outcomes"]) for n in ("rgb_single_infonce", "rgb_single_none"))
+    result = {"what": "issue 56's diagnosis: seed-1 policies of a reproduction on validation looks and layouts",
+              "reproduction": str(opts.reproduction), "episodes": opts.episodes, "looks": list(looks),
+              "provenance": provenance(), "policies": summary, "collisions": rows,
+              "key_pair": {"only_ours": int((ours & ~twin).sum()), "only_twin": int((~ours & twin).sum())}}
+    atomic_write_json(ROOT / opts.out, result)
+    print("| policy | SR | collisions | in view at contact | beside | seen in last T | seen in last 2 s | forward | "
+          "abs. bearing quartiles |\n|-|-|-|-|-|-|-|-|-|")
+    for name, s in summary.items():
+        q = s["abs_bearing_quartiles_deg"]
+        print(f"| {s['method']} | {100 * s['success_rate']:.1f}% | {s['collisions']} | {s['in_view_at_contact']} | "
+              f"{s['beside_at_contact']} | {s['in_view_in_window']} | {s['in_view_in_recent']} | {s['moving_forward']} | "
+              + (" / ".join(f"{x:.0f}" for x in q) if q else "-") + " |")
+    figure(rows, summary, camera["hfov_deg"], ROOT / opts.figure)
+    # Videos: ours' first collisions beside the view, each beside the twin and the teacher on that episode.
+    beside = [g["episode"] for g in rows["rgb_single_infonce"] if not g["in_view_at_contact"]][:opts.videos]
+    if beside:
+        shown = ["rgb_single_infonce", "rgb_single_none", "teacher"]
+        work = []
+        for n in shown:
+            for c in chunks:
+                wanted = [j for j in c if j[0] == n and j[3] in beside]
+                if wanted:
+                    work.append(([(j, options[j[3]]) for j in c], wanted))
+        with worker_pool(*pool_args, jobs=len(work)) as pool:
+            recorded = {job: rest for done in pool.imap_unordered(recorded_chunk_job, work) for job, *rest in done}
+        for i in beside:
+            columns = []
+            for n in shown:
+                r, frames, layout, (sees, cams) = recorded[(n, 0, options[i]["scene"], i)]
+                contact = contact_point(r["pose"][-1, :2], layout, r["collision"]) if r["collision"] else None
+                columns.append(policy_column(r, frames, f"{n}: {POLICIES[n]}", f"{options[i]['scene']}, validation "
+                                             f"episode {i}", layout, CameraModel(**camera), sees, cams, contact))
+            path = run / "collision_diagnosis" / "videos" / f"beside_episode{i}.mp4"
+            write_mp4(path, side_by_side(columns))
+            print(f"[diagnosis] {path}")
+    print(f"[diagnosis] {ROOT / opts.out}; {ROOT / opts.figure}")
+
+
+def figure(rows: dict, summary: dict, hfov: float, path: Path) -> None:
+    """One panel per policy: its collisions' contact bearings (degrees from the heading, + left), stacked by
+    whether the point had been in the front view in the last 2 s; the front camera's edges marked."""
+    fig, axes = plt.subplots(1, len(rows), figsize=(3.2 * len(rows), 2.8), sharey=True)
+    bins = np.arange(-180, 181, 20)
+    for ax, (name, geometries) in zip(axes, rows.items()):
+        seen = [g["bearing_deg"] for g in geometries if g["in_view_in_recent"]]
+        unseen = [g["bearing_deg"] for g in geometries if not g["in_view_in_recent"]]
+        ax.hist([seen, unseen], bins=bins, stacked=True, color=["tab:orange", "tab:gray"],
+                label=["in view within the last 2 s", "never in view in the last 2 s"])
+        for edge in (-hfov / 2, hfov / 2):
+            ax.axvline(edge, color="k", lw=0.8, ls="--")
+        s = summary[name]
+        ax.set_title(f"{s['method']}\nSR {100 * s['success_rate']:.0f}%, {s['collisions']} collisions", fontsize=8)
+        ax.set_xlabel("contact bearing (deg, + left)", fontsize=8)
+        ax.set_xticks([-180, -90, -55, 0, 55, 90, 180])
+        ax.tick_params(labelsize=7)
+    axes[0].set_ylabel("collisions", fontsize=8)
+    axes[0].legend(fontsize=6, loc="upper left")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".{path.stem}.partial.png")
+    fig.savefig(partial, dpi=110)
+    plt.close(fig)
+    atomic_write_bytes(path, partial.read_bytes())
+    partial.unlink()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,105 @@
+"""What the front-camera student lacks: memory, on-policy data or steps, chosen on validation looks
+(docs/experiments/student_gap.md, whose design this runs unchanged)
+
+    python docs/experiments/student_gap.py --reproduction runs/cpu                  # every phase-1 point
+    python docs/experiments/student_gap.py --reproduction runs/cpu --points D T10   # some of them now
+
+At every point ours (`--kd infonce`) and its imitation-only twin (`--kd none`), the cpu preset with the point's
+flags, seeds 1 and 2, each distilled from the reproduction's seed-1 teacher on the reproduction's recording,
+with closed-loop validation only (validation_points.py: 96 validation layouts in the training looks, the same
+96 in 24 validation looks). Every trained student's validation outcomes, minutes and commit go into the record
+(--record, committed: results/student_gap.json) as soon as it finishes; a student in the record is never
+trained again. Writes summary.json and SUMMARY.md in --run-dir, and the design's rule once every phase-1 point
+has run.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import (ROOT, in_record, link, pick, point_students, record_of, study_dirs,  # noqa: E402
+                               study_parser, summarise, table)
+
+from common.cli import user_error  # noqa: E402
+from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
+
+# phase 1's points in the design's running order: point -> train_student.py flags
+POINTS = {"D": [], "T10": ["--window", "10"], "dagger-4x32": ["--dagger-rounds", "4", "--dagger-episodes", "32"],
+          "epochs-2": ["--epochs", "2"], "T20": ["--window", "20"], "epochs-4": ["--epochs", "4"],
+          "dagger-8x32": ["--dagger-rounds", "8", "--dagger-episodes", "32"]}
+DEFAULT = "D"
+MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
+TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
+BUDGET_MINUTES = 60.0  # make reproduce alone with the pick
+# make reproduce's cost at d46bd55 (docs/benchmarks.md, alone): 44.8 minutes, its student stages 32% of it
+REPRODUCE_OTHER_MINUTES, REPRODUCE_STUDENT_MINUTES = 30.5, 14.3
+
+
+def reproduce_minutes(row: dict, default_row: dict) -> float:
+    """make reproduce's estimated minutes alone with a point's students: the other stages as measured, the
+    student stages scaled by the point's mean student minutes over D's (both from the record)."""
+    mean = lambda r: sum(r["student_minutes"].values()) / len(r["student_minutes"])  # noqa: E731
+    return REPRODUCE_OTHER_MINUTES + REPRODUCE_STUDENT_MINUTES * mean(row) / mean(default_row)
+
+
+def prepare(reproduction: Path, point_dir: Path) -> None:
+    """A point's run directory: the reproduction's recording, expert and seed-1 teacher, linked."""
+    point_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("data", "expert.pt", "teacher.pt"):
+        link(point_dir / name, reproduction / name)
+
+
+def main() -> None:
+    parser = study_parser(__doc__, "runs/student_gap")
+    parser.add_argument("--points", nargs="+", default=None,
+                        help="which phase-1 points to run now, in the design's order (default: all); the rule is "
+                             "applied only once every point has run")
+    parser.add_argument("--record", default="results/student_gap.json",
+                        help="the committed record of every trained student's validation outcomes")
+    opts, reproduction, run_dir, logs = study_dirs(parser)
+    unknown = [p for p in opts.points or [] if p not in POINTS]
+    if unknown:
+        user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(POINTS)}")
+    record_path = ROOT / opts.record
+    record = record_of(record_path)
+    rows = {}
+    for point, flags in POINTS.items():  # the rows asked for now, and every one the record already holds
+        if point in (opts.points or POINTS) or in_record(record, point, opts.seeds):
+            point_dir = run_dir / point
+            ours, base, minutes = point_students(record, record_path, point, flags, opts.seeds,
+                                                 lambda d=point_dir: prepare(reproduction, d), point_dir, logs,
+                                                 opts.device, "student_gap")
+            rows[point] = {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
+    done = set(rows) == set(POINTS)
+    estimates = {k: reproduce_minutes(r, rows[DEFAULT]) for k, r in rows.items()} if DEFAULT in rows else {}
+    rule = {"complete": done}
+    if done:
+        within = {k: r for k, r in rows.items() if estimates[k] <= BUDGET_MINUTES}
+        chosen = pick(within, TIE) if within else None
+        gain = (rows[chosen]["validation_appearances"]["sr_distilled"]
+                - rows[DEFAULT]["validation_appearances"]["sr_distilled"]) if chosen else None
+        rule.update(pick=chosen, over_budget=sorted(set(rows) - set(within)), gain_over_default_pts=gain,
+                    adopted=bool(chosen and chosen != DEFAULT and gain >= MARGIN))
+    summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
+               "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "summary.json", summary)
+    lines = table(rows, rule.get("pick") or "")
+    lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
+    lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
+              + f" | {estimates[k]:.0f} |" if k in estimates else f"| {k} | - | - |" for k, r in rows.items()]
+    if done:
+        verdict = (f"The rule (phase 1): pick {rule['pick'] or 'none'} ({', '.join(rule['over_budget']) or 'no point'} "
+                   f"over the {BUDGET_MINUTES:g}-minute budget), {'adopted' if rule['adopted'] else 'not adopted'}"
+                   + (f": {rule['gain_over_default_pts']:+.1f} points of ours' validation-look SR over {DEFAULT} "
+                      f"(needs >= {MARGIN:g})." if rule["pick"] else "."))
+    else:
+        verdict = f"Partial ({len(rows)} of the {len(POINTS)} phase-1 points): the rule is not applied yet."
+    text = "\n".join(lines) + f"\n\n{verdict}\n"
+    atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
