@@ -12,7 +12,7 @@ from common.collisions import collision_geometry, collision_summary
 from common.env import NavEnv
 from common.geometry import ARENA_HALF, GoalMotion, Layout
 from common.rollouts import run_episode
-from common.videos import CAPTION_H, MAP_SIZE, ROBOT_BGR, policy_column, side_by_side, write_mp4
+from common.videos import CAPTION_H, MAP_SIZE, ROBOT_BGR, gif_from_mp4, policy_column, side_by_side, write_mp4
 from common.world import CameraModel
 
 HFOV = 110.0
@@ -140,5 +140,11 @@ def test_a_video_is_the_episode_frame_by_frame(tmp_path):
     capture.release()
     assert count == len(video) and size == tuple(d + d % 2 for d in video[0].shape[:2])
     assert not list(path.parent.glob(".*partial*"))
+    gif = tmp_path / "figures" / "drive.gif"  # the README's picture: within its byte budget, the end kept
+    made = gif_from_mp4(path, gif, max_bytes=400_000)
+    ok, animation = cv2.imreadanimation(str(gif))
+    assert ok and len(animation.frames) == made["frames"] == len(range(0, count, made["every_kth_frame"])) + \
+        ((count - 1) % made["every_kth_frame"] > 0)
+    assert gif.stat().st_size == made["bytes"] <= 400_000 and not list(gif.parent.glob(".*partial*"))
     with pytest.raises(ValueError, match="expected"):
         policy_column(episode, frames[:-1], "scripted", "lab", layout, camera, "rgb", (0,))
