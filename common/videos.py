@@ -1,5 +1,5 @@
 """Videos of evaluation episodes (evaluate.py --videos, --paired-videos, --videos-failures; the README's
-picture: summarize.py --readme-figure). A frame is one policy's column, or several side by side:
+picture: gif_from_mp4, which `make results` runs). A frame is one policy's column, or several side by side:
 
     caption      policy, look, layout, step k / N (at the end: the event, and where it hit)
     camera panel what the policy saw at that step: the front camera (RGB, or depth for a depth student)
@@ -29,10 +29,11 @@ from common.collisions import contact_point
 from common.env import CONTROL_HZ
 from common.rollouts import recorded_chunk_job
 from common.workers import worker_pool
+from common.geometry import ARENA_HALF
 from common.world import CameraModel, map_pixel, top_down_map
 
 CAPTION_H = 56  # px: three lines of text above each column
-MAP_SIZE = 256  # px: the map's side (4 m of arena: 64 px per metre)
+MAP_SIZE = 256  # px: the map's side (the 4 m arena: 64 px per metre)
 PANEL_WIDTH = 256  # px: the camera panel is enlarged by the largest whole factor that fits (at least 1)
 ROBOT_BGR = (200, 60, 200)  # the robot's disc on the map (a colour nothing else on the map has)
 PATH_BGR, GOAL_PATH_BGR, ARROW_BGR, CONTACT_BGR = (200, 90, 0), (0, 140, 255), (0, 0, 200), (0, 0, 255)
@@ -79,7 +80,7 @@ def video_map(episode: dict, step: int, layout, camera: CameraModel, cameras: tu
     cv2.polylines(img, [np.array([map_pixel(q, MAP_SIZE) for q in pose[:step + 1, :2]], np.int32)], False, PATH_BGR, 2,
                   cv2.LINE_AA)
     x, y, yaw = pose[step]
-    radius = max(int(round(0.15 * MAP_SIZE / 4.0)) - 2, 2)
+    radius = max(int(round(0.15 * MAP_SIZE / (2 * ARENA_HALF))) - 2, 2)  # inside the robot's 0.15 m outline
     cv2.circle(img, map_pixel((x, y), MAP_SIZE), radius, ROBOT_BGR, -1)  # the robot: a disc of its own colour
     if step < len(episode["action"]):  # the command given at this observation, in the world frame
         vx, vy = episode["action"][step, :2]
