@@ -70,6 +70,13 @@ def test_smoke_chain_writes_every_artifact(smoke_run):
         assert json.loads((run_dir / path).read_text())["provenance"]["commit"] == head, path
     assert "## What the reproduction took" in (run_dir / "eval" / "REPORT.md").read_text()
     assert "## Table III" in stdout and "REPORT.md" in stdout
+    # The first seed's videos (reproduce.FIRST_SEED_VIDEOS): two paired held-out episodes, then ours' first failures.
+    videos = results["videos"]
+    assert [v["kind"] for v in videos[:2]] == ["paired", "paired"] and all(v["same_as_scored"] for v in videos)
+    failed = [v for v in videos if v["kind"] == "failure"]
+    assert len(failed) == min(2, sum(r["event"] != "success" for r in csv.DictReader(open(run_dir / "eval" / "episodes.csv"))
+                                     if r["policy"] == "rgb_single_infonce" and r["scene"] in results["scenes"]["test"]))
+    assert all((run_dir / "eval" / v["file"]).is_file() for v in videos)
     # Each kind of stage's share of the stage time, at the end and in reproduce.json, against the stages' own times.
     by_kind = Counter()
     for s in ran:
@@ -136,6 +143,29 @@ def test_summary_is_read_from_the_run_and_the_readme_block_is_its_rendering(smok
     readme = (tmp_path / "README.md").read_text()
     assert "settings added since, absent from that run's configs: epochs (1 stage), lr_head (1 stage)." in readme
     assert summarize("--check").returncode == 0
+
+
+@pytest.mark.slow
+def test_the_collision_diagnosis_counts_every_collision_of_the_reproductions_policies(smoke_run, tmp_path):
+    """docs/experiments/collision_diagnosis.py on the smoke reproduction: its four policies on validation episodes,
+    every collision in the summary (the count against the outcomes it records), the figure and the videos."""
+    run_dir, _ = smoke_run
+    out = subprocess.run([sys.executable, "docs/experiments/collision_diagnosis.py", "--reproduction", str(run_dir),
+                          "--episodes", "6", "--looks", "2", "--videos", "1", "--out", str(tmp_path / "d.json"),
+                          "--figure", str(tmp_path / "d.png"), "--video-dir", str(tmp_path / "videos")], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr[-3000:]
+    summary = json.loads((tmp_path / "d.json").read_text())
+    assert set(summary["policies"]) == {"rgb_single_infonce", "rgb_single_none", "depth_single_none", "teacher"}
+    for name, p in summary["policies"].items():
+        assert p["episodes"] == len(p["outcomes"]) == 6
+        assert p["collisions"] == len(summary["collisions"][name]) == p["in_view_at_contact"] + p["beside_at_contact"]
+        assert p["collisions"] + p["timeouts"] == 6 - sum(p["outcomes"])
+        assert all(abs(g["bearing_deg"]) <= 180 and (abs(g["bearing_deg"]) <= 55) == g["in_view_at_contact"]
+                   for g in summary["collisions"][name])
+    assert (tmp_path / "d.png").stat().st_size > 0
+    beside = [g for g in summary["collisions"]["rgb_single_infonce"] if not g["in_view_at_contact"]]
+    assert len(list((tmp_path / "videos").glob("*.mp4"))) == min(1, len(beside))
 
 
 @pytest.mark.slow

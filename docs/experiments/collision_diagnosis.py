@@ -55,6 +55,8 @@ def main() -> None:
     parser.add_argument("--videos", type=int, default=3, help="ours' first collisions beside the view, filmed")
     parser.add_argument("--out", default="results/collision_diagnosis.json", help="the summary (committed)")
     parser.add_argument("--figure", default="docs/figures/collision_diagnosis.png", help="the figure (committed)")
+    parser.add_argument("--video-dir", default=None, help="where the videos go (default: the reproduction's "
+                                                          "collision_diagnosis/videos/)")
     opts = parser.parse_args()
     if opts.episodes < 1 or opts.looks < 1 or opts.videos < 0:
         user_error(f"--episodes {opts.episodes} / --looks {opts.looks} / --videos {opts.videos}: expected >= 1, >= 1, >= 0")
@@ -125,7 +127,7 @@ def main() -> None:
                 contact = contact_point(r["pose"][-1, :2], layout, r["collision"]) if r["collision"] else None
                 columns.append(policy_column(r, frames, f"{n}: {POLICIES[n]}", f"{options[i]['scene']}, validation "
                                              f"episode {i}", layout, CameraModel(**camera), sees, cams, contact))
-            path = run / "collision_diagnosis" / "videos" / f"beside_episode{i}.mp4"
+            path = Path(opts.video_dir or run / "collision_diagnosis" / "videos") / f"beside_episode{i}.mp4"
             write_mp4(path, side_by_side(columns))
             print(f"[diagnosis] {path}")
     print(f"[diagnosis] {ROOT / opts.out}; {ROOT / opts.figure}")
