@@ -373,6 +373,10 @@ if __name__ == "__main__":
         user_error(f"{meta_path}: a bag's dataset (no depth, expert or simulated scene) "
                    f"trains an rgb single student with --kd none --dagger-rounds 0 --validation-episodes 0")
     check_encoder_input(args.encoder, train_data.meta["image_width"], train_data.meta["image_height"], meta_path)
+    longest = int(np.bincount(train_data.episode_of).max())  # frames of the longest recorded episode
+    if args.window > longest:
+        user_error(f"--window {args.window}: longer than every episode of {meta_path.parent} (the longest has "
+                   f"{longest} frames): every window would be its first frame repeated; at most {longest}")
     camera = camera_from_meta(train_data.meta)
     max_depth = camera["max_depth"]
     teacher, teacher_info = None, None

@@ -144,6 +144,8 @@ CASES = [
                                                                   "--pretrained", "RUN/teacher.pt"], None,
      "teacher.pt: not EfficientNet-Lite0 ImageNet weights"),
     ("student-workers-0", "train_student.py", ["--run-dir", "RUN", "--workers", "0"], None, "--workers 0: must be >= 1"),
+    ("student-window-longer-than-episodes", "train_student.py", ["--run-dir", "RUN", "--window", "10000"], None,
+     "--window 10000: longer than every episode"),
     ("evaluate-workers-negative", "evaluate.py", ["--run-dir", "RUN", "--workers", "-2"], None, "--workers -2: must be >= 1"),
     ("evaluate-batch-episodes-0", "evaluate.py", ["--run-dir", "RUN", "--batch-episodes", "0"], None,
      "--batch-episodes 0: at least 1"),
