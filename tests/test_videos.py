@@ -14,22 +14,14 @@ from common.geometry import ARENA_HALF, GoalMotion, Layout
 from common.rollouts import run_episode
 from common.videos import CAPTION_H, MAP_SIZE, ROBOT_BGR, gif_from_mp4, policy_column, side_by_side, write_mp4
 from common.world import CameraModel
+from test_evaluate import Scripted as StateScripted
 
 HFOV = 110.0
 
 
-class Scripted:
+class Scripted(StateScripted):
     """A fixed action; it 'uses' the front camera, so that a video shows it."""
     obs_mode, cameras = "images", (0,)
-
-    def __init__(self, action):
-        self.action = np.asarray(action, np.float32)
-
-    def reset(self, layout):
-        pass
-
-    def act(self, obs, info):
-        return self.action
 
 
 def layout_with(cylinders, start=(0.0, 0.0, 0.0)) -> Layout:
