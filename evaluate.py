@@ -418,12 +418,12 @@ if __name__ == "__main__":
             if missing:
                 user_error(f"--backend onnx: {[str(run_dir / 'export' / f) for f in missing]} missing; "
                            f"run python export_onnx.py --run-dir {run_dir} --policies {name}")
+    # The training group: new layouts in the appearances the data was recorded in (meta "scenes").
     keys = evaluation_keys(list(meta.get("scenes", TRAIN_SCENES)), looks, args.layouts_per_look, args.episodes_per_scene,
                            own_looks)
     keys = {g: k for g, k in keys.items() if k}  # 'extra' only with looks of your own
-    check_video_flags(args, files, described, keys, KEY_PAIR)
+    check_video_flags(args, files, described, keys, KEY_PAIR)  # before anything is written
     print(args_summary(args, PRESETS, "evaluate", "eval/results.json, key 'config'"))
-    # The training group (keys, above): new layouts in the appearances the data was recorded in (meta "scenes").
     scenes = {g: list(dict.fromkeys(s for _, s, _ in keys[g])) for g in keys}  # the distinct scenes each group shows
     all_scenes = [s for g in keys for s in scenes[g]]
     # The embedding analyses render every pose under each of these (their cost grows with the count): the training
