@@ -156,7 +156,9 @@ def render_picture(summary: dict | None) -> str:
               f"the twin alone in {paired['only_baseline']}." if paired else "")
     return (f"![ours beside its imitation-only twin in a held-out look](docs/figures/cpu/{PICTURE})\n\n"
             f"*Seed {summary['seeds'][0]}, held-out look `{shown['scene']}`, layout {shown['layout']} ({rule}): ours "
-            f"(left) {ours}, the imitation-only twin {twin}.{counts} Each column: the front camera as the policy saw "
+            f"(left) {ours}, the imitation-only twin {twin}"
+            + (f", the teacher (right) {shown['events']['teacher']}" if "teacher" in shown["events"] else "")
+            + f".{counts} Each column: the front camera as the policy saw "
             f"it, the map (path, commanded velocity, contact point); `make reproduce`, `make results`.*\n")
 
 
