@@ -84,24 +84,30 @@ def collision_summary(geometries: list[dict], episodes: int) -> dict:
             "abs_bearing_quartiles_deg": quartiles}
 
 
+def collisions_of(episodes: dict, options_of, hfov_deg: float, window: int, layouts: dict | None = None) -> list[dict]:
+    """collision_geometry of every collision among `episodes` ({key (block, scene, index): run_episode's dict};
+    options_of(*key): the episode's layout options), each with its scene, index and steps; `layouts` caches the
+    layouts by seed across calls."""
+    layouts = {} if layouts is None else layouts
+    out = []
+    for k, r in episodes.items():
+        if r["event"] != "collision":
+            continue
+        o = options_of(*k)
+        if o["layout_seed"] not in layouts:
+            layouts[o["layout_seed"]] = make_layout(o["layout_seed"], o["density"], o["goal_mode"])
+        out.append({**collision_geometry(r["pose"], r["action"], layouts[o["layout_seed"]], r["collision"], hfov_deg,
+                                         window), "scene": k[1], "episode": k[2], "steps": r["steps"]})
+    return out
+
+
 def collisions_by_group(described: dict, episodes: dict, keys: dict, options_of, hfov_deg: float,
                         default_window: int) -> dict:
     """evaluate.py's {policy: {'<group>_scenes': collision_summary}}: every collision of every policy in every
     group (episodes {(policy, *key)}: run_episode's dicts; options_of(*key): the episode's layout options), T
     the student's own window, `default_window` (the key student's) for the others."""
-    layouts, out = {}, {}
-    for name, p in described.items():
-        out[name] = {}
-        for g, group_keys in keys.items():
-            geometries = []
-            for k in group_keys:
-                r = episodes[(name, *k)]
-                if r["event"] != "collision":
-                    continue
-                o = options_of(*k)
-                if o["layout_seed"] not in layouts:
-                    layouts[o["layout_seed"]] = make_layout(o["layout_seed"], o["density"], o["goal_mode"])
-                geometries.append(collision_geometry(r["pose"], r["action"], layouts[o["layout_seed"]], r["collision"],
-                                                     hfov_deg, p.get("window", default_window)))
-            out[name][f"{g}_scenes"] = collision_summary(geometries, len(group_keys))
-    return out
+    layouts = {}
+    return {name: {f"{g}_scenes": collision_summary(collisions_of({k: episodes[(name, *k)] for k in group_keys}, options_of,
+                                                                  hfov_deg, p.get("window", default_window), layouts),
+                                                    len(group_keys))
+                   for g, group_keys in keys.items()} for name, p in described.items()}

@@ -106,10 +106,10 @@ def run_episode(env: NavEnv, driver, options: dict, frames: list | None = None) 
 
 def observed(obs, cameras: tuple[int, ...]) -> dict:
     """What a video keeps of an observation: the views of the cameras the driver uses, in its order (rgb
-    (V, H, W, 3) uint8, depth (V, H, W) m; none for the expert, which drives from its state), and the goal."""
+    (V, H, W, 3) uint8, depth (V, H, W) m; none for the expert, which drives from its state)."""
     if not isinstance(obs, dict):  # the expert's state
         return {}
-    return {"rgb": obs["rgb"][list(cameras)], "depth": obs["depth"][list(cameras)], "goal": obs["goal"].copy()}
+    return {"rgb": obs["rgb"][list(cameras)], "depth": obs["depth"][list(cameras)]}
 
 
 def episode_result(info: dict, policy_ms: list, poses: list, goals: list, actions: list, start, goal_start) -> dict:

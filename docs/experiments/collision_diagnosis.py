@@ -29,17 +29,16 @@ import matplotlib.pyplot as plt  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from common.cli import available_cores, user_error  # noqa: E402
-from common.collisions import collision_geometry, collision_summary, contact_point  # noqa: E402
+from common.collisions import collision_summary, collisions_of  # noqa: E402
 from common.dagger import VALIDATION_BATCH, validation_episode_options  # noqa: E402
 from common.dataset import EpisodeDataset, camera_from_meta  # noqa: E402
-from common.geometry import make_layout  # noqa: E402
-from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
-from common.rollouts import episode_chunk_job, recorded_chunk_job, setup_episode_worker  # noqa: E402
+from common.figures import save_figure  # noqa: E402
+from common.io import atomic_write_json, provenance  # noqa: E402
+from common.rollouts import episode_chunk_job, setup_episode_worker  # noqa: E402
 from common.scenes import validation_appearances  # noqa: E402
 from common.student import load_student  # noqa: E402
-from common.videos import policy_column, side_by_side, write_mp4  # noqa: E402
+from common.videos import film  # noqa: E402
 from common.workers import worker_pool  # noqa: E402
-from common.world import CameraModel  # noqa: E402
 
 POLICIES = {"rgb_single_infonce": "ours", "rgb_single_none": "RGB single, imitation only",
             "depth_single_none": "depth single, imitation only", "teacher": "omni-depth teacher"}
@@ -78,17 +77,14 @@ def main() -> None:
     with worker_pool(*pool_args, jobs=len(chunks)) as pool:
         episodes = {job: r for done in pool.imap_unordered(episode_chunk_job, [[(j, options[j[3]]) for j in c]
                                                                                for c in chunks]) for job, r in done}
-    layouts = {i: make_layout(o["layout_seed"], o["density"], o["goal_mode"]) for i, o in enumerate(options)}
-    rows, summary = {}, {}
+
+    def options_of(block, scene, i):  # a job's key is (0, scene, validation episode i)
+        return options[i]
+
+    rows, summary, layouts = {}, {}, {}
     for name in files:
-        geometries = []
-        for job in jobs[name]:
-            r = episodes[job]
-            if r["event"] == "collision":
-                g = collision_geometry(r["pose"], r["action"], layouts[job[3]], r["collision"], camera["hfov_deg"],
-                                       windows.get(name, window))
-                geometries.append({**g, "episode": job[3], "scene": job[2], "steps": r["steps"]})
-        rows[name] = geometries
+        rows[name] = geometries = collisions_of({job[1:]: episodes[job] for job in jobs[name]}, options_of,
+                                                camera["hfov_deg"], windows.get(name, window), layouts)
         outcomes = [episodes[job]["event"] for job in jobs[name]]
         summary[name] = {"method": POLICIES[name], "success_rate": outcomes.count("success") / len(outcomes),
                          "timeouts": outcomes.count("timeout"), "window": windows.get(name, window),
@@ -110,26 +106,11 @@ def main() -> None:
     figure(rows, summary, camera["hfov_deg"], ROOT / opts.figure)
     # Videos: ours' first collisions beside the view, each beside the twin and the teacher on that episode.
     beside = [g["episode"] for g in rows["rgb_single_infonce"] if not g["in_view_at_contact"]][:opts.videos]
-    if beside:
-        shown = ["rgb_single_infonce", "rgb_single_none", "teacher"]
-        work = []
-        for n in shown:
-            for c in chunks:
-                wanted = [j for j in c if j[0] == n and j[3] in beside]
-                if wanted:
-                    work.append(([(j, options[j[3]]) for j in c], wanted))
-        with worker_pool(*pool_args, jobs=len(work)) as pool:
-            recorded = {job: rest for done in pool.imap_unordered(recorded_chunk_job, work) for job, *rest in done}
-        for i in beside:
-            columns = []
-            for n in shown:
-                r, frames, layout, (sees, cams) = recorded[(n, 0, options[i]["scene"], i)]
-                contact = contact_point(r["pose"][-1, :2], layout, r["collision"]) if r["collision"] else None
-                columns.append(policy_column(r, frames, f"{n}: {POLICIES[n]}", f"{options[i]['scene']}, validation "
-                                             f"episode {i}", layout, CameraModel(**camera), sees, cams, contact))
-            path = Path(opts.video_dir or run / "collision_diagnosis" / "videos") / f"beside_episode{i}.mp4"
-            write_mp4(path, side_by_side(columns))
-            print(f"[diagnosis] {path}")
+    plan = [{"kind": "beside", "group": "validation", "key": (0, options[i]["scene"], i), "file": f"beside_episode{i}.mp4",
+             "policies": ["rgb_single_infonce", "rgb_single_none", "teacher"]} for i in beside]
+    if plan:  # each episode driven again in its chunk and checked against the one scored above (common/videos.py)
+        film(plan, {n: {"method": m} for n, m in POLICIES.items()}, episodes, chunks, options_of,
+             Path(opts.video_dir or run / "collision_diagnosis" / "videos"), camera, pool_args)
     print(f"[diagnosis] {ROOT / opts.out}; {ROOT / opts.figure}")
 
 
@@ -154,12 +135,7 @@ def figure(rows: dict, summary: dict, hfov: float, path: Path) -> None:
     axes[0].legend(fontsize=6, loc="upper left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.stem}.partial.png")
-    fig.savefig(partial, dpi=110)
-    plt.close(fig)
-    atomic_write_bytes(path, partial.read_bytes())
-    partial.unlink()
-
+    save_figure(fig, path)
 
 if __name__ == "__main__":
     main()
