@@ -307,6 +307,9 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                    latency_rows: list) -> dict:
     with user_errors():  # missing or truncated: one line naming the file
         model, ckpt = load_student(path)
+    if model.memory != "window":  # the streaming step's state in and out is not built (issue 56: only if it is adopted)
+        user_error(f"{path}: a student with --memory {model.memory} (its LSTM state carried over the episode) has no "
+                   f"windowed export; export_onnx.py exports --memory window students")
     check_matches_data(path, ckpt["dataset"], test)
     frames, goals = student_samples(test, model, args.parity_samples, max_depth)  # (N, T, C, H, VW), (N, T, 2)
     n, t = frames.shape[:2]

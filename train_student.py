@@ -50,9 +50,9 @@ from common.loader import autocast, batch_loader, check_precision, grad_scaler, 
 from common.losses import ACTION_LOSSES, action_loss
 from common.published import PublishedMethod  # the Table IV rows' training: the one seam (common/published.py)
 from common.scenes import validation_appearances
-from common.student import StudentPolicy, frozen_features
-from common.student_data import (action_error, concat_tuples, load_tuples, planned_batch, sample_batches,
-                                 teacher_embeddings)
+from common.student import MEMORIES, StudentPolicy, frozen_features
+from common.student_data import (action_error, concat_tuples, load_dagger_rounds, load_tuples, planned_batch,
+                                 planned_sequences, sample_batches, sequence_plans, teacher_embeddings)
 from common.teacher import teacher_from_checkpoint, teacher_goal_history
 
 
@@ -92,6 +92,12 @@ class Args:
     """width of the action MLP"""
     window: int = 5
     """T, the frames per window (the paper: 5, for every policy)"""
+    memory: str = "window"
+    """window (the paper's: the LSTM starts afresh at every window of --window frames) or episode (its state carries
+    over the whole episode, one LSTM step a control step; trained on --sequence-length chunks by truncated
+    backpropagation through time, --batch-size streams of them a step: S x L frames, each labelled)"""
+    sequence_length: int = 20
+    """--memory episode: L, the frames of one chunk (the gradient's horizon; 20 = 2 s at 10 Hz)"""
     epochs: int = 1
     """passes over the offline demonstrations before DAgger (one over more layouts beats two over fewer)"""
     batch_size: int = 32
@@ -254,34 +260,11 @@ def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> floa
 # ----------------------------------------------------------------------------------------------
 # DAgger (common/dagger.py): the student drives, mixed with the expert, which labels every state.
 # ----------------------------------------------------------------------------------------------
-def load_dagger_rounds(round_dirs: list[Path], args: Args, teacher, max_depth: float) -> dict | None:
-    """The newest rounds' tuples, at most args.dagger_max_tuples (the oldest episodes are dropped)."""
-    parts, count = [], 0
-    for round_dir in reversed(round_dirs):
-        if count >= args.dagger_max_tuples:
-            break
-        data = EpisodeDataset(round_dir)
-        part = load_tuples(data, args.modality, args.view)
-        part["z_teacher"] = teacher_embeddings(teacher, data, max_depth) if teacher is not None else None
-        parts.insert(0, part)
-        count += len(data)
-    if not parts:
-        return None
-    tuples = concat_tuples(parts)
-    excess = len(tuples["action"]) - args.dagger_max_tuples
-    if excess > 0:  # cut at the first episode start at or after `excess`
-        starts = np.unique(tuples["episode_start"])
-        cut = int(starts[starts >= excess][0]) if (starts >= excess).any() else len(tuples["action"])
-        tuples = {k: (None if v is None else v[cut:]) for k, v in tuples.items()}
-        tuples["episode_start"] = tuples["episode_start"] - cut
-    return tuples
-
-
 def model_args(args: Args) -> dict:
     """The network these flags build, as its checkpoint records it (common.student.load_student rebuilds it)."""
     return {"modality": args.modality, "view": args.view, "encoder": args.encoder, "z_dim": args.z_dim,
-            "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window,
-            "saliency_input": args.method == "visarl"}
+            "goal_dim": args.goal_dim, "hidden": args.hidden, "window": args.window if args.memory == "window" else 1,
+            "saliency_input": args.method == "visarl", "memory": args.memory}
 
 
 def save_student(path: Path, model, optimizer, args: Args, dataset_fields: dict, teacher_info, progress: dict,
@@ -297,7 +280,7 @@ def check_args(args: Args) -> None:
                                  ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color")),
                                  ("positives", args.positives, ("diagonal", "pose")),
                                  ("negatives", args.negatives, ("all", "same-appearance")),
-                                 ("action-loss", args.action_loss, ACTION_LOSSES)):
+                                 ("action-loss", args.action_loss, ACTION_LOSSES), ("memory", args.memory, MEMORIES)):
         if value not in allowed:
             user_error(f"--{name} {value!r} is not one of {allowed}")
     PublishedMethod.check(args)
@@ -315,9 +298,12 @@ def check_args(args: Args) -> None:
                    f"a stage count in 1..7 (its stages) and neither --freeze-encoder nor a --method; 0 trains it all")
     if args.encoder != "none":
         resolve_pretrained(args.pretrained, args.encoder, args.preset)
-    if args.loader_workers < 0 or args.window < 1 or args.batch_size < 2:
-        user_error(f"--loader-workers must be >= 0, --window >= 1 and --batch-size >= 2, got {args.loader_workers}, "
-                   f"{args.window}, {args.batch_size}")
+    if args.loader_workers < 0 or args.window < 1 or args.batch_size < 2 or args.sequence_length < 1:
+        user_error(f"--loader-workers must be >= 0, --window >= 1, --batch-size >= 2 and --sequence-length >= 1, got "
+                   f"{args.loader_workers}, {args.window}, {args.batch_size}, {args.sequence_length}")
+    if args.memory == "episode" and (args.window != Args.window or args.method != "none" or args.batch_size % 2):
+        user_error(f"--memory episode carries the LSTM state instead of a --window ({args.window} given), trains no "
+                   f"--method ({args.method} given) and pairs its --batch-size streams (even, {args.batch_size} given)")
 
 
 def load_same_network(path: Path, flag: str, args: Args, dataset_fields: dict, meta_path: Path) -> dict:
@@ -326,7 +312,7 @@ def load_same_network(path: Path, flag: str, args: Args, dataset_fields: dict, m
     with user_errors():
         ckpt = load_checkpoint(path, "student", "train_student.py")
         check_trained_on(ckpt["dataset"], dataset_fields, DATASET_FIELDS, f"{flag}: {path}", str(meta_path))
-    saved = {"saliency_input": False, **ckpt["model_args"]}  # checkpoints before ViSaRL's row lack the key
+    saved = {"saliency_input": False, "memory": "window", **ckpt["model_args"]}  # older checkpoints lack these keys
     differ = {k: (saved.get(k), v) for k, v in model_args(args).items() if saved.get(k) != v}
     if differ:
         user_error(f"{flag}: {path} holds another network: " + ", ".join(
@@ -374,9 +360,13 @@ if __name__ == "__main__":
                    f"trains an rgb single student with --kd none --dagger-rounds 0 --validation-episodes 0")
     check_encoder_input(args.encoder, train_data.meta["image_width"], train_data.meta["image_height"], meta_path)
     longest = int(np.bincount(train_data.episode_of).max())  # frames of the longest recorded episode
-    if args.window > longest:
-        user_error(f"--window {args.window}: longer than every episode of {meta_path.parent} (the longest has "
-                   f"{longest} frames): every window would be its first frame repeated; at most {longest}")
+    flag, frames = ("--window", args.window) if args.memory == "window" else ("--sequence-length", args.sequence_length)
+    if frames > longest:
+        user_error(f"{flag} {frames}: longer than every episode of {meta_path.parent} (the longest has {longest} "
+                   f"frames): every {flag[2:]} would be padding past its end; at most {longest}")
+    if args.memory == "episode" and dist.world_size > 1:
+        user_error(f"--memory episode trains in one process (its streams carry state from step to step), not "
+                   f"{dist.world_size} under torchrun")
     camera = camera_from_meta(train_data.meta)
     max_depth = camera["max_depth"]
     teacher, teacher_info = None, None
@@ -399,14 +389,20 @@ if __name__ == "__main__":
     k_appearances = train["appearance"].shape[1]  # an epoch draws every (tuple, appearance) sample once on average
     offline = {**train, "appearance": train["appearance"][:n_offline]}  # the tuples an epoch samples from
 
-    def epoch_batches(tuples: dict, samples: int, rng: np.random.Generator) -> list:
-        """This process's batches: every world-th of sample_batches', equal counts on all ranks."""
+    sequences = args.memory == "episode"  # batches of S streams' L-frame chunks, each frame labelled
+    step_samples = args.batch_size * (args.sequence_length if sequences else 1) * dist.world_size
+
+    def epoch_batches(tuples: dict, samples: int, rng: np.random.Generator, limit: int | None = None) -> list:
+        """This process's batches: every world-th of sample_batches', equal counts on all ranks; memory "episode":
+        sequence_plans' (one process), enough for `samples` frames, from the tuples before `limit`."""
+        if sequences:
+            return sequence_plans(tuples["episode_start"], tuples["appearance"].shape[1], args.batch_size,
+                                  args.sequence_length, max(-(-samples // step_samples), 1), rng, limit)
         batches = sample_batches(tuples["appearance"], args.batch_size, samples, args.negatives == "same-appearance", rng)
         return batches[:len(batches) // dist.world_size * dist.world_size][dist.rank::dist.world_size]
 
-    steps_per_epoch = len(epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, 0])))
-    steps_per_round = len(epoch_batches(train, args.dagger_steps * args.batch_size * dist.world_size,
-                                        np.random.default_rng([args.seed, 1_000])))
+    steps_per_epoch = len(epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, 0]), n_offline))
+    steps_per_round = len(epoch_batches(train, args.dagger_steps * step_samples, np.random.default_rng([args.seed, 1_000])))
     total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
 
     published = PublishedMethod(args, train_data, camera, dist.device)  # --method none: every hook a no-op
@@ -465,17 +461,29 @@ if __name__ == "__main__":
 
     def train_steps(tuples: dict, batches: list, phase: str) -> float:
         """ALGO LOGIC: one optimizer step per (tuple index, appearance slot) batch (Eq. 3); returns the mean loss."""
-        losses = []
-        plans = [(idx, slot, [args.seed, dist.rank, progress["step"] + k]) for k, (idx, slot) in enumerate(batches)]
-        make = functools.partial(planned_batch, tuples, window=args.window, modality=args.modality, max_depth=max_depth,
-                                 augment=args.augment == "color")
+        losses, state = [], None  # memory "episode": the streams' LSTM state (h, c), carried from batch to batch
+        plans = [(*batch, [args.seed, dist.rank, progress["step"] + k]) for k, batch in enumerate(batches)]
+        make = (functools.partial(planned_sequences, tuples, modality=args.modality, max_depth=max_depth,
+                                  augment=args.augment == "color") if sequences else
+                functools.partial(planned_batch, tuples, window=args.window, modality=args.modality, max_depth=max_depth,
+                                  augment=args.augment == "color"))
         loader = batch_loader(make, plans, args.loader_workers, pin_memory=dist.device.type == "cuda")
         bar = tqdm(zip(batches, loader), total=len(batches), desc=f"[student] {phase}", disable=None if dist.is_main else True)
-        for (idx, slot), batch in bar:
-            frames, goals, action, z_teacher = to_device(batch, dist.device)
-            frames = published.augment(unwrap(model), frames, progress["step"], total_steps)  # RoboSaGA's mixing
-            with autocast(args.precision, dist.device):
-                action_pred, z_student = model(frames, goals)
+        for (idx, slot, *_), batch in bar:
+            if sequences:  # truncated backpropagation through time: the state flows on, its gradient stops here
+                frames, goals, action, z_teacher, valid, fresh = to_device(batch, dist.device)
+                if state is not None:  # a stream that starts an episode starts from zeros
+                    state = tuple(s.detach() * (~fresh).to(s.dtype)[None, :, None] for s in state)
+                with autocast(args.precision, dist.device):
+                    action_pred, z_student, state = model(frames, goals, state)  # (S, L, 3), (S, L, z)
+                action_pred, z_student, action = action_pred[valid], z_student[valid], action[valid]  # every real frame
+                z_teacher = None if z_teacher is None else z_teacher[valid]
+                idx, slot = idx[idx >= 0], np.broadcast_to(slot[:, None], idx.shape)[idx >= 0]
+            else:
+                frames, goals, action, z_teacher = to_device(batch, dist.device)
+                frames = published.augment(unwrap(model), frames, progress["step"], total_steps)  # RoboSaGA's mixing
+                with autocast(args.precision, dist.device):
+                    action_pred, z_student = model(frames, goals)
             action_pred, z_student = action_pred.float(), z_student.float()  # the losses in fp32
             loss_act = action_loss(action_pred, action, args.action_loss)  # Eq. 4 on normalized actions
             lambda_con = lambda_con_at(progress["step"], total_steps, args.lambda_con_start, args.lambda_con_end)
@@ -512,11 +520,11 @@ if __name__ == "__main__":
 
     started = time.time()
     for epoch in range(progress["epochs_done"], args.epochs):  # the offline phase
-        batches = epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, epoch]))
+        batches = epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, epoch]), n_offline)
         t0 = time.time()
         loss = train_steps(train, batches, f"epoch {epoch}")
         history.append({"phase": f"epoch {epoch}", "step": progress["step"], "train_loss": loss,
-                        "samples_per_s": sum(len(b[0]) for b in batches) * dist.world_size / (time.time() - t0),
+                        "samples_per_s": sum(int((b[0] >= 0).sum()) for b in batches) * dist.world_size / (time.time() - t0),
                         "ae_test": action_error(unwrap(model), test, args.window, max_depth) if dist.is_main else None})
         if dist.is_main:
             print(f"[student] {history[-1]}")
@@ -537,13 +545,12 @@ if __name__ == "__main__":
                                     args.dagger_max_steps, args.workers)
         barrier(dist)
         round_dirs.append(round_dir)
-        dagger = load_dagger_rounds(round_dirs, args, teacher, max_depth)
+        dagger = load_dagger_rounds(round_dirs, args.modality, args.view, args.dagger_max_tuples, teacher, max_depth)
         if cache_features:
             dagger["features"] = frozen_features(unwrap(model), dagger, max_depth, trunk=cache_features == "trunk maps")
         published.cache(unwrap(model), dagger, max_depth)
         aggregated = concat_tuples([train, dagger])
-        batches = epoch_batches(aggregated, args.dagger_steps * args.batch_size * dist.world_size,
-                                np.random.default_rng([args.seed, 1_000 + k]))
+        batches = epoch_batches(aggregated, args.dagger_steps * step_samples, np.random.default_rng([args.seed, 1_000 + k]))
         loss = train_steps(aggregated, batches, f"dagger round {k}")
         progress["rounds_done"] = k + 1
         if not dist.is_main:

@@ -23,7 +23,7 @@ from common.io import atomic_write_bytes
 from common.policy_parts import preprocess_goal, split_quads
 from common.scenes import TRAIN_SCENES
 from common.saliency import fullgrad_map, normalize_maps
-from common.student import StudentPolicy, dataset_windows, preprocess_frames, select_views
+from common.student import StudentPolicy, dataset_z2, preprocess_frames, select_views, student_inputs
 from common.teacher import preprocess_omni_depth, teacher_goals
 from common.world import CameraModel, World, to_omni
 
@@ -63,6 +63,11 @@ def trajectory_embeddings(policies: dict, trajectories: list[dict], scenes: list
                 windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.goal_history)
                 z = model.embed(omni, preprocess_goal(goal[windows].reshape(-1, 2)).reshape(len(goal), -1, 2))
                 image = model.encoder(split_quads(omni)).reshape(len(goal), -1)  # (P, 4D)
+            elif model.memory == "episode":  # the state carried along the trajectory, as it drives
+                views = select_views(rgb if model.modality == "rgb" else depth, model.modality, model.view)
+                frames = preprocess_frames(views[None], model.modality, max_depth)  # (1, P, C, H, V*W)
+                z = model(frames, preprocess_goal(goal)[None])[1][0]
+                image = model.encode_frames(frames[0])  # (P, V*D)
             else:
                 windows = window_indices(np.zeros(len(goal), np.int64), np.arange(len(goal)), model.window)  # (P, T)
                 views = select_views(rgb if model.modality == "rgb" else depth, model.modality, model.view)
@@ -143,8 +148,8 @@ def grad_cam(model: StudentPolicy, frames: torch.Tensor, goals: torch.Tensor) ->
     handle = encoder_feature_layer(model.encoder).register_forward_hook(keep)
     try:
         model.zero_grad()
-        action, _ = model(frames, goals)
-        action.norm().backward()
+        action = model(frames, goals)[0]  # (1, 3); memory "episode": (1, P, 3), every step's
+        (action[:, -1] if action.dim() == 3 else action).norm().backward()
     finally:
         handle.remove()
     features, grad = store["features"][-model.views:], store["grad"][-model.views:]  # the last frame's views
@@ -207,7 +212,7 @@ def alignment_with_teacher(students: dict, teacher, train_data: EpisodeDataset, 
                        teacher_goals(train_data.goal_local, train_data.tuple_episode_start, idx, teacher.goal_history))
     local = [np.arange(k * episodes_per_group, (k + 1) * episodes_per_group) for k in range(groups)]
     for name, model in students.items():
-        z2 = model(*dataset_windows(train_data, idx, model.modality, model.view, model.window, max_depth))[1]
+        z2 = dataset_z2(model, train_data, idx, max_depth)
         out[name]["train"] = alignment_scores(z1, z2, local)
     for split, emb in trajectory_splits.items():
         lengths = [len(e) for e in emb["teacher"]]
@@ -248,7 +253,7 @@ def attention_figure(students: dict, data: EpisodeDataset, count: int, max_depth
     for name, model in students.items():
         images, empty = [], 0
         for i in picks:
-            cam = attention(model, *dataset_windows(data, [int(i)], "rgb", "single", model.window, max_depth))
+            cam = attention(model, *student_inputs(model, data, int(i), max_depth))
             empty += cam.max() == 0
             heat = cv2.applyColorMap((255 * cam).astype(np.uint8), cv2.COLORMAP_JET)
             base = cv2.cvtColor(data.views(int(i))[0][0], cv2.COLOR_RGB2BGR)

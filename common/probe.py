@@ -116,13 +116,11 @@ def teacher_features(teacher, data, idx: np.ndarray, max_depth: float, batch_siz
 
 @torch.no_grad()
 def student_features(student, data, idx: np.ndarray, max_depth: float, batch_size: int = 128) -> np.ndarray:
-    """z2 (N, z) of a student at tuples idx, over its own windows."""
-    from common.student import dataset_windows
+    """z2 (N, z) of a student at tuples idx, as it drives (common.student.dataset_z2: over its own windows)."""
+    from common.student import dataset_z2
     out = []
     for start in range(0, len(idx), batch_size):
-        frames, goals = dataset_windows(data, idx[start:start + batch_size], student.modality, student.view,
-                                        student.window, max_depth)
-        out.append(student(frames, goals)[1].numpy())
+        out.append(dataset_z2(student, data, idx[start:start + batch_size], max_depth).numpy())
     return np.concatenate(out)
 
 

@@ -14,6 +14,13 @@ robot only needs one encoder pass per control step: `encode_frames` is the per-f
 `head` the LSTM and MLPs over the cached embeddings of the last T frames (see `WindowPolicy`
 and the streaming export).
 
+The paper's `memory` is the window: the LSTM starts afresh at every window of T frames. With memory
+"episode" (not in the paper; rsl_rl's recurrent students) the LSTM's state carries over the whole
+episode instead, one LSTM step per control step, and the student trains on sequences of L frames
+with truncated backpropagation through time (`sequence`: every step's action and z2):
+
+    frames (B, L, C, H, V*W), state (h, c) --> actions (B, L, 3), z2 (B, L, z_dim), the state after step L
+
 Preprocessing, one copy used by training, evaluation, DAgger and export: RGB uint8 is scaled to
 [0, 1] and normalized with the ImageNet mean and std (what ImageNet-initialized ResNets expect;
 harmless for a from-scratch encoder); depth in metres is divided by the camera's max depth, as
@@ -34,6 +41,7 @@ from common.world import NUM_CAMERAS
 
 MODALITIES = ("rgb", "depth")
 VIEWS = ("single", "omni")
+MEMORIES = ("window", "episode")  # the LSTM afresh at every T-frame window (the paper), or its state over the episode
 
 
 def num_views(view: str) -> int:
@@ -120,11 +128,13 @@ def frozen_features(model, tuples: dict, max_depth: float, trunk: bool = False) 
 class StudentPolicy(nn.Module):
     def __init__(self, modality: str = "rgb", view: str = "single", encoder: str = "small_cnn", z_dim: int = 1024,
                  goal_dim: int = 64, hidden: int = 256, window: int = 5, pretrained: str | None = None,
-                 saliency_input: bool = False):
+                 saliency_input: bool = False, memory: str = "window"):
         super().__init__()
-        if modality not in MODALITIES:
-            raise ValueError(f"modality {modality!r} is not one of {MODALITIES}")
-        self.modality, self.view, self.window = modality, view, int(window)
+        if modality not in MODALITIES or memory not in MEMORIES:
+            raise ValueError(f"modality {modality!r} / memory {memory!r}: not one of {MODALITIES} / {MEMORIES}")
+        if memory == "episode" and window != 1:
+            raise ValueError(f"a student whose LSTM state carries over the episode sees one frame a step: window 1, not {window}")
+        self.modality, self.view, self.window, self.memory = modality, view, int(window), memory
         self.views = num_views(view)
         in_channels = (3 if modality == "rgb" else 1) + (1 if saliency_input else 0)
         self.encoder = make_encoder(encoder, in_channels=in_channels, pretrained=pretrained)
@@ -188,6 +198,14 @@ class StudentPolicy(nn.Module):
         z_student = outputs[:, -1]  # the last step's output is z2
         return self.action_mlp(z_student), z_student
 
+    def sequence(self, frame_embeddings: torch.Tensor, goals: torch.Tensor, state=None):
+        """Memory "episode": (B, L, V*D), (B, L, 2) preprocessed goals, the LSTM state before step 1 ((h, c), each
+        (1, B, z_dim); None: an episode's start, zeros) -> actions (B, L, 3), z2 (B, L, z_dim) at every step, the
+        state after step L. Outputs at step l depend on steps <= l only: padding at a sequence's end changes none."""
+        fused = torch.cat([frame_embeddings, self.goal_mlp(goals)], dim=-1)  # (B, L, V*D + G)
+        outputs, state = self.lstm(fused, state)  # (B, L, z_dim)
+        return self.action_mlp(outputs), outputs, state
+
     def embed(self, frames: torch.Tensor) -> torch.Tensor:
         """(B, T, C, H, V*W) frames -> (B, T, V*D) embeddings, each frame on its own. Frames of 3 dimensions
         are a frozen encoder's embeddings computed beforehand, (B, T, V*D): returned as they are; of 6, the
@@ -200,8 +218,11 @@ class StudentPolicy(nn.Module):
             return self.encoder.tail(frames.reshape(b * t * v, *frames.shape[3:]), self.trunk_end).reshape(b, t, -1)
         return self.encode_frames(frames.reshape(b * t, *frames.shape[2:])).reshape(b, t, -1)
 
-    def forward(self, frames: torch.Tensor, goals: torch.Tensor):
-        """(B, T, C, H, V*W) frames (or what embed takes instead), (B, T, 2) -> action (B, 3), z2 (B, z_dim)."""
+    def forward(self, frames: torch.Tensor, goals: torch.Tensor, state=None):
+        """(B, T, C, H, V*W) frames (or what embed takes instead), (B, T, 2) -> action (B, 3), z2 (B, z_dim);
+        memory "episode": (B, L, ...), (B, L, 2), state -> what `sequence` returns."""
+        if self.memory == "episode":
+            return self.sequence(self.embed(frames), goals, state)
         return self.head(self.embed(frames), goals)
 
 
@@ -209,7 +230,7 @@ def load_student(path) -> tuple[StudentPolicy, dict]:
     """Rebuild a student from its self-describing checkpoint (weights only), in eval mode.
     Returns (model, checkpoint) so callers can check the dataset fields it was trained on."""
     ckpt = load_checkpoint(path, "student", "train_student.py")
-    model = StudentPolicy(**ckpt["model_args"])
+    model = StudentPolicy(**ckpt["model_args"])  # checkpoints before the episode memory lack `memory`: a window
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt
 
@@ -224,6 +245,30 @@ def dataset_windows(data, picks, modality: str, view: str, window: int, max_dept
         frames.append(preprocess_frames(select_views(views, modality, view)[None], modality, max_depth)[0])
     goals = preprocess_goal(data.goal_local[windows].reshape(-1, 2)).reshape(len(windows), window, 2)
     return torch.stack(frames), goals
+
+
+def student_inputs(model: StudentPolicy, data, pick: int, max_depth: float):
+    """What a student sees at tuple `pick` of an EpisodeDataset: its window, frames (1, T, C, H, V*W) and goals
+    (1, T, 2); memory "episode": its episode from the first frame to `pick`, (1, P, ...) and (1, P, 2)."""
+    if model.memory == "window":
+        return dataset_windows(data, [pick], model.modality, model.view, model.window, max_depth)
+    prefix = np.arange(int(data.tuple_episode_start[pick]), pick + 1)
+    frames, goals = dataset_windows(data, prefix, model.modality, model.view, 1, max_depth)  # (P, 1, ...)
+    return frames.transpose(0, 1), goals.transpose(0, 1)
+
+
+@torch.no_grad()
+def dataset_z2(model: StudentPolicy, data, picks, max_depth: float) -> torch.Tensor:
+    """z2 (N, z_dim) of a student at tuples `picks` of an EpisodeDataset as it drives: over each tuple's window;
+    memory "episode": with the state carried from the first frame of its episode (each episode run once)."""
+    picks = np.asarray(picks)
+    if model.memory == "window":
+        return model(*dataset_windows(data, picks, model.modality, model.view, model.window, max_depth))[1]
+    z, starts = torch.zeros(len(picks), model.lstm.hidden_size), data.tuple_episode_start[picks]
+    for start in np.unique(starts):
+        mine = np.flatnonzero(starts == start)
+        z[mine] = model(*student_inputs(model, data, int(picks[mine].max()), max_depth))[1][0, picks[mine] - start]
+    return z
 
 
 class StreamingWindow:
@@ -249,10 +294,14 @@ class StreamingWindow:
         embedding = self.encode(frame)
         return self.head(np.stack(cached + [embedding], 1), goals), embedding
 
-    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+    def inputs(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> tuple[np.ndarray, np.ndarray]:
+        """One observation -> the newest frame (1, C, H, V*W) and goal (1, 2), preprocessed."""
         views = select_views(rgb if self.modality == "rgb" else depth, self.modality, self.view)  # (V, H, W[, 3])
         frame = preprocess_frames(views[None, None], self.modality, self.max_depth)[:, 0].numpy()  # (1, C, H, V*W)
-        goal = preprocess_goal(goal_local).numpy()  # (1, 2)
+        return frame, preprocess_goal(goal_local).numpy()
+
+    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+        frame, goal = self.inputs(rgb, depth, goal_local)
         if not self.goals:  # the episode's first step pads the window with itself
             self.embeddings = [self.encode(frame)] * (self.window - 1) if self.window > 1 else []
             self.goals = [goal] * self.window
@@ -263,11 +312,25 @@ class StreamingWindow:
 
 
 class WindowPolicy(StreamingWindow):
-    """The torch student in its streaming form (see StreamingWindow)."""
+    """The torch student in its streaming form (see StreamingWindow); a student with memory "episode" keeps its
+    LSTM state instead of a window (reset: zeros, the episode's start), one LSTM step a control step, which in eval
+    mode equals `sequence` over the whole episode."""
 
     def __init__(self, model: StudentPolicy, max_depth: float):
         self.model = model.eval()
         super().__init__(model.modality, model.view, model.window, max_depth)
+
+    def reset(self) -> None:
+        super().reset()
+        self.state = None  # (h, c), each (1, 1, z_dim), with memory "episode"
+
+    @torch.no_grad()
+    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+        if self.model.memory == "window":
+            return super().act(rgb, depth, goal_local)
+        frame, goal = (torch.from_numpy(x) for x in self.inputs(rgb, depth, goal_local))
+        action, _, self.state = self.model.sequence(self.model.encode_frames(frame)[:, None], goal[:, None], self.state)
+        return action[0, 0].numpy().astype(np.float32)
 
     @torch.no_grad()
     def encode(self, frame: np.ndarray) -> np.ndarray:
@@ -292,6 +355,7 @@ class WindowBatch:
         self.started = np.zeros(size, bool)  # whether episode i has had its first step
         self.embeddings = None  # (size, T - 1, V*D) float32: each episode's last T - 1 embeddings, oldest first
         self.goals = np.zeros((size, policy.window, 2), np.float32)  # (size, T, 2): its last T goals
+        self.state = None  # memory "episode": (2, 1, size, z_dim), each episode's (h, c)
 
     def reset(self, i: int) -> None:
         self.started[i] = False
@@ -303,6 +367,8 @@ class WindowBatch:
                           for rgb, depth in zip(rgbs, depths)])  # (N, V, H, W[, 3])
         frames = preprocess_frames(views[:, None], p.modality, p.max_depth)[:, 0].numpy()  # (N, C, H, V*W)
         embeddings, goals = p.encode(frames), preprocess_goal(np.stack(goals_local)).numpy()  # (N, V*D), (N, 2)
+        if p.model.memory == "episode":
+            return self.state_step(slots, embeddings, goals)
         if self.embeddings is None:
             self.embeddings = np.zeros((self.size, t - 1, embeddings.shape[1]), np.float32)
         fresh = ~self.started[slots]  # an episode's first step pads its window with itself
@@ -313,3 +379,17 @@ class WindowBatch:
         windows = np.concatenate([self.embeddings[slots], embeddings[:, None]], 1)  # (N, T, V*D)
         self.embeddings[slots] = windows[:, 1:]
         return p.head(windows, self.goals[slots]).astype(np.float32)
+
+    @torch.no_grad()
+    def state_step(self, slots: np.ndarray, embeddings: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Memory "episode": one LSTM step for episodes `slots` from their own states (zeros at an episode's start)."""
+        if self.state is None:
+            self.state = torch.zeros(2, 1, self.size, self.policy.model.lstm.hidden_size)
+        index = torch.from_numpy(slots)
+        self.state[:, :, index[torch.from_numpy(~self.started[slots])]] = 0.0
+        self.started[slots] = True
+        state = (self.state[0][:, index], self.state[1][:, index])  # (1, N, z_dim) each
+        actions, _, (h, c) = self.policy.model.sequence(torch.from_numpy(embeddings)[:, None],
+                                                        torch.from_numpy(goals)[:, None], state)
+        self.state[0][:, index], self.state[1][:, index] = h, c
+        return actions[:, 0].numpy().astype(np.float32)  # (N, 3)

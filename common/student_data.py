@@ -47,6 +47,30 @@ def concat_tuples(parts: list[dict]) -> dict:
     return out
 
 
+def load_dagger_rounds(round_dirs: list, modality: str, view: str, max_tuples: int, teacher, max_depth: float) -> dict | None:
+    """The newest DAgger rounds' tuples (train_student.py), at most max_tuples: the oldest episodes are dropped
+    (the disk keeps all); z1 of the frozen teacher for each, if any."""
+    parts, count = [], 0
+    for round_dir in reversed(round_dirs):
+        if count >= max_tuples:
+            break
+        data = EpisodeDataset(round_dir)
+        part = load_tuples(data, modality, view)
+        part["z_teacher"] = teacher_embeddings(teacher, data, max_depth) if teacher is not None else None
+        parts.insert(0, part)
+        count += len(data)
+    if not parts:
+        return None
+    tuples = concat_tuples(parts)
+    excess = len(tuples["action"]) - max_tuples
+    if excess > 0:  # cut at the first episode start at or after `excess`
+        starts = np.unique(tuples["episode_start"])
+        cut = int(starts[starts >= excess][0]) if (starts >= excess).any() else len(tuples["action"])
+        tuples = {k: (None if v is None else v[cut:]) for k, v in tuples.items()}
+        tuples["episode_start"] = tuples["episode_start"] - cut
+    return tuples
+
+
 def sample_batches(appearance: np.ndarray, batch_size: int, samples: int, same_appearance: bool,
                    rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
     """About `samples` samples as batches of (tuple index (B,), appearance slot (B,)).
@@ -90,6 +114,69 @@ def teacher_embeddings(teacher, data: EpisodeDataset, max_depth: float, batch_si
     return np.concatenate(out)
 
 
+def episode_spans(episode_start: np.ndarray, limit: int | None = None) -> np.ndarray:
+    """(E, 2) [start, end) of each episode of tuples whose episode_start is given, cut at tuple `limit`."""
+    n = len(episode_start) if limit is None else min(limit, len(episode_start))
+    starts = np.unique(episode_start[:n])
+    return np.stack([starts, np.append(starts[1:], n)], 1)
+
+
+def sequence_plans(episode_start: np.ndarray, k: int, streams: int, length: int, steps: int, rng: np.random.Generator,
+                   limit: int | None = None) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Truncated backpropagation through time's batches for a student whose LSTM state carries over the episode:
+    `steps` batches of (tuple indices (S, L), -1 after an episode's end; appearance slots (S,); fresh (S,) bool).
+
+    Each of the S streams walks whole episodes in L-frame chunks, batch after batch: stream s of batch b + 1
+    continues where it was in batch b (its state carried over), or, where its episode ended (fresh), starts the
+    next episode of a shuffled queue at its first frame (its state zeros). A chunk never crosses an episode's end:
+    the last chunk of an episode is padded. K >= 2: the streams come in pairs that walk the same episode in two of
+    its K appearances (paired batches, as sample_batches'); an epoch's worth is about N * K / (S * L) batches."""
+    spans = episode_spans(episode_start, limit)
+    lanes = streams // 2 if k > 1 else streams
+    queue, position, end, slot = iter(()), np.zeros(lanes, np.int64), np.zeros(lanes, np.int64), np.zeros((lanes, 2), np.int64)
+    plans = []
+    for _ in range(steps):
+        fresh = position >= end
+        for lane in np.flatnonzero(fresh):
+            episode = next(queue, None)
+            if episode is None:
+                queue = iter(rng.permutation(len(spans)))
+                episode = next(queue)
+            position[lane], end[lane] = spans[episode]
+            first = rng.integers(k)
+            slot[lane] = first, (first + rng.integers(1, k)) % k if k > 1 else 0
+        idx = position[:, None] + np.arange(length)  # (lanes, L)
+        idx[idx >= end[:, None]] = -1
+        position += length
+        if k > 1:
+            plans.append((np.concatenate([idx, idx]), np.concatenate([slot[:, 0], slot[:, 1]]), np.concatenate([fresh, fresh])))
+        else:
+            plans.append((idx, slot[:, 0].copy(), fresh))
+    return plans
+
+
+def planned_sequences(tuples: dict, plan: tuple, modality: str, max_depth: float, augment: bool):
+    """A sequence_plans batch on the CPU (idx (S, L), slots (S,), fresh (S,), seed) -> frames (S, L, C, H, V*W)
+    (or a frozen encoder's features (S, L, V*D)), goals (S, L, 2), expert actions (S, L, 3), z1 (S, L, z) or None,
+    valid (S, L) bool (False: padding after an episode's end, whose steps repeat its last frame), fresh (S,) bool."""
+    idx, slot, fresh, seed = plan
+    valid = idx >= 0
+    last = np.where(valid, idx, -1).max(1, keepdims=True)  # each chunk's last real tuple
+    filled = np.where(valid, idx, last)  # (S, L): padding repeats it
+    slot = np.zeros(len(idx), np.int64) if tuples["frames"].shape[1] == 1 else np.asarray(slot)
+    goals = preprocess_goal(tuples["goal"][filled].reshape(-1, 2)).reshape(*idx.shape, 2)
+    z = None if tuples["z_teacher"] is None else torch.from_numpy(tuples["z_teacher"][filled])
+    action = torch.from_numpy(tuples["action"][filled])
+    if tuples.get("features") is not None:
+        x = torch.from_numpy(tuples["features"][filled, slot[:, None]])
+    else:
+        frames = tuples["frames"][filled, slot[:, None]]  # (S, L, V, H, W[, 3]): one appearance per chunk
+        if augment and modality == "rgb":
+            frames = augment_color(frames, np.random.default_rng(seed))
+        x = stored_to_input(frames, modality, max_depth)
+    return x, goals, action, z, torch.from_numpy(valid), torch.from_numpy(np.asarray(fresh))
+
+
 def planned_batch(tuples: dict, plan: tuple, window: int, modality: str, max_depth: float, augment: bool):
     """make_batch on the CPU for one plan (tuple indices (B,), appearance slots (B,), seed): the form a
     loader worker prepares (common/loader.py); the colour jitter, if any, is drawn from the plan's seed."""
@@ -125,17 +212,26 @@ def squared_action_errors(model, tuples: dict, window: int, max_depth: float, ba
     """(N, 3) squared errors of a student's normalized actions against the tuples' labels, each tuple's window in
     its episode's own appearance. Every stored frame is embedded once (in eval mode a frame's embedding does not
     depend on the window it is in), then the head runs over each tuple's window of them: the windowed forward's
-    numbers to float rounding (tests/test_metrics.py) with T times fewer encoder passes."""
+    numbers to float rounding (tests/test_metrics.py) with T times fewer encoder passes. A student with memory
+    "episode" runs each episode whole from its start instead (`window` unused), as it drives."""
     was_training, device, n = model.training, next(model.parameters()).device, len(tuples["action"])
     model.eval()
     chunks = [np.arange(start, min(start + batch_size, n)) for start in range(0, n, batch_size)]
     embeddings = torch.cat([model.embed(make_batch(tuples, idx, 1, model.modality, max_depth, device)[0])[:, 0]
                             for idx in chunks])  # (N, V*D)
-    squared = []
-    for idx in chunks:
+    if model.memory == "episode":  # each episode from its start, the state carried: as it drives
+        chunks = [np.arange(start, end) for start, end in episode_spans(tuples["episode_start"])]
+
+    def predict(idx: np.ndarray) -> torch.Tensor:  # (B,) tuples -> (B, 3) actions
+        if model.memory == "episode":  # idx: one whole episode
+            return model.sequence(embeddings[idx][None], preprocess_goal(tuples["goal"][idx])[None].to(device))[0][0]
         windows = window_indices(tuples["episode_start"], idx, window)  # (B, T), never across episodes
         goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2).to(device)
-        action_pred = model.head(embeddings[torch.from_numpy(windows).to(device)], goals)[0]  # (B, 3)
+        return model.head(embeddings[torch.from_numpy(windows).to(device)], goals)[0]
+
+    squared = []
+    for idx in chunks:
+        action_pred = predict(idx)  # (B, 3)
         squared.append(((action_pred - torch.from_numpy(tuples["action"][idx]).to(device)) ** 2).cpu().numpy())
     model.train(was_training)
     return np.concatenate(squared)

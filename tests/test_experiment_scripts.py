@@ -204,7 +204,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     """student_gap.py on a record built so that the answer is known: the twin succeeds in episodes [0, 30) of 96
     in both groups, ours in [0, 30 + extra); a point's students take `minutes` each (D: 4)."""
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_gap import POINTS
+    from student_gap import PHASE1, POINTS
     record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "gap", reproduction(tmp_path)
     students = {}
 
@@ -232,10 +232,13 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     write_point("epochs-4", 0, twin=90)  # ours 93.8%, but its twin as well: no effect, not eligible
     for point in ("dagger-4x32", "epochs-2", "T20"):
         write_point(point, 24)
-    rule = summary_after(*POINTS)["rule"]
+    rule = summary_after(*PHASE1)["rule"]
     assert (rule["complete"], rule["pick"], rule["adopted"]) == (True, "T10", True)
     assert rule["over_budget"] == ["dagger-8x32"] and rule["gain_over_default_pts"] == pytest.approx(100 * 12 / 96)
+    write_point("stateful", 40)  # phase 2 in the record, higher than T10: reported, outside phase 1's rule
+    summary = summary_after(*PHASE1)
+    assert "stateful" in summary["points"] and summary["rule"]["pick"] == "T10"
     write_point("T10", 28, minutes=5.2)  # ours 60.4%: 4.2 points over D, under the 5-point margin
-    rule = summary_after(*POINTS)["rule"]
+    rule = summary_after(*PHASE1)["rule"]
     assert (rule["pick"], rule["adopted"]) == ("T10", False)
     assert "not adopted: +4.2 points" in (run_dir / "SUMMARY.md").read_text()

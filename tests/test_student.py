@@ -17,7 +17,7 @@ from common.expert import PlannerExpert
 from common.student import StudentPolicy, WindowPolicy, load_student, preprocess_frames
 from common.world import CameraModel
 from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
-from common.student import augment_color, frozen_features
+from common.student import augment_color, frozen_features, stored_to_input
 from common.student_data import make_batch
 from train_student import info_nce, lambda_con_at, near_pairs
 from stages import run_stage, stage_ok
@@ -121,14 +121,17 @@ def test_window_policy_equals_the_window_forward(modality, view):
         np.testing.assert_allclose(action, expected[0].numpy(), atol=1e-5)
 
 
-@pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
-def test_batched_windows_give_each_episodes_window_policy_actions(modality, view):
+@pytest.mark.parametrize("modality,view,memory", [("rgb", "single", "window"), ("depth", "omni", "window"),
+                                                   ("rgb", "single", "episode"), ("depth", "omni", "episode")])
+def test_batched_windows_give_each_episodes_window_policy_actions(modality, view, memory):
     """WindowBatch (issue 46: one forward for many episodes) against a WindowPolicy per episode on the same
     frames: episodes of different lengths starting at different steps (the padded start in the middle of
-    others' windows), one reset and restarted; the same actions to 1e-6."""
+    others' windows; with memory "episode", others' states in the middle of their episodes), one reset and
+    restarted; the same actions to 1e-6."""
     from common.student import WindowBatch
     torch.manual_seed(0)
-    model = StudentPolicy(modality, view, z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    model = StudentPolicy(modality, view, z_dim=32, goal_dim=8, hidden=16, window=3 if memory == "window" else 1,
+                          memory=memory).eval()
     rng = np.random.default_rng(2)
     steps, episodes = 7, 4
     rgb = rng.integers(0, 256, (episodes, steps, 4, 16, 32, 3), dtype=np.uint8)
@@ -146,6 +149,80 @@ def test_batched_windows_give_each_episodes_window_policy_actions(modality, view
         assert batched.shape == (len(slots), 3)
         for k, i in enumerate(slots):
             np.testing.assert_allclose(batched[k], single[i].act(rgb[i, t], depth[i, t], goals[i, t]), atol=1e-6, rtol=0)
+
+
+def lstm_by_hand(lstm: torch.nn.LSTM, inputs: torch.Tensor) -> torch.Tensor:
+    """The LSTM's equations written out, one step at a time from zeros: (P, in) -> (P, hidden) outputs h_t."""
+    w_ih, w_hh, b = lstm.weight_ih_l0, lstm.weight_hh_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0
+    h = c = torch.zeros(lstm.hidden_size)
+    out = []
+    for x in inputs:
+        i, f, g, o = (w_ih @ x + w_hh @ h + b).chunk(4)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        out.append(h)
+    return torch.stack(out)
+
+
+@pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
+def test_a_stateful_student_carries_its_state_over_the_episode(modality, view):
+    """memory "episode": WindowPolicy's one LSTM step a control step, the sequence forward over a whole episode and
+    the action error over a split of two episodes all give the LSTM's equations written out by hand over each
+    episode from zeros (the state carried from its first frame, restarted at the second episode's start)."""
+    from common.student_data import squared_action_errors
+    torch.manual_seed(0)
+    model = StudentPolicy(modality, view, z_dim=16, goal_dim=8, hidden=16, window=1, memory="episode").eval()
+    rng, v = np.random.default_rng(3), 1 if view == "single" else 4
+    lengths = (6, 4)
+    rgb = rng.integers(0, 256, (10, 4, 16, 32, 3), dtype=np.uint8)
+    depth_mm = rng.integers(100, 6000, (10, 4, 16, 32)).astype(np.uint16)
+    goals = rng.normal(size=(10, 2)).astype(np.float32)
+    frames = rgb[:, :v] if modality == "rgb" else depth_mm[:, :v]
+    policy, expected, streamed = WindowPolicy(model, 6.0), [], []
+    with torch.no_grad():
+        for start, length in zip((0, 6), lengths):
+            x = stored_to_input(frames[None, start:start + length], modality, 6.0)  # (1, P, C, H, V*W)
+            fused = torch.cat([model.encode_frames(x[0]), model.goal_mlp(torch.from_numpy(goals[start:start + length] / 4))], 1)
+            expected.append(model.action_mlp(lstm_by_hand(model.lstm, fused)))  # (P, 3)
+            torch.testing.assert_close(model(x, torch.from_numpy(goals[None, start:start + length] / 4))[0][0],
+                                       expected[-1], atol=1e-5, rtol=0)
+            policy.reset()
+            streamed += [policy.act(rgb[t], depth_mm[t] / 1000.0, goals[t]) for t in range(start, start + length)]
+    expected = torch.cat(expected).numpy()
+    np.testing.assert_allclose(np.stack(streamed), expected, atol=1e-5)
+    labels = rng.uniform(-1, 1, (10, 3)).astype(np.float32)
+    tuples = {"frames": frames[:, None], "goal": goals, "action": labels, "z_teacher": None,
+              "episode_start": np.repeat([0, 6], lengths).astype(np.int64)}
+    np.testing.assert_allclose(squared_action_errors(model, tuples, 1, 6.0, batch_size=3), (expected - labels) ** 2,
+                               atol=1e-5)
+
+
+def test_sequence_plans_walk_whole_episodes_in_paired_chunks():
+    """Truncated backpropagation's batches: every chunk lies in one episode, in order, padded only after its end;
+    a stream that is not fresh continues where it stopped in the batch before; a fresh one starts an episode at
+    its first frame; the two streams of a pair walk the same tuples in two different appearances; over many
+    batches every tuple is visited about equally often, and none beyond `limit`."""
+    from common.student_data import sequence_plans
+    starts = np.repeat([0, 7, 10, 22, 30], [7, 3, 12, 8, 5])  # five episodes, one shorter than a chunk
+    plans = sequence_plans(starts, 2, 4, 4, 400, np.random.default_rng(0), limit=30)
+    visits, previous = np.zeros(35, int), None
+    for idx, slot, fresh in plans:
+        assert idx.shape == (4, 4) and slot.shape == fresh.shape == (4,)
+        np.testing.assert_array_equal(idx[:2], idx[2:])  # pairs: the same tuples ...
+        assert (slot[:2] != slot[2:]).all() and set(slot) <= {0, 1}  # ... in two appearances
+        for s in range(4):
+            real = idx[s][idx[s] >= 0]
+            assert len(real) and (np.diff(real) == 1).all() and (idx[s][len(real):] == -1).all()
+            assert len(set(starts[real])) == 1 and real[-1] < 30
+            if fresh[s]:
+                assert real[0] == starts[real[0]]
+            else:
+                assert real[0] == previous[s][previous[s] >= 0][-1] + 1
+        visits[idx[:2][idx[:2] >= 0]] += 1
+        previous = idx
+    assert visits[30:].sum() == 0 and visits[:30].min() > 0.5 * visits[:30].mean()
+    single = sequence_plans(starts, 1, 3, 5, 3, np.random.default_rng(0))
+    assert all(p[0].shape == (3, 5) and (p[1] == 0).all() for p in single)
 
 
 @pytest.mark.parametrize("modality,view", [("rgb", "single"), ("depth", "omni")])
@@ -377,6 +454,49 @@ def test_cli_resume_continues_the_schedule(run_dir):
     assert [h["phase"] for h in metrics["history"]] == ["epoch 0", "dagger round 0"]
     with open(run_dir / "resumed_log.csv") as f:
         assert [int(r["step"]) for r in csv.DictReader(f)] == list(range(metrics["total_steps"]))
+
+
+def test_cli_trains_a_stateful_student(run_dir):
+    """--memory episode: the student whose LSTM state carries over the episode trains by truncated backpropagation
+    (--batch-size streams of --sequence-length frames a step, every real frame labelled), drives its DAgger round and
+    checkpoints itself as such: the step count is the offline tuples' frames in all their appearances over S x L,
+    plus --dagger-steps, with lambda1 from 0.9 to 0.1 over them; --resume refuses a windowed network on it."""
+    out = train(run_dir, "--memory", "episode", "--sequence-length", "4", "--name", "stateful")
+    assert out.returncode == 0, out.stderr[-2000:]
+    model, ckpt = load_student(run_dir / "stateful.pt")
+    assert (model.memory, model.window, ckpt["args"]["sequence_length"]) == ("episode", 1, 4)
+    metrics = json.loads((run_dir / "stateful_metrics.json").read_text())
+    k = EpisodeDataset(run_dir / "data" / "train").meta.get("appearances_per_episode", 1)
+    smoke = ckpt["args"]  # the smoke preset: 48 offline tuples, batches of 8, 1 round of 4 steps
+    expected = math.ceil(smoke["max_train_samples"] * k / (smoke["batch_size"] * 4)) + smoke["dagger_steps"]
+    assert metrics["total_steps"] == expected and metrics["dagger"][0]["episodes"] == 2
+    assert math.isfinite(metrics["ae_train"]) and math.isfinite(metrics["ae_test"])
+    with open(run_dir / "stateful_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == list(range(expected))
+    assert float(rows[0]["lambda_con"]) == pytest.approx(0.9) and float(rows[-1]["lambda_con"]) == pytest.approx(0.1)
+    out = train(run_dir, "--name", "stateful", "--resume")
+    assert out.returncode == 2 and "memory = 'episode' there, 'window' asked" in out.stderr
+
+
+def test_a_stateful_students_z2_on_recorded_tuples_is_its_state_along_the_episode(run_dir):
+    """evaluate.py's alignment and probe read z2 at recorded tuples (common.student.dataset_z2): for a student with
+    memory "episode", the LSTM's output after its episode's frames up to the tuple, written out by hand."""
+    from common.student import dataset_z2, student_inputs
+    torch.manual_seed(0)
+    model = StudentPolicy("rgb", "single", z_dim=16, goal_dim=8, hidden=16, window=1, memory="episode").eval()
+    data = EpisodeDataset(run_dir / "data" / "train")
+    picks = np.array([3, int(data.starts[1]) + 2, 1, int(data.starts[1]) + 5])  # two episodes, out of order
+    z = dataset_z2(model, data, picks, 6.0)
+    for k, pick in enumerate(picks):
+        frames, goals = student_inputs(model, data, int(pick), 6.0)  # (1, P, C, H, W): the episode up to the pick
+        assert frames.shape[1] == pick - data.tuple_episode_start[pick] + 1
+        with torch.no_grad():
+            fused = torch.cat([model.encode_frames(frames[0]), model.goal_mlp(goals[0])], 1)
+            torch.testing.assert_close(z[k], lstm_by_hand(model.lstm, fused)[-1], atol=1e-5, rtol=0)
+    from common.embeddings import grad_cam  # the attention figure: the last step's action, back to its frame
+    cam = grad_cam(model, *student_inputs(model, data, int(picks[1]), 6.0))
+    assert cam.shape == (data.meta["image_height"], data.meta["image_width"]) and 0 <= cam.min() <= cam.max() <= 1
 
 
 def test_bad_teachers_are_named(run_dir, tmp_path):

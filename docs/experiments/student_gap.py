@@ -25,9 +25,13 @@ from common.cli import user_error  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
 # phase 1's points in the design's running order: point -> train_student.py flags
-POINTS = {"D": [], "T10": ["--window", "10"], "dagger-4x32": ["--dagger-rounds", "4", "--dagger-episodes", "32"],
+PHASE1 = {"D": [], "T10": ["--window", "10"], "dagger-4x32": ["--dagger-rounds", "4", "--dagger-episodes", "32"],
           "epochs-2": ["--epochs", "2"], "T20": ["--window", "20"], "epochs-4": ["--epochs", "4"],
           "dagger-8x32": ["--dagger-rounds", "8", "--dagger-episodes", "32"]}
+# phase 2's built points (student_gap.md fixes their flags): the LSTM state over the episode, trained on 8 streams
+# of 20-frame chunks (160 frames a step, as D's 32 windows of 5) for 5 passes (about D's 752 offline steps)
+PHASE2 = {"stateful": ["--memory", "episode", "--sequence-length", "20", "--batch-size", "8", "--epochs", "5"]}
+POINTS = {**PHASE1, **PHASE2}
 DEFAULT = "D"
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
 TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
@@ -53,14 +57,14 @@ def prepare(reproduction: Path, point_dir: Path) -> None:
 def main() -> None:
     parser = study_parser(__doc__, "runs/student_gap")
     parser.add_argument("--points", nargs="+", default=None,
-                        help="which phase-1 points to run now, in the design's order (default: all); the rule is "
-                             "applied only once every point has run")
+                        help="which points to run now, in the design's order (default: all, phase 1's first); the "
+                             "phase-1 rule is applied once every phase-1 point has run")
     parser.add_argument("--record", default="results/student_gap.json",
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
     unknown = [p for p in opts.points or [] if p not in POINTS]
     if unknown:
-        user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(POINTS)}")
+        user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}")
     record_path = ROOT / opts.record
     record = record_of(record_path)
     rows = {}
@@ -71,15 +75,15 @@ def main() -> None:
                                                  lambda d=point_dir: prepare(reproduction, d), point_dir, logs,
                                                  opts.device, "student_gap")
             rows[point] = {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
-    done = set(rows) == set(POINTS)
+    done = set(PHASE1) <= set(rows)
     estimates = {k: reproduce_minutes(r, rows[DEFAULT]) for k, r in rows.items()} if DEFAULT in rows else {}
     rule = {"complete": done}
-    if done:
-        within = {k: r for k, r in rows.items() if estimates[k] <= BUDGET_MINUTES}
+    if done:  # phase 1's rule, over its points only
+        within = {k: r for k, r in rows.items() if k in PHASE1 and estimates[k] <= BUDGET_MINUTES}
         chosen = pick(within, TIE) if within else None
         gain = (rows[chosen]["validation_appearances"]["sr_distilled"]
                 - rows[DEFAULT]["validation_appearances"]["sr_distilled"]) if chosen else None
-        rule.update(pick=chosen, over_budget=sorted(set(rows) - set(within)), gain_over_default_pts=gain,
+        rule.update(pick=chosen, over_budget=sorted(set(PHASE1) - set(within)), gain_over_default_pts=gain,
                     adopted=bool(chosen and chosen != DEFAULT and gain >= MARGIN))
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule}
@@ -95,7 +99,8 @@ def main() -> None:
                    + (f": {rule['gain_over_default_pts']:+.1f} points of ours' validation-look SR over {DEFAULT} "
                       f"(needs >= {MARGIN:g})." if rule["pick"] else "."))
     else:
-        verdict = f"Partial ({len(rows)} of the {len(POINTS)} phase-1 points): the rule is not applied yet."
+        verdict = (f"Partial ({len(set(rows) & set(PHASE1))} of the {len(PHASE1)} phase-1 points): the rule is not "
+                   f"applied yet.")
     text = "\n".join(lines) + f"\n\n{verdict}\n"
     atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
     print(text)
