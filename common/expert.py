@@ -9,6 +9,9 @@ Both map the world's state to a normalized action a = [vx, vy, omega] in [-1, 1]
 - `PlannerExpert`: a geodesic distance field on the inflated obstacle grid (recomputed when the
   goal moves) and a controller that drives towards the farthest path point in line of sight,
   facing it, within the same action limits. A classical reference for what the task allows.
+  `planner-clearance` is the same planner whose controller also steers away from every footprint
+  or wall closer than CLEARANCE_M to the robot's edge (a demonstrator that leaves room beside what
+  it passes; docs/experiments/student_gap.md).
 Stages that label data (collection, DAgger, evaluation) get one through `make_expert`.
 """
 from __future__ import annotations
@@ -20,7 +23,8 @@ import torch.nn as nn
 
 from common.checkpoint import load_checkpoint
 from common.env import ARENA_SCALE, MAX_ANGULAR_SPEED, STATE_DIM, STATE_FIELDS, to_robot_frame
-from common.geometry import GRID_RESOLUTION, Layout, free_grid, grid_centers, point_to_cell, points_to_cells
+from common.geometry import (ARENA_HALF, GRID_RESOLUTION, Layout, closest_obstacle_points, free_grid, grid_centers,
+                             point_to_cell, points_to_cells)
 
 _CROSS = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)  # the wavefront's 4- and 8-neighbour steps
 _SQUARE = np.ones((3, 3), np.uint8)
@@ -129,8 +133,8 @@ class PlannerExpert:
     name = "planner"
     MARGINS = (0.12, 0.05, 0.01)  # m beyond the robot radius, widest first
 
-    def __init__(self, robot_radius: float = 0.15, lookahead: float = 0.8):
-        self.robot_radius, self.lookahead = robot_radius, lookahead
+    def __init__(self, robot_radius: float = 0.15, lookahead: float = 0.8, clearance: float = 0.0):
+        self.robot_radius, self.lookahead, self.clearance = robot_radius, lookahead, clearance
 
     def reset(self, layout: Layout) -> None:
         self.layout = layout
@@ -262,9 +266,24 @@ class PlannerExpert:
         near_goal = np.linalg.norm(goal_xy - pose[:2])
         speed = min(near_goal / 0.4, 1.0) * max(np.cos(heading_error), 0.0) ** 2  # slow while turning
         direction = local / max(float(np.linalg.norm(local)), 1e-9)
-        action = np.array([direction[0] * speed, direction[1] * speed,
-                           np.clip(heading_error * 2.5 / MAX_ANGULAR_SPEED, -1, 1)])
+        velocity = direction * speed  # (2,) robot frame, normalized
+        if self.clearance > 0:  # away from what is near, fading out within 0.4 m of the goal
+            velocity = velocity + to_robot_frame(pose, self.repulsion(pose[:2])) * min(near_goal / 0.4, 1.0)
+            velocity = velocity / max(float(np.linalg.norm(velocity)), 1.0)
+        action = np.array([velocity[0], velocity[1], np.clip(heading_error * 2.5 / MAX_ANGULAR_SPEED, -1, 1)])
         return np.clip(action, -1, 1).astype(np.float32)
+
+    def repulsion(self, xy) -> np.ndarray:
+        """(2,) world frame: the sum over footprints and walls whose gap to the robot's edge g is under
+        `clearance` of the unit vector away from their closest point, weighted 1 - g / clearance (1 at contact,
+        0 at `clearance`): a push that grows linearly as the robot closes in."""
+        points, distances = closest_obstacle_points(xy, self.layout)  # (K, 2), (K,) centre to footprint
+        walls = np.array([[ARENA_HALF, xy[1]], [-ARENA_HALF, xy[1]], [xy[0], ARENA_HALF], [xy[0], -ARENA_HALF]])
+        points = np.concatenate([points, walls])
+        distances = np.concatenate([distances, np.linalg.norm(walls - xy, axis=1)])
+        weight = np.clip(1 - (distances - self.robot_radius) / self.clearance, 0, 1)  # (K + 4,)
+        away = (xy - points) / np.maximum(distances, 1e-9)[:, None]
+        return (weight[:, None] * away).sum(0)
 
 
 def path_features(planner: PlannerExpert, pose, goal_xy) -> np.ndarray:
@@ -282,15 +301,16 @@ def path_features(planner: PlannerExpert, pose, goal_xy) -> np.ndarray:
     return np.array([direction[0], direction[1], excess], dtype=np.float32)
 
 
-EXPERT_KINDS = ("sac", "planner")
+EXPERT_KINDS = ("sac", "planner", "planner-clearance")
+CLEARANCE_M = 0.20  # planner-clearance's: m of room kept beside the robot's edge (student_gap.md's expert check)
 
 
 def make_expert(kind: str, expert_path=None):
-    """'sac' (needs expert_path) or 'planner'."""
+    """'sac' (needs expert_path), 'planner' or 'planner-clearance'."""
     if kind == "sac":
         return SACExpert(load_expert(expert_path))
-    if kind == "planner":
-        return PlannerExpert()
+    if kind in ("planner", "planner-clearance"):
+        return PlannerExpert(clearance=CLEARANCE_M if kind == "planner-clearance" else 0.0)
     raise ValueError(f"expert kind {kind!r} is not one of {EXPERT_KINDS}")
 
 
