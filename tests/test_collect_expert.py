@@ -304,6 +304,33 @@ def test_reward_never_makes_crashing_attractive():
     assert near == pytest.approx(-0.5 * args.proximity_penalty)
 
 
+def test_the_clearance_term_pushes_away_from_what_is_near_as_the_geometry_says():
+    """planner-clearance's push (PlannerExpert.repulsion): a cylinder of radius 0.2 at the origin and a robot
+    (radius 0.15) whose edge is g from it: (1 - g / c) along the line from the cylinder's centre, nothing beyond c;
+    next to a wall as well, the two pushes add. The action keeps the planner's heading term and its speed cap."""
+    from common.expert import CLEARANCE_M, make_expert
+    from common.geometry import ARENA_HALF, GoalMotion, Layout
+    layout = Layout(seed=0, density=0.0, cylinders=np.array([[0.0, 0.0, 0.2, 0.5]]), boxes=np.zeros((0, 6)),
+                    start=np.array([-1.0, 0.0, 0.0]), goal=GoalMotion(center=(1.5, 1.5)))
+    planner = PlannerExpert(clearance=0.2)
+    planner.reset(layout)
+    for gap, bearing in ((0.05, 0.3), (0.15, 2.0), (0.25, -1.0)):
+        direction = np.array([np.cos(bearing), np.sin(bearing)])
+        push = planner.repulsion(direction * (0.2 + 0.15 + gap))
+        np.testing.assert_allclose(push, max(1 - gap / 0.2, 0) * direction, atol=1e-9)
+    beside_wall = np.array([0.0, ARENA_HALF - 0.15 - 0.1])  # 0.1 from the top wall, far from the cylinder
+    np.testing.assert_allclose(planner.repulsion(beside_wall), [0, -0.5], atol=1e-9)
+    corner = np.array([ARENA_HALF - 0.2, ARENA_HALF - 0.2])  # 0.05 from two walls
+    np.testing.assert_allclose(planner.repulsion(corner), [-0.75, -0.75], atol=1e-9)
+    plain, wide = PlannerExpert(), make_expert("planner-clearance")
+    plain.reset(layout)
+    wide.reset(layout)
+    assert wide.clearance == CLEARANCE_M
+    pose, goal = np.array([0.0, -0.4, 0.0]), np.array([1.5, 1.5])  # 0.05 below the cylinder's edge, goal far away
+    a, b = plain.act(None, pose, goal), wide.act(None, pose, goal)
+    assert a[2] == b[2] and np.linalg.norm(b[:2]) <= 1 + 1e-6 and b[1] < a[1]  # pushed down, away from it
+
+
 def test_planner_reaches_goals():
     env, planner = NavEnv(), PlannerExpert()
     successes = 0
