@@ -12,6 +12,9 @@ Writes: runs/NAME/export/<name>_window[_fp16].onnx   the whole policy: frames (1
         export/<name>_step[_fp16].onnx     both as one graph, what a robot runs per control step (one session):
                                            frame, cached_embeddings (1, T-1, V*D), goals (1, T, 2) -> action,
                                            z, embedding (the frame's, cached by the caller)
+        export/<name>_step[_fp16].onnx     a student with --memory episode: its step with the LSTM state in and out,
+                                           frame, goal (1, 2), h, c (1, 1, z) -> action, z, h_next, c_next (zeros at
+                                           an episode's start); with its encoder, and no window or head file
         export/<name>_policy.json          what a robot-side runner needs besides the files: input sizes and
                                            preprocessing, window, action scale (m/s, rad/s), control rate
         export/teacher[_fp16].onnx         omni_depth (1, 1, H, 4W), goals (1, K, 2) -> action, z1
@@ -33,15 +36,9 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import gc
-import importlib.util
-import json
 import logging
 import os
 import platform
-import shutil
-import subprocess
-import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,8 +51,9 @@ from common.checkpoint import check_trained_on, load_checkpoint
 from common.cli import args_summary, check_at_least, check_run_dir, parse_args, user_error, user_errors
 from common.dataset import EpisodeDataset
 from common.io import atomic_write_bytes, atomic_write_json, provenance
+from common.latency import gpu_providers, tensorrt_note, timing, trtexec_fp16
 from common.onnx_policy import BoundRun, ort_session
-from common.student import dataset_windows, load_student
+from common.student import dataset_windows, load_student, student_inputs
 from common.encoders import IMAGENET_MEAN, IMAGENET_STD
 from common.env import CONTROL_HZ, MAX_ANGULAR_SPEED, MAX_LINEAR_SPEED
 from common.policy_parts import GOAL_SCALE
@@ -139,6 +137,19 @@ class StreamingStep(nn.Module):
         return action, z, embedding  # (1, 3), (1, z), (1, V*D)
 
 
+class StatefulStep(nn.Module):
+    """A student with --memory episode, one control step as one graph: the newest frame, its goal and the LSTM
+    state before it (zeros at an episode's start) -> action, z and the state after it, which the caller keeps."""
+
+    def __init__(self, student):
+        super().__init__()
+        self.student = student
+
+    def forward(self, frame, goal, h, c):  # (1, C, H, V*W), (1, 2), (1, 1, z), (1, 1, z)
+        action, z, (h, c) = self.student.sequence(self.student.encode_frames(frame)[:, None], goal[:, None], (h, c))
+        return action[:, 0], z[:, 0], h, c  # (1, 3), (1, z), (1, 1, z), (1, 1, z)
+
+
 class HalfPrecision(nn.Module):
     """A half-precision copy of `module` with float32 inputs and outputs (Casts at the edges)."""
 
@@ -200,80 +211,6 @@ def staged(files: dict):
         os.replace(tmp, final)
 
 
-def timing(fn, runs: int, warmup: int, gc_off: bool = True, period_s: float = 0.0) -> dict:
-    """fn()'s latency over `runs` calls after `warmup`; Python's garbage collector is off while timing (as
-    timeit does), so that a collection of the caller's garbage is not charged to the model. period_s > 0
-    paces the calls as a control loop does: after each call, sleep to the end of its period (0: back to back)."""
-    def pace(t0: float) -> None:
-        if period_s > 0:
-            time.sleep(max(0.0, t0 + period_s - time.perf_counter()))
-    for _ in range(warmup):
-        t0 = time.perf_counter()
-        fn()
-        pace(t0)
-    times = np.empty(runs)
-    was_on = gc.isenabled()
-    if gc_off:
-        gc.disable()
-    try:
-        for i in range(runs):
-            t0 = time.perf_counter()
-            fn()
-            times[i] = time.perf_counter() - t0
-            pace(t0)
-    finally:
-        if was_on:
-            gc.enable()
-    return latency_stats(1000 * times)
-
-
-def latency_stats(ms: np.ndarray) -> dict:
-    """Milliseconds per run (runs,) -> the statistics every latency row carries."""
-    return {"mean_ms": float(ms.mean()), "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "runs": len(ms)}
-
-
-def trtexec_trace_stats(trace: list[dict]) -> dict:
-    """A trtexec --exportTimes trace (one entry per inference; 'latencyMs' is its host latency: input copy,
-    compute and output copy) -> the same statistics as `timing`'s."""
-    if not trace or any("latencyMs" not in entry for entry in trace):
-        raise ValueError("a trtexec --exportTimes trace is a non-empty list of entries with 'latencyMs'")
-    return latency_stats(np.array([entry["latencyMs"] for entry in trace], dtype=np.float64))
-
-
-TRTEXEC_WARMUP_MS = 500  # trtexec counts its warm-up in milliseconds, not runs
-
-
-def trtexec_fp16(onnx_path: Path, runs: int) -> dict | None:
-    """With NVIDIA's trtexec on PATH: build an FP16 engine from `onnx_path` (saved beside it as .engine,
-    written to a temporary name first) and time `runs` batch-1 inferences after TRTEXEC_WARMUP_MS of
-    warm-up; None where trtexec is absent or fails (said in one line)."""
-    exe = shutil.which("trtexec")
-    if exe is None:
-        return None
-    engine = onnx_path.with_suffix(".engine")
-    tmp_engine, trace = engine.with_name(f".{engine.name}.{os.getpid()}.tmp"), onnx_path.with_suffix(".trtexec.json")
-    try:
-        out = subprocess.run([exe, f"--onnx={onnx_path}", "--fp16", f"--saveEngine={tmp_engine}", f"--iterations={runs}",
-                              "--duration=0", f"--warmUp={TRTEXEC_WARMUP_MS}", f"--exportTimes={trace}"],
-                             capture_output=True, text=True, timeout=1800)
-        if out.returncode != 0:  # the other rows stand; this one is reported missing, with trtexec's last word
-            last = (out.stderr or out.stdout).strip().splitlines()[-1:] or ["no output"]
-            print(f"[export] trtexec failed on {onnx_path} (exit {out.returncode}: {last[0]}): no TensorRT row for it")
-            return None
-        stats = trtexec_trace_stats(json.loads(trace.read_text()))
-        os.replace(tmp_engine, engine)
-        return stats
-    finally:
-        tmp_engine.unlink(missing_ok=True)
-        trace.unlink(missing_ok=True)
-
-
-def gpu_providers() -> list[str]:
-    import onnxruntime as ort
-    return [p for p in ("TensorrtExecutionProvider", "CUDAExecutionProvider") if p in ort.get_available_providers()]
-
-
 def student_samples(data: EpisodeDataset, model, count: int, max_depth: float):
     """`count` real windows spread over a split: frames (N, T, C, H, V*W), goals (N, T, 2)."""
     picks = np.linspace(0, len(data) - 1, count).round().astype(int)
@@ -307,10 +244,9 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                    latency_rows: list) -> dict:
     with user_errors():  # missing or truncated: one line naming the file
         model, ckpt = load_student(path)
-    if model.memory != "window":  # the streaming step's state in and out is not built (issue 56: only if it is adopted)
-        user_error(f"{path}: a student with --memory {model.memory} (its LSTM state carried over the episode) has no "
-                   f"windowed export; export_onnx.py exports --memory window students")
     check_matches_data(path, ckpt["dataset"], test)
+    if model.memory == "episode":
+        return export_stateful(name, path, model, ckpt, args, test, out_dir, max_depth, latency_rows)
     frames, goals = student_samples(test, model, args.parity_samples, max_depth)  # (N, T, C, H, VW), (N, T, 2)
     n, t = frames.shape[:2]
     with torch.no_grad():
@@ -405,6 +341,62 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
             "files": sorted(p.name for p in tmp) + [f"{name}_policy.json"]}
 
 
+def export_stateful(name: str, path: Path, model, ckpt: dict, args: Args, test: EpisodeDataset, out_dir: Path,
+                    max_depth: float, latency_rows: list) -> dict:
+    """A student with --memory episode: its step (StatefulStep, state in and out) and its encoder, FP32 and FP16. Parity:
+    the step file run frame by frame over the first 24 frames of up to 4 test episodes, from zeros, every step's
+    action against the torch forward over each whole sequence at once."""
+    spans = np.stack([test.starts, np.append(test.starts[1:], len(test))], 1)[:4]
+    sequences = [student_inputs(model, test, int(min(start + 23, end - 1)), max_depth) for start, end in spans]
+    with torch.no_grad():
+        torch_action = torch.cat([model(frames, goals)[0][0] for frames, goals in sequences]).numpy()  # (sum P, 3)
+    zeros = torch.zeros(1, 1, model.lstm.hidden_size)
+    frames, goals = sequences[0]
+    # h and c as two tensors: given one tensor twice, the exporter feeds the LSTM's initial c from the input h
+    step_in, frame_in = (frames[:, 0], goals[:, 0], zeros.clone(), zeros.clone()), (frames[:, 0],)
+    forms = {"step": (StatefulStep(model), step_in, ["frame", "goal", "h", "c"], ["action", "z", "h_next", "c_next"]),
+             "encoder": (FrameEncoder(model), frame_in, ["frame"], ["embedding"])}
+    parity = {}
+    with staged({}) as tmp:
+        for form, (module, inputs, names, outputs) in forms.items():
+            for precision in ("fp32", "fp16"):
+                final = out_dir / f"{name}_{form}{'' if precision == 'fp32' else '_fp16'}.onnx"
+                tmp[final] = export(module if precision == "fp32" else HalfPrecision(module), inputs, names, outputs,
+                                    final, args.opset)
+        for precision, sfx, bound in (("fp32", "", args.fp32_tolerance), ("fp16", "_fp16", args.fp16_tolerance)):
+            step, stepped = ort_session(tmp[out_dir / f"{name}_step{sfx}.onnx"], args.threads), []
+            for frames, goals in sequences:  # the robot's loop: one run per frame, the state carried
+                h = c = zeros.numpy()
+                for k in range(frames.shape[1]):
+                    action, _, h, c = step.run(None, {"frame": frames[:, k].numpy(), "goal": goals[:, k].numpy(),
+                                                      "h": h, "c": c})
+                    stepped.append(action)
+            parity[f"step_{precision}"] = check_parity(f"{name} step {precision}", np.concatenate(stepped), torch_action,
+                                                       bound)
+    f_step = {"frame": frames[:, 0].numpy(), "goal": goals[:, 0].numpy(), "h": zeros.numpy(), "c": zeros.numpy()}
+    torch.set_num_threads(args.threads)
+    with torch.no_grad():
+        for form, fn in (("streaming step", lambda: forms["step"][0](*step_in)), ("encoder", lambda: model.encode_frames(frame_in[0]))):
+            latency_rows.append({"policy": name, "form": form, "backend": "torch eager", "precision": "fp32",
+                                 **timing(fn, args.latency_runs, args.warmup_runs)})
+    for provider in ["CPUExecutionProvider"] + gpu_providers():
+        for precision, sfx in (("fp32", ""), ("fp16", "_fp16")):
+            options = [(provider, {"trt_fp16_enable": precision == "fp16"})] if provider == "TensorrtExecutionProvider" \
+                else [provider]
+            step = ort_session(out_dir / f"{name}_step{sfx}.onnx", args.threads, options)
+            encoder = ort_session(out_dir / f"{name}_encoder{sfx}.onnx", args.threads, options)
+            for form, fn in (("streaming step", lambda: step.run(None, f_step)),
+                             ("encoder", lambda: encoder.run(None, {"frame": f_step["frame"]}))):
+                latency_rows.append({"policy": name, "form": form, "backend": f"onnxruntime {provider}",
+                                     "precision": precision, "threads": args.threads,
+                                     **timing(fn, args.latency_runs, args.warmup_runs)})
+    trt_rows(latency_rows, name, "encoder", out_dir / f"{name}_encoder_fp16.onnx", args.latency_runs)
+    atomic_write_json(out_dir / f"{name}_policy.json",
+                      policy_description(name, model, ckpt, test, model.encoder.out_dim * model.views))
+    return {"checkpoint": str(path), "model_args": ckpt["model_args"], "parity": parity,
+            "files": sorted(p.name for p in tmp) + [f"{name}_policy.json"]}
+
+
 def policy_description(name: str, model, ckpt: dict, test: EpisodeDataset, embedding_dim: int) -> dict:
     """<name>_policy.json: what a robot-side runner needs besides the ONNX files, with no torch and no code
     of this project (deploy/policy_node.py reads it): the inputs' sizes and preprocessing, the window, the
@@ -420,8 +412,11 @@ def policy_description(name: str, model, ckpt: dict, test: EpisodeDataset, embed
                        "angular_rad_s": MAX_ANGULAR_SPEED},
             "control_hz": CONTROL_HZ,
             "files": {"step": f"{name}_step.onnx", "step_fp16": f"{name}_step_fp16.onnx"},
+            "memory": model.memory, "state_dim": model.lstm.hidden_size,
             "step_io": {"inputs": ["frame (1, C, H, V*W)", "cached_embeddings (1, T-1, V*D)", "goals (1, T, 2)"],
-                        "outputs": ["action (1, 3)", "z (1, z)", "embedding (1, V*D)"]},
+                        "outputs": ["action (1, 3)", "z (1, z)", "embedding (1, V*D)"]} if model.memory == "window" else
+                       {"inputs": ["frame (1, C, H, V*W)", "goal (1, 2)", "h (1, 1, z)", "c (1, 1, z)"],
+                        "outputs": ["action (1, 3)", "z (1, z)", "h_next (1, 1, z)", "c_next (1, 1, z)"]},
             "trained_on": ckpt["dataset"], "provenance": provenance()}
 
 
@@ -464,21 +459,6 @@ def export_teacher(path: Path, args: Args, test: EpisodeDataset, out_dir: Path, 
                                                                   args.warmup_runs)})
     trt_rows(latency_rows, "teacher", "window", out_dir / "teacher_fp16.onnx", args.latency_runs)
     return {"checkpoint": str(path), "parity": parity, "files": sorted(p.name for p in tmp)}
-
-
-def tensorrt_note() -> str:
-    """One line: which TensorRT paths built and timed engines here (trtexec, onnxruntime's provider), or none."""
-    trtexec = shutil.which("trtexec")
-    by_trtexec = f"FP16 engines built and timed by trtexec ({trtexec})" if trtexec else ""
-    if importlib.util.find_spec("tensorrt") is None or not torch.cuda.is_available():
-        return (f"TensorRT: {by_trtexec}; no execution provider (no tensorrt package or no CUDA GPU)." if trtexec else
-                "TensorRT: not available here (no trtexec on PATH, no tensorrt package or no CUDA GPU): no engine built, "
-                "CPU timings only.")
-    if "TensorrtExecutionProvider" not in gpu_providers():
-        return (f"TensorRT: {by_trtexec or 'no trtexec on PATH'}; the tensorrt package and a GPU are present, but "
-                "onnxruntime has no TensorRT execution provider (install onnxruntime-gpu).")
-    return (f"TensorRT: {by_trtexec or 'no trtexec on PATH'}; FP16 engines built and timed through onnxruntime's "
-            "TensorRT execution provider.")
 
 
 def write_report(results: dict, path: Path) -> str:

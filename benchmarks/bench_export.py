@@ -53,7 +53,8 @@ from collect_expert import Args as CollectArgs  # noqa: E402
 from common.cli import OneLineParser, positive  # noqa: E402
 from common.onnx_policy import BoundRun, ort_session  # noqa: E402
 from common.student import StudentPolicy  # noqa: E402
-from export_onnx import FrameEncoder, StreamingStep, WindowHead, export, timing  # noqa: E402
+from common.latency import timing  # noqa: E402
+from export_onnx import FrameEncoder, StreamingStep, WindowHead, export  # noqa: E402
 from train_student import PRESETS as STUDENT_PRESETS, Args as StudentArgs  # noqa: E402
 
 

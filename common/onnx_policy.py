@@ -73,16 +73,36 @@ def suffix(precision: str) -> str:
 class OnnxStudentPolicy(StreamingWindow):
     """The exported streaming student, same interface as common.student.WindowPolicy:
     reset(); act(rgb, depth, goal_local) -> (3,). One session, the step file, on the caller's thread
-    (threads = 1) with its inputs and outputs bound once (BoundRun) after the first step."""
+    (threads = 1) with its inputs and outputs bound once (BoundRun) after the first step. A student with
+    --memory episode exports a step with its LSTM state in and out (h, c): kept here, zeros after reset()."""
 
     def __init__(self, export_dir, name: str, modality: str, view: str, window: int, max_depth: float,
                  precision: str = "fp32", threads: int = 1):
         self.session = ort_session(Path(export_dir) / f"{name}_step{suffix(precision)}.onnx", threads)
         shapes = {i.name: i.shape for i in self.session.get_inputs()}
-        self.embedding_dim = shapes["cached_embeddings"][2]
+        self.stateful = "h" in shapes
+        self.state_shape = shapes["h"] if self.stateful else None  # (1, 1, z)
+        self.embedding_dim = None if self.stateful else shapes["cached_embeddings"][2]
         self.outputs = [o.name for o in self.session.get_outputs()]
         self.bound = None  # BoundRun, bound on the first step's shapes
         super().__init__(modality, view, window, max_depth)
+
+    def reset(self) -> None:
+        super().reset()
+        self.state = None  # the stateful step's (h, c)
+
+    def act(self, rgb: np.ndarray, depth: np.ndarray, goal_local) -> np.ndarray:
+        if not self.stateful:
+            return super().act(rgb, depth, goal_local)
+        frame, goal = self.inputs(rgb, depth, goal_local)
+        if self.state is None:  # an episode's start
+            self.state = (np.zeros(self.state_shape, np.float32),) * 2
+        feeds = {"frame": frame, "goal": goal, "h": self.state[0], "c": self.state[1]}
+        if self.bound is None:
+            self.bound = BoundRun(self.session, feeds)
+        result = dict(zip(self.outputs, self.bound.run(feeds)))
+        self.state = (result["h_next"], result["c_next"])
+        return result["action"][0].astype(np.float32)
 
     def step(self, frame: np.ndarray, cached: list, goals: np.ndarray):
         cached = np.stack(cached, 1) if cached else np.zeros((1, 0, self.embedding_dim), np.float32)

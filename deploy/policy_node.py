@@ -40,13 +40,13 @@ Each tick (rate_hz): if the newest image is newer than the last one used, run th
 newest goal, and publish; otherwise publish the last command again (the window only advances on a new
 frame, as in training, one step per frame). Safety: no image or no goal for longer than stale_s, an
 image it cannot read, or a goal that is not finite or not in robot_frame: publish a zero Twist, log
-once per stall, never crash. The window restarts (as at an episode's start) when the stream resumes
-after a stall, and when the goal jumps by more than goal_jump_m between two goal messages (a new
-goal, not the motion of the one being tracked). SIGINT or SIGTERM (Ctrl-C, a launch system, a process
-manager): the node stops spinning, publishes a zero Twist on cmd_topic (and cmd_topic_stamped) while the
-ROS context is still valid, waits up to STOP_ACK_S (4 s; Fast DDS asks for acknowledgements every 3 s)
-for reliable subscribers to acknowledge it, so that a lost packet is still repaired, then exits 0: a
-base controller that holds its last command is left holding a stop.
+once per stall, never crash. The window (a --memory episode student's LSTM state) restarts, as at an
+episode's start, when the stream resumes after a stall, and when the goal jumps by more than goal_jump_m
+between two goal messages (a new goal, not the motion of the one being tracked). SIGINT or SIGTERM
+(Ctrl-C, a launch system, a process manager): the node stops spinning, publishes a zero Twist on cmd_topic
+(and cmd_topic_stamped) while the ROS context is still valid, waits up to STOP_ACK_S (4 s; Fast DDS asks
+for acknowledgements every 3 s) for reliable subscribers to acknowledge it, so that a lost packet is still
+repaired, then exits 0: a base controller that holds its last command is left holding a stop.
 """
 from __future__ import annotations
 
@@ -65,7 +65,9 @@ import numpy as np
 class StreamingStudent:
     """The exported streaming step with its window, in numpy: reset(); act(frame, goal) -> action (3,)
     in [-1, 1]. frame: preprocess()'s (1, 3, H, W); goal (2,) metres in the robot frame. The same
-    arithmetic as common.student.StreamingWindow and common.onnx_policy.OnnxStudentPolicy."""
+    arithmetic as common.student.StreamingWindow and common.onnx_policy.OnnxStudentPolicy. A student
+    exported with --memory episode carries its LSTM state instead of a window; reset() zeroes it, on the
+    same rules as the window's restart."""
 
     def __init__(self, export_dir, policy: str = "rgb_single_infonce", precision: str = "fp32", threads: int = 1):
         import onnxruntime as ort
@@ -95,6 +97,7 @@ class StreamingStudent:
 
     def reset(self) -> None:
         self.embeddings, self.goals = [], []
+        self.state = None  # a --memory episode student's LSTM (h, c): zeros at the next step, as at an episode's start
 
     def preprocess(self, rgb: np.ndarray) -> np.ndarray:
         """(h, w, 3) uint8 RGB, any size -> (1, 3, H, W) float32, resized and normalized as in training."""
@@ -111,6 +114,13 @@ class StreamingStudent:
 
     def act(self, frame: np.ndarray, goal_local) -> np.ndarray:
         goal = (np.asarray(goal_local, np.float32) / np.float32(self.meta["goal"]["scale_m"]))[None]  # (1, 2)
+        if self.meta.get("memory", "window") == "episode":  # the state carried from step to step instead of a window
+            if self.state is None:
+                self.state = (np.zeros((1, 1, self.meta["state_dim"]), np.float32),) * 2
+            action, _, h, c = self.session.run(["action", "z", "h_next", "c_next"], {
+                "frame": frame, "goal": goal, "h": self.state[0], "c": self.state[1]})
+            self.state = (h, c)
+            return action[0].astype(np.float32)
         if not self.goals:  # the window's first step pads it with the frame's own embedding and goal
             padding = [np.zeros((1, self.embedding_dim), np.float32)] * (self.window - 1)
             first = self._step(frame, padding, np.zeros((1, self.window, 2), np.float32))[1]

@@ -60,14 +60,6 @@ def teacher_of_other_images(run: Path) -> None:
     torch.save(ckpt, run / "teacher.pt")
 
 
-def add_stateful_student(run: Path) -> None:
-    """stateful.pt: the distilled student's checkpoint as a student with --memory episode records itself."""
-    import torch
-    ckpt = torch.load(run / f"{NAME}.pt", weights_only=True)
-    ckpt["model_args"].update(memory="episode", window=1)
-    torch.save(ckpt, run / "stateful.pt")
-
-
 def garbage_npy(run: Path) -> None:
     (first_episode(run) / "action.npy").write_bytes(b"\x93NUMPY\x01\x00garbage header, not a dict" + b"\0" * 64)
 
@@ -164,8 +156,6 @@ CASES = [
                                                                 "10"], None, "instead of a --window (10 given)"),
     ("student-episode-memory-odd-streams", "train_student.py", ["--run-dir", "RUN", "--memory", "episode",
                                                                 "--batch-size", "7"], None, "(even, 7 given)"),
-    ("export-stateful-student", "export_onnx.py", ["--run-dir", "RUN", "--policies", "stateful"], add_stateful_student,
-     "has no windowed export"),
     ("evaluate-workers-negative", "evaluate.py", ["--run-dir", "RUN", "--workers", "-2"], None, "--workers -2: must be >= 1"),
     ("evaluate-batch-episodes-0", "evaluate.py", ["--run-dir", "RUN", "--batch-episodes", "0"], None,
      "--batch-episodes 0: at least 1"),

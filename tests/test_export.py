@@ -123,6 +123,52 @@ def test_onnx_closed_loop_takes_the_torch_actions(run_dir):
 
 
 @pytest.mark.slow
+def test_a_stateful_students_step_carries_its_state_as_the_torch_forward_over_the_episode(run_dir):
+    """--memory episode: the exported step takes the LSTM state in and gives it out. Run frame by frame over a test
+    episode from zeros it gives the torch forward over the whole episode at once (FP32 1e-5, FP16 1e-2);
+    OnnxStudentPolicy and the robot's node (deploy/policy_node.py's StreamingStudent) keep the state as the torch
+    student does, and their reset restarts it, as at an episode's start."""
+    import sys
+    sys.path.insert(0, str(ROOT / "deploy"))
+    from policy_node import StreamingStudent
+    from common.student import student_inputs
+    out = run("train_student.py", run_dir, "--memory", "episode", "--sequence-length", "4", "--name", "stateful",
+              "--dagger-rounds", "0")
+    assert out.returncode == 0, out.stderr[-2000:]
+    out = run("export_onnx.py", run_dir, "--policies", "stateful")
+    assert out.returncode == 0, out.stderr[-2000:]
+    export = run_dir / "export"
+    for p in ("", "_fp16"):
+        assert [i.name for i in onnx.load(export / f"stateful_step{p}.onnx").graph.input] == ["frame", "goal", "h", "c"]
+    assert not list(export.glob("stateful_window*")) and not list(export.glob("stateful_head*"))
+    meta = json.loads((export / "stateful_policy.json").read_text())
+    assert (meta["memory"], meta["window"]) == ("episode", 1)
+    model, _ = load_student(run_dir / "stateful.pt")
+    test = EpisodeDataset(run_dir / "data" / "test")
+    last = int(test.starts[1]) - 1 if len(test.starts) > 1 else len(test) - 1  # the first episode, whole
+    frames, goals = student_inputs(model, test, last, 6.0)  # (1, P, C, H, W), (1, P, 2)
+    with torch.no_grad():
+        reference = model(frames, goals)[0][0].numpy()  # (P, 3): the LSTM over the episode at once
+    for precision, bound in (("fp32", 1e-5), ("fp16", 1e-2)):
+        session = ort_session(export / f"stateful_step{'' if precision == 'fp32' else '_fp16'}.onnx")
+        h = c = np.zeros((1, 1, model.lstm.hidden_size), np.float32)
+        for k in range(frames.shape[1]):
+            action, _, h, c = session.run(None, {"frame": frames[:, k].numpy(), "goal": goals[:, k].numpy(), "h": h, "c": c})
+            assert np.abs(action[0] - reference[k]).max() <= bound, (precision, k)
+    torch_policy, onnx_policy = WindowPolicy(model, 6.0), OnnxStudentPolicy(export, "stateful", "rgb", "single", 1, 6.0)
+    node = StreamingStudent(export, "stateful")
+    for episode in range(2):  # the second after a reset: from zeros again
+        for policy in (torch_policy, onnx_policy, node):
+            policy.reset()
+        for i in range(int(test.starts[0]), last + 1):
+            rgb, depth = test.views(i)
+            expected = torch_policy.act(rgb, depth, test.goal_local[i])
+            np.testing.assert_allclose(expected, reference[i - int(test.starts[0])], atol=1e-5)
+            assert np.abs(onnx_policy.act(rgb, depth, test.goal_local[i]) - expected).max() <= 1e-5
+            assert np.abs(node.act(node.preprocess(rgb[0]), test.goal_local[i]) - expected).max() <= 1e-5
+
+
+@pytest.mark.slow
 def test_failed_exports_leave_nothing_behind(run_dir):
     shutil.copy(run_dir / f"{NAME}.pt", run_dir / "other.pt")
     out = run("export_onnx.py", run_dir, "--policies", "other", "--fp32-tolerance", "-1")  # a bound nothing meets
@@ -136,7 +182,7 @@ def test_failed_exports_leave_nothing_behind(run_dir):
 
 
 def test_trtexec_traces_give_the_same_statistics_as_our_timing(tmp_path, monkeypatch):
-    from export_onnx import tensorrt_note, trtexec_fp16, trtexec_trace_stats
+    from common.latency import tensorrt_note, trtexec_fp16, trtexec_trace_stats
     latencies = np.random.default_rng(0).gamma(4.0, 0.2, size=500)  # ms, a right tail like a real trace
     trace = [{"startComputeMs": 0.3 * i, "computeMs": 0.9 * x, "latencyMs": float(x)} for i, x in enumerate(latencies)]
     stats = trtexec_trace_stats(trace)
@@ -154,7 +200,7 @@ def test_trtexec_traces_give_the_same_statistics_as_our_timing(tmp_path, monkeyp
 
 def test_paced_timing_spaces_the_calls_and_times_only_the_call():
     import time
-    from export_onnx import timing
+    from common.latency import timing
     starts = []
 
     def call():  # 2 ms of work, its start time recorded

@@ -18,6 +18,7 @@ import torch
 import export_onnx
 import train_teacher
 from common.dataset import EpisodeDataset
+from common.latency import gpu_providers
 from common.onnx_policy import ort_session
 from common.student import dataset_windows, load_student
 from common.teacher import load_teacher
@@ -90,7 +91,7 @@ def test_a_cuda_trained_checkpoint_gives_the_same_actions_on_the_cpu(cuda_runs):
 @pytest.mark.parametrize("provider, precision", [("CUDAExecutionProvider", "fp32"), ("CUDAExecutionProvider", "fp16"),
                                                  ("TensorrtExecutionProvider", "fp16")])
 def test_the_exported_window_runs_on_the_gpu_providers_as_torch_does(cuda_runs, provider, precision):
-    if provider not in export_onnx.gpu_providers():
+    if provider not in gpu_providers():
         pytest.skip(f"onnxruntime has no {provider} here (pip install onnxruntime-gpu; TensorRT for its provider)")
     run = cuda_runs["fp32"]
     student, _ = load_student(run / "rgb_single_infonce.pt")
