@@ -170,6 +170,55 @@ def test_watchdog_bad_goals_and_encodings(export_dir, ros):
         image_to_rgb(Image(height=h, width=w, encoding="mono8", step=w, data=bytes(h * w)))
 
 
+def test_a_stateful_node_restarts_its_state_where_it_would_restart_the_window(export_dir, ros):
+    """A --memory episode student on the node (its callbacks called as the executor calls them): each command is the
+    exported step's with the state carried, and the state starts from zeros again on the node's restart rules: a
+    goal that jumps by more than goal_jump_m, and a stream that resumes after a stall."""
+    from geometry_msgs.msg import PointStamped
+    from policy_node import StreamingStudent, make_node
+    from sensor_msgs.msg import Image
+    run = export_dir.parent
+    for argv in (["train_student.py", "--kd", "none", "--memory", "episode", "--sequence-length", "4", "--name",
+                  "stateful", "--dagger-rounds", "0"],
+                 ["export_onnx.py", "--policies", "stateful", "--latency-runs", "3", "--paced-runs", "2"]):
+        stage_ok(argv[0], "--run-dir", run, *argv[1:], timeout=900)
+    node = make_node()(export_dir=str(export_dir), policy="stateful", stale_s=0.3)
+    carried, fresh = StreamingStudent(export_dir, "stateful"), StreamingStudent(export_dir, "stateful")
+    rng, h, w = np.random.default_rng(4), node.student.height, node.student.width
+    stamp = iter(range(1000))
+
+    def step(goal, restarted: bool):
+        """One frame and goal through the node's callbacks and tick: its command against a student that carried its
+        state and one that started from zeros at this frame (the expected one is `restarted`'s)."""
+        image = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+        g = PointStamped()
+        g.header.frame_id, g.point.x, g.point.y = "base_link", float(goal[0]), float(goal[1])
+        msg = Image(height=h, width=w, encoding="rgb8", step=3 * w, data=image.tobytes())
+        msg.header.stamp.sec = next(stamp)
+        node.on_goal(g)
+        node.on_image(msg)
+        node.tick()
+        if restarted:
+            carried.reset()
+        fresh.reset()
+        expected = carried.velocity(carried.act(carried.preprocess(image), goal))
+        from_zeros = fresh.velocity(fresh.act(fresh.preprocess(image), goal))
+        np.testing.assert_allclose(node.last_velocity, expected, atol=1e-6)
+        return np.abs(np.subtract(node.last_velocity, from_zeros)).max()
+
+    try:
+        carried_on = [step((1.5, 0.3 + 0.01 * k), restarted=k == 0) for k in range(5)]
+        assert carried_on[0] < 1e-6 and max(carried_on[1:]) > 1e-4  # the state carries: not the fresh start's
+        assert step((-1.0, -1.2), restarted=True) < 1e-6  # a goal jump of 2.1 m > goal_jump_m: from zeros
+        assert step((-1.0, -1.19), restarted=False) > 1e-4
+        time.sleep(0.4)  # the camera stalls past stale_s: the node stops and restarts when the stream resumes
+        node.tick()
+        assert node.last_velocity == (0.0, 0.0, 0.0)
+        assert step((-1.0, -1.18), restarted=True) < 1e-6
+    finally:
+        node.destroy_node()
+
+
 def rendered_frames(export_dir: Path, count: int) -> list[np.ndarray]:
     """`count` front-camera frames (h, w, 3) uint8 of a real episode at the policy's size, the robot turning in
     place (a camera's frames, not noise: what JPEG is made for)."""
