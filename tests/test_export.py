@@ -166,6 +166,11 @@ def test_a_stateful_students_step_carries_its_state_as_the_torch_forward_over_th
             np.testing.assert_allclose(expected, reference[i - int(test.starts[0])], atol=1e-5)
             assert np.abs(onnx_policy.act(rgb, depth, test.goal_local[i]) - expected).max() <= 1e-5
             assert np.abs(node.act(node.preprocess(rgb[0]), test.goal_local[i]) - expected).max() <= 1e-5
+    from bag_to_dataset import checkpoint_error, replay  # a bag's replay: the node's step against the torch AE path
+    replayed, torch_error = replay(run_dir / "data" / "test", export, "stateful", "fp32"), \
+        checkpoint_error(run_dir / "data" / "test", model, run_dir / "stateful.pt")
+    for a, b in zip(replayed["episodes"], torch_error["episodes"]):
+        assert a["frames"] == b["frames"] and a["action_error"] == pytest.approx(b["action_error"], rel=1e-4, abs=1e-8)
 
 
 @pytest.mark.slow
