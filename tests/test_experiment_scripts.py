@@ -242,3 +242,17 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     rule = summary_after(*PHASE1)["rule"]
     assert (rule["pick"], rule["adopted"]) == ("T10", False)
     assert "not adopted: +4.2 points" in (run_dir / "SUMMARY.md").read_text()
+    # Phase 3: every point of phases 1 and 2 in: the best two within the budget (stateful 72.9%, then T10, which has
+    # a window: the next, dagger-4x32, 56.2% and the first of the tied in the design's order), combined
+    summary = summary_after(*PHASE1)
+    assert summary["phase3_pair"] == ["stateful", "dagger-4x32"] and summary["final_rule"] is None
+    assert "Phase 3 combines stateful and dagger-4x32: --memory episode --sequence-length 20 --batch-size 8 " \
+           "--epochs 5 --dagger-rounds 4 --dagger-episodes 32." in (run_dir / "SUMMARY.md").read_text()
+    for kd, n in (("infonce", 80), ("none", 30)):  # the combination in the record: the best of all
+        for seed in (1, 2):
+            students[f"phase3_{kd}_s{seed}"] = {"outcomes": {g: [int(i < n) for i in range(EPISODES)]
+                                                             for g in ("training_appearances", "validation_appearances")},
+                                                "minutes": 4.0, "commit": "x", "flags": []}
+    record_path.write_text(json.dumps({"students": students}))
+    final = summary_after(*PHASE1)["final_rule"]
+    assert (final["pick"], final["adopted"]) == ("phase3", True)

@@ -1,7 +1,7 @@
 """What the front-camera student lacks: memory, on-policy data or steps, chosen on validation looks
 (docs/experiments/student_gap.md, whose design this runs unchanged)
 
-    python docs/experiments/student_gap.py --reproduction runs/cpu                  # every phase-1 point
+    python docs/experiments/student_gap.py --reproduction runs/cpu                  # every point, phase 3's last
     python docs/experiments/student_gap.py --reproduction runs/cpu --points D T10   # some of them now
 
 At every point ours (`--kd infonce`) and its imitation-only twin (`--kd none`), the cpu preset with the point's
@@ -10,7 +10,8 @@ with closed-loop validation only (validation_points.py: 96 validation layouts in
 96 in 24 validation looks). Every trained student's validation outcomes, minutes and commit go into the record
 (--record, committed: results/student_gap.json) as soon as it finishes; a student in the record is never
 trained again. Writes summary.json and SUMMARY.md in --run-dir, and the design's rule once every phase-1 point
-has run.
+has run. Once phases 1 and 2 have run, phase 3's point (`phase3`) is the best two of them combined (best_pair,
+combine), and the final rule is applied to every point once it has run.
 """
 from __future__ import annotations
 
@@ -32,6 +33,8 @@ PHASE1 = {"D": [], "T10": ["--window", "10"], "dagger-4x32": ["--dagger-rounds",
 # of 20-frame chunks (160 frames a step, as D's 32 windows of 5) for 5 passes (about D's 752 offline steps)
 PHASE2 = {"stateful": ["--memory", "episode", "--sequence-length", "20", "--batch-size", "8", "--epochs", "5"]}
 POINTS = {**PHASE1, **PHASE2}
+PHASE3 = "phase3"  # the best two points of phases 1 and 2, combined (combine): known once both phases have run
+D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
 TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
@@ -45,6 +48,35 @@ def reproduce_minutes(row: dict, default_row: dict) -> float:
     student stages scaled by the point's mean student minutes over D's (both from the record)."""
     mean = lambda r: sum(r["student_minutes"].values()) / len(r["student_minutes"])  # noqa: E731
     return REPRODUCE_OTHER_MINUTES + REPRODUCE_STUDENT_MINUTES * mean(row) / mean(default_row)
+
+
+def combine(a: list[str], b: list[str]) -> list[str]:
+    """Phase 3's flags: the union of two points' flags; a flag both change takes the product of their factors over
+    D's value (`--epochs 5` with `--epochs 2`: 10)."""
+    first, second = dict(zip(a[::2], a[1::2])), dict(zip(b[::2], b[1::2]))
+    merged = {**first, **second}
+    for flag in set(first) & set(second):
+        if flag not in D_VALUES and first[flag] != second[flag]:
+            raise ValueError(f"{flag}: {first[flag]} and {second[flag]} do not combine")
+        if flag in D_VALUES:
+            d = D_VALUES[flag]
+            merged[flag] = str(round(d * (float(first[flag]) / d) * (float(second[flag]) / d)))
+    return [x for flag, value in merged.items() for x in (flag, value)]
+
+
+def combines(a: list[str], b: list[str]) -> bool:
+    """A window point does not combine with the stateful one, which has no window."""
+    return not ({"--window", "--memory"} <= set(a[::2]) | set(b[::2]))
+
+
+def best_pair(rows: dict, estimates: dict) -> tuple[str, str] | None:
+    """Phase 3's two points: the rule's pick applied twice among the phase-1 and phase-2 points other than D whose
+    effect is above zero and whose estimate is within the budget (the second one combining with the first)."""
+    within = {k: r for k, r in rows.items() if k in POINTS and k != DEFAULT and estimates[k] <= BUDGET_MINUTES}
+    first = pick(within, TIE)
+    second = pick({k: r for k, r in within.items() if k != first and combines(POINTS[first], POINTS[k])}, TIE) \
+        if first else None
+    return (first, second) if second else None
 
 
 def prepare(reproduction: Path, point_dir: Path) -> None:
@@ -62,34 +94,48 @@ def main() -> None:
     parser.add_argument("--record", default="results/student_gap.json",
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
-    unknown = [p for p in opts.points or [] if p not in POINTS]
+    unknown = [p for p in opts.points or [] if p not in [*POINTS, PHASE3]]
     if unknown:
-        user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}")
+        user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}; "
+                   f"phase 3 {PHASE3}")
     record_path = ROOT / opts.record
     record = record_of(record_path)
-    rows = {}
+    rows, asked = {}, opts.points or [*POINTS, PHASE3]
+
+    def run_point(point: str, flags: list[str]) -> dict:
+        point_dir = run_dir / point
+        ours, base, minutes = point_students(record, record_path, point, flags, opts.seeds,
+                                             lambda d=point_dir: prepare(reproduction, d), point_dir, logs,
+                                             opts.device, "student_gap")
+        return {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
+
     for point, flags in POINTS.items():  # the rows asked for now, and every one the record already holds
-        if point in (opts.points or POINTS) or in_record(record, point, opts.seeds):
-            point_dir = run_dir / point
-            ours, base, minutes = point_students(record, record_path, point, flags, opts.seeds,
-                                                 lambda d=point_dir: prepare(reproduction, d), point_dir, logs,
-                                                 opts.device, "student_gap")
-            rows[point] = {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
-    done = set(PHASE1) <= set(rows)
-    estimates = {k: reproduce_minutes(r, rows[DEFAULT]) for k, r in rows.items()} if DEFAULT in rows else {}
-    rule = {"complete": done}
-    if done:  # phase 1's rule, over its points only
-        within = {k: r for k, r in rows.items() if k in PHASE1 and estimates[k] <= BUDGET_MINUTES}
+        if point in asked or in_record(record, point, opts.seeds):
+            rows[point] = run_point(point, flags)
+    def estimate() -> dict:  # make reproduce's minutes with each point's students (needs D's row)
+        return {k: reproduce_minutes(r, rows[DEFAULT]) for k, r in rows.items()} if DEFAULT in rows else {}
+
+    pair = best_pair(rows, estimate()) if set(POINTS) <= set(rows) else None  # phase 3 follows from phases 1 and 2
+    if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
+        rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
+    done, estimates = set(PHASE1) <= set(rows), estimate()
+    def apply_rule(points) -> dict:
+        """The design's rule over `points`: the pick within the budget, and whether it is adopted."""
+        within = {k: rows[k] for k in points if estimates[k] <= BUDGET_MINUTES}
         chosen = pick(within, TIE) if within else None
         gain = (rows[chosen]["validation_appearances"]["sr_distilled"]
                 - rows[DEFAULT]["validation_appearances"]["sr_distilled"]) if chosen else None
-        rule.update(pick=chosen, over_budget=sorted(set(PHASE1) - set(within)), gain_over_default_pts=gain,
-                    adopted=bool(chosen and chosen != DEFAULT and gain >= MARGIN))
+        return {"pick": chosen, "over_budget": sorted(set(points) - set(within)), "gain_over_default_pts": gain,
+                "adopted": bool(chosen and chosen != DEFAULT and gain >= MARGIN)}
+
+    rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
+    final = apply_rule(list(rows)) if PHASE3 in rows else None  # every point of the three phases
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
-               "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule}
+               "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
+               "phase3_pair": list(pair) if pair else None, "final_rule": final}
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "summary.json", summary)
-    lines = table(rows, rule.get("pick") or "")
+    lines = table(rows, (final or rule).get("pick") or "")
     lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
               + f" | {estimates[k]:.0f} |" if k in estimates else f"| {k} | - | - |" for k, r in rows.items()]
@@ -101,6 +147,12 @@ def main() -> None:
     else:
         verdict = (f"Partial ({len(set(rows) & set(PHASE1))} of the {len(PHASE1)} phase-1 points): the rule is not "
                    f"applied yet.")
+    if pair:
+        verdict += f" Phase 3 combines {pair[0]} and {pair[1]}: {' '.join(combine(POINTS[pair[0]], POINTS[pair[1]]))}."
+    if final:
+        verdict += (f" The final rule (every point): pick {final['pick'] or 'none'}, "
+                    f"{'adopted' if final['adopted'] else 'not adopted'}"
+                    + (f" ({final['gain_over_default_pts']:+.1f} points over {DEFAULT})." if final["pick"] else "."))
     text = "\n".join(lines) + f"\n\n{verdict}\n"
     atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
     print(text)
