@@ -256,3 +256,8 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     record_path.write_text(json.dumps({"students": students}))
     final = summary_after(*PHASE1)["final_rule"]
     assert (final["pick"], final["adopted"]) == ("phase3", True)
+    # phase 3 run on a pair named before all had run (--pair, kept in the record): once all have, it must be the rule's
+    record_path.write_text(json.dumps({"students": students, "phase3_pair": ["stateful", "epochs-2"]}))
+    with pytest.raises(SystemExit) as exit_:
+        summary_after(*PHASE1)
+    assert exit_.value.code == 2

@@ -516,15 +516,17 @@ def test_bad_teachers_are_named(run_dir, tmp_path):
     assert train(empty, "--kd", "none", "--dagger-rounds", "0").returncode == 0  # no teacher needed without KD
 
 
-def test_batched_validation_is_the_validation_one_episode_at_a_time():
+@pytest.mark.parametrize("memory", ["window", "episode"])
+def test_batched_validation_is_the_validation_one_episode_at_a_time(memory):
     """common.dagger.validation_batch (a torch student's validation episodes in lock step, one forward a step, only
     its camera rendered) against the episodes one at a time as _validation_job drives them (dagger_rollout with
     beta 0, all four cameras): the same events, lengths, layouts and looks, the action error along the way to float
-    rounding."""
+    rounding; for a student with memory "episode" too, each episode's state carried in the batch."""
     from common.dagger import validation_batch, validation_episode_options
     from common.scenes import TRAIN_SCENES
     torch.manual_seed(0)
-    model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=16, window=3).eval()
+    model = StudentPolicy("rgb", "single", z_dim=32, goal_dim=8, hidden=16, window=3 if memory == "window" else 1,
+                          memory=memory).eval()
     camera, scenes, indices = CameraModel(width=32, height=16), tuple(TRAIN_SCENES)[:2], [0, 1, 2, 3, 4]
     env, alone = NavEnv(obs_mode="images", camera=camera, max_steps=150), []
     for i in indices:

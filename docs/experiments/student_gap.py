@@ -91,10 +91,13 @@ def main() -> None:
     parser.add_argument("--points", nargs="+", default=None,
                         help="which points to run now, in the design's order (default: all, phase 1's first); the "
                              "phase-1 rule is applied once every phase-1 point has run")
+    parser.add_argument("--pair", nargs=2, default=None, metavar="POINT",
+                        help="phase 3's two points, named before phases 1 and 2 have all run (where the points still "
+                             "to run cannot be picked: over the budget); once all have run, the rule's pair must be it")
     parser.add_argument("--record", default="results/student_gap.json",
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
-    unknown = [p for p in opts.points or [] if p not in [*POINTS, PHASE3]]
+    unknown = [p for p in [*(opts.points or []), *(opts.pair or [])] if p not in [*POINTS, PHASE3]]
     if unknown:
         user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}; "
                    f"phase 3 {PHASE3}")
@@ -116,6 +119,15 @@ def main() -> None:
         return {k: reproduce_minutes(r, rows[DEFAULT]) for k, r in rows.items()} if DEFAULT in rows else {}
 
     pair = best_pair(rows, estimate()) if set(POINTS) <= set(rows) else None  # phase 3 follows from phases 1 and 2
+    named = tuple(opts.pair or record.get("phase3_pair") or ())  # a pair named before all had run, kept in the record
+    if named and pair and tuple(pair) != named:
+        user_error(f"phase 3 was run on {' + '.join(named)}, but the rule's pair is {' + '.join(pair)}: run phase 3 "
+                   f"again on it (remove the phase3 students from {record_path})")
+    if named and not pair:
+        pair = named
+        if record.get("phase3_pair") != list(named):
+            record["phase3_pair"] = list(named)
+            atomic_write_json(record_path, record)
     if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
         rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
     done, estimates = set(PHASE1) <= set(rows), estimate()
