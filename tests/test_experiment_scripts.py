@@ -256,7 +256,12 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     record_path.write_text(json.dumps({"students": students}))
     final = summary_after(*PHASE1)["final_rule"]
     assert (final["pick"], final["adopted"]) == ("phase3", True)
-    # phase 3 run on a pair named before all had run (--pair, kept in the record): once all have, it must be the rule's
+    # phase 3 run on a pair named before all had run (--pair, kept in the record): no final rule until all have run;
+    # once they have, the pair must be the rule's
+    partial = {k: v for k, v in students.items() if not k.startswith("dagger-8x32")}
+    record_path.write_text(json.dumps({"students": partial, "phase3_pair": ["stateful", "dagger-4x32"]}))
+    summary = summary_after("D")
+    assert "phase3" in summary["points"] and summary["final_rule"] is None and not summary["rule"]["complete"]
     record_path.write_text(json.dumps({"students": students, "phase3_pair": ["stateful", "epochs-2"]}))
     with pytest.raises(SystemExit) as exit_:
         summary_after(*PHASE1)

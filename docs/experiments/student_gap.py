@@ -141,7 +141,7 @@ def main() -> None:
                 "adopted": bool(chosen and chosen != DEFAULT and gain >= MARGIN)}
 
     rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
-    final = apply_rule(list(rows)) if PHASE3 in rows else None  # every point of the three phases
+    final = apply_rule(list(rows)) if PHASE3 in rows and set(POINTS) <= set(rows) else None  # every point, all run
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
                "phase3_pair": list(pair) if pair else None, "final_rule": final}
