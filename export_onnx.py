@@ -217,6 +217,13 @@ def student_samples(data: EpisodeDataset, model, count: int, max_depth: float):
     return dataset_windows(data, picks, model.modality, model.view, model.window, max_depth)
 
 
+def provider_options(provider: str, precision: str) -> list:
+    """onnxruntime's providers for one timed session: TensorRT builds its engine, in FP16 for the FP16 file."""
+    if provider == "TensorrtExecutionProvider":
+        return [(provider, {"trt_fp16_enable": precision == "fp16"})]
+    return [provider]
+
+
 def check_parity(label: str, onnx_out: np.ndarray, torch_out: np.ndarray, bound: float) -> dict:
     diff = np.abs(onnx_out - torch_out)  # (N, 3)
     worst = np.unravel_index(int(diff.argmax()), diff.shape)
@@ -310,10 +317,8 @@ def export_student(name: str, path: Path, args: Args, test: EpisodeDataset, out_
                                  **timing(fn, args.latency_runs, args.warmup_runs)})
     for provider in ["CPUExecutionProvider"] + gpu_providers():
         for precision, sfx in (("fp32", ""), ("fp16", "_fp16")):
-            options = None
-            if provider == "TensorrtExecutionProvider":  # TensorRT builds its engine, in FP16 for the FP16 file
-                options = [(provider, {"trt_fp16_enable": precision == "fp16"})]
-            mk = lambda f, n: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", n, options or [provider])  # noqa: E731
+            options = provider_options(provider, precision)
+            mk = lambda f, n: ort_session(out_dir / f"{name}_{f}{sfx}.onnx", n, options)  # noqa: E731
             # The streaming step is the one-session step file: two sessions one after the other (encoder, then
             # head) left one's spinning pool threads competing with the other's, a longer tail
             # (benchmarks/bench_export.py measures each arrangement).
@@ -381,8 +386,7 @@ def export_stateful(name: str, path: Path, model, ckpt: dict, args: Args, test: 
                                  **timing(fn, args.latency_runs, args.warmup_runs)})
     for provider in ["CPUExecutionProvider"] + gpu_providers():
         for precision, sfx in (("fp32", ""), ("fp16", "_fp16")):
-            options = [(provider, {"trt_fp16_enable": precision == "fp16"})] if provider == "TensorrtExecutionProvider" \
-                else [provider]
+            options = provider_options(provider, precision)
             step = ort_session(out_dir / f"{name}_step{sfx}.onnx", args.threads, options)
             encoder = ort_session(out_dir / f"{name}_encoder{sfx}.onnx", args.threads, options)
             for form, fn in (("streaming step", lambda: step.run(None, f_step)),
