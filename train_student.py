@@ -11,8 +11,8 @@ Reads:  runs/NAME/data/{train,test}/ (collect_expert.py), teacher.pt (train_teac
         with --kd infonce), expert.pt (the DAgger labeller, when the data's expert is SAC).
 Writes: runs/NAME/<name>.pt (self-describing: model_args, args, dataset fields, teacher),
         <name>_last.pt (after each epoch and DAgger round, for --resume), <name>_metrics.json
-        (AE train/test, final lambda1, DAgger statistics), <name>_log.csv (per step: lambda1 and
-        the losses), config_<name>.json, dagger/<name>/round_K/ (the DAgger rollouts, in the
+        (AE train/test, final lambda1, DAgger statistics), <name>_log.csv (per step: lambda1, the
+        losses, the head's learning rate), config_<name>.json, dagger/<name>/round_K/ (the DAgger rollouts, in the
         dataset format of common/dataset.py, labelled with the expert's actions).
 Next:   python evaluate.py --run-dir runs/NAME
 
@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -53,7 +54,7 @@ from common.scenes import validation_appearances
 from common.student import MEMORIES, StudentPolicy, frozen_features
 from common.student_data import (action_error, concat_tuples, load_dagger_rounds, load_tuples, planned_batch,
                                  planned_sequences, sample_batches, sequence_plans, teacher_embeddings)
-from common.teacher import teacher_from_checkpoint, teacher_goal_history
+from common.teacher import load_frozen_teacher
 
 
 @dataclass
@@ -106,6 +107,9 @@ class Args:
     """encoder learning rate; the paper's 1e-5 is for ImageNet-initialized ResNets"""
     lr_head: float = 1e-3
     """learning rate of the goal MLP, LSTM and action MLP (the paper: 1e-4)"""
+    lr_schedule: str = "constant"
+    """constant (the paper's) or cosine: both learning rates fall along a half cosine to zero after the last step
+    (the offline phase and DAgger together, as lambda1's schedule; DAgger's rollouts drive that moment's weights)"""
     tau: float = 0.1
     """InfoNCE temperature (Eq. 5)"""
     lambda_act: float = 1.0
@@ -208,7 +212,6 @@ PRESETS = {
                   loader_workers=8),  # the GPU path (README: Paper scale)
 }
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
-TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
 
 
 # ----------------------------------------------------------------------------------------------
@@ -256,6 +259,10 @@ def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> floa
     """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1 (and stays there)."""
     return start + (end - start) * min(step / max(total_steps - 1, 1), 1.0)
 
+def lr_factor_at(step: int, total_steps: int, schedule: str) -> float:
+    """--lr-schedule: both learning rates' factor at a step, 1 (constant) or (1 + cos(pi step / total_steps)) / 2."""
+    return 1.0 if schedule == "constant" else 0.5 * (1.0 + math.cos(math.pi * min(step / max(total_steps, 1), 1.0)))
+
 
 # ----------------------------------------------------------------------------------------------
 # DAgger (common/dagger.py): the student drives, mixed with the expert, which labels every state.
@@ -280,7 +287,8 @@ def check_args(args: Args) -> None:
                                  ("kd", args.kd, ("infonce", "none")), ("augment", args.augment, ("none", "color")),
                                  ("positives", args.positives, ("diagonal", "pose")),
                                  ("negatives", args.negatives, ("all", "same-appearance")),
-                                 ("action-loss", args.action_loss, ACTION_LOSSES), ("memory", args.memory, MEMORIES)):
+                                 ("action-loss", args.action_loss, ACTION_LOSSES), ("memory", args.memory, MEMORIES),
+                                 ("lr-schedule", args.lr_schedule, ("constant", "cosine"))):
         if value not in allowed:
             user_error(f"--{name} {value!r} is not one of {allowed}")
     PublishedMethod.check(args)
@@ -320,27 +328,6 @@ def load_same_network(path: Path, flag: str, args: Args, dataset_fields: dict, m
     return ckpt
 
 
-def load_checked_teacher(path: Path, args: Args, dataset_fields: dict, meta_path: Path):
-    """The frozen teacher, after checking it was trained on images like these and has z1 = z2's size."""
-    if not path.is_file():
-        user_error(f"teacher checkpoint {path} does not exist: --kd infonce distils from it (run train_teacher.py "
-                   f"--run-dir {path.parent} first), or pass --kd none")
-    try:
-        ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
-        teacher_goal_history(ckpt, path)  # an old goal input is named, not a shape mismatch
-        check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
-    except ValueError as exc:
-        user_error(str(exc))
-    if ckpt["model_args"]["z_dim"] != args.z_dim:
-        user_error(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
-                   f"--z-dim is {args.z_dim}; InfoNCE needs them equal")
-    teacher = teacher_from_checkpoint(ckpt, path)
-    for p in teacher.parameters():
-        p.requires_grad_(False)  # frozen while the student trains
-    return teacher, {"path": str(path), "model_args": ckpt["model_args"], "metrics": {
-        k: ckpt["metrics"].get(k) for k in ("ae_train", "ae_test")}}
-
-
 if __name__ == "__main__":
     args = parse_args(Args, PRESETS, description=__doc__.split("\n")[0])
     check_args(args)
@@ -371,7 +358,8 @@ if __name__ == "__main__":
     max_depth = camera["max_depth"]
     teacher, teacher_info = None, None
     if args.kd == "infonce":
-        teacher, teacher_info = load_checked_teacher(run_dir / "teacher.pt", args, dataset_fields, meta_path)
+        with user_errors():  # missing, or trained on other images or with another z size: one line naming it
+            teacher, teacher_info = load_frozen_teacher(run_dir / "teacher.pt", args.z_dim, dataset_fields, meta_path)
         teacher = teacher.to(dist.device)
         if dist.is_main and (args.modality != "rgb" or args.view != "single"):
             print(f"[student] note: --kd infonce with {args.modality}/{args.view}: the {args.modality} {args.view}-view "
@@ -403,7 +391,7 @@ if __name__ == "__main__":
 
     steps_per_epoch = len(epoch_batches(offline, n_offline * k_appearances, np.random.default_rng([args.seed, 0]), n_offline))
     steps_per_round = len(epoch_batches(train, args.dagger_steps * step_samples, np.random.default_rng([args.seed, 1_000])))
-    total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # for the lambda1 schedule
+    total_steps = args.epochs * steps_per_epoch + args.dagger_rounds * steps_per_round  # lambda1's and the lr's span
 
     published = PublishedMethod(args, train_data, camera, dist.device)  # --method none: every hook a no-op
     model = StudentPolicy(**model_args(args), pretrained=resolve_pretrained(args.pretrained, args.encoder, args.preset)
@@ -418,6 +406,7 @@ if __name__ == "__main__":
     trained_encoder = [p for p in model.encoder.parameters() if p.requires_grad]  # none: frozen, or no encoder
     optimizer = torch.optim.Adam(([{"params": trained_encoder, "lr": args.lr_encoder}] if trained_encoder else [])
                                  + [{"params": head, "lr": args.lr_head}])
+    base_lrs = [group["lr"] for group in optimizer.param_groups]  # what --lr-schedule scales at every step
     last_path, log_path = run_dir / f"{name}_last.pt", run_dir / f"{name}_log.csv"
     dagger_root = run_dir / "dagger" / name
     progress = {"epochs_done": 0, "rounds_done": 0, "step": 0}
@@ -445,7 +434,7 @@ if __name__ == "__main__":
     log_file = open(log_path if dist.is_main else os.devnull, "a", newline="")
     log = csv.writer(log_file)
     if progress["step"] == 0:
-        log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con", "weighted_con"])
+        log.writerow(["step", "phase", "lambda_con", "loss", "loss_act", "loss_con", "weighted_con", "lr_head"])
 
     # A frozen encoder (or Lite0's trunk under tuned stages) whose input no step changes (no colour jitter, no saliency
     # augmentation): its features (maps) once per frame, so a step runs only what trains on them (the same numbers).
@@ -498,6 +487,8 @@ if __name__ == "__main__":
             if not torch.isfinite(loss):
                 raise RuntimeError(f"[student] loss is {loss.item()} at step {progress['step']} ({phase}); the last "
                                    f"checkpoint {last_path} is intact (lower --lr-encoder/--lr-head)")
+            for group, lr in zip(optimizer.param_groups, base_lrs):
+                group["lr"] = lr * lr_factor_at(progress["step"], total_steps, args.lr_schedule)
             optimizer.zero_grad()
             scaler.scale(loss).backward()
             scaler.step(optimizer)
@@ -505,7 +496,7 @@ if __name__ == "__main__":
             kd = args.kd == "infonce"
             log.writerow([progress["step"], phase, f"{lambda_con:.6f}" if kd else "", f"{loss.item():.6f}",
                           f"{loss_act.item():.6f}", f"{loss_con.item():.6f}",
-                          f"{lambda_con * loss_con.item():.6f}" if kd else ""])
+                          f"{lambda_con * loss_con.item():.6f}" if kd else "", f"{optimizer.param_groups[-1]['lr']:.9g}"])
             progress["step"] += 1
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", act=f"{loss_act.item():.4f}", lambda1=f"{lambda_con:.2f}")

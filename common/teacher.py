@@ -24,7 +24,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from common.checkpoint import load_checkpoint
+from common.checkpoint import check_trained_on, load_checkpoint
 from common.dataset import window_indices
 from common.encoders import make_encoder
 from common.policy_parts import action_mlp, goal_mlp, preprocess_goal, split_quads
@@ -128,3 +128,26 @@ def teacher_from_checkpoint(ckpt: dict, path) -> TeacherPolicy:
     model = TeacherPolicy(**ckpt["model_args"])
     model.load_state_dict(ckpt["model"])
     return model.eval()
+
+
+TEACHER_FIELDS = ("image_width", "image_height", "num_cameras", "camera")  # a teacher must match the data in these
+
+
+def load_frozen_teacher(path: Path, z_dim: int, dataset_fields: dict, meta_path: Path) -> tuple[TeacherPolicy, dict]:
+    """The teacher a student distils from (train_student.py --kd infonce), frozen, after checking that it was trained
+    on images like the student's data (meta_path) and that its z1 has the student's z_dim. -> (teacher, what the
+    student's checkpoint records of it). FileNotFoundError or ValueError naming the file otherwise."""
+    if not path.is_file():
+        raise FileNotFoundError(f"teacher checkpoint {path} does not exist: --kd infonce distils from it (run "
+                                f"train_teacher.py --run-dir {path.parent} first), or pass --kd none")
+    ckpt = load_checkpoint(path, "teacher", "train_teacher.py")
+    teacher_goal_history(ckpt, path)  # an old goal input is named, not a shape mismatch
+    check_trained_on(ckpt["dataset"], dataset_fields, TEACHER_FIELDS, f"teacher {path}", f"the student's data {meta_path}")
+    if ckpt["model_args"]["z_dim"] != z_dim:
+        raise ValueError(f"teacher {path} has z1 of dimension {ckpt['model_args']['z_dim']}, but the student's "
+                         f"--z-dim is {z_dim}; InfoNCE needs them equal")
+    teacher = teacher_from_checkpoint(ckpt, path)
+    for p in teacher.parameters():
+        p.requires_grad_(False)  # frozen while the student trains
+    return teacher, {"path": str(path), "model_args": ckpt["model_args"], "metrics": {
+        k: ckpt["metrics"].get(k) for k in ("ae_train", "ae_test")}}

@@ -152,6 +152,8 @@ CASES = [
     ("student-sequence-length-0", "train_student.py", ["--run-dir", "RUN", "--memory", "episode", "--sequence-length",
                                                        "0"], None, "--sequence-length >= 1"),
     ("student-memory-foo", "train_student.py", ["--run-dir", "RUN", "--memory", "foo"], None, "--memory 'foo'"),
+    ("student-lr-schedule-linear", "train_student.py", ["--run-dir", "RUN", "--lr-schedule", "linear"], None,
+     "--lr-schedule 'linear' is not one of ('constant', 'cosine')"),
     ("student-episode-memory-with-window", "train_student.py", ["--run-dir", "RUN", "--memory", "episode", "--window",
                                                                 "10"], None, "instead of a --window (10 given)"),
     ("student-episode-memory-odd-streams", "train_student.py", ["--run-dir", "RUN", "--memory", "episode",

@@ -204,7 +204,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     """student_gap.py on a record built so that the answer is known: the twin succeeds in episodes [0, 30) of 96
     in both groups, ours in [0, 30 + extra); a point's students take `minutes` each (D: 4)."""
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_gap import PHASE1, POINTS
+    from student_gap import PHASE1, PHASE4, POINTS
     record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "gap", reproduction(tmp_path)
     students = {}
 
@@ -214,7 +214,8 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
                 hits = [int(i < n) for i in range(EPISODES)]
                 students[f"{point}_{kd}_s{seed}"] = {"outcomes": {"training_appearances": hits,
                                                                   "validation_appearances": hits},
-                                                     "minutes": minutes, "commit": "x", "flags": POINTS[point]}
+                                                     "minutes": minutes, "commit": "x",
+                                                     "flags": {**POINTS, **PHASE4}[point]}
         record_path.write_text(json.dumps({"students": students}))
 
     def summary_after(*points):
@@ -266,3 +267,18 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     with pytest.raises(SystemExit) as exit_:
         summary_after(*PHASE1)
     assert exit_.value.code == 2
+    # Phase 4: every point in the record, D-cosine's ours 85.4% the best of all: phase 4's rule picks and adopts it,
+    # the final rule of phases 1-3 stays on phase 3
+    write_point("D-cosine", 52)
+    write_point("stateful-cosine", 10)
+    summary = summary_after("D")
+    assert (summary["phase4_rule"]["pick"], summary["phase4_rule"]["adopted"]) == ("D-cosine", True)
+    assert summary["final_rule"]["pick"] == "phase3"
+    # before dagger-8x32 has run: phase 4's rule over the 10 points run so far, and no final rule
+    partial = {k: v for k, v in students.items() if not k.startswith("dagger-8x32")}
+    record_path.write_text(json.dumps({"students": partial, "phase3_pair": ["stateful", "dagger-4x32"]}))
+    summary = summary_after("D")
+    assert summary["final_rule"] is None and summary["rule"]["complete"] is False
+    assert (summary["phase4_rule"]["pick"], summary["phase4_rule"]["adopted"]) == ("D-cosine", True)
+    assert "Phase 4's rule (the 10 points run so far): pick D-cosine, adopted (+29.2 points over D)." in \
+        (run_dir / "SUMMARY.md").read_text()

@@ -19,7 +19,7 @@ from common.world import CameraModel
 from common.dagger import STUDENT_SEED_BASE, dagger_episode_options, dagger_rollout
 from common.student import augment_color, frozen_features, stored_to_input
 from common.student_data import make_batch
-from train_student import info_nce, lambda_con_at, near_pairs
+from train_student import info_nce, lambda_con_at, lr_factor_at, near_pairs
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -62,6 +62,26 @@ def test_lambda1_is_linear_from_0_9_to_0_1():
     values = [lambda_con_at(s, 11, 0.9, 0.1) for s in range(11)]
     np.testing.assert_allclose(values, np.linspace(0.9, 0.1, 11))
     assert lambda_con_at(0, 1, 0.9, 0.1) == 0.9
+
+
+def cosine_reference(base_lr: float, total_steps: int) -> list[float]:
+    """torch's CosineAnnealingLR (T_max = total_steps, eta_min 0): the learning rate at each of total_steps steps."""
+    optimizer = torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=base_lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=total_steps, eta_min=0.0)
+    rates = []
+    for _ in range(total_steps):
+        rates.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    return rates
+
+
+def test_lr_schedule_is_torchs_cosine_annealing_or_constant():
+    for total in (1, 7, 752):
+        np.testing.assert_allclose([lr_factor_at(s, total, "cosine") for s in range(total)], cosine_reference(1.0, total),
+                                   rtol=1e-9, atol=1e-12)
+        assert [lr_factor_at(s, total, "constant") for s in range(total)] == [1.0] * total
+    assert lr_factor_at(10, 7, "cosine") == pytest.approx(0.0, abs=1e-15)  # past the span it stays at zero
 
 
 def test_windows_never_cross_episode_boundaries():
@@ -454,6 +474,27 @@ def test_cli_resume_continues_the_schedule(run_dir):
     assert [h["phase"] for h in metrics["history"]] == ["epoch 0", "dagger round 0"]
     with open(run_dir / "resumed_log.csv") as f:
         assert [int(r["step"]) for r in csv.DictReader(f)] == list(range(metrics["total_steps"]))
+
+
+def test_cli_cosine_schedule_spans_the_offline_phase_and_dagger(run_dir):
+    """--lr-schedule cosine: the learning rate every logged step trained at is torch's CosineAnnealingLR over the
+    whole run (the epoch and the DAgger round), in both parameter groups (the checkpoint's optimizer); the default,
+    constant, keeps --lr-head throughout."""
+    out = train(run_dir, "--lr-schedule", "cosine", "--name", "cosine", "--lr-encoder", "2e-3")
+    assert out.returncode == 0, out.stderr[-2000:]
+    metrics = json.loads((run_dir / "cosine_metrics.json").read_text())
+    with open(run_dir / "cosine_log.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [r["phase"] for r in rows][-1] == "dagger round 0" and len(rows) == metrics["total_steps"]
+    np.testing.assert_allclose([float(r["lr_head"]) for r in rows], cosine_reference(1e-3, len(rows)), rtol=1e-6)
+    ckpt = torch.load(run_dir / "cosine.pt", weights_only=True)
+    encoder_lr, head_lr = [g["lr"] for g in ckpt["optimizer"]["param_groups"]]  # the last step's
+    assert (encoder_lr, head_lr) == pytest.approx((2e-3 * cosine_reference(1.0, len(rows))[-1],
+                                                   1e-3 * cosine_reference(1.0, len(rows))[-1]), rel=1e-9)
+    out = train(run_dir, "--name", "constant", "--dagger-rounds", "0")  # the default
+    assert out.returncode == 0, out.stderr[-2000:]
+    with open(run_dir / "constant_log.csv") as f:
+        assert {float(r["lr_head"]) for r in csv.DictReader(f)} == {1e-3}
 
 
 def test_cli_trains_a_stateful_student(run_dir):

@@ -11,7 +11,8 @@ with closed-loop validation only (validation_points.py: 96 validation layouts in
 (--record, committed: results/student_gap.json) as soon as it finishes; a student in the record is never
 trained again. Writes summary.json and SUMMARY.md in --run-dir, and the design's rule once every phase-1 point
 has run. Once phases 1 and 2 have run, phase 3's point (`phase3`) is the best two of them combined (best_pair,
-combine), and the final rule is applied to every point once it has run.
+combine), and the final rule is applied to every point of phases 1-3 once they have all run. Phase 4's two points
+(PHASE4) add a cosine learning-rate schedule; once both have run, its rule is applied to every point run so far.
 """
 from __future__ import annotations
 
@@ -34,6 +35,8 @@ PHASE1 = {"D": [], "T10": ["--window", "10"], "dagger-4x32": ["--dagger-rounds",
 PHASE2 = {"stateful": ["--memory", "episode", "--sequence-length", "20", "--batch-size", "8", "--epochs", "5"]}
 POINTS = {**PHASE1, **PHASE2}
 PHASE3 = "phase3"  # the best two points of phases 1 and 2, combined (combine): known once both phases have run
+# phase 4 (student_gap.md fixes it): both learning rates along a half cosine to zero over every step, at D and stateful
+PHASE4 = {"D-cosine": ["--lr-schedule", "cosine"], "stateful-cosine": [*PHASE2["stateful"], "--lr-schedule", "cosine"]}
 D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
@@ -97,13 +100,13 @@ def main() -> None:
     parser.add_argument("--record", default="results/student_gap.json",
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
-    unknown = [p for p in [*(opts.points or []), *(opts.pair or [])] if p not in [*POINTS, PHASE3]]
+    unknown = [p for p in [*(opts.points or []), *(opts.pair or [])] if p not in [*POINTS, PHASE3, *PHASE4]]
     if unknown:
         user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}; "
-                   f"phase 3 {PHASE3}")
+                   f"phase 3 {PHASE3}; phase 4 {', '.join(PHASE4)}")
     record_path = ROOT / opts.record
     record = record_of(record_path)
-    rows, asked = {}, opts.points or [*POINTS, PHASE3]
+    rows, asked = {}, opts.points or [*POINTS, PHASE3, *PHASE4]
 
     def run_point(point: str, flags: list[str]) -> dict:
         point_dir = run_dir / point
@@ -130,6 +133,9 @@ def main() -> None:
             atomic_write_json(record_path, record)
     if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
         rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
+    for point, flags in PHASE4.items():
+        if point in asked or in_record(record, point, opts.seeds):
+            rows[point] = run_point(point, flags)
     done, estimates = set(PHASE1) <= set(rows), estimate()
     def apply_rule(points) -> dict:
         """The design's rule over `points`: the pick within the budget, and whether it is adopted."""
@@ -141,13 +147,14 @@ def main() -> None:
                 "adopted": bool(chosen and chosen != DEFAULT and gain >= MARGIN)}
 
     rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
-    final = apply_rule(list(rows)) if PHASE3 in rows and set(POINTS) <= set(rows) else None  # every point, all run
+    final = apply_rule([k for k in rows if k not in PHASE4]) if {*POINTS, PHASE3} <= set(rows) else None  # phases 1-3
+    phase4 = apply_rule(list(rows)) if set(PHASE4) <= set(rows) else None  # every point run so far, phase 4's with them
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
-               "phase3_pair": list(pair) if pair else None, "final_rule": final}
+               "phase3_pair": list(pair) if pair else None, "phase4_rule": phase4, "final_rule": final}
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "summary.json", summary)
-    lines = table(rows, (final or rule).get("pick") or "")
+    lines = table(rows, (phase4 or final or rule).get("pick") or "")
     lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
               + f" | {estimates[k]:.0f} |" if k in estimates else f"| {k} | - | - |" for k, r in rows.items()]
@@ -161,10 +168,11 @@ def main() -> None:
                    f"applied yet.")
     if pair:
         verdict += f" Phase 3 combines {pair[0]} and {pair[1]}: {' '.join(combine(POINTS[pair[0]], POINTS[pair[1]]))}."
-    if final:
-        verdict += (f" The final rule (every point): pick {final['pick'] or 'none'}, "
-                    f"{'adopted' if final['adopted'] else 'not adopted'}"
-                    + (f" ({final['gain_over_default_pts']:+.1f} points over {DEFAULT})." if final["pick"] else "."))
+    for label, r in (("The final rule (every point of phases 1-3)", final),
+                     (f"Phase 4's rule (the {len(rows)} points run so far)", phase4)):
+        if r:
+            verdict += (f" {label}: pick {r['pick'] or 'none'}, {'adopted' if r['adopted'] else 'not adopted'}"
+                        + (f" ({r['gain_over_default_pts']:+.1f} points over {DEFAULT})." if r["pick"] else "."))
     text = "\n".join(lines) + f"\n\n{verdict}\n"
     atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
     print(text)
