@@ -279,9 +279,10 @@ class StageRunner:
         writes = {p.resolve(): s.label for s in self.plan for p in s.outputs}
         return {s.label: {writes[p.resolve()] for p in s.inputs if p.resolve() in writes} - {s.label} for s in self.plan}
 
-    def run(self) -> None:
+    def run(self, on_done: Callable[[dict], None] | None = None) -> None:
         """Every planned stage, each once the stages writing its inputs have finished, at most `jobs` at once; in
-        the plan's order among those ready. SystemExit at the end where a stage failed (its dependants not run)."""
+        the plan's order among those ready; on_done(its cost) as each one succeeds. SystemExit at the end where a
+        stage failed (its dependants not run)."""
         needs = self.dependencies()
         pending, running, finished, failed, blocked = list(self.plan), {}, set(), {}, {}
         started = time.time()
@@ -326,6 +327,8 @@ class StageRunner:
                     continue
                 self.stages.append(cost)
                 finished.add(label)
+                if on_done:
+                    on_done(cost)
                 print(f"[{self.tag}] {label}: done in {cost['wall_s']} s", flush=True)
         ran = [s for s in self.stages if "start_s" in s]
         for s in ran:  # the stages whose time overlapped this one's

@@ -1,14 +1,17 @@
 """The validation-only comparison scripts of docs/experiments/ read their students' metrics files and
 apply their rules as written: checked on metrics files built so that the answer is known (the
-students themselves are the stages', tested elsewhere)."""
+students themselves are the stages', tested elsewhere). The stage graph they train their students
+through (validation_points.train_students) is checked on real smoke students (slow)."""
 import json
 import runpy
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
-from stages import ROOT
+from stages import ROOT, stage_ok
 
 EPISODES, LOOKS = 96, 24  # validation_points.py: episode i in validation look i mod 24
 
@@ -282,3 +285,42 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     assert (summary["phase4_rule"]["pick"], summary["phase4_rule"]["adopted"]) == ("D-cosine", True)
     assert "Phase 4's rule (the 10 points run so far): pick D-cosine, adopted (+29.2 points over D)." in \
         (run_dir / "SUMMARY.md").read_text()
+
+
+@pytest.mark.slow
+def test_a_comparisons_students_train_as_one_graph_the_same_at_any_jobs_and_through_submitit(recorded_run, tmp_path):
+    """validation_points.train_students (student_gap.py's): a point's ours and twin, real smoke students with
+    closed-loop validation, as one stage graph with --jobs 1, --jobs 2 (side by side) and through submitit's local
+    executor: the same weights tensor by tensor and the same validation outcomes; each student's minutes beside its
+    metrics, with the student that ran beside it; planned again, a student whose metrics exist does not train."""
+    stage_ok("train_teacher.py", "--run-dir", recorded_run, "--probe-tuples", "0", timeout=600)
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from validation_points import PlannedStudent, train_students
+    small = ["--validation-episodes", "2", "--validation-appearances", "2", "--dagger-rounds", "0"]
+    points, planned = {}, {}
+    for label, launch in (("jobs1", dict(jobs=1, launcher="subprocess")), ("jobs2", dict(jobs=2, launcher="subprocess")),
+                          ("submitit", dict(jobs=2, launcher="submitit-local"))):
+        run_dir = tmp_path / label
+        point = run_dir / "P"
+        point.mkdir(parents=True)
+        for name in ("data", "teacher.pt"):
+            (point / name).symlink_to(recorded_run / name)
+        opts = SimpleNamespace(device="cpu", slurm_time_min=None, slurm_cpus=None, slurm_partition=None, **launch)
+        planned[label] = ([PlannedStudent(point, f"P_{kd}_s1", 1, kd, small) for kd in ("infonce", "none")], run_dir, opts)
+        train_students(*planned[label], "test", preset="smoke")
+        points[label] = point
+    for name in ("P_infonce_s1", "P_none_s1"):
+        reference = torch.load(points["jobs1"] / f"{name}.pt", weights_only=True)["model"]
+        validation = json.loads((points["jobs1"] / f"{name}_metrics.json").read_text())["validation"]
+        for label in ("jobs2", "submitit"):
+            other = torch.load(points[label] / f"{name}.pt", weights_only=True)["model"]
+            assert reference.keys() == other.keys() and all(torch.equal(reference[k], other[k]) for k in reference), label
+            assert json.loads((points[label] / f"{name}_metrics.json").read_text())["validation"] == validation, label
+    side_by_side = json.loads((points["jobs2"] / "P_none_s1_minutes.json").read_text())
+    assert side_by_side["minutes"] > 0 and side_by_side["beside"] == ["P_infonce_s1"]
+    assert json.loads((points["jobs1"] / "P_none_s1_minutes.json").read_text())["beside"] == []
+    cost = json.loads((tmp_path / "jobs2" / "students_cost.json").read_text())["stages"]
+    assert set(cost) == {"P_infonce_s1", "P_none_s1"} and all(c["threads"] == 2 for c in cost.values())
+    before = {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt")}
+    train_students(*planned["jobs1"], "test", preset="smoke")  # both trained already: nothing runs
+    assert {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt")} == before

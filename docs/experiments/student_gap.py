@@ -20,8 +20,8 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (ROOT, in_record, link, pick, point_students, record_of, study_dirs,  # noqa: E402
-                               study_parser, summarise, table)
+from validation_points import (ROOT, PlannedStudent, in_record, link, pick, point_students, record_of,  # noqa: E402
+                               student_name, study_dirs, study_parser, summarise, table, train_students)
 
 from common.cli import user_error  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
@@ -90,7 +90,7 @@ def prepare(reproduction: Path, point_dir: Path) -> None:
 
 
 def main() -> None:
-    parser = study_parser(__doc__, "runs/student_gap")
+    parser = study_parser(__doc__, "runs/student_gap", graph=True)
     parser.add_argument("--points", nargs="+", default=None,
                         help="which points to run now, in the design's order (default: all, phase 1's first); the "
                              "phase-1 rule is applied once every phase-1 point has run")
@@ -108,6 +108,17 @@ def main() -> None:
     record = record_of(record_path)
     rows, asked = {}, opts.points or [*POINTS, PHASE3, *PHASE4]
 
+    def train(points: dict) -> None:
+        """Every student of these points that the record lacks, as one stage graph (--jobs at once)."""
+        planned = []
+        for point, flags in points.items():
+            if not in_record(record, point, opts.seeds):
+                prepare(reproduction, run_dir / point)
+                planned += [PlannedStudent(run_dir / point, student_name(point, kd, seed), seed, kd, flags)
+                            for kd in ("infonce", "none") for seed in opts.seeds
+                            if student_name(point, kd, seed) not in record["students"]]
+        train_students(planned, run_dir, opts, "student_gap")
+
     def run_point(point: str, flags: list[str]) -> dict:
         point_dir = run_dir / point
         ours, base, minutes = point_students(record, record_path, point, flags, opts.seeds,
@@ -115,6 +126,7 @@ def main() -> None:
                                              opts.device, "student_gap")
         return {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
 
+    train({p: f for p, f in {**POINTS, **PHASE4}.items() if p in asked})  # phase 3's wait for phases 1 and 2
     for point, flags in POINTS.items():  # the rows asked for now, and every one the record already holds
         if point in asked or in_record(record, point, opts.seeds):
             rows[point] = run_point(point, flags)
@@ -132,6 +144,7 @@ def main() -> None:
             record["phase3_pair"] = list(named)
             atomic_write_json(record_path, record)
     if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
+        train({PHASE3: combine(POINTS[pair[0]], POINTS[pair[1]])})
         rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
     for point, flags in PHASE4.items():
         if point in asked or in_record(record, point, opts.seeds):

@@ -7,10 +7,15 @@ Every student runs `train_student.py --validation-episodes 96 --validation-appea
 validation layouts in the training appearances, and the same 96 layouts in 24 validation looks
 (episode i in look i mod 24, so 4 layouts per look). A student whose metrics file exists is not
 retrained (the file is the record); an interrupted one starts again.
+
+student_gap.py trains the students it needs now as one stage graph (train_students: common/runner.py's, as
+reproduce.py's and study.py's stages), --jobs at once or one submitit job each (--launcher); the others train
+their students one at a time (train_student).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import hashlib
 import json
 import os
@@ -23,8 +28,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
-from common.cli import user_error  # noqa: E402
+from common.cli import OneLineParser, positive, user_error  # noqa: E402
 from common.io import atomic_write_json, provenance  # noqa: E402
+from common.runner import StageRunner, add_launcher_flags, check_launcher, default_jobs, make_executor  # noqa: E402
 from common.stats import look_effect, paired_effect  # noqa: E402
 
 VALIDATION = ["--validation-episodes", "96", "--validation-appearances", "24"]
@@ -33,21 +39,29 @@ GROUPS = ("training_appearances", "validation_appearances")
 EFFECT_KEYS = ("effect_pts", "ci95", "p_value", "min_detectable_effect_pts", "episodes", "seeds")
 
 
-def study_parser(doc: str, run_dir: str) -> argparse.ArgumentParser:
-    """The flags every validation-only comparison takes; a script adds its own before study_dirs."""
-    parser = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+def study_parser(doc: str, run_dir: str, graph: bool = False) -> argparse.ArgumentParser:
+    """The flags every validation-only comparison takes (a bad value: one line, exit 2); a script adds its own before
+    study_dirs. graph: its students train as one stage graph (train_students), with --jobs and --launcher."""
+    parser = OneLineParser(description=doc.split("\n\n")[0])
     parser.add_argument("--reproduction", default="runs/cpu", help="a finished make reproduce run directory")
     parser.add_argument("--run-dir", default=run_dir, help="where the comparison's recordings, students and summary go")
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2], help="training seeds (the replicates)")
     parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda", "auto"],
                         help="where every student trains (train_student.py --device; the cpu preset's is cpu)")
+    if graph:
+        parser.add_argument("--jobs", type=positive(int), default=default_jobs(),
+                            help="students trained at once (default: the cores this process may use, halved: each "
+                                 "trains on 2 torch threads, so no result depends on it; as reproduce.py)")
+        add_launcher_flags(parser)
     return parser
 
 
 def study_dirs(parser: argparse.ArgumentParser):
     """(opts, the reproduction, the run directory, its logs/): the reproduction must hold a teacher and data."""
     opts = parser.parse_args()
+    if hasattr(opts, "launcher"):
+        check_launcher(parser, opts)
     reproduction, run_dir = (ROOT / opts.reproduction).resolve(), ROOT / opts.run_dir
     for needed in (reproduction / "teacher.pt", reproduction / "data" / "train" / "meta.json"):
         if not needed.is_file():
@@ -72,16 +86,67 @@ def link(path: Path, target: Path) -> None:
         path.symlink_to(os.path.relpath(target, path.parent))
 
 
+def student_argv(run_dir: Path, name: str, seed: int, kd: str, flags: list[str], device: str = "cpu",
+                 preset: str = "cpu") -> list[str]:
+    """train_student.py's command line for one student of a comparison, with closed-loop validation."""
+    return ["train_student.py", "--preset", preset, "--run-dir", str(run_dir), "--seed", str(seed), "--kd", kd,
+            "--name", name, "--device", device, *VALIDATION, *flags]
+
+
 def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str], logs: Path, tag: str,
                   device: str = "cpu") -> dict:
     """Trains one student (unless its metrics file exists) on `device` and returns its validation
     outcomes: {group: (episodes,) float array of 0/1}."""
     metrics = run_dir / f"{name}_metrics.json"
     if not metrics.is_file():
-        run([sys.executable, "train_student.py", "--preset", "cpu", "--run-dir", str(run_dir), "--seed", str(seed),
-             "--kd", kd, "--name", name, "--device", device, *VALIDATION, *flags], logs / f"{name}.log", tag)
+        run([sys.executable, *student_argv(run_dir, name, seed, kd, flags, device)], logs / f"{name}.log", tag)
     v = json.loads(metrics.read_text())["validation"]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
+
+
+@dataclasses.dataclass
+class PlannedStudent:
+    point_dir: Path  # holds (links to) its recording and teacher
+    name: str
+    seed: int
+    kd: str
+    flags: list[str]
+
+
+def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str, preset: str = "cpu") -> None:
+    """The students whose metrics files are missing, as one stage graph (common/runner.py): each a stage that reads
+    its point's recording and teacher and writes its metrics, --jobs at once (none reads another's outputs) or one
+    submitit job each (--launcher); the output of each in run_dir/logs/<name>.log. Each student's minutes go into
+    <name>_minutes.json beside its metrics as it finishes, and once the graph is done, with the students that ran
+    beside it (its minutes are then not its own alone); its cost (start, end, threads) into
+    run_dir/students_cost.json. The graph holds run_dir while it runs (a second runner there is refused); a failed
+    student stops the study once the others are done."""
+    todo = [s for s in students if not (s.point_dir / f"{s.name}_metrics.json").is_file()]
+    if not todo:
+        return
+    cost_path = run_dir / "students_cost.json"
+    runner = StageRunner(run_dir, [], cost_file=cost_path.name, tag=tag, jobs=opts.jobs,
+                         executor=make_executor(opts, run_dir))
+    for s in todo:
+        runner.command(s.name, student_argv(s.point_dir, s.name, s.seed, s.kd, s.flags, opts.device, preset),
+                       inputs=[s.point_dir / "data" / "train" / "meta.json"]
+                       + ([s.point_dir / "teacher.pt"] if s.kd == "infonce" else []),
+                       outputs=[s.point_dir / f"{s.name}_metrics.json"], done=lambda: None, threads=2)
+    point_dirs = {s.name: s.point_dir for s in todo}
+
+    def finished(cost: dict) -> None:  # as each student ends, so that a killed study keeps what finished
+        atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
+                          {"minutes": cost["wall_s"] / 60})
+    try:
+        runner.run(finished)
+    finally:
+        ran = [c for c in runner.stages if "start_s" in c]  # "beside": whose time overlapped each one's
+        for cost in ran:
+            atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
+                              {"minutes": cost["wall_s"] / 60, **({"beside": cost["beside"]} if "beside" in cost else {})})
+        earlier = (json.loads(cost_path.read_text()) if cost_path.is_file() else {}).get("stages", {})
+        atomic_write_json(cost_path, {"stages": {**earlier, **{c["stage"]: c for c in ran}}})
+        runner.lock.close()  # the run directory is free again
 
 
 def student_name(point: str, kd: str, seed: int) -> str:
@@ -202,10 +267,13 @@ def point_students(record: dict, record_path: Path, point: str, flags: list[str]
             continue
         metrics_path = point_dir / f"{name}_metrics.json"  # a student benchmarks/bench_finetune.py --keep trained
         kept = json.loads(metrics_path.read_text()).get("bench_wall_minutes") if metrics_path.is_file() else None
+        graph = point_dir / f"{name}_minutes.json"  # a student train_students trained: its stage's minutes
+        timed = json.loads(graph.read_text()) if kept is None and graph.is_file() else {}
         started = time.time()
         outcomes = train_student(point_dir, name, seed, kd, flags, logs, tag, device)
+        minutes = kept if kept is not None else timed.get("minutes", (time.time() - started) / 60)
         record["students"][name] = {"outcomes": {g: outcomes[g].astype(int).tolist() for g in GROUPS},
-                                    "minutes": kept if kept is not None else (time.time() - started) / 60,
+                                    "minutes": minutes, **({"beside": timed["beside"]} if timed.get("beside") else {}),
                                     "commit": provenance()["commit"], "flags": flags,
                                     "teacher_sha256": file_sha256(point_dir / "teacher.pt"),
                                     **({"trained_by": "benchmarks/bench_finetune.py --keep"} if kept is not None else {})}
