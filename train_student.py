@@ -12,8 +12,8 @@ Reads:  runs/NAME/data/{train,test}/ (collect_expert.py), teacher.pt (train_teac
 Writes: runs/NAME/<name>.pt (self-describing: model_args, args, dataset fields, teacher),
         <name>_last.pt (after each epoch and DAgger round, for --resume), <name>_metrics.json
         (AE train/test, final lambda1, DAgger statistics), <name>_log.csv (per step: lambda1, the
-        losses, the head's learning rate), config_<name>.json, dagger/<name>/round_K/ (the DAgger rollouts, in the
-        dataset format of common/dataset.py, labelled with the expert's actions).
+        losses, the head's learning rate), config_<name>.json, dagger/<name>/round_K/ (the DAgger
+        rollouts, in the dataset format of common/dataset.py, labelled with the expert's actions).
 Next:   python evaluate.py --run-dir runs/NAME
 
 The loss (Eq. 3): L = lambda0 * L_act + lambda1 * L_con, with L_act the action loss (Eq. 4) on normalized
@@ -203,9 +203,12 @@ PRESETS = {
                   saga_backgrounds=8, visarl_frames=4, visarl_steps=4, cl4nav_steps=4, cl4nav_batch=8,  # NHWC: as cpu
                   dagger_rounds=1, dagger_episodes=2, dagger_steps=4, dagger_max_steps=20, workers=1),
     # z = 256: the LSTM at z = 1024 costs more than the encoder on a CPU (the paper preset keeps 1024). The
-    # loss and batches are the defaults above (recipe P: MSE, the paper's diagonal positives and all-batch
-    # negatives), picked by the Stage 3 rule re-run on 24 validation looks (docs/experiments/unit_of_appearance.md)
-    "cpu": dict(z_dim=256, workers=available_cores(), channels_last=True),  # NHWC: issue 46, docs/benchmarks.md
+    # loss is the defaults' (recipe P: MSE, the paper's diagonal positives and all-batch negatives; Stage 3's rule on
+    # 24 validation looks, docs/experiments/unit_of_appearance.md). Its memory: the LSTM state over the episode, 8
+    # streams of 20-frame chunks for 5 passes, the learning rates along a half cosine: student_gap.md's phase-4 pick
+    # on validation looks (issue 56; ours +9.9 points over the paper's fresh 5-frame windows at 1 pass, 1e-3 flat)
+    "cpu": dict(z_dim=256, workers=available_cores(), channels_last=True,  # NHWC: issue 46, docs/benchmarks.md
+                memory="episode", sequence_length=20, batch_size=8, epochs=5, lr_schedule="cosine"),
     "paper": dict(encoder="resnet18", epochs=20, batch_size=32, lr_encoder=1e-5, lr_head=1e-4,
                   dagger_rounds=5, dagger_episodes=100, dagger_steps=5000, dagger_max_tuples=200_000, workers=8,
                   device="auto", action_loss="l2", precision="bf16", channels_last=True,
@@ -258,6 +261,7 @@ def contrastive_masks(pose: torch.Tensor, layout: torch.Tensor, appearance: torc
 def lambda_con_at(step: int, total_steps: int, start: float, end: float) -> float:
     """lambda1 decays linearly from `start` at step 0 to `end` at step total_steps - 1 (and stays there)."""
     return start + (end - start) * min(step / max(total_steps - 1, 1), 1.0)
+
 
 def lr_factor_at(step: int, total_steps: int, schedule: str) -> float:
     """--lr-schedule: both learning rates' factor at a step, 1 (constant) or (1 + cos(pi step / total_steps)) / 2."""

@@ -320,7 +320,11 @@ def test_a_comparisons_students_train_as_one_graph_the_same_at_any_jobs_and_thro
     assert side_by_side["minutes"] > 0 and side_by_side["beside"] == ["P_infonce_s1"]
     assert json.loads((points["jobs1"] / "P_none_s1_minutes.json").read_text())["beside"] == []
     cost = json.loads((tmp_path / "jobs2" / "students_cost.json").read_text())["stages"]
-    assert set(cost) == {"P_infonce_s1", "P_none_s1"} and all(c["threads"] == 2 for c in cost.values())
+    assert sorted(c["stage"] for c in cost) == ["P_infonce_s1", "P_none_s1"] and all(c["threads"] == 2 for c in cost)
     before = {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt")}
-    train_students(*planned["jobs1"], "test", preset="smoke")  # both trained already: nothing runs
-    assert {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt")} == before
+    students, run_dir, opts = planned["jobs1"]
+    train_students([*students, PlannedStudent(points["jobs1"], "P_none_s2", 2, "none", small)], run_dir, opts, "test",
+                   preset="smoke")  # the two trained already are not planned again; the new one trains
+    assert {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt") if p in before} == before
+    cost = json.loads((run_dir / "students_cost.json").read_text())["stages"]
+    assert sorted(c["stage"] for c in cost) == ["P_infonce_s1", "P_none_s1", "P_none_s2"]

@@ -39,6 +39,9 @@ PHASE3 = "phase3"  # the best two points of phases 1 and 2, combined (combine): 
 PHASE4 = {"D-cosine": ["--lr-schedule", "cosine"], "stateful-cosine": [*PHASE2["stateful"], "--lr-schedule", "cosine"]}
 D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
+# The cpu preset's student when this design was fixed (D); phase 4's pick has since become the preset, so every
+# point's flags apply on top of these, and each point trains what it trained then
+D_PRESET = ["--memory", "window", "--batch-size", "32", "--epochs", "1", "--lr-schedule", "constant"]
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
 TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
 BUDGET_MINUTES = 60.0  # make reproduce alone with the pick
@@ -114,14 +117,14 @@ def main() -> None:
         for point, flags in points.items():
             if not in_record(record, point, opts.seeds):
                 prepare(reproduction, run_dir / point)
-                planned += [PlannedStudent(run_dir / point, student_name(point, kd, seed), seed, kd, flags)
+                planned += [PlannedStudent(run_dir / point, student_name(point, kd, seed), seed, kd, [*D_PRESET, *flags])
                             for kd in ("infonce", "none") for seed in opts.seeds
                             if student_name(point, kd, seed) not in record["students"]]
         train_students(planned, run_dir, opts, "student_gap")
 
     def run_point(point: str, flags: list[str]) -> dict:
         point_dir = run_dir / point
-        ours, base, minutes = point_students(record, record_path, point, flags, opts.seeds,
+        ours, base, minutes = point_students(record, record_path, point, [*D_PRESET, *flags], opts.seeds,
                                              lambda d=point_dir: prepare(reproduction, d), point_dir, logs,
                                              opts.device, "student_gap")
         return {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}

@@ -144,8 +144,8 @@ def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str
         for cost in ran:
             atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
                               {"minutes": cost["wall_s"] / 60, **({"beside": cost["beside"]} if "beside" in cost else {})})
-        earlier = (json.loads(cost_path.read_text()) if cost_path.is_file() else {}).get("stages", {})
-        atomic_write_json(cost_path, {"stages": {**earlier, **{c["stage"]: c for c in ran}}})
+        earlier = {c["stage"]: c for c in (json.loads(cost_path.read_text()) if cost_path.is_file() else {}).get("stages", [])}
+        atomic_write_json(cost_path, {"stages": list({**earlier, **{c["stage"]: c for c in ran}}.values())})
         runner.lock.close()  # the run directory is free again
 
 
