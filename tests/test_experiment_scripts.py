@@ -2,6 +2,7 @@
 apply their rules as written: checked on metrics files built so that the answer is known (the
 students themselves are the stages', tested elsewhere). The stage graph they train their students
 through (validation_points.train_students) is checked on real smoke students (slow)."""
+import csv
 import json
 import runpy
 import sys
@@ -328,3 +329,40 @@ def test_a_comparisons_students_train_as_one_graph_the_same_at_any_jobs_and_thro
     assert {p: p.stat().st_mtime_ns for p in points["jobs1"].glob("*.pt") if p in before} == before
     cost = json.loads((run_dir / "students_cost.json").read_text())["stages"]
     assert sorted(c["stage"] for c in cost) == ["P_infonce_s1", "P_none_s1", "P_none_s2"]
+
+
+def write_episodes(run, seed: int, outcomes: dict) -> None:
+    """evaluate.py's episodes.csv for one seed: outcomes {(policy, scene, layout_seed): success bool}."""
+    path = run / ("eval" if seed == 1 else f"seed_{seed}/eval") / "episodes.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["policy", "scene", "episode", "layout_seed", "goal_mode", "event"])
+        for i, ((policy, scene, layout), success) in enumerate(outcomes.items()):
+            writer.writerow([policy, scene, i, layout, "static", "success" if success else "collision"])
+
+
+def test_paired_runs_compares_two_reproductions_episode_by_episode_in_the_held_out_looks(tmp_path, capsys):
+    """paired_runs.py on two runs built so that the answer is known: 3 held-out looks x 2 layouts, 2 seeds, and a
+    training look with one layout (not held out, left out). New ours succeeds everywhere, old ours in layout 0 only:
+    +50 points, its interval look_effect's on the same (seeds, looks, layouts) array; an episode --old lacks is one
+    line, exit 2."""
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from paired_runs import main
+    from common.stats import look_effect
+    looks = ["proc-600000", "proc-600001", "proc-600002"]
+    for seed in (1, 2):
+        new = {("ours", look, 10 * k + j): True for k, look in enumerate(looks) for j in range(2)}
+        old = {("ours", look, 10 * k + j): j == 0 for k, look in enumerate(looks) for j in range(2)}
+        write_episodes(tmp_path / "new", seed, {**new, ("ours", "proc-100", 99): False})
+        write_episodes(tmp_path / "old", seed, {**old, ("ours", "proc-100", 99): True})
+    main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours", "--draws", "300"])
+    result = json.loads(capsys.readouterr().out)["pairs"][0]
+    expected = look_effect(np.tile([1.0, 0.0], (2, 3, 1)), 300)
+    assert (result["episodes"], result["looks"], result["seeds"]) == (12, 3, [1, 2])
+    assert (result["sr_new"], result["sr_old"]) == (100.0, 50.0) and result["difference_pts"] == pytest.approx(50.0)
+    assert result["ci95"] == pytest.approx(expected["ci95"])
+    write_episodes(tmp_path / "old", 2, {("ours", looks[0], 0): True})  # seed 2 of --old lacks most episodes
+    with pytest.raises(SystemExit) as exit_:
+        main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours"])
+    assert exit_.value.code == 2 and "--old has no episode seed 2" in capsys.readouterr().err
