@@ -6,8 +6,7 @@ windowed default's)
     python docs/experiments/paired_runs.py --new R1 --old R2 --pairs rgb_single_infonce:rgb_single_none
 
 Reads each run's eval/episodes.csv and seed_K/eval/episodes.csv (evaluate.py's). The held-out looks are the
-procedural scenes with the most layouts a seed (60 looks x 4 layouts at the cpu preset; the training looks'
-new layouts have fewer). Each pair NEW:OLD gives the mean of new minus old in points, with its 95% interval
+verdict's sample (common.scenes.held_out_looks: proc-600000 on, 60 looks x 4 layouts at the cpu preset). Each pair NEW:OLD gives the mean of new minus old in points, with its 95% interval
 resampling looks (common.stats.look_effect, seeds x looks x layouts), as the README's verdict does. Prints one
 JSON line; an episode one run has and the other lacks is an error naming it.
 """
@@ -16,7 +15,6 @@ from __future__ import annotations
 import csv
 import json
 import sys
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from common.cli import OneLineParser, user_error  # noqa: E402
+from common.scenes import APPEARANCE_SEED_RANGES, HELD_OUT_LOOK_START, appearance_seed  # noqa: E402
 from common.stats import look_effect  # noqa: E402
 
 DEFAULT_PAIRS = ["rgb_single_infonce:rgb_single_infonce", "rgb_single_none:rgb_single_none",
@@ -37,14 +36,15 @@ def held_out_outcomes(run: Path) -> dict:
                    + [(int(p.parent.parent.name.split("_")[1]), p) for p in run.glob("seed_*/eval/episodes.csv")])
     if not files[0][1].is_file():
         user_error(f"--run {run}: {files[0][1]} missing (a finished make reproduce run directory, evaluated)")
-    rows = []
+    def held_out(scene: str) -> bool:  # a look of the verdict's sample (held_out_looks')
+        seed = appearance_seed(scene)
+        return seed is not None and HELD_OUT_LOOK_START <= seed < APPEARANCE_SEED_RANGES["eval"][1]
+    outcomes = {}
     for seed, path in files:
         with open(path) as f:
-            rows += [(seed, r) for r in csv.DictReader(f) if r["scene"].startswith("proc-")]
-    per_look = Counter((seed, r["policy"], r["scene"]) for seed, r in rows)
-    most = max(per_look.values())
-    return {(seed, r["policy"], r["scene"], r["layout_seed"], r["goal_mode"]): float(r["event"] == "success")
-            for seed, r in rows if per_look[seed, r["policy"], r["scene"]] == most}
+            outcomes |= {(seed, r["policy"], r["scene"], r["layout_seed"], r["goal_mode"]): float(r["event"] == "success")
+                         for r in csv.DictReader(f) if held_out(r["scene"])}
+    return outcomes
 
 
 def paired(new: dict, old: dict, new_policy: str, old_policy: str, draws: int) -> dict:
