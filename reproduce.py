@@ -96,7 +96,7 @@ PUBLISHED_STUDENTS = {  # each with the variant its tuning on validation looks c
 }
 # Their code trains windows, so on the cpu preset (whose student carries its state over the episode since issue 56)
 # each keeps the recipe its settings were tuned at: 5-frame windows, batches of 32, 1 pass, a flat learning rate.
-PUBLISHED_RECIPE = {"cpu": ["--memory", "window", "--batch-size", "32", "--epochs", "1", "--lr-schedule", "constant"]}
+PUBLISHED_RECIPE = {"cpu": train_student.WINDOWED_CPU_RECIPE}
 STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
 STAGES = ("collect", "train", "evaluate", "export")
 # The first seed's evaluation films a few held-out episodes (eval/videos/, linked from REPORT.md): ours beside its

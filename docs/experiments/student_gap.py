@@ -25,6 +25,7 @@ from validation_points import (ROOT, PlannedStudent, in_record, link, pick, poin
                                student_name, study_dirs, study_parser, summarise, table, train_students)
 
 from common.cli import user_error  # noqa: E402
+from train_student import WINDOWED_CPU_RECIPE  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
 # phase 1's points in the design's running order: point -> train_student.py flags
@@ -42,7 +43,7 @@ D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--win
 DEFAULT = "D"
 # The cpu preset's student when this design was fixed (D); phase 4's pick has since become the preset, so every
 # point's flags apply on top of these, and each point trains what it trained then
-D_PRESET = ["--memory", "window", "--batch-size", "32", "--epochs", "1", "--lr-schedule", "constant"]
+D_PRESET = WINDOWED_CPU_RECIPE
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
 TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
 BUDGET_MINUTES = 60.0  # make reproduce alone with the pick
