@@ -316,9 +316,9 @@ def check_args(args: Args) -> None:
     if args.loader_workers < 0 or args.window < 1 or args.batch_size < 2 or args.sequence_length < 1:
         user_error(f"--loader-workers must be >= 0, --window >= 1, --batch-size >= 2 and --sequence-length >= 1, got "
                    f"{args.loader_workers}, {args.window}, {args.batch_size}, {args.sequence_length}")
-    if args.memory == "episode" and (args.window != Args.window or args.method != "none" or args.batch_size % 2):
-        user_error(f"--memory episode carries the LSTM state instead of a --window ({args.window} given), trains no "
-                   f"--method ({args.method} given) and pairs its --batch-size streams (even, {args.batch_size} given)")
+    if args.memory == "episode" and (args.window != Args.window or args.batch_size % 2):
+        user_error(f"--memory episode carries the LSTM state instead of a --window ({args.window} given) and pairs "
+                   f"its --batch-size streams (even, {args.batch_size} given)")
 
 
 def load_same_network(path: Path, flag: str, args: Args, dataset_fields: dict, meta_path: Path) -> dict:
@@ -470,6 +470,7 @@ if __name__ == "__main__":
                 frames, goals, action, z_teacher, valid, fresh = to_device(batch, dist.device)
                 if state is not None:  # a stream that starts an episode starts from zeros
                     state = tuple(s.detach() * (~fresh).to(s.dtype)[None, :, None] for s in state)
+                frames = published.augment(unwrap(model), frames, progress["step"], total_steps)  # (S, L, ...) as windows
                 with autocast(args.precision, dist.device):
                     action_pred, z_student, state = model(frames, goals, state)  # (S, L, 3), (S, L, z)
                 action_pred, z_student, action = action_pred[valid], z_student[valid], action[valid]  # every real frame

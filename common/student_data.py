@@ -157,7 +157,7 @@ def sequence_plans(episode_start: np.ndarray, k: int, streams: int, length: int,
 
 def planned_sequences(tuples: dict, plan: tuple, modality: str, max_depth: float, augment: bool):
     """A sequence_plans batch on the CPU (idx (S, L), slots (S,), fresh (S,), seed) -> frames (S, L, C, H, V*W)
-    (or a frozen encoder's features (S, L, V*D)), goals (S, L, 2), expert actions (S, L, 3), z1 (S, L, z) or None,
+    (or a frozen encoder's features (S, L, V*D); ViSaRL's maps a fourth channel, as make_batch's), goals (S, L, 2), expert actions (S, L, 3), z1 (S, L, z) or None,
     valid (S, L) bool (False: padding after an episode's end, whose steps repeat its last frame), fresh (S,) bool."""
     idx, slot, fresh, seed = plan
     valid = idx >= 0
@@ -174,6 +174,8 @@ def planned_sequences(tuples: dict, plan: tuple, modality: str, max_depth: float
         if augment and modality == "rgb":
             frames = augment_color(frames, np.random.default_rng(seed))
         x = stored_to_input(frames, modality, max_depth)
+        if tuples.get("saliency") is not None:  # ViSaRL's maps, computed once: (S, L, 4, H, W)
+            x = torch.cat([x, torch.from_numpy(tuples["saliency"][filled, slot[:, None]])], dim=2)
     return x, goals, action, z, torch.from_numpy(valid), torch.from_numpy(np.asarray(fresh))
 
 

@@ -15,7 +15,7 @@ from common.saliency import (WithSaliency, background_image, background_pool, fu
 from common.scenes import procedural_scene
 from common.student import StudentPolicy, load_student
 from common.published import annotation_clicks, nt_xent, paired_views, saliency_annotation, saliency_maps
-from common.student_data import make_batch
+from common.student_data import make_batch, planned_sequences
 from stages import run_stage, stage_ok
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -252,6 +252,53 @@ def run_dir(recorded_run):
 
 def train(run, *extra):
     return run_stage("train_student.py", "--run-dir", run, "--kd", "none", "--dagger-rounds", "1", *extra, timeout=600)
+
+
+def test_visarl_maps_reach_a_stateful_students_sequences_as_they_reach_windows():
+    """--memory episode: planned_sequences appends each frame's cached map as the fourth channel, the map the
+    frozen predictor gives the sequence's frames, so the cached sequence forward is the plain one."""
+    torch.manual_seed(0)
+    student = StudentPolicy("rgb", "single", "small_cnn", 32, 8, 16, 1, saliency_input=True, memory="episode").train()
+    rng = np.random.default_rng(0)
+    n = 40
+    tuples = {"frames": rng.integers(0, 256, (n, 2, 1, 32, 64, 3), dtype=np.uint8),
+              "goal": rng.normal(size=(n, 2)).astype(np.float32), "action": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+              "episode_start": (np.arange(n) // 20 * 20).astype(np.int64), "z_teacher": None, "features": None}
+    plan = (np.array([[0, 1, 2, 3], [18, 19, -1, -1]]), np.array([1, 0]), np.array([True, False]), [0])
+    plain, goals, *_ = planned_sequences(tuples, plan, "rgb", 6.0, False)  # (S, L, 3, H, W)
+    cached, cached_goals, *_ = planned_sequences({**tuples, "saliency": saliency_maps(student.encoder.predictor, tuples, 6.0)},
+                                                 plan, "rgb", 6.0, False)
+    assert cached.shape == (2, 4, 4, 32, 64)
+    torch.testing.assert_close(cached[:, :, :3], plain)
+    with torch.no_grad():
+        torch.testing.assert_close(cached[:, :, 3:], student.encoder.predictor(plain.flatten(0, 1)).unflatten(0, (2, 4)))
+        action_plain, z_plain, _ = student(plain, goals)
+        action_cached, z_cached, _ = student(cached, cached_goals)
+    torch.testing.assert_close(action_cached, action_plain)
+    torch.testing.assert_close(z_cached, z_plain)
+
+
+@pytest.mark.slow
+def test_the_three_rows_train_with_the_lstm_state_carried_over_the_episode(run_dir):
+    """--memory episode --method (issue 56: the published rows at the stateful cpu default): each row trains and
+    checkpoints a stateful student. RoboSaGA's mixing is all that separates it from the imitation-only twin: with a
+    warm-up past every step it is the twin tensor by tensor, with none it is not."""
+    stateful = ("--memory", "episode", "--sequence-length", "4")
+    for name, extra in (("twin_stateful", ()), ("robosaga_stateful_unmixed", ("--method", "robosaga", "--saga-warmup", "0.999")),
+                        ("robosaga_stateful", ("--method", "robosaga", "--saga-warmup", "0")),
+                        ("visarl_stateful", ("--method", "visarl")), ("cl4nav_stateful", ("--method", "cl4nav"))):
+        out = train(run_dir, *stateful, *extra, "--name", name)
+        assert out.returncode == 0, out.stderr[-2000:]
+    twin, _ = load_student(run_dir / "twin_stateful.pt")
+    unmixed, _ = load_student(run_dir / "robosaga_stateful_unmixed.pt")
+    mixed, _ = load_student(run_dir / "robosaga_stateful.pt")
+    for k, v in twin.state_dict().items():
+        assert torch.equal(unmixed.state_dict()[k], v), k
+    assert any(not torch.equal(mixed.state_dict()[k], v) for k, v in twin.state_dict().items())
+    for name in ("visarl_stateful", "cl4nav_stateful"):
+        model, ckpt = load_student(run_dir / f"{name}.pt")
+        assert model.memory == "episode" and ckpt["args"]["method"] == name.split("_")[0]
+    assert load_student(run_dir / "visarl_stateful.pt")[1]["model_args"]["saliency_input"]
 
 
 @pytest.mark.slow
