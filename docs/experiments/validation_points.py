@@ -8,9 +8,9 @@ validation layouts in the training appearances, and the same 96 layouts in 24 va
 (episode i in look i mod 24, so 4 layouts per look). A student whose metrics file exists is not
 retrained (the file is the record); an interrupted one starts again.
 
-student_gap.py trains the students it needs now as one stage graph (train_students: common/runner.py's, as
-reproduce.py's and study.py's stages), --jobs at once or one submitit job each (--launcher); the others train
-their students one at a time (train_student).
+student_gap.py and published_tuning.py train the students they need as one stage graph (train_students:
+common/runner.py's, as reproduce.py's and study.py's stages), --jobs at once or one submitit job each (--launcher);
+the others train their students one at a time (train_student).
 """
 from __future__ import annotations
 
@@ -100,6 +100,11 @@ def train_student(run_dir: Path, name: str, seed: int, kd: str, flags: list[str]
     metrics = run_dir / f"{name}_metrics.json"
     if not metrics.is_file():
         run([sys.executable, *student_argv(run_dir, name, seed, kd, flags, device)], logs / f"{name}.log", tag)
+    return outcomes_of(metrics)
+
+
+def outcomes_of(metrics: Path) -> dict:
+    """A trained student's validation outcomes from its metrics file: {group: (episodes,) float array of 0/1}."""
     v = json.loads(metrics.read_text())["validation"]
     return {g: np.array(v[g]["outcomes"], dtype=np.float64) for g in GROUPS}
 
