@@ -366,3 +366,33 @@ def test_paired_runs_compares_two_reproductions_episode_by_episode_in_the_held_o
     with pytest.raises(SystemExit) as exit_:
         main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours"])
     assert exit_.value.code == 2 and "--old has no episode seed 2" in capsys.readouterr().err
+
+
+def test_a_points_own_recording_runs_before_its_students_and_only_where_one_is_to_train(tmp_path, monkeypatch):
+    """validation_points.train_students with prerequisites (student_limits.py's, recipe_recheck.py's and
+    default_choice.py's recordings and teachers): the stage writing a point's data runs first and its students read
+    it; a point whose students have all trained does not run its recording again. The students here are a stand-in
+    command (the graph's order is under test; real students: the slow test above)."""
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    import validation_points as vp
+    write = "import pathlib, sys, time; time.sleep(0.2); p = pathlib.Path(sys.argv[1]); p.parent.mkdir(parents=True); p.write_text('{}')"
+    student = ("import json, pathlib, sys; d = pathlib.Path(sys.argv[1]); assert (d / 'data/train/meta.json').is_file(); "
+               "(d / (sys.argv[2] + '_metrics.json')).write_text(json.dumps({'validation': {}}))")
+    monkeypatch.setattr(vp, "student_argv", lambda point_dir, name, *rest: ["-c", student, str(point_dir), name])
+    run_dir = tmp_path / "study"
+    fresh, done = run_dir / "fresh", run_dir / "done"
+    done.mkdir(parents=True)
+    (done / "done_none_s1_metrics.json").write_text("{}")
+    recordings = [vp.Prerequisite(d, f"collect_{d.name}", ["-c", write, str(d / "data" / "train" / "meta.json")], [],
+                                  [d / "data" / "train" / "meta.json"]) for d in (fresh, done)]
+    opts = SimpleNamespace(device="cpu", jobs=2, launcher="subprocess", slurm_time_min=None, slurm_cpus=None,
+                           slurm_partition=None)
+    students = [vp.PlannedStudent(fresh, "fresh_none_s1", 1, "none", []), vp.PlannedStudent(fresh, "fresh_infonce_s1", 1, "none", []),
+                vp.PlannedStudent(done, "done_none_s1", 1, "none", [])]
+    vp.train_students(students, run_dir, opts, "test", prerequisites=recordings)
+    assert (fresh / "fresh_none_s1_metrics.json").is_file() and (fresh / "fresh_infonce_s1_metrics.json").is_file()
+    assert not (done / "data").exists()  # its students had trained: its recording was not run
+    cost = {c["stage"]: c for c in json.loads((run_dir / "students_cost.json").read_text())["stages"]}
+    assert set(cost) == {"collect_fresh", "fresh_none_s1", "fresh_infonce_s1"}
+    assert all(cost[s]["start_s"] >= cost["collect_fresh"]["end_s"] for s in ("fresh_none_s1", "fresh_infonce_s1"))
+    assert (fresh / "fresh_none_s1_minutes.json").is_file() and not (fresh / "collect_fresh_minutes.json").exists()

@@ -13,7 +13,8 @@ point ours (`--kd infonce`) and its imitation-only twin (`--kd none`), the cpu p
 Every trained student's validation outcomes, training minutes and commit go into the record
 (--record, committed: results/default_choice.json) as soon as it finishes, and a student in the record
 is never trained again, so a later session resumes where one stopped (a machine's run directories may
-not survive it). Writes summary.json and SUMMARY.md in --run-dir: per point SR and effect in both
+not survive it). The students the record lacks (and the recordings they need) train as one stage graph
+(validation_points.train_students: --jobs at once, or one submitit job each), then go into the record. Writes summary.json and SUMMARY.md in --run-dir: per point SR and effect in both
 groups (the look the unit in the validation looks), each student's minutes, and the design's rule once
 every point of the phase has run.
 """
@@ -23,8 +24,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (ROOT, in_record, link, pick, point_students, record_of, run,  # noqa: E402
-                               study_dirs, study_parser, summarise, table)
+from validation_points import (ROOT, PlannedStudent, Prerequisite, in_record, link, pick, point_students,  # noqa: E402
+                               record_of, student_name, study_dirs, study_parser, summarise, table, train_students)
+
+from train_student import WINDOWED_CPU_RECIPE  # noqa: E402
 
 from common.cli import user_error  # noqa: E402
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
@@ -42,8 +45,9 @@ ENCODERS = {"small_cnn": [], "lite0-frozen": ["--encoder", "efficientnet-lite0",
             "lite0-tuned": ["--encoder", "efficientnet-lite0", "--finetune-stages", str(FINETUNE_STAGES),
                             "--lr-encoder", "1e-4"]}
 # Every student of the comparison in the memory layout its first students trained in (NCHW): the cpu preset's
-# NHWC (issue 46, after the design) sums in another order, so it would mix two arithmetics in one comparison.
-LAYOUT = ["--no-channels-last"]
+# NHWC (issue 46, after the design) sums in another order, so it would mix two arithmetics in one comparison; and
+# in the windowed recipe they trained (the cpu preset's student carries its state over the episode since issue 56).
+LAYOUT = ["--no-channels-last", *WINDOWED_CPU_RECIPE]
 MARGIN = 5.0  # points of ours' validation-look SR the final pick must gain over today's default
 TIE = 0.5  # points within which two points tie (the cheaper wins)
 BUDGET_MINUTES = 100.0  # make reproduce alone with the pick
@@ -57,17 +61,18 @@ REPRODUCE_STUDENTS = 6 + 1.6
 ALONE_STUDENT_MINUTES: dict[str, float] = {"small_cnn": 2.952, "lite0-tuned": 4.527}  # bench_finetune, A64-K2, 2026-12-22
 
 
-def prepare_cell(cell: str, reproduction: Path, cell_dir: Path, logs: Path) -> None:
-    """The cell's run directory: its recording (recorded here unless it is the reproduction's) and the teacher."""
+def prepare_cell(cell: str, reproduction: Path, cell_dir: Path) -> list[Prerequisite]:
+    """The cell's run directory, linked to the teacher (and the data, for the reproduction's own cell); -> the stage
+    that records its data otherwise (run whenever a student of the cell trains: a recording resumes itself)."""
     cell_dir.mkdir(parents=True, exist_ok=True)
     link(cell_dir / "expert.pt", reproduction / "expert.pt")
     link(cell_dir / "teacher.pt", reproduction / "teacher.pt")
     if cell == DEFAULT:
         link(cell_dir / "data", reproduction / "data")
-        return
+        return []
     a, k = CELLS[cell]
-    run([sys.executable, *RECORD, "--run-dir", str(cell_dir), "--train-appearances", POOLS[a],
-         "--appearances-per-episode", str(k)], logs / f"collect_{cell}.log", "default_choice")
+    return [Prerequisite(cell_dir, f"collect_{cell}", [*RECORD, "--run-dir", str(cell_dir), "--train-appearances",
+                         POOLS[a], "--appearances-per-episode", str(k)], [], [cell_dir / "data" / "train" / "meta.json"])]
 
 
 def reproduce_minutes(row: dict, encoder: str, alone: dict[str, float]) -> float:
@@ -93,7 +98,7 @@ def final_rule(rows: dict, chosen: str | None, default_row: dict, estimates: dic
 
 
 def main() -> None:
-    parser = study_parser(__doc__, "runs/default_choice")
+    parser = study_parser(__doc__, "runs/default_choice", graph=True)
     parser.add_argument("--phase", default="recording", choices=["recording", "encoder"],
                         help="phase 1 (the nine recordings) or phase 2 (the encoders on phase 1's pick)")
     parser.add_argument("--points", nargs="+", default=None,
@@ -113,13 +118,25 @@ def main() -> None:
         user_error(f"--points {' '.join(unknown)}: phase {opts.phase} has {', '.join(every)}")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "phase": opts.phase, "points": {}}
+    def train(points: dict[str, tuple[str, list[str]]]) -> None:  # point -> (its cell, flags): what the record lacks
+        planned, recordings = [], []
+        for point, (cell, flags) in points.items():
+            if not in_record(record, point, opts.seeds):
+                recordings += prepare_cell(cell, reproduction, run_dir / cell)
+                planned += [PlannedStudent(run_dir / cell, student_name(point, kd, seed), seed, kd, flags)
+                            for kd in ("infonce", "none") for seed in opts.seeds
+                            if student_name(point, kd, seed) not in record["students"]]
+        train_students(planned, run_dir, opts, "default_choice", prerequisites=recordings)
+
+    if opts.phase == "recording":  # the students of the cells asked for, as one stage graph; recorded below
+        train({cell: (cell, LAYOUT) for cell in CELLS if cell in (opts.points or CELLS)})
     cells = {}
     for cell in CELLS:  # phase 1's rows: those asked for now, and every one the record already holds
         asked = opts.phase == "recording" and cell in (opts.points or CELLS)
         if asked or in_record(record, cell, opts.seeds):
             cell_dir = run_dir / cell
             ours, base, minutes = point_students(
-                record, record_path, cell, LAYOUT, opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d, logs),
+                record, record_path, cell, LAYOUT, opts.seeds, lambda c=cell, d=cell_dir: prepare_cell(c, reproduction, d),
                 cell_dir, logs, opts.device, "default_choice")
             cells[cell] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
     recording_done = set(cells) == set(CELLS)
@@ -132,6 +149,8 @@ def main() -> None:
                        f"({', '.join(c for c in CELLS if c not in cells)} missing): run phase 1 first")
         base_cell = recording_pick or DEFAULT
         rows = {"small_cnn": cells[base_cell]}
+        train({f"{base_cell}-{e}": (base_cell, [*LAYOUT, *ENCODERS[e]]) for e in list(ENCODERS)[1:]
+               if e in (opts.points or ENCODERS)})  # the encoders asked for, as one stage graph; recorded below
         for encoder in list(ENCODERS)[1:]:
             point, cell_dir = f"{base_cell}-{encoder}", run_dir / base_cell
             if not (encoder in (opts.points or ENCODERS) or in_record(record, point, opts.seeds)):
@@ -141,7 +160,7 @@ def main() -> None:
                            "(default_choice.md: benchmarks/bench_finetune.py first); run --points lite0-frozen")
             ours, base, minutes = point_students(
                 record, record_path, point, [*LAYOUT, *ENCODERS[encoder]], opts.seeds,
-                lambda c=base_cell, d=cell_dir: prepare_cell(c, reproduction, d, logs), cell_dir, logs, opts.device,
+                lambda c=base_cell, d=cell_dir: prepare_cell(c, reproduction, d), cell_dir, logs, opts.device,
                 "default_choice")
             rows[encoder] = {**summarise(ours, base, opts.draws), "student_minutes": minutes}
         summary["recording"] = base_cell

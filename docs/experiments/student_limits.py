@@ -2,7 +2,7 @@
 (docs/experiments/what_limits_the_student.md, whose design this runs unchanged).
 
     python docs/experiments/student_limits.py --reproduction runs/cpu --run-dir runs/student_limits \
-        [--points D init-imagenet ...]
+        [--points D init-imagenet ...] [--jobs N | --launcher ...]
 
 Each point trains its distilled (`--kd infonce`) and imitation-only (`--kd none`) students on seeds 1
 and 2 with closed-loop validation (validation_points.py: 96 validation layouts in the training
@@ -11,7 +11,10 @@ SR and the effect in both groups (the look the unit in the validation looks), ou
 minus ours at D in the validation looks (the same episodes, so paired), each student's training
 time, and the design's rule applied once every point has run. Points with D's data use the
 reproduction's recording and seed 1's teacher; the others record their own data (and `size` trains
-its own teacher on it). Finished students and recordings are kept and not redone.
+its own teacher on it). Finished students and recordings are kept and not redone. The recordings, the teacher
+and the students train as one stage graph (validation_points.train_students: --jobs at once, or one submitit job
+each). Every student trains the windowed recipe it trained when this ran (WINDOWED_CPU_RECIPE: the cpu preset's
+student carries its state over the episode since issue 56).
 """
 from __future__ import annotations
 
@@ -19,8 +22,10 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from validation_points import (effect, interval, link, pair_trained, run, study_dirs, study_parser,  # noqa: E402
-                               summarise, table, train_pair)
+from validation_points import (PlannedStudent, Prerequisite, effect, interval, link, student_name,  # noqa: E402
+                               study_dirs, study_parser, summarise, table, train_pair, train_students)
+
+from train_student import WINDOWED_CPU_RECIPE  # noqa: E402
 
 from common.io import atomic_write_bytes, atomic_write_json, provenance  # noqa: E402
 
@@ -47,38 +52,44 @@ NOT_CANDIDATES = {  # the rule's cost clause, measured before these points' SR:
 }
 
 
-def prepare(point: str, reproduction: Path, run_dir: Path, logs: Path) -> None:
-    """The point's run directory, with its data and teacher (recorded and trained here when its own)."""
+def prepare(point: str, reproduction: Path, run_dir: Path) -> list[Prerequisite]:
+    """The point's run directory, linked to the reproduction's data and teacher where it uses them; -> the stages
+    that record its own data and train its own teacher where it has them."""
     data, _, teacher = POINTS[point]
     point_dir = run_dir / point
     point_dir.mkdir(parents=True, exist_ok=True)
     link(point_dir / "expert.pt", reproduction / "expert.pt")
+    meta, stages = point_dir / "data" / "train" / "meta.json", []
     if data == "D":
         link(point_dir / "data", reproduction / "data")
-    else:  # always called: the recording resumes where an interrupted one stopped
-        run([sys.executable, *RECORD, "--run-dir", str(point_dir), *data], logs / f"collect_{point}.log", "limits")
+    else:  # run whenever a student of the point trains: the recording resumes where an interrupted one stopped
+        stages.append(Prerequisite(point_dir, f"collect_{point}", [*RECORD, "--run-dir", str(point_dir), *data], [], [meta]))
     if teacher == "D":
         link(point_dir / "teacher.pt", reproduction / "teacher.pt")
-    elif not (point_dir / "config_train_teacher.json").is_file():  # written when the stage succeeds
-        run([sys.executable, "train_teacher.py", "--preset", "cpu", "--run-dir", str(point_dir), "--seed", "1"],
-            logs / f"teacher_{point}.log", "limits")
+    else:
+        config = point_dir / "config_train_teacher.json"  # written when the stage succeeds
+        stages.append(Prerequisite(point_dir, f"teacher_{point}", ["train_teacher.py", "--preset", "cpu", "--run-dir",
+                                                                   str(point_dir), "--seed", "1"], [meta],
+                                   [point_dir / "teacher.pt"], lambda: "trained" if config.is_file() else None, 2))
+    return stages
 
 
 def main() -> None:
-    parser = study_parser(__doc__, "runs/student_limits")
+    parser = study_parser(__doc__, "runs/student_limits", graph=True)
     parser.add_argument("--points", nargs="+", default=list(POINTS), choices=list(POINTS),
                         help="which points to run now (D is always run: every comparison is against it)")
     opts, reproduction, run_dir, logs = study_dirs(parser)
     points = ["D"] + [p for p in POINTS if p in opts.points and p != "D"]
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": {}}
+    flags_of = {point: [*WINDOWED_CPU_RECIPE, *POINTS[point][1]] for point in points}
+    train_students([PlannedStudent(run_dir / point, student_name(point, kd, seed), seed, kd, flags_of[point])
+                    for point in points for kd in ("infonce", "none") for seed in opts.seeds], run_dir, opts, "limits",
+                   prerequisites=[stage for point in points for stage in prepare(point, reproduction, run_dir)])
     ours_at = {}
     for point in points:
-        point_dir, flags = run_dir / point, POINTS[point][1]
-        if not pair_trained(point_dir, point, opts.seeds):
-            prepare(point, reproduction, run_dir, logs)
-        # ours, base: {group: (seeds, episodes)} of the distilled student and its twin
-        ours, base, minutes = train_pair(point_dir, point, opts.seeds, flags, logs, "limits", opts.device)
+        # ours, base: {group: (seeds, episodes)} of the distilled student and its twin (trained above: read here)
+        ours, base, minutes = train_pair(run_dir / point, point, opts.seeds, flags_of[point], logs, "limits", opts.device)
         row = summarise(ours, base, opts.draws)
         row["student_minutes"] = minutes
         ours_at[point] = ours

@@ -118,20 +118,39 @@ class PlannedStudent:
     flags: list[str]
 
 
-def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str, preset: str = "cpu") -> None:
+@dataclasses.dataclass
+class Prerequisite:
+    """A stage a point's students need first (its own recording, its own teacher): planned only where one of the
+    point's students is to train; `done` says why it need not run (None: run it; a recording resumes itself)."""
+    point_dir: Path
+    label: str
+    argv: list[str]
+    inputs: list[Path]
+    outputs: list[Path]
+    done: object = lambda: None
+    threads: int | None = None
+
+
+def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str, preset: str = "cpu",
+                   prerequisites: list[Prerequisite] = ()) -> None:
     """The students whose metrics files are missing, as one stage graph (common/runner.py): each a stage that reads
     its point's recording and teacher and writes its metrics, --jobs at once (none reads another's outputs) or one
-    submitit job each (--launcher); the output of each in run_dir/logs/<name>.log. Each student's minutes go into
-    <name>_minutes.json beside its metrics as it finishes, and once the graph is done, with the students that ran
-    beside it (its minutes are then not its own alone); its cost (start, end, threads) into
-    run_dir/students_cost.json. The graph holds run_dir while it runs (a second runner there is refused); a failed
-    student stops the study once the others are done."""
+    submitit job each (--launcher), after the prerequisites that write them (a point's recording or teacher); the
+    output of each in run_dir/logs/<name>.log. Each student's minutes go into <name>_minutes.json beside its
+    metrics as it finishes, and once the graph is done, with the students that ran beside it (its minutes are then
+    not its own alone); its cost (start, end, threads) into run_dir/students_cost.json. The graph holds run_dir
+    while it runs (a second runner there is refused); a failed stage stops what reads its outputs, and the study
+    once the others are done."""
     todo = [s for s in students if not (s.point_dir / f"{s.name}_metrics.json").is_file()]
     if not todo:
         return
     cost_path = run_dir / "students_cost.json"
     runner = StageRunner(run_dir, [], cost_file=cost_path.name, tag=tag, jobs=opts.jobs,
                          executor=make_executor(opts, run_dir))
+    needed = {s.point_dir.resolve() for s in todo}
+    for p in prerequisites:
+        if p.point_dir.resolve() in needed:
+            runner.command(p.label, p.argv, inputs=p.inputs, outputs=p.outputs, done=p.done, threads=p.threads)
     for s in todo:
         runner.command(s.name, student_argv(s.point_dir, s.name, s.seed, s.kd, s.flags, opts.device, preset),
                        inputs=[s.point_dir / "data" / "train" / "meta.json"]
@@ -140,13 +159,14 @@ def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str
     point_dirs = {s.name: s.point_dir for s in todo}
 
     def finished(cost: dict) -> None:  # as each student ends, so that a killed study keeps what finished
-        atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
-                          {"minutes": cost["wall_s"] / 60})
+        if cost["stage"] in point_dirs:
+            atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
+                              {"minutes": cost["wall_s"] / 60})
     try:
         runner.run(finished)
     finally:
         ran = [c for c in runner.stages if "start_s" in c]  # "beside": whose time overlapped each one's
-        for cost in ran:
+        for cost in (c for c in ran if c["stage"] in point_dirs):
             atomic_write_json(point_dirs[cost["stage"]] / f"{cost['stage']}_minutes.json",
                               {"minutes": cost["wall_s"] / 60, **({"beside": cost["beside"]} if "beside" in cost else {})})
         earlier = {c["stage"]: c for c in (json.loads(cost_path.read_text()) if cost_path.is_file() else {}).get("stages", [])}
@@ -156,12 +176,6 @@ def train_students(students: list[PlannedStudent], run_dir: Path, opts, tag: str
 
 def student_name(point: str, kd: str, seed: int) -> str:
     return f"{point}_{kd}_s{seed}"
-
-
-def pair_trained(point_dir: Path, point: str, seeds: list[int]) -> bool:
-    """Whether every student train_pair would train at this point has its metrics file (nothing left to do)."""
-    return all((point_dir / f"{student_name(point, kd, seed)}_metrics.json").is_file()
-               for kd in ("infonce", "none") for seed in seeds)
 
 
 def train_pair(point_dir: Path, point: str, seeds: list[int], flags: list[str], logs: Path, tag: str,
