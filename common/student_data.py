@@ -157,8 +157,9 @@ def sequence_plans(episode_start: np.ndarray, k: int, streams: int, length: int,
 
 def planned_sequences(tuples: dict, plan: tuple, modality: str, max_depth: float, augment: bool):
     """A sequence_plans batch on the CPU (idx (S, L), slots (S,), fresh (S,), seed) -> frames (S, L, C, H, V*W)
-    (or a frozen encoder's features (S, L, V*D); ViSaRL's maps a fourth channel, as make_batch's), goals (S, L, 2), expert actions (S, L, 3), z1 (S, L, z) or None,
-    valid (S, L) bool (False: padding after an episode's end, whose steps repeat its last frame), fresh (S,) bool."""
+    (or a frozen encoder's features (S, L, V*D); ViSaRL's maps a fourth channel, as make_batch's), goals (S, L, 2),
+    expert actions (S, L, 3), z1 (S, L, z) or None, valid (S, L) bool (False: padding after an episode's end, whose
+    steps repeat its last frame), fresh (S,) bool."""
     idx, slot, fresh, seed = plan
     valid = idx >= 0
     last = np.where(valid, idx, -1).max(1, keepdims=True)  # each chunk's last real tuple
