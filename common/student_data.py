@@ -211,12 +211,12 @@ def make_batch(tuples: dict, idx: np.ndarray, window: int, modality: str, max_de
 
 
 @torch.no_grad()
-def squared_action_errors(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> np.ndarray:
-    """(N, 3) squared errors of a student's normalized actions against the tuples' labels, each tuple's window in
-    its episode's own appearance. Every stored frame is embedded once (in eval mode a frame's embedding does not
-    depend on the window it is in), then the head runs over each tuple's window of them: the windowed forward's
-    numbers to float rounding (tests/test_metrics.py) with T times fewer encoder passes. A student with memory
-    "episode" runs each episode whole from its start instead (`window` unused), as it drives."""
+def student_actions(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """(N, 3) a student's normalized actions on the tuples, each tuple's window in its episode's own appearance.
+    Every stored frame is embedded once (in eval mode a frame's embedding does not depend on the window it is in),
+    then the head runs over each tuple's window of them: the windowed forward's numbers to float rounding
+    (tests/test_metrics.py) with T times fewer encoder passes. A student with memory "episode" runs each episode
+    whole from its start instead (`window` unused), as it drives."""
     was_training, device, n = model.training, next(model.parameters()).device, len(tuples["action"])
     model.eval()
     chunks = [np.arange(start, min(start + batch_size, n)) for start in range(0, n, batch_size)]
@@ -232,12 +232,14 @@ def squared_action_errors(model, tuples: dict, window: int, max_depth: float, ba
         goals = preprocess_goal(tuples["goal"][windows].reshape(-1, 2)).reshape(len(idx), window, 2).to(device)
         return model.head(embeddings[torch.from_numpy(windows).to(device)], goals)[0]
 
-    squared = []
-    for idx in chunks:
-        action_pred = predict(idx)  # (B, 3)
-        squared.append(((action_pred - torch.from_numpy(tuples["action"][idx]).to(device)) ** 2).cpu().numpy())
+    actions = np.concatenate([predict(idx).cpu().numpy() for idx in chunks])
     model.train(was_training)
-    return np.concatenate(squared)
+    return actions
+
+
+def squared_action_errors(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> np.ndarray:
+    """(N, 3) squared errors of a student's normalized actions (student_actions) against the tuples' labels."""
+    return (student_actions(model, tuples, window, max_depth, batch_size) - tuples["action"]) ** 2
 
 
 def action_error(model, tuples: dict, window: int, max_depth: float, batch_size: int = 256) -> float:

@@ -396,3 +396,36 @@ def test_a_points_own_recording_runs_before_its_students_and_only_where_one_is_t
     assert set(cost) == {"collect_fresh", "fresh_none_s1", "fresh_infonce_s1"}
     assert all(cost[s]["start_s"] >= cost["collect_fresh"]["end_s"] for s in ("fresh_none_s1", "fresh_infonce_s1"))
     assert (fresh / "fresh_none_s1_minutes.json").is_file() and not (fresh / "collect_fresh_minutes.json").exists()
+
+
+def test_copycat_finds_the_change_points_and_tells_a_copier_from_a_follower():
+    """docs/experiments/copycat.py on actions scripted so that the answer is known: two episodes whose expert action
+    jumps at known steps; a student that repeats the previous label copies at every change point, one that follows
+    the label at none, and one that does each half the time copies at half; the paired interval of copier minus
+    follower is 100 points wide of nothing; the rule reads the three outcomes as the design says."""
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from copycat import change_points, copies, paired_difference, student_stats, verdict
+    rng = np.random.default_rng(0)
+    action = np.repeat(rng.uniform(-1, 1, (8, 3)), 10, axis=0).astype(np.float32)  # 8 segments of 10 steps
+    action += rng.normal(0, 1e-3, action.shape).astype(np.float32)  # small moves between the jumps
+    episode_start = np.repeat([0, 40], 40)  # two episodes of 40: the jump at 40 starts an episode, not a change
+    points = change_points(action, episode_start, share=6 / 78)  # 78 tuples follow a step of their episode
+    assert sorted(np.flatnonzero(points)) == [10, 20, 30, 50, 60, 70]
+    copier = np.roll(action, 1, axis=0)  # a_(t-1)
+    assert copies(copier, action, points).all() and not copies(action, action, points).any()
+    half = action.copy()
+    half[[10, 30, 60]] = copier[[10, 30, 60]]
+    assert copies(half, action, points).mean() == 0.5
+    stats = student_stats(copier, action, points)
+    assert stats["copy_fraction"] == 1.0 and stats["ae_change_points"] > 10 * stats["ae_elsewhere"]  # elsewhere: wrong only at episode starts
+    episode = np.searchsorted(np.unique(episode_start), episode_start[points], side="right")
+    a, b = np.ones((3, 6), bool), np.zeros((3, 6), bool)
+    assert paired_difference(a, b, episode, 200) == {"difference_pts": 100.0, "ci95": [100.0, 100.0]}
+    mixed = paired_difference(np.stack([copies(half, action, points)] * 3), b, episode, 2000)
+    assert mixed["difference_pts"] == 50.0 and mixed["ci95"][0] < 50 < mixed["ci95"][1]
+    above = {"twin: stateful - windowed": {"ci95": [5, 20]}, "stateful: twin - ours": {"ci95": [2, 30]}}
+    fractions = {"stateful twin": [0.5, 0.6, 0.55], "windowed twin": [0.3, 0.4, 0.3], "stateful ours": [0.2, 0.3, 0.2]}
+    assert verdict(fractions, above) == "supported"
+    assert verdict({**fractions, "stateful ours": [0.2, 0.7, 0.2]}, above) == "undecided"
+    below = {**above, "stateful: twin - ours": {"ci95": [-30, -2]}}
+    assert verdict(fractions, below) == "contradicted"
