@@ -14,9 +14,10 @@ Every trained student's validation outcomes, training minutes and commit go into
 (--record, committed: results/default_choice.json) as soon as it finishes, and a student in the record
 is never trained again, so a later session resumes where one stopped (a machine's run directories may
 not survive it). The students the record lacks (and the recordings they need) train as one stage graph
-(validation_points.train_students: --jobs at once, or one submitit job each), then go into the record. Writes summary.json and SUMMARY.md in --run-dir: per point SR and effect in both
-groups (the look the unit in the validation looks), each student's minutes, and the design's rule once
-every point of the phase has run.
+(validation_points.train_students: --jobs at once, or one submitit job each), then go into the record.
+Writes summary.json and SUMMARY.md in --run-dir: per point SR and effect in both groups (the look the unit
+in the validation looks), each student's minutes, and the design's rule once every point of the phase has
+run.
 """
 from __future__ import annotations
 
@@ -118,6 +119,7 @@ def main() -> None:
         user_error(f"--points {' '.join(unknown)}: phase {opts.phase} has {', '.join(every)}")
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "phase": opts.phase, "points": {}}
+
     def train(points: dict[str, tuple[str, list[str]]]) -> None:  # point -> (its cell, flags): what the record lacks
         planned, recordings = [], []
         for point, (cell, flags) in points.items():
