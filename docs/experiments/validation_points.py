@@ -8,9 +8,10 @@ validation layouts in the training appearances, and the same 96 layouts in 24 va
 (episode i in look i mod 24, so 4 layouts per look). A student whose metrics file exists is not
 retrained (the file is the record); an interrupted one starts again.
 
-student_gap.py and published_tuning.py train the students they need as one stage graph (train_students:
-common/runner.py's, as reproduce.py's and study.py's stages), --jobs at once or one submitit job each (--launcher);
-the others train their students one at a time (train_student).
+Every comparison trains the students it needs as one stage graph (train_students: common/runner.py's, as
+reproduce.py's and study.py's stages), after the recordings and teachers they read (Prerequisite), --jobs at once
+or one submitit job each (--launcher); train_student and train_pair then read what trained (and would train one
+that is still missing, alone).
 """
 from __future__ import annotations
 
