@@ -6,8 +6,9 @@ windowed default's)
     python docs/experiments/paired_runs.py --new R1 --old R2 --pairs rgb_single_infonce:rgb_single_none
 
 Reads each run's eval/episodes.csv and seed_K/eval/episodes.csv (evaluate.py's). The held-out looks are the
-verdict's sample (common.scenes.held_out_looks: proc-600000 on, 60 looks x 4 layouts at the cpu preset). Each pair NEW:OLD gives the mean of new minus old in points, with its 95% interval
-resampling looks (common.stats.look_effect, seeds x looks x layouts), as the README's verdict does. Prints one
+verdict's sample (common.scenes.held_out_looks: proc-600000 on, 60 looks x 4 layouts at the cpu preset). Each pair
+NEW:OLD gives the mean of new minus old in points, with its 95% interval resampling looks (common.stats.look_effect,
+seeds x looks x layouts), as the README's verdict does. Prints one
 JSON line; an episode one run has and the other lacks is an error naming it.
 """
 from __future__ import annotations

@@ -8,10 +8,10 @@ At every point ours (`--kd infonce`) and its imitation-only twin (`--kd none`), 
 flags, seeds 1 and 2, each distilled from the reproduction's seed-1 teacher on the reproduction's recording,
 with closed-loop validation only (validation_points.py: 96 validation layouts in the training looks, the same
 96 in 24 validation looks). The students the record lacks train as one stage graph
-(validation_points.train_students: --jobs at once, or as submitit jobs). Each one's validation outcomes, minutes and commit then go into the record
-(--record, committed: results/student_gap.json); one that finished in a killed run goes in on the next. A student in
-the record is never trained again. Writes summary.json and SUMMARY.md in --run-dir, and the design's rule once every phase-1 point
-has run. Once phases 1 and 2 have run, phase 3's point (`phase3`) is the best two of them combined (best_pair,
+(validation_points.train_students: --jobs at once, or as submitit jobs). Each one's validation outcomes, minutes
+and commit then go into the record (--record, committed: results/student_gap.json); one that finished in a killed
+run goes in on the next. A student in the record is never trained again. Writes summary.json and SUMMARY.md in
+--run-dir, and the design's rule once every phase-1 point has run. Once phases 1 and 2 have run, phase 3's point (`phase3`) is the best two of them combined (best_pair,
 combine), and the final rule is applied to every point of phases 1-3 once they have all run. Phase 4's two points
 (PHASE4) add a cosine learning-rate schedule; once both have run, its rule is applied to every point run so far.
 """
