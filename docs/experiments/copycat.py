@@ -120,8 +120,8 @@ def main(argv=None) -> None:
                 print(f"[copycat] {label} {name} seed {seed}: {results[label][name][f'seed_{seed}']}", flush=True)
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "runs": runs,
                "change_points": int(points.sum()), "tuples": len(action), "students": results,
-               "repeat_previous_action_ae": float(((action[1:] - action[:-1]) ** 2).mean(axis=1)[
-                   np.arange(1, len(action)) != starts[1:]].mean())}
+               "repeat_previous_action_ae": float(((action - np.roll(action, 1, axis=0)) ** 2).mean(axis=1)[
+                   np.arange(len(action)) != starts].mean())}  # over the tuples with a step before them
     lines = ["| run | student | copy fraction per seed | AE at change points | AE elsewhere |", "|-|-|-|-|-|"]
     for label, students in results.items():
         for name, seeds in students.items():
