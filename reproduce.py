@@ -89,14 +89,12 @@ EXTRA_STUDENTS = {
 }
 # The paper's Table IV (--compare, make compare): the published alternatives to distillation, each an RGB
 # single-view student with the same data, LSTM, heads, DAgger and budget, trained on every seed like the key pair.
-PUBLISHED_STUDENTS = {  # each with the variant its tuning on validation looks chose (docs/experiments/published_comparisons.md)
-    "rgb_single_robosaga": ["--kd", "none", "--method", "robosaga", "--saga-share", "0.25"],
-    "rgb_single_visarl": ["--kd", "none", "--method", "visarl", "--visarl-steps", "2000"],
-    "rgb_single_cl4nav": ["--kd", "none", "--method", "cl4nav"],
+PUBLISHED_STUDENTS = {  # each the preset's student with the variant its tuning on validation looks chose at the
+    # stateful default (docs/experiments/published_comparisons.md, "At the stateful default")
+    "rgb_single_robosaga": ["--kd", "none", "--method", "robosaga"],
+    "rgb_single_visarl": ["--kd", "none", "--method", "visarl"],
+    "rgb_single_cl4nav": ["--kd", "none", "--method", "cl4nav", "--cl4nav-tau", "0.2"],
 }
-# Their code trains windows, so on the cpu preset (whose student carries its state over the episode since issue 56)
-# each keeps the recipe its settings were tuned at: 5-frame windows, batches of 32, 1 pass, a flat learning rate.
-PUBLISHED_RECIPE = {"cpu": train_student.WINDOWED_CPU_RECIPE}
 STUDENTS = {**KEY_STUDENTS, **OTHER_STUDENTS}  # what a default run trains on its first seed
 STAGES = ("collect", "train", "evaluate", "export")
 # The first seed's evaluation films a few held-out episodes (eval/videos/, linked from REPORT.md): ours beside its
@@ -156,7 +154,6 @@ def training_stages(run_dir: Path, preset: str, seeds: list[int], expert: str, e
                     **(EXTRA_STUDENTS if seed == seeds[0] and extra_rows else {})}
         for name, flags in students.items():
             row_weights = weights if "--encoder" not in flags else []  # the blind control has no encoder
-            flags = (PUBLISHED_RECIPE.get(preset, []) if name in PUBLISHED_STUDENTS else []) + flags
             stages.append(dict(label=f"{name}_seed{seed}", script="train_student.py", module=train_student,
                                flags=seed_flags + ["--name", name] + flags + row_weights,
                                outputs=[seed_dir / f"{name}.pt", seed_dir / f"{name}_metrics.json"],

@@ -7,8 +7,8 @@ alternately in the same run: the bare small CNN's forward and backward (the base
 imitation-only twin's encoder does each step); ViSaRL's encoder (common.saliency.WithSaliency: the
 frozen predictor's forward, then the four-channel CNN's forward and backward) and its predictor's
 forward alone; RoboSaGA's step (common.saliency.saliency_augment on the batch: FullGrad of the encoder
-on the augmented share, the mixing, then the CNN's forward and backward) at its default share and
-at the one reproduce.PUBLISHED_STUDENTS holds. Seconds per batch (median over rounds: this machine
+on the augmented share, the mixing, then the CNN's forward and backward) at its default share and,
+where reproduce.PUBLISHED_STUDENTS holds another, at that one. Seconds per batch (median over rounds: this machine
 is shared and noisy) and each against the baseline. Synthetic frames, so no run directory is needed.
 """
 import json
@@ -45,7 +45,8 @@ def main() -> None:
     pool = torch.rand(8, 3, height, width)  # backgrounds in [0, 1], as train_student.py's pool
     generator = torch.Generator().manual_seed(0)
     flags = PUBLISHED_STUDENTS["rgb_single_robosaga"]
-    default_share, tuned_share = StudentArgs.saga_share, float(flags[flags.index("--saga-share") + 1])
+    default_share = StudentArgs.saga_share
+    tuned_share = float(flags[flags.index("--saga-share") + 1]) if "--saga-share" in flags else default_share
 
     def forward_backward(encoder, x):
         encoder.zero_grad(set_to_none=True)
@@ -63,8 +64,9 @@ def main() -> None:
     variants = {"plain_cnn_forward_backward": lambda: forward_backward(plain, flat),
                 "visarl_encoder_forward_backward": lambda: forward_backward(visarl, flat),
                 "visarl_predictor_forward": predictor_only,
-                f"robosaga_share_{default_share:g}_default": lambda: robosaga(default_share),
-                f"robosaga_share_{tuned_share:g}_tuned": lambda: robosaga(tuned_share)}
+                f"robosaga_share_{default_share:g}_default": lambda: robosaga(default_share)}
+    if tuned_share != default_share:
+        variants[f"robosaga_share_{tuned_share:g}_tuned"] = lambda: robosaga(tuned_share)
     for fn in variants.values():  # warm-up
         fn()
     times = {name: [] for name in variants}
