@@ -223,6 +223,8 @@ CASES = [
     ("bench-side-by-side-steps-0", "benchmarks/bench_side_by_side.py", ["--steps", "0"], None, "--steps: 0"),
     ("schedule-model-no-cost", "benchmarks/schedule_model.py", ["--cost", "RUN/nothing.json"], None,
      "nothing.json"),
+    ("collision-diagnosis-no-baseline", "docs/experiments/collision_diagnosis.py",
+     ["--reproduction", "RUN", "--baseline", "RUN/nothing.json"], None, "nothing.json: not a collision_diagnosis.py"),
     ("schedule-model-not-a-cost", "benchmarks/schedule_model.py", ["--cost", "RUN/data/train/meta.json"], None,
      "no 'stages' and 'command'"),
     ("reproduce-slurm-flag-without-slurm", "reproduce.py", ["--preset", "smoke", "--run-dir", "NEW",

@@ -429,3 +429,37 @@ def test_copycat_finds_the_change_points_and_tells_a_copier_from_a_follower():
     assert verdict({**fractions, "stateful ours": [0.2, 0.7, 0.2]}, above) == "undecided"
     below = {**above, "stateful: twin - ours": {"ci95": [-30, -2]}}
     assert verdict(fractions, below) == "contradicted"
+
+
+def test_collision_diagnosis_pairs_a_run_with_its_baseline_episode_by_episode_with_the_look_the_unit():
+    """docs/experiments/collision_diagnosis.py --baseline on two summaries built so that the answer is known: 8
+    episodes in 4 looks (episode i in look i mod 4); the new run turns two beside-the-view collisions of the
+    baseline (episodes 1 and 6) into successes and one success (episode 3) into an in-view collision. Each
+    indicator's paired difference is look_effect's on the (1, looks, layouts) array built by hand; a policy in one
+    summary only is left out."""
+    sys.path.insert(0, str(ROOT / "docs" / "experiments"))
+    from collision_diagnosis import against_baseline
+    from common.stats import look_effect
+
+    def summary(beside: list[int], in_view: list[int], extra: bool = False) -> dict:
+        collisions = [{"episode": i, "in_view_at_contact": False} for i in beside] + \
+                     [{"episode": i, "in_view_at_contact": True} for i in in_view]
+        outcomes = [i not in beside + in_view for i in range(8)]
+        policies = {"ours": {"outcomes": outcomes}, **({"only_here": {"outcomes": outcomes}} if extra else {})}
+        return {"episodes": 8, "looks": ["a", "b", "c", "d"], "policies": policies,
+                "collisions": {"ours": collisions, **({"only_here": collisions} if extra else {})}}
+
+    old, new = summary(beside=[1, 6, 7], in_view=[0]), summary(beside=[7], in_view=[0, 3], extra=True)
+    paired = against_baseline(new, old)["policies"]
+    assert list(paired) == ["ours"] and paired["ours"]["episodes_differing"] == 3
+    # By hand: episode i -> look i % 4, layout i // 4.
+    by_look = {"success": np.zeros((1, 4, 2)), "beside": np.zeros((1, 4, 2)), "in_view": np.zeros((1, 4, 2))}
+    for episode, (kind, change) in {1: ("beside", -1), 6: ("beside", -1), 3: ("in_view", +1)}.items():
+        by_look[kind][0, episode % 4, episode // 4] = change
+        by_look["success"][0, episode % 4, episode // 4] = -change
+    for kind, diff in by_look.items():
+        want = look_effect(diff)
+        assert paired["ours"][kind]["effect_pts"] == pytest.approx(want["effect_pts"])
+        assert paired["ours"][kind]["ci95"] == pytest.approx(want["ci95"])
+    assert paired["ours"]["beside"]["effect_pts"] == pytest.approx(-25.0)  # 2 of 8 episodes fewer
+    assert paired["ours"]["in_view"]["effect_pts"] == pytest.approx(12.5)

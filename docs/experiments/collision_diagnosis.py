@@ -12,11 +12,14 @@ point was inside the front camera's 110 degrees at contact, in the last T frames
 the last 2 s, and the last command's direction. Writes results/collision_diagnosis.json (committed),
 docs/figures/collision_diagnosis.png and, under the reproduction's collision_diagnosis/videos/, the first
 --videos collisions of ours beside the view (contact outside the front view), each beside the twin and the
-teacher on the same episode (common/videos.py).
+teacher on the same episode (common/videos.py). With --baseline (an earlier run's summary, on the same validation
+episodes), every policy in both is paired with its earlier self episode by episode: success, a collision beside
+the view, one inside it; this run minus the baseline, the look the unit (common.stats.look_effect).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -36,6 +39,7 @@ from common.figures import save_figure  # noqa: E402
 from common.io import atomic_write_json, provenance  # noqa: E402
 from common.rollouts import episode_chunk_job, setup_episode_worker  # noqa: E402
 from common.scenes import validation_appearances  # noqa: E402
+from common.stats import look_effect  # noqa: E402
 from common.student import load_student  # noqa: E402
 from common.videos import film  # noqa: E402
 from common.workers import worker_pool  # noqa: E402
@@ -54,12 +58,25 @@ def main() -> None:
     parser.add_argument("--videos", type=int, default=3, help="ours' first collisions beside the view, filmed")
     parser.add_argument("--out", default="results/collision_diagnosis.json", help="the summary (committed)")
     parser.add_argument("--figure", default="docs/figures/collision_diagnosis.png", help="the figure (committed)")
+    parser.add_argument("--baseline", default=None, help="an earlier run's summary (its --out) on the same episodes, "
+                                                         "to pair every policy in both with, episode by episode")
     parser.add_argument("--video-dir", default=None, help="where the videos go (default: the reproduction's "
                                                           "collision_diagnosis/videos/)")
     opts = parser.parse_args()
     if opts.episodes < 1 or opts.looks < 1 or opts.videos < 0:
         user_error(f"--episodes {opts.episodes} / --looks {opts.looks} / --videos {opts.videos}: expected >= 1, >= 1, >= 0")
     run = (ROOT / opts.reproduction).resolve()
+    baseline = None
+    if opts.baseline:
+        try:
+            baseline = json.loads((ROOT / opts.baseline).read_text())
+            if (baseline["episodes"], baseline["looks"]) != (opts.episodes, list(validation_appearances(opts.looks))):
+                user_error(f"--baseline {opts.baseline}: {baseline['episodes']} episodes in looks {baseline['looks']}, "
+                           f"expected this run's {opts.episodes} in {opts.looks} validation looks")
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+            user_error(f"--baseline {opts.baseline}: not a collision_diagnosis.py summary ({e})")
+    if opts.episodes % opts.looks:
+        user_error(f"--episodes {opts.episodes}: expected a multiple of --looks {opts.looks} (each look its layouts)")
     files = {n: run / f"{n}.pt" for n in POLICIES}
     missing = [str(p) for p in files.values() if not p.is_file()]
     if missing:
@@ -95,6 +112,9 @@ def main() -> None:
               "reproduction": str(opts.reproduction), "episodes": opts.episodes, "looks": list(looks),
               "provenance": provenance(), "policies": summary, "collisions": rows,
               "key_pair": {"only_ours": int((ours & ~twin).sum()), "only_twin": int((~ours & twin).sum())}}
+    if baseline is not None:
+        result["against_baseline"] = {"baseline": opts.baseline, **against_baseline(result, baseline),
+                                      "baseline_commit": baseline["provenance"].get("commit")}
     atomic_write_json(ROOT / opts.out, result)
     print("| policy | SR | collisions | in view at contact | beside | seen in last T | seen in last 2 s | forward | "
           "abs. bearing quartiles |\n|-|-|-|-|-|-|-|-|-|")
@@ -103,6 +123,13 @@ def main() -> None:
         print(f"| {s['method']} | {100 * s['success_rate']:.1f}% | {s['collisions']} | {s['in_view_at_contact']} | "
               f"{s['beside_at_contact']} | {s['in_view_in_window']} | {s['in_view_in_recent']} | {s['moving_forward']} | "
               + (" / ".join(f"{x:.0f}" for x in q) if q else "-") + " |")
+    if baseline is not None:
+        print(f"\nthis run minus {opts.baseline}, paired by episode, the look the unit (points [95%]):\n"
+              "| policy | success | beside the view | in the view | episodes that differ |\n|-|-|-|-|-|")
+        for name, p in result["against_baseline"]["policies"].items():
+            cells = " | ".join(f"{p[k]['effect_pts']:+.1f} [{p[k]['ci95'][0]:+.1f}, {p[k]['ci95'][1]:+.1f}]"
+                               for k in ("success", "beside", "in_view"))
+            print(f"| {POLICIES[name]} | {cells} | {p['episodes_differing']} |")
     figure(rows, summary, camera["hfov_deg"], ROOT / opts.figure)
     # Videos: ours' first collisions beside the view, each beside the twin and the teacher on that episode.
     beside = [g["episode"] for g in rows["rgb_single_infonce"] if not g["in_view_at_contact"]][:opts.videos]
@@ -112,6 +139,29 @@ def main() -> None:
         film(plan, {n: {"method": m} for n, m in POLICIES.items()}, episodes, chunks, options_of,
              Path(opts.video_dir or run / "collision_diagnosis" / "videos"), camera, pool_args)
     print(f"[diagnosis] {ROOT / opts.out}; {ROOT / opts.figure}")
+
+
+def episode_indicators(result: dict, name: str) -> dict[str, np.ndarray]:
+    """One policy's (episodes,) booleans in a summary: success, a collision beside the front view, one inside it
+    (an episode ends at its first collision, so it has at most one)."""
+    n = result["episodes"]
+    beside, in_view = np.zeros(n, bool), np.zeros(n, bool)
+    for g in result["collisions"][name]:
+        (in_view if g["in_view_at_contact"] else beside)[g["episode"]] = True
+    return {"success": np.array(result["policies"][name]["outcomes"], bool), "beside": beside, "in_view": in_view}
+
+
+def against_baseline(result: dict, baseline: dict) -> dict:
+    """Every policy in both summaries, this run minus the baseline episode by episode: validation episode i is
+    layout i // G of look i mod G, so each indicator's difference is a (1 seed, G looks, E / G layouts) array."""
+    looks = len(result["looks"])
+    out = {}
+    for name in [n for n in result["policies"] if n in baseline["policies"]]:
+        new, old = episode_indicators(result, name), episode_indicators(baseline, name)
+        diffs = {k: (new[k].astype(float) - old[k]).reshape(-1, looks).T[None] for k in new}  # (1, G, E / G)
+        out[name] = {**{k: {f: v for f, v in look_effect(d).items() if f != "per_look_pts"} for k, d in diffs.items()},
+                     "episodes_differing": int((new["success"] != old["success"]).sum())}
+    return {"policies": out}
 
 
 def figure(rows: dict, summary: dict, hfov: float, path: Path) -> None:
