@@ -208,7 +208,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     """student_gap.py on a record built so that the answer is known: the twin succeeds in episodes [0, 30) of 96
     in both groups, ours in [0, 30 + extra); a point's students take `minutes` each (D: 4)."""
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_gap import PHASE1, PHASE4, POINTS
+    from student_gap import PHASE1, PHASE4, PHASE5, POINTS
     record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "gap", reproduction(tmp_path)
     students = {}
 
@@ -219,7 +219,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
                 students[f"{point}_{kd}_s{seed}"] = {"outcomes": {"training_appearances": hits,
                                                                   "validation_appearances": hits},
                                                      "minutes": minutes, "commit": "x",
-                                                     "flags": {**POINTS, **PHASE4}[point]}
+                                                     "flags": {**POINTS, **PHASE4, **PHASE5}[point]}
         record_path.write_text(json.dumps({"students": students}))
 
     def summary_after(*points):
@@ -286,6 +286,26 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     assert (summary["phase4_rule"]["pick"], summary["phase4_rule"]["adopted"]) == ("D-cosine", True)
     assert "Phase 4's rule (the 10 points run so far): pick D-cosine, adopted (+29.2 points over D)." in \
         (run_dir / "SUMMARY.md").read_text()
+    # Phase 5: the preset (stateful-cosine, ours 41.7%) the bar. D-cosine, the best of all within the budget (85.4%), is
+    # the pick and is adopted over the preset; phase 4's rule leaves phase 5 out
+    assert summary["phase5_rule"] is None  # not both phase-5 points yet
+    write_point("sc-epochs-10", 14)
+    write_point("sc-dagger-4x32", 60, minutes=12.0)  # the best of all (93.8%), but over the budget
+    summary = summary_after("D")
+    assert summary["phase4_rule"]["pick"] == "D-cosine" and "sc-dagger-4x32" not in summary["phase4_rule"]["over_budget"]
+    p5 = summary["phase5_rule"]
+    assert (p5["pick"], p5["adopted"], p5["bar"]) == ("D-cosine", True, "stateful-cosine")
+    assert p5["gain_over_default_pts"] == pytest.approx(100 * 42 / 96) and "sc-dagger-4x32" in p5["over_budget"]
+    write_point("D-cosine", 0, twin=90)  # no effect now
+    write_point("sc-epochs-10", 52)  # ours 85.4%, over phase 3's 83.3%: the pick, 43.8 points over the preset
+    p5 = summary_after("D")["phase5_rule"]
+    assert (p5["pick"], p5["adopted"]) == ("sc-epochs-10", True)
+    assert p5["gain_over_default_pts"] == pytest.approx(100 * 42 / 96)
+    write_point("stateful-cosine", 50)  # the preset at 83.3%: sc-epochs-10 still the pick, 2.1 points over it
+    p5 = summary_after("D")["phase5_rule"]
+    assert (p5["pick"], p5["adopted"]) == ("sc-epochs-10", False)
+    assert "Phase 5's rule (the 13 points run so far): pick sc-epochs-10, not adopted (+2.1 points over " \
+           "stateful-cosine)." in (run_dir / "SUMMARY.md").read_text()
 
 
 @pytest.mark.slow

@@ -14,6 +14,8 @@ run goes in on the next. A student in the record is never trained again. Writes 
 --run-dir, and the design's rule once every phase-1 point has run. Once phases 1 and 2 have run, phase 3's point (`phase3`) is the best two of them combined (best_pair,
 combine), and the final rule is applied to every point of phases 1-3 once they have all run. Phase 4's two points
 (PHASE4) add a cosine learning-rate schedule; once both have run, its rule is applied to every point run so far.
+Phase 5's two points (PHASE5) change one lever of the preset (`stateful-cosine`): once both have run, its rule is
+applied to every point, with the preset the point to beat.
 """
 from __future__ import annotations
 
@@ -39,6 +41,11 @@ POINTS = {**PHASE1, **PHASE2}
 PHASE3 = "phase3"  # the best two points of phases 1 and 2, combined (combine): known once both phases have run
 # phase 4 (student_gap.md fixes it): both learning rates along a half cosine to zero over every step, at D and stateful
 PHASE4 = {"D-cosine": ["--lr-schedule", "cosine"], "stateful-cosine": [*PHASE2["stateful"], "--lr-schedule", "cosine"]}
+# phase 5 (student_gap.md fixes it): the preset (stateful-cosine) with more on-policy data, or twice its passes
+PHASE5 = {"sc-dagger-4x32": [*PHASE4["stateful-cosine"], "--dagger-rounds", "4", "--dagger-episodes", "32"],
+          "sc-epochs-10": ["--memory", "episode", "--sequence-length", "20", "--batch-size", "8", "--epochs", "10",
+                           "--lr-schedule", "cosine"]}
+PRESET = "stateful-cosine"  # phase 4's adopted point, the cpu preset since 2929eb3: the point phase 5 must beat
 D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
 # The cpu preset's student when this design was fixed (D); phase 4's pick has since become the preset, so every
@@ -105,13 +112,14 @@ def main() -> None:
     parser.add_argument("--record", default="results/student_gap.json",
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
-    unknown = [p for p in [*(opts.points or []), *(opts.pair or [])] if p not in [*POINTS, PHASE3, *PHASE4]]
+    unknown = [p for p in [*(opts.points or []), *(opts.pair or [])]
+               if p not in [*POINTS, PHASE3, *PHASE4, *PHASE5]]
     if unknown:
         user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}; "
-                   f"phase 3 {PHASE3}; phase 4 {', '.join(PHASE4)}")
+                   f"phase 3 {PHASE3}; phase 4 {', '.join(PHASE4)}; phase 5 {', '.join(PHASE5)}")
     record_path = ROOT / opts.record
     record = record_of(record_path)
-    rows, asked = {}, opts.points or [*POINTS, PHASE3, *PHASE4]
+    rows, asked = {}, opts.points or [*POINTS, PHASE3, *PHASE4, *PHASE5]
 
     def train(points: dict) -> None:
         """Every student of these points that the record lacks, as one stage graph (--jobs at once)."""
@@ -131,7 +139,8 @@ def main() -> None:
                                              opts.device, "student_gap")
         return {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
 
-    train({p: f for p, f in {**POINTS, **PHASE4}.items() if p in asked})  # phase 3's students wait for phases 1 and 2
+    # phase 3's students wait for phases 1 and 2
+    train({p: f for p, f in {**POINTS, **PHASE4, **PHASE5}.items() if p in asked})
     for point, flags in POINTS.items():  # the rows asked for now, and every one the record already holds
         if point in asked or in_record(record, point, opts.seeds):
             rows[point] = run_point(point, flags)
@@ -151,28 +160,30 @@ def main() -> None:
     if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
         train({PHASE3: combine(POINTS[pair[0]], POINTS[pair[1]])})
         rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
-    for point, flags in PHASE4.items():
+    for point, flags in {**PHASE4, **PHASE5}.items():
         if point in asked or in_record(record, point, opts.seeds):
             rows[point] = run_point(point, flags)
     done, estimates = set(PHASE1) <= set(rows), estimate()
-    def apply_rule(points) -> dict:
-        """The design's rule over `points`: the pick within the budget, and whether it is adopted."""
+    def apply_rule(points, bar: str = DEFAULT) -> dict:
+        """The design's rule over `points`: the pick within the budget, and whether it is adopted (MARGIN over bar)."""
         within = {k: rows[k] for k in points if estimates[k] <= BUDGET_MINUTES}
         chosen = pick(within, TIE) if within else None
         gain = (rows[chosen]["validation_appearances"]["sr_distilled"]
-                - rows[DEFAULT]["validation_appearances"]["sr_distilled"]) if chosen else None
-        return {"pick": chosen, "over_budget": sorted(set(points) - set(within)), "gain_over_default_pts": gain,
-                "adopted": bool(chosen and chosen != DEFAULT and gain >= MARGIN)}
+                - rows[bar]["validation_appearances"]["sr_distilled"]) if chosen else None
+        return {"pick": chosen, "over_budget": sorted(set(points) - set(within)), "bar": bar,
+                "gain_over_default_pts": gain, "adopted": bool(chosen and chosen != bar and gain >= MARGIN)}
 
     rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
-    final = apply_rule([k for k in rows if k not in PHASE4]) if {*POINTS, PHASE3} <= set(rows) else None  # phases 1-3
-    phase4 = apply_rule(list(rows)) if set(PHASE4) <= set(rows) else None  # every point run so far, phase 4's with them
+    final = apply_rule([k for k in rows if k not in {**PHASE4, **PHASE5}]) if {*POINTS, PHASE3} <= set(rows) else None
+    phase4 = apply_rule([k for k in rows if k not in PHASE5]) if set(PHASE4) <= set(rows) else None  # all run by then
+    phase5 = apply_rule(list(rows), PRESET) if {*PHASE5, PRESET} <= set(rows) else None  # every point, the preset's bar
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
-               "phase3_pair": list(pair) if pair else None, "phase4_rule": phase4, "final_rule": final}
+               "phase3_pair": list(pair) if pair else None, "phase4_rule": phase4, "phase5_rule": phase5,
+               "final_rule": final}
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "summary.json", summary)
-    lines = table(rows, (phase4 or final or rule).get("pick") or "")
+    lines = table(rows, (phase5 or phase4 or final or rule).get("pick") or "")
     lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
               + f" | {estimates[k]:.0f} |" if k in estimates else f"| {k} | - | - |" for k, r in rows.items()]
@@ -187,10 +198,11 @@ def main() -> None:
     if pair:
         verdict += f" Phase 3 combines {pair[0]} and {pair[1]}: {' '.join(combine(POINTS[pair[0]], POINTS[pair[1]]))}."
     for label, r in (("The final rule (every point of phases 1-3)", final),
-                     (f"Phase 4's rule (the {len(rows)} points run so far)", phase4)):
+                     (f"Phase 4's rule (the {len([k for k in rows if k not in PHASE5])} points run so far)", phase4),
+                     (f"Phase 5's rule (the {len(rows)} points run so far)", phase5)):
         if r:
             verdict += (f" {label}: pick {r['pick'] or 'none'}, {'adopted' if r['adopted'] else 'not adopted'}"
-                        + (f" ({r['gain_over_default_pts']:+.1f} points over {DEFAULT})." if r["pick"] else "."))
+                        + (f" ({r['gain_over_default_pts']:+.1f} points over {r['bar']})." if r["pick"] else "."))
     text = "\n".join(lines) + f"\n\n{verdict}\n"
     atomic_write_bytes(run_dir / "SUMMARY.md", text.encode())
     print(text)
