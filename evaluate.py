@@ -479,8 +479,7 @@ if __name__ == "__main__":
         p["closed_loop"]["by_goal_mode"] = {f"{g}_{mode}": summarize([episodes[(name, *k)] for k in keys[g]
                                                                       if episode_options(*k)["goal_mode"] == mode])
                                             for g in scenes for mode in ("static", "circle")}
-    collisions = collisions_by_group(described, episodes, keys, episode_options, camera["hfov_deg"],  # T: ours' window
-                                     next((p["window"] for p in described.values() if p["method"] == "ours"), 5))
+    collisions = collisions_by_group(described, episodes, keys, episode_options, camera["hfov_deg"])  # T: the window
     effect = distillation_effect(described, episodes, keys, args.pool_seed_dirs, args.bootstrap_draws, run_dir,
                                  args.layouts_per_look)
     by_look = looks_analysis(described, episodes, keys, effect)

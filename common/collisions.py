@@ -24,6 +24,7 @@ from common.env import CONTROL_HZ
 from common.geometry import ARENA_HALF, Layout, closest_obstacle_points, make_layout, wrap_angle
 
 RECENT_S = 2.0  # "moments ago": the last 2 s of observations
+PAPER_T = 5  # the paper's window (0.5 s at 10 Hz): "the last T frames" where a policy has no window of its own
 FORWARD_DEG = 45.0  # a command within this of straight ahead is driving forward
 
 
@@ -101,13 +102,20 @@ def collisions_of(episodes: dict, options_of, hfov_deg: float, window: int, layo
     return out
 
 
-def collisions_by_group(described: dict, episodes: dict, keys: dict, options_of, hfov_deg: float,
-                        default_window: int) -> dict:
+def frames_in_sight(window: int, memory: str = "window") -> int:
+    """T of "seen in the last T frames" for a student: its window, or the paper's T where its LSTM state carries
+    over the episode (it keeps no window: every frame since the start is behind its state)."""
+    return window if memory == "window" else PAPER_T
+
+
+def collisions_by_group(described: dict, episodes: dict, keys: dict, options_of, hfov_deg: float) -> dict:
     """evaluate.py's {policy: {'<group>_scenes': collision_summary}}: every collision of every policy in every
     group (episodes {(policy, *key)}: run_episode's dicts; options_of(*key): the episode's layout options), T
-    the student's own window, `default_window` (the key student's) for the others."""
-    layouts = {}
+    a student's frames_in_sight, ours' for the others (the teacher, the expert; PAPER_T without ours)."""
+    layouts, sight = {}, {n: frames_in_sight(p["window"], p.get("memory", "window")) for n, p in described.items()
+                          if "window" in p}
+    default = next((sight[n] for n, p in described.items() if p["method"] == "ours"), PAPER_T)
     return {name: {f"{g}_scenes": collision_summary(collisions_of({k: episodes[(name, *k)] for k in group_keys}, options_of,
-                                                                  hfov_deg, p.get("window", default_window), layouts),
+                                                                  hfov_deg, sight.get(name, default), layouts),
                                                     len(group_keys))
-                   for g, group_keys in keys.items()} for name, p in described.items()}
+                   for g, group_keys in keys.items()} for name in described}

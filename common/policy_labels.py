@@ -96,5 +96,6 @@ def describe_policy(name: str, path: Path, expert_kind: str, dataset_fields: dic
     return {"kind": "student", "method": PUBLISHED_METHODS.get(published, label), "published_method": published,
             "modality": margs["modality"] if margs["encoder"] != "none" else "-", "view": margs["view"]
             if margs["encoder"] != "none" else "-", "kd": kd, "augment": augment, "encoder_training": encoder_training,
-            "encoder": margs["encoder"], "window": margs.get("window", 5), "ae_train": metrics["ae_train"],
+            "encoder": margs["encoder"], "window": margs.get("window", 5),
+            "memory": margs.get("memory", "window"), "ae_train": metrics["ae_train"],
             "ae_test": metrics["ae_test"], "parameters": params, "encoder_parameters": enc_params, "paper_row": row}

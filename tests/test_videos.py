@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from common.collisions import collision_geometry, collision_summary
+from common import collisions
+from common.collisions import PAPER_T, collision_geometry, collision_summary, collisions_by_group
 from common.env import NavEnv
 from common.geometry import ARENA_HALF, GoalMotion, Layout
 from common.rollouts import run_episode
@@ -91,6 +92,30 @@ def test_passing_too_close_was_seen_moments_ago_and_hit_beside():
     assert (s["collisions"], s["episodes"], s["beside_at_contact"], s["in_view_in_window"]) == (2, 3, 2, 1)
     with pytest.raises(ValueError, match="one action per pose"):
         collision_geometry(pose, episode["action"][:-1], layout, "obstacle", HFOV, 5)
+
+
+def test_a_stateful_student_and_the_teacher_count_the_papers_t_frames_and_a_windowed_one_its_own(monkeypatch):
+    """evaluate.py's collisions_by_group on the passing-too-close episode: a student whose LSTM state carries over
+    the episode (window 1) counts "seen in the last T frames" over the paper's T = 5, as does the teacher (no window)
+    when that student is ours; a windowed student of T = 1 over its one frame. The answers from dot products."""
+    cylinder = [0.9, 0.29, 0.15, 0.5]
+    layout = layout_with([cylinder])
+    episode = drive(layout, [1, 0, 0])
+    pose, centre = episode["pose"], np.array(cylinder[:2])
+    contact = centre - cylinder[2] * (centre - pose[-1, :2]) / np.linalg.norm(centre - pose[-1, :2])
+    seen = [angle_to(q, contact) <= HFOV / 2 for q in pose[:-1]]
+    frames_since = len(seen) - (len(seen) - 1 - seen[::-1].index(True))  # back to the last frame that saw it
+    assert 1 < frames_since <= PAPER_T  # out of the last frame's view, inside the paper's window
+    monkeypatch.setattr(collisions, "make_layout", lambda *args: layout)
+    described = {"ours": {"method": "ours", "window": 1, "memory": "episode"},
+                 "windowed": {"method": "RGB single, imitation only", "window": 1, "memory": "window"},
+                 "teacher": {"method": "omni-depth teacher"}}
+    key = (0, "lab", 0)
+    got = collisions_by_group(described, {(n, *key): episode for n in described}, {"test": [key]},
+                              lambda *k: {"layout_seed": 0, "density": 0.0, "goal_mode": "static"}, HFOV)
+    seen_in_t = {n: got[n]["test_scenes"]["in_view_in_window"] for n in described}
+    assert seen_in_t == {"ours": 1, "windowed": 0, "teacher": 1}
+    assert all(got[n]["test_scenes"]["in_view_in_recent"] == 1 for n in described)
 
 
 def test_a_video_is_the_episode_frame_by_frame(tmp_path):

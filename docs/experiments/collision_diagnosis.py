@@ -8,8 +8,9 @@ reproduction's first seed on train_student.py's validation episodes (`--validati
 --validation-appearances 24`: 96 validation layouts, episode i in validation look i mod 24), in evaluate.py's
 rollout workers, 16 a batch in the validation's order (so each student's outcomes are its metrics file's, where
 it was validated with those flags). For every collision: the contact's bearing from the heading, whether the
-point was inside the front camera's 110 degrees at contact, in the last T frames (the student's window) and in
-the last 2 s, and the last command's direction. Writes results/collision_diagnosis.json (committed),
+point was inside the front camera's 110 degrees at contact, in the last T frames (the student's window; the
+paper's 5 for a student whose LSTM state carries over the episode) and in the last 2 s, and the last command's
+direction. Writes results/collision_diagnosis.json (committed),
 docs/figures/collision_diagnosis.png and, under the reproduction's collision_diagnosis/videos/, the first
 --videos collisions of ours beside the view (contact outside the front view), each beside the twin and the
 teacher on the same episode (common/videos.py). With --baseline (an earlier run's summary, on the same validation
@@ -32,7 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 from common.cli import available_cores, user_error  # noqa: E402
-from common.collisions import collision_summary, collisions_of  # noqa: E402
+from common.collisions import collision_summary, collisions_of, frames_in_sight  # noqa: E402
 from common.dagger import VALIDATION_BATCH, validation_episode_options  # noqa: E402
 from common.dataset import EpisodeDataset, camera_from_meta  # noqa: E402
 from common.figures import save_figure  # noqa: E402
@@ -85,8 +86,9 @@ def main() -> None:
     camera = camera_from_meta(meta)
     looks = tuple(validation_appearances(opts.looks))
     options = [validation_episode_options(i, looks) for i in range(opts.episodes)]
-    windows = {n: load_student(p)[0].window for n, p in files.items() if n != "teacher"}
-    window = windows["rgb_single_infonce"]  # T for the teacher's rows: ours' window
+    students = {n: load_student(p)[0] for n, p in files.items() if n != "teacher"}
+    windows = {n: frames_in_sight(m.window, m.memory) for n, m in students.items()}
+    window = windows["rgb_single_infonce"]  # T for the teacher's rows: ours' (the paper's T where ours has no window)
     jobs = {n: [(n, 0, o["scene"], i) for i, o in enumerate(options)] for n in files}
     chunks = [jobs[n][s:s + VALIDATION_BATCH] for n in files for s in range(0, opts.episodes, VALIDATION_BATCH)]
     pool_args = (available_cores(), setup_episode_worker, {n: str(p) for n, p in files.items()}, meta["expert"], camera,
