@@ -214,9 +214,10 @@ PRESETS = {
                   device="auto", action_loss="l2", precision="bf16", channels_last=True,
                   loader_workers=8),  # the GPU path (README: Paper scale)
 }
-# The cpu preset's student before issue 56 (the paper's fresh 5-frame windows, batches of 32, 1 pass, flat learning
-# rates), as flags over today's preset: what the published rows were tuned at and student_gap.md's points train on
-WINDOWED_CPU_RECIPE = ["--memory", "window", "--batch-size", "32", "--epochs", "1", "--lr-schedule", "constant"]
+DAGGER_2X16 = ["--dagger-rounds", "2", "--dagger-episodes", "16"]  # the DAgger every comparison before phase 5 ran
+# The cpu preset's student before issue 56 (fresh 5-frame windows, batches of 32, 1 pass, flat rates, 2 x 16 DAgger)
+# as flags over today's preset: what the published rows were first tuned at and student_gap.md's points train on
+WINDOWED_CPU_RECIPE = ["--memory", "window", "--batch-size", "32", "--epochs", "1", "--lr-schedule", "constant", *DAGGER_2X16]
 DATASET_FIELDS = ("schema_version", "image_width", "image_height", "num_cameras", "camera", "depth_units")
 
 
