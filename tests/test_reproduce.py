@@ -166,6 +166,16 @@ def test_the_collision_diagnosis_counts_every_collision_of_the_reproductions_pol
     assert (tmp_path / "d.png").stat().st_size > 0
     beside = [g for g in summary["collisions"]["rgb_single_infonce"] if not g["in_view_at_contact"]]
     assert len(list((tmp_path / "videos").glob("*.mp4"))) == min(1, len(beside))
+    # Against itself as the baseline (--baseline, the same checkpoints and episodes): every policy pairs, none differs.
+    again = subprocess.run([sys.executable, "docs/experiments/collision_diagnosis.py", "--reproduction", str(run_dir),
+                            "--episodes", "6", "--looks", "2", "--videos", "0", "--out", str(tmp_path / "again.json"),
+                            "--figure", str(tmp_path / "again.png"), "--baseline", str(tmp_path / "d.json")], cwd=ROOT,
+                           capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr[-3000:]
+    paired = json.loads((tmp_path / "again.json").read_text())["against_baseline"]["policies"]
+    assert set(paired) == set(summary["policies"])
+    assert all(p["episodes_differing"] == 0 and p[k]["effect_pts"] == 0 for p in paired.values()
+               for k in ("success", "beside", "in_view"))
 
 
 @pytest.mark.slow
