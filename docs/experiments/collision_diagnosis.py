@@ -10,10 +10,9 @@ rollout workers, 16 a batch in the validation's order (so each student's outcome
 it was validated with those flags). For every collision: the contact's bearing from the heading, whether the
 point was inside the front camera's 110 degrees at contact, in the last T frames (the student's window; the
 paper's 5 for a student whose LSTM state carries over the episode) and in the last 2 s, and the last command's
-direction. Writes results/collision_diagnosis.json (committed),
-docs/figures/collision_diagnosis.png and, under the reproduction's collision_diagnosis/videos/, the first
---videos collisions of ours beside the view (contact outside the front view), each beside the twin and the
-teacher on the same episode (common/videos.py). With --baseline (an earlier run's summary, on the same validation
+direction. Writes results/collision_diagnosis.json (committed), docs/figures/collision_diagnosis.png and, under the
+reproduction's collision_diagnosis/videos/, the first --videos collisions of ours beside the view (contact outside
+the front view), each beside the twin and the teacher on the same episode (common/videos.py). With --baseline (an earlier run's summary, on the same validation
 episodes), every policy in both is paired with its earlier self episode by episode: success, a collision beside
 the view, one inside it; this run minus the baseline, the look the unit (common.stats.look_effect).
 """
@@ -116,7 +115,7 @@ def main() -> None:
               "key_pair": {"only_ours": int((ours & ~twin).sum()), "only_twin": int((~ours & twin).sum())}}
     if baseline is not None:
         result["against_baseline"] = {"baseline": opts.baseline, **against_baseline(result, baseline),
-                                      "baseline_commit": baseline["provenance"].get("commit")}
+                                      "baseline_commit": baseline.get("provenance", {}).get("commit")}
     atomic_write_json(ROOT / opts.out, result)
     print("| policy | SR | collisions | in view at contact | beside | seen in last T | seen in last 2 s | forward | "
           "abs. bearing quartiles |\n|-|-|-|-|-|-|-|-|-|")
