@@ -14,7 +14,7 @@ direction. Writes results/collision_diagnosis.json (committed), docs/figures/col
 reproduction's collision_diagnosis/videos/, the first --videos collisions of ours beside the view (contact outside
 the front view), each beside the twin and the teacher on the same episode (common/videos.py). With --baseline (an earlier run's summary, on the same validation
 episodes), every policy in both is paired with its earlier self episode by episode: success, a collision beside
-the view, one inside it; this run minus the baseline, the look the unit (common.stats.look_effect).
+the view, one inside it; this run minus the baseline, the look the unit (validation_points.effect).
 """
 from __future__ import annotations
 
@@ -31,6 +31,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from validation_points import effect  # noqa: E402
 from common.cli import available_cores, user_error  # noqa: E402
 from common.collisions import collision_summary, collisions_of, frames_in_sight  # noqa: E402
 from common.dagger import VALIDATION_BATCH, validation_episode_options  # noqa: E402
@@ -39,7 +41,6 @@ from common.figures import save_figure  # noqa: E402
 from common.io import atomic_write_json, provenance  # noqa: E402
 from common.rollouts import episode_chunk_job, setup_episode_worker  # noqa: E402
 from common.scenes import validation_appearances  # noqa: E402
-from common.stats import look_effect  # noqa: E402
 from common.student import load_student  # noqa: E402
 from common.videos import film  # noqa: E402
 from common.workers import worker_pool  # noqa: E402
@@ -153,14 +154,13 @@ def episode_indicators(result: dict, name: str) -> dict[str, np.ndarray]:
 
 
 def against_baseline(result: dict, baseline: dict) -> dict:
-    """Every policy in both summaries, this run minus the baseline episode by episode: validation episode i is
-    layout i // G of look i mod G, so each indicator's difference is a (1 seed, G looks, E / G layouts) array."""
-    looks = len(result["looks"])
+    """Every policy in both summaries, this run minus the baseline episode by episode (validation episode i in
+    look i mod G, as a student's validation: validation_points.effect, one seed)."""
     out = {}
     for name in [n for n in result["policies"] if n in baseline["policies"]]:
         new, old = episode_indicators(result, name), episode_indicators(baseline, name)
-        diffs = {k: (new[k].astype(float) - old[k]).reshape(-1, looks).T[None] for k in new}  # (1, G, E / G)
-        out[name] = {**{k: {f: v for f, v in look_effect(d).items() if f != "per_look_pts"} for k, d in diffs.items()},
+        out[name] = {**{k: effect(new[k][None].astype(float), old[k][None].astype(float), "validation_appearances",
+                                  4000, len(result["looks"])) for k in new},
                      "episodes_differing": int((new["success"] != old["success"]).sum())}
     return {"policies": out}
 

@@ -43,8 +43,7 @@ PHASE3 = "phase3"  # the best two points of phases 1 and 2, combined (combine): 
 PHASE4 = {"D-cosine": ["--lr-schedule", "cosine"], "stateful-cosine": [*PHASE2["stateful"], "--lr-schedule", "cosine"]}
 # phase 5 (student_gap.md fixes it): the preset (stateful-cosine) with more on-policy data, or twice its passes
 PHASE5 = {"sc-dagger-4x32": [*PHASE4["stateful-cosine"], "--dagger-rounds", "4", "--dagger-episodes", "32"],
-          "sc-epochs-10": ["--memory", "episode", "--sequence-length", "20", "--batch-size", "8", "--epochs", "10",
-                           "--lr-schedule", "cosine"]}
+          "sc-epochs-10": [*PHASE4["stateful-cosine"], "--epochs", "10"]}  # the last --epochs wins
 PRESET = "stateful-cosine"  # phase 4's adopted point, the cpu preset since 2929eb3: the point phase 5 must beat
 D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
@@ -175,7 +174,8 @@ def main() -> None:
 
     rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
     final = apply_rule([k for k in rows if k not in {**PHASE4, **PHASE5}]) if {*POINTS, PHASE3} <= set(rows) else None
-    phase4 = apply_rule([k for k in rows if k not in PHASE5]) if set(PHASE4) <= set(rows) else None  # all run by then
+    before5 = [k for k in rows if k not in PHASE5]  # the points of phases 1-4
+    phase4 = apply_rule(before5) if set(PHASE4) <= set(rows) else None  # every point run by then
     phase5 = apply_rule(list(rows), PRESET) if {*PHASE5, PRESET} <= set(rows) else None  # every point, the preset's bar
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
@@ -198,7 +198,7 @@ def main() -> None:
     if pair:
         verdict += f" Phase 3 combines {pair[0]} and {pair[1]}: {' '.join(combine(POINTS[pair[0]], POINTS[pair[1]]))}."
     for label, r in (("The final rule (every point of phases 1-3)", final),
-                     (f"Phase 4's rule (the {len([k for k in rows if k not in PHASE5])} points run so far)", phase4),
+                     (f"Phase 4's rule (the {len(before5)} points run so far)", phase4),
                      (f"Phase 5's rule (the {len(rows)} points run so far)", phase5)):
         if r:
             verdict += (f" {label}: pick {r['pick'] or 'none'}, {'adopted' if r['adopted'] else 'not adopted'}"

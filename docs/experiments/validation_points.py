@@ -203,12 +203,13 @@ def stack_seeds(per_seed: list[dict]) -> dict:
     return {g: np.stack([o[g] for o in per_seed]) for g in GROUPS}
 
 
-def effect(a: np.ndarray, b: np.ndarray, group: str, draws: int) -> dict:
+def effect(a: np.ndarray, b: np.ndarray, group: str, draws: int, looks: int = VALIDATION_LOOKS) -> dict:
     """a - b for outcomes (seeds, episodes) on the same episodes: in the validation looks with the look
-    as the unit (seeds x looks x layouts), in the training appearances with the layout as the unit."""
+    as the unit (seeds x looks x layouts; episode i in look i mod `looks`), in the training appearances with the
+    layout as the unit."""
     diff = a - b
     if group == "validation_appearances":
-        by_look = diff.reshape(len(diff), -1, VALIDATION_LOOKS).transpose(0, 2, 1)  # (S, looks, layouts)
+        by_look = diff.reshape(len(diff), -1, looks).transpose(0, 2, 1)  # (S, looks, layouts)
         e = look_effect(by_look, draws)
     else:
         e = paired_effect(diff, draws)
