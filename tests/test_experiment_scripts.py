@@ -208,7 +208,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     """student_gap.py on a record built so that the answer is known: the twin succeeds in episodes [0, 30) of 96
     in both groups, ours in [0, 30 + extra); a point's students take `minutes` each (D: 4)."""
     sys.path.insert(0, str(ROOT / "docs" / "experiments"))
-    from student_gap import PHASE1, PHASE4, PHASE5, POINTS
+    from student_gap import LATER, PHASE1, POINTS
     record_path, run_dir, repro = tmp_path / "record.json", tmp_path / "gap", reproduction(tmp_path)
     students = {}
 
@@ -219,7 +219,7 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
                 students[f"{point}_{kd}_s{seed}"] = {"outcomes": {"training_appearances": hits,
                                                                   "validation_appearances": hits},
                                                      "minutes": minutes, "commit": "x",
-                                                     "flags": {**POINTS, **PHASE4, **PHASE5}[point]}
+                                                     "flags": {**POINTS, **LATER}[point]}
         record_path.write_text(json.dumps({"students": students}))
 
     def summary_after(*points):
@@ -306,6 +306,26 @@ def test_student_gap_picks_within_the_budget_among_points_that_distil_and_only_w
     assert (p5["pick"], p5["adopted"]) == ("sc-epochs-10", False)
     assert "Phase 5's rule (the 13 points run so far): pick sc-epochs-10, not adopted (+2.1 points over " \
            "stateful-cosine)." in (run_dir / "SUMMARY.md").read_text()
+    # Phase 6: the calibrated estimate (22.4 + r x a point's mean student minutes + 10.5, r the mean of 19.6 / 4 and
+    # 31.3 / 12 at the reproduced points, stateful-cosine and sc-dagger-4x32). sc-dagger-2x32 (93.8%) takes 8 minutes:
+    # within the budget by the design's estimate (30.5 + 14.3 x 2 = 59.1), over it by the calibrated one (62.9)
+    assert summary_after("D")["phase6_rule"] is None  # not both phase-6 points yet
+    write_point("sc-dagger-4x16", 58)  # ours 91.7%: 8.3 points over the preset's 83.3%
+    write_point("sc-dagger-2x32", 60, minutes=8.0)
+    summary = summary_after("D")
+    ratio = (19.6 / 4.0 + 31.3 / 12.0) / 2
+    assert summary["reproduce_minutes_calibrated"]["sc-dagger-2x32"] == pytest.approx(22.4 + ratio * 8.0 + 10.5)
+    assert summary["reproduce_minutes_estimate"]["sc-dagger-2x32"] == pytest.approx(59.1)
+    p6 = summary["phase6_rule"]
+    assert (p6["pick"], p6["adopted"], p6["bar"]) == ("sc-dagger-4x16", True, "stateful-cosine")
+    assert p6["over_budget"] == ["dagger-8x32", "sc-dagger-2x32", "sc-dagger-4x32"]  # the three points of 8+ minutes
+    assert p6["gain_over_default_pts"] == pytest.approx(100 * 8 / 96)
+    assert summary["phase5_rule"]["pick"] == "sc-epochs-10"  # phase 5's rule leaves phase 6 out
+    write_point("sc-dagger-4x16", 53)  # ours 86.5%: the best within the budget, 3.1 points over the preset
+    p6 = summary_after("D")["phase6_rule"]
+    assert (p6["pick"], p6["adopted"]) == ("sc-dagger-4x16", False)
+    assert "Phase 6's rule (the 15 points run so far, the calibrated estimate): pick sc-dagger-4x16, not adopted " \
+           "(+3.1 points over stateful-cosine)." in (run_dir / "SUMMARY.md").read_text()
 
 
 @pytest.mark.slow

@@ -15,7 +15,8 @@ run goes in on the next. A student in the record is never trained again. Writes 
 combine), and the final rule is applied to every point of phases 1-3 once they have all run. Phase 4's two points
 (PHASE4) add a cosine learning-rate schedule; once both have run, its rule is applied to every point run so far.
 Phase 5's two points (PHASE5) change one lever of the preset (`stateful-cosine`): once both have run, its rule is
-applied to every point, with the preset the point to beat.
+applied to every point, with the preset the point to beat. Phase 6's two (PHASE6) halve phase 5's pick, whose
+reference run was over the budget; its rule is phase 5's with the calibrated estimate (calibrated_minutes).
 """
 from __future__ import annotations
 
@@ -44,6 +45,10 @@ PHASE4 = {"D-cosine": ["--lr-schedule", "cosine"], "stateful-cosine": [*PHASE2["
 # phase 5 (student_gap.md fixes it): the preset (stateful-cosine) with more on-policy data, or twice its passes
 PHASE5 = {"sc-dagger-4x32": [*PHASE4["stateful-cosine"], "--dagger-rounds", "4", "--dagger-episodes", "32"],
           "sc-epochs-10": [*PHASE4["stateful-cosine"], "--epochs", "10"]}  # the last --epochs wins
+# phase 6 (student_gap.md fixes it): sc-dagger-4x32's 128 DAgger episodes halved, by rounds or by episodes a round
+PHASE6 = {"sc-dagger-4x16": [*PHASE4["stateful-cosine"], "--dagger-rounds", "4", "--dagger-episodes", "16"],
+          "sc-dagger-2x32": [*PHASE4["stateful-cosine"], "--dagger-rounds", "2", "--dagger-episodes", "32"]}
+LATER = {**PHASE4, **PHASE5, **PHASE6}  # the points after phase 3, in their order
 PRESET = "stateful-cosine"  # phase 4's adopted point, the cpu preset since 2929eb3: the point phase 5 must beat
 D_VALUES = {"--epochs": 1, "--dagger-rounds": 2, "--dagger-episodes": 16, "--window": 5}  # the flags' values at D
 DEFAULT = "D"
@@ -55,13 +60,27 @@ TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
 BUDGET_MINUTES = 60.0  # make reproduce alone with the pick
 # make reproduce's cost at d46bd55 (docs/benchmarks.md, alone): 44.8 minutes, its student stages 32% of it
 REPRODUCE_OTHER_MINUTES, REPRODUCE_STUDENT_MINUTES = 30.5, 14.3
+# Phase 6's calibration: two reproductions' student-stage minutes, measured (2929eb3 at the preset, 594f2c0 at
+# sc-dagger-4x32), the other stages d46bd55's without its evaluations, and the evaluations 594f2c0's (the longest)
+MEASURED_STUDENT_MINUTES = {PRESET: 19.6, "sc-dagger-4x32": 31.3}
+OTHER_MINUTES_WITHOUT_EVALUATIONS, EVALUATION_MINUTES = 30.5 - 8.1, 10.5
+
+
+def mean_minutes(row: dict) -> float:
+    return sum(row["student_minutes"].values()) / len(row["student_minutes"])
 
 
 def reproduce_minutes(row: dict, default_row: dict) -> float:
     """make reproduce's estimated minutes alone with a point's students: the other stages as measured, the
     student stages scaled by the point's mean student minutes over D's (both from the record)."""
-    mean = lambda r: sum(r["student_minutes"].values()) / len(r["student_minutes"])  # noqa: E731
-    return REPRODUCE_OTHER_MINUTES + REPRODUCE_STUDENT_MINUTES * mean(row) / mean(default_row)
+    return REPRODUCE_OTHER_MINUTES + REPRODUCE_STUDENT_MINUTES * mean_minutes(row) / mean_minutes(default_row)
+
+
+def calibrated_minutes(row: dict, rows: dict) -> float:
+    """Phase 6's estimate: the student stages are the point's mean validation-student minutes times the mean ratio,
+    at the reproduced points, of their reproduction's student minutes to their validation students' mean."""
+    ratio = sum(m / mean_minutes(rows[k]) for k, m in MEASURED_STUDENT_MINUTES.items()) / len(MEASURED_STUDENT_MINUTES)
+    return OTHER_MINUTES_WITHOUT_EVALUATIONS + ratio * mean_minutes(row) + EVALUATION_MINUTES
 
 
 def combine(a: list[str], b: list[str]) -> list[str]:
@@ -112,13 +131,14 @@ def main() -> None:
                         help="the committed record of every trained student's validation outcomes")
     opts, reproduction, run_dir, logs = study_dirs(parser)
     unknown = [p for p in [*(opts.points or []), *(opts.pair or [])]
-               if p not in [*POINTS, PHASE3, *PHASE4, *PHASE5]]
+               if p not in [*POINTS, PHASE3, *LATER]]
     if unknown:
         user_error(f"--points {' '.join(unknown)}: phase 1 has {', '.join(PHASE1)}; phase 2 {', '.join(PHASE2)}; "
-                   f"phase 3 {PHASE3}; phase 4 {', '.join(PHASE4)}; phase 5 {', '.join(PHASE5)}")
+                   f"phase 3 {PHASE3}; phase 4 {', '.join(PHASE4)}; phase 5 {', '.join(PHASE5)}; "
+                   f"phase 6 {', '.join(PHASE6)}")
     record_path = ROOT / opts.record
     record = record_of(record_path)
-    rows, asked = {}, opts.points or [*POINTS, PHASE3, *PHASE4, *PHASE5]
+    rows, asked = {}, opts.points or [*POINTS, PHASE3, *LATER]
 
     def train(points: dict) -> None:
         """Every student of these points that the record lacks, as one stage graph (--jobs at once)."""
@@ -139,7 +159,7 @@ def main() -> None:
         return {**summarise(ours, base, opts.draws), "student_minutes": minutes, "flags": flags}
 
     # phase 3's students wait for phases 1 and 2
-    train({p: f for p, f in {**POINTS, **PHASE4, **PHASE5}.items() if p in asked})
+    train({p: f for p, f in {**POINTS, **LATER}.items() if p in asked})
     for point, flags in POINTS.items():  # the rows asked for now, and every one the record already holds
         if point in asked or in_record(record, point, opts.seeds):
             rows[point] = run_point(point, flags)
@@ -159,13 +179,14 @@ def main() -> None:
     if pair and (PHASE3 in asked or in_record(record, PHASE3, opts.seeds)):
         train({PHASE3: combine(POINTS[pair[0]], POINTS[pair[1]])})
         rows[PHASE3] = {**run_point(PHASE3, combine(POINTS[pair[0]], POINTS[pair[1]])), "combines": list(pair)}
-    for point, flags in {**PHASE4, **PHASE5}.items():
+    for point, flags in LATER.items():
         if point in asked or in_record(record, point, opts.seeds):
             rows[point] = run_point(point, flags)
     done, estimates = set(PHASE1) <= set(rows), estimate()
-    def apply_rule(points, bar: str = DEFAULT) -> dict:
-        """The design's rule over `points`: the pick within the budget, and whether it is adopted (MARGIN over bar)."""
-        within = {k: rows[k] for k in points if estimates[k] <= BUDGET_MINUTES}
+    def apply_rule(points, bar: str = DEFAULT, cost: dict | None = None) -> dict:
+        """The design's rule over `points`: the pick within the budget (by `cost`, default the design's estimate),
+        and whether it is adopted (MARGIN over bar)."""
+        within = {k: rows[k] for k in points if (cost or estimates)[k] <= BUDGET_MINUTES}
         chosen = pick(within, TIE) if within else None
         gain = (rows[chosen]["validation_appearances"]["sr_distilled"]
                 - rows[bar]["validation_appearances"]["sr_distilled"]) if chosen else None
@@ -173,20 +194,26 @@ def main() -> None:
                 "gain_over_default_pts": gain, "adopted": bool(chosen and chosen != bar and gain >= MARGIN)}
 
     rule = {"complete": done, **(apply_rule(PHASE1) if done else {})}  # phase 1's rule, over its points only
-    final = apply_rule([k for k in rows if k not in {**PHASE4, **PHASE5}]) if {*POINTS, PHASE3} <= set(rows) else None
-    before5 = [k for k in rows if k not in PHASE5]  # the points of phases 1-4
+    final = apply_rule([k for k in rows if k not in LATER]) if {*POINTS, PHASE3} <= set(rows) else None
+    before5 = [k for k in rows if k not in {**PHASE5, **PHASE6}]  # the points of phases 1-4
     phase4 = apply_rule(before5) if set(PHASE4) <= set(rows) else None  # every point run by then
-    phase5 = apply_rule(list(rows), PRESET) if {*PHASE5, PRESET} <= set(rows) else None  # every point, the preset's bar
+    before6 = [k for k in rows if k not in PHASE6]
+    phase5 = apply_rule(before6, PRESET) if {*PHASE5, PRESET} <= set(rows) else None  # the preset's bar
+    calibrated = {k: calibrated_minutes(r, rows) for k, r in rows.items()} \
+        if set(MEASURED_STUDENT_MINUTES) <= set(rows) else {}
+    phase6 = apply_rule(list(rows), PRESET, calibrated) if {*PHASE6, *MEASURED_STUDENT_MINUTES} <= set(rows) else None
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
                "phase3_pair": list(pair) if pair else None, "phase4_rule": phase4, "phase5_rule": phase5,
-               "final_rule": final}
+               "reproduce_minutes_calibrated": calibrated, "phase6_rule": phase6, "final_rule": final}
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "summary.json", summary)
-    lines = table(rows, (phase5 or phase4 or final or rule).get("pick") or "")
-    lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes |", "|-|-|-|"]
+    lines = table(rows, (phase6 or phase5 or phase4 or final or rule).get("pick") or "")
+    lines += ["", "| point | student minutes (each) | make reproduce, estimated minutes | calibrated (phase 6) |",
+              "|-|-|-|-|"]
     lines += [f"| {k} | " + " / ".join(f"{m:.1f}" for m in r["student_minutes"].values())
-              + f" | {estimates[k]:.0f} |" if k in estimates else f"| {k} | - | - |" for k, r in rows.items()]
+              + (f" | {estimates[k]:.0f}" if k in estimates else " | -")
+              + (f" | {calibrated[k]:.1f} |" if k in calibrated else " | - |") for k, r in rows.items()]
     if done:
         verdict = (f"The rule (phase 1): pick {rule['pick'] or 'none'} ({', '.join(rule['over_budget']) or 'no point'} "
                    f"over the {BUDGET_MINUTES:g}-minute budget), {'adopted' if rule['adopted'] else 'not adopted'}"
@@ -199,7 +226,8 @@ def main() -> None:
         verdict += f" Phase 3 combines {pair[0]} and {pair[1]}: {' '.join(combine(POINTS[pair[0]], POINTS[pair[1]]))}."
     for label, r in (("The final rule (every point of phases 1-3)", final),
                      (f"Phase 4's rule (the {len(before5)} points run so far)", phase4),
-                     (f"Phase 5's rule (the {len(rows)} points run so far)", phase5)):
+                     (f"Phase 5's rule (the {len(before6)} points run so far)", phase5),
+                     (f"Phase 6's rule (the {len(rows)} points run so far, the calibrated estimate)", phase6)):
         if r:
             verdict += (f" {label}: pick {r['pick'] or 'none'}, {'adopted' if r['adopted'] else 'not adopted'}"
                         + (f" ({r['gain_over_default_pts']:+.1f} points over {r['bar']})." if r["pick"] else "."))
