@@ -403,6 +403,11 @@ def test_paired_runs_compares_two_reproductions_episode_by_episode_in_the_held_o
     assert (result["sr_new"], result["sr_old"]) == (100.0, 50.0) and result["difference_pts"] == pytest.approx(50.0)
     assert result["ci95"] == pytest.approx(expected["ci95"])
     write_episodes(tmp_path / "old", 2, {("ours", looks[0], 0): True})  # seed 2 of --old lacks most episodes
+    main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours", "--draws", "300",
+          "--seeds", "1"])  # seed 1 alone: paired, seed 2's missing episodes not asked for
+    result = json.loads(capsys.readouterr().out)["pairs"][0]
+    assert (result["episodes"], result["seeds"], result["difference_pts"]) == (6, [1], pytest.approx(50.0))
+    assert result["ci95"] == pytest.approx(look_effect(np.tile([1.0, 0.0], (1, 3, 1)), 300)["ci95"])
     with pytest.raises(SystemExit) as exit_:
         main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours"])
     assert exit_.value.code == 2 and "--old has no episode seed 2" in capsys.readouterr().err

@@ -4,12 +4,14 @@ windowed default's)
 
     python docs/experiments/paired_runs.py --new /work/runs_new/cpu --old /work/repro/runs/cpu
     python docs/experiments/paired_runs.py --new R1 --old R2 --pairs rgb_single_infonce:rgb_single_none
+    python docs/experiments/paired_runs.py --new R --old R --pairs rgb_single_infonce:depth_single_none --seeds 1
 
 Reads each run's eval/episodes.csv and seed_K/eval/episodes.csv (evaluate.py's). The held-out looks are the
 verdict's sample (common.scenes.held_out_looks: proc-600000 on, 60 looks x 4 layouts at the cpu preset). Each pair
 NEW:OLD gives the mean of new minus old in points, with its 95% interval resampling looks (common.stats.look_effect,
 seeds x looks x layouts), as the README's verdict does. Prints one
-JSON line; an episode one run has and the other lacks is an error naming it.
+JSON line; an episode one run has and the other lacks is an error naming it. --seeds keeps those seeds only (a
+row trained on the first seed alone, against ours on it).
 """
 from __future__ import annotations
 
@@ -48,10 +50,10 @@ def held_out_outcomes(run: Path) -> dict:
     return outcomes
 
 
-def paired(new: dict, old: dict, new_policy: str, old_policy: str, draws: int) -> dict:
-    """new_policy's held-out outcomes minus old_policy's on the same episodes: look_effect over (seeds, looks,
-    layouts)."""
-    keys = sorted(k for k in new if k[1] == new_policy)
+def paired(new: dict, old: dict, new_policy: str, old_policy: str, draws: int, only_seeds=None) -> dict:
+    """new_policy's held-out outcomes minus old_policy's on the same episodes (of only_seeds, where given):
+    look_effect over (seeds, looks, layouts)."""
+    keys = sorted(k for k in new if k[1] == new_policy and (not only_seeds or k[0] in only_seeds))
     if not keys:
         user_error(f"--pairs {new_policy}:{old_policy}: no held-out episodes of {new_policy} in --new")
     missing = [k for k in keys if (k[0], old_policy, *k[2:]) not in old]
@@ -80,12 +82,14 @@ def main(argv=None) -> None:
     parser.add_argument("--pairs", nargs="+", default=DEFAULT_PAIRS, metavar="NEW:OLD",
                         help="policy names (evaluate.py's) of --new and of --old, compared")
     parser.add_argument("--draws", type=int, default=4000, help="bootstrap draws")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None,
+                        help="only these training seeds' episodes (default: every seed --new has)")
     opts = parser.parse_args(argv)
     bad = [p for p in opts.pairs if p.count(":") != 1]
     if bad:
         user_error(f"--pairs {bad[0]}: expected NEW:OLD, two policy names")
     new, old = held_out_outcomes(Path(opts.new)), held_out_outcomes(Path(opts.old))
-    results = [paired(new, old, *p.split(":"), opts.draws) for p in opts.pairs]
+    results = [paired(new, old, *p.split(":"), opts.draws, opts.seeds) for p in opts.pairs]
     print(json.dumps({"new": str(opts.new), "old": str(opts.old), "pairs": results}))
 
 
