@@ -408,6 +408,9 @@ def test_paired_runs_compares_two_reproductions_episode_by_episode_in_the_held_o
     result = json.loads(capsys.readouterr().out)["pairs"][0]
     assert (result["episodes"], result["seeds"], result["difference_pts"]) == (6, [1], pytest.approx(50.0))
     assert result["ci95"] == pytest.approx(look_effect(np.tile([1.0, 0.0], (1, 3, 1)), 300)["ci95"])
+    with pytest.raises(SystemExit) as exit_:  # a seed --new does not have: one line naming it
+        main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours", "--seeds", "7"])
+    assert exit_.value.code == 2 and "no held-out episodes of ours in --new of --seeds 7" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_:
         main(["--new", str(tmp_path / "new"), "--old", str(tmp_path / "old"), "--pairs", "ours:ours"])
     assert exit_.value.code == 2 and "--old has no episode seed 2" in capsys.readouterr().err

@@ -55,7 +55,8 @@ def paired(new: dict, old: dict, new_policy: str, old_policy: str, draws: int, o
     look_effect over (seeds, looks, layouts)."""
     keys = sorted(k for k in new if k[1] == new_policy and (not only_seeds or k[0] in only_seeds))
     if not keys:
-        user_error(f"--pairs {new_policy}:{old_policy}: no held-out episodes of {new_policy} in --new")
+        user_error(f"--pairs {new_policy}:{old_policy}: no held-out episodes of {new_policy} in --new"
+                   + (f" of --seeds {' '.join(map(str, only_seeds))}" if only_seeds else ""))
     missing = [k for k in keys if (k[0], old_policy, *k[2:]) not in old]
     if missing:
         user_error(f"--pairs {new_policy}:{old_policy}: --old has no episode seed {missing[0][0]}, look "
