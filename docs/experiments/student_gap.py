@@ -58,12 +58,14 @@ D_PRESET = WINDOWED_CPU_RECIPE
 MARGIN = 5.0  # points of ours' validation-look SR the pick must gain over D
 TIE = 0.5  # points within which two points tie (the fewer student minutes wins)
 BUDGET_MINUTES = 60.0  # make reproduce alone with the pick
-# make reproduce's cost at d46bd55 (docs/benchmarks.md, alone): 44.8 minutes, its student stages 32% of it
-REPRODUCE_OTHER_MINUTES, REPRODUCE_STUDENT_MINUTES = 30.5, 14.3
+# make reproduce's cost at d46bd55 (docs/benchmarks.md, alone): 44.8 minutes, its student stages 32% of it, its
+# evaluations 8.1 minutes
+REPRODUCE_OTHER_MINUTES, REPRODUCE_STUDENT_MINUTES, REPRODUCE_EVALUATION_MINUTES = 30.5, 14.3, 8.1
 # Phase 6's calibration: two reproductions' student-stage minutes, measured (2929eb3 at the preset, 594f2c0 at
 # sc-dagger-4x32), the other stages d46bd55's without its evaluations, and the evaluations 594f2c0's (the longest)
 MEASURED_STUDENT_MINUTES = {PRESET: 19.6, "sc-dagger-4x32": 31.3}
-OTHER_MINUTES_WITHOUT_EVALUATIONS, EVALUATION_MINUTES = 30.5 - 8.1, 10.5
+OTHER_MINUTES_WITHOUT_EVALUATIONS = REPRODUCE_OTHER_MINUTES - REPRODUCE_EVALUATION_MINUTES
+EVALUATION_MINUTES = 10.5
 
 
 def mean_minutes(row: dict) -> float:
@@ -76,11 +78,12 @@ def reproduce_minutes(row: dict, default_row: dict) -> float:
     return REPRODUCE_OTHER_MINUTES + REPRODUCE_STUDENT_MINUTES * mean_minutes(row) / mean_minutes(default_row)
 
 
-def calibrated_minutes(row: dict, rows: dict) -> float:
-    """Phase 6's estimate: the student stages are the point's mean validation-student minutes times the mean ratio,
-    at the reproduced points, of their reproduction's student minutes to their validation students' mean."""
+def calibrated_minutes(rows: dict) -> dict:
+    """Phase 6's estimate for every row: its student stages are the point's mean validation-student minutes times
+    the mean ratio, at the reproduced points, of their reproduction's student minutes to their validation students'
+    mean (needs those points' rows)."""
     ratio = sum(m / mean_minutes(rows[k]) for k, m in MEASURED_STUDENT_MINUTES.items()) / len(MEASURED_STUDENT_MINUTES)
-    return OTHER_MINUTES_WITHOUT_EVALUATIONS + ratio * mean_minutes(row) + EVALUATION_MINUTES
+    return {k: OTHER_MINUTES_WITHOUT_EVALUATIONS + ratio * mean_minutes(r) + EVALUATION_MINUTES for k, r in rows.items()}
 
 
 def combine(a: list[str], b: list[str]) -> list[str]:
@@ -199,8 +202,7 @@ def main() -> None:
     phase4 = apply_rule(before5) if set(PHASE4) <= set(rows) else None  # every point run by then
     before6 = [k for k in rows if k not in PHASE6]
     phase5 = apply_rule(before6, PRESET) if {*PHASE5, PRESET} <= set(rows) else None  # the preset's bar
-    calibrated = {k: calibrated_minutes(r, rows) for k, r in rows.items()} \
-        if set(MEASURED_STUDENT_MINUTES) <= set(rows) else {}
+    calibrated = calibrated_minutes(rows) if set(MEASURED_STUDENT_MINUTES) <= set(rows) else {}
     phase6 = apply_rule(list(rows), PRESET, calibrated) if {*PHASE6, *MEASURED_STUDENT_MINUTES} <= set(rows) else None
     summary = {"command": "python " + " ".join(sys.argv), "provenance": provenance(), "seeds": opts.seeds,
                "points": rows, "reproduce_minutes_estimate": estimates, "rule": rule,
