@@ -12,9 +12,9 @@ also trains the other rows and the controls (KEY_STUDENTS, OTHER_STUDENTS below;
 the two omni rows, the colour-jitter pair and the ImageNet rows; --compare the published rows on
 every seed and the frozen ImageNet single-view row on the first). The first seed trains in the run
 directory itself, seed s in run_dir/seed_s/ (which links to the shared data). Evaluation runs the other seeds' key
-pair first, then every policy of the first seed, pooling the key pair's episodes over all seeds
-into the distillation effect (evaluate.py --pool-seed-dirs); with several seeds, run_dir/SEEDS.md
-holds each policy's mean +- std across the seeds that trained it.
+pair first (their episodes only: the embedding analyses are the first seed's), then every policy of the first
+seed, pooling the key pair's episodes over all seeds into the distillation effect (evaluate.py --pool-seed-dirs);
+with several seeds, run_dir/SEEDS.md holds each policy's mean +- std across the seeds that trained it.
 
 The stages run as a graph (common/runner.py): each starts once the stages writing its inputs are done,
 --jobs at once (the cores halved: every training stage keeps its 2 torch threads on any machine, so no weight
@@ -100,6 +100,10 @@ STAGES = ("collect", "train", "evaluate", "export")
 # The first seed's evaluation films a few held-out episodes (eval/videos/, linked from REPORT.md): ours beside its
 # twin in the first two, and the first two that ours fails beside the twin and the teacher (evaluate.py --videos).
 FIRST_SEED_VIDEOS = ["--paired-videos", "2", "--video-groups", "test", "--videos-failures", "2"]
+# The other seeds' evaluations (and the study's) drive the episodes only: the embedding analyses (similarity, t-SNE,
+# retrieval, alignment, probe, attention) are the first seed's, and summarize.py reads only those seeds' SR and AE.
+CLOSED_LOOP_ONLY = ["--similarity-trajectories", "0", "--probe-tuples", "0", "--attention-samples", "0",
+                    "--alignment-groups", "0"]
 
 
 def recorded_enough(metas: list[Path], train_tuples: int, test_tuples: int) -> bool:
@@ -220,7 +224,8 @@ def plan_reproduction(runner: StageRunner, opts, run_dir: Path) -> tuple[dict, i
         others = [s for s in opts.seeds if s != first]
         pooled_rows = [*KEY_STUDENTS, *(PUBLISHED_STUDENTS if opts.compare else {})]
         for seed in others:
-            runner.evaluation(f"evaluate_seed{seed}", seed_dirs[seed], ["--seed", str(seed), "--policies", *pooled_rows],
+            runner.evaluation(f"evaluate_seed{seed}", seed_dirs[seed],
+                              ["--seed", str(seed), "--policies", *pooled_rows, *CLOSED_LOOP_ONLY],
                               [seed_dirs[seed] / f"{n}.pt" for n in pooled_rows])
         pooled = [str(seed_dirs[s]) for s in others]
         runner.evaluation(f"evaluate_seed{first}", seed_dirs[first],

@@ -48,7 +48,7 @@ from common.io import atomic_write_bytes, atomic_write_json, provenance
 from common.scenes import TRAIN_SCENES, VALIDATION_APPEARANCE_START
 from common.stats import look_effect, paired_effect
 from common.runner import StageRunner, add_launcher_flags, check_launcher, default_jobs, make_executor, recorded
-from reproduce import recorded_enough
+from reproduce import CLOSED_LOOP_ONLY, recorded_enough  # closed loop only: the analyses are the reproduction's
 
 STUDENTS = {"rgb_single_infonce": [], "rgb_single_none": ["--kd", "none"]}  # ours, imitation only (same data, recipe)
 OURS, BASELINE = STUDENTS
@@ -56,9 +56,6 @@ OURS, BASELINE = STUDENTS
 SIZES = {"smoke": dict(train_tuples=60, test_tuples=30, episodes_per_scene=2),
          "cpu": dict(train_tuples=12_000, test_tuples=1_000, episodes_per_scene=20),
          "paper": dict(train_tuples=50_000, test_tuples=10_000, episodes_per_scene=20)}
-# Closed loop only: the embedding analyses are the reproduction's (evaluate.py), not the study's.
-EVAL_FLAGS = ["--similarity-trajectories", "0", "--probe-tuples", "0", "--attention-samples", "0",
-              "--alignment-groups", "0"]
 GROUPS = {"held_out": ("test", "held-out appearances"), "training": ("train", "training appearances, new layouts")}
 
 
@@ -316,7 +313,7 @@ def planned_stages(opts, run_dir: Path) -> list[dict]:
     plan.append(dict(label="train_teacher", script="train_teacher.py", module=train_teacher, flags=["--seed", "1", *pretrained],
                      outputs=[teacher_dir / "teacher.pt"], config_path=teacher_dir / "config_train_teacher.json",
                      stage_dir=teacher_dir, inputs=metas[reference_point(opts)]))
-    evaluation = ["--episodes-per-scene", str(sizes["episodes_per_scene"]), *EVAL_FLAGS]
+    evaluation = ["--episodes-per-scene", str(sizes["episodes_per_scene"]), *CLOSED_LOOP_ONLY]
     plan.append(dict(label="evaluate_teacher", script="evaluate.py", stage_dir=teacher_dir,
                      flags=["--seed", "1", "--policies", "teacher", *evaluation], inputs=[teacher_dir / "teacher.pt"]))
     # 3-4. Per A and seed: both students, then their evaluation.

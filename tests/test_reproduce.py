@@ -15,6 +15,8 @@ import torch
 
 import numpy as np
 
+import evaluate
+import reproduce as reproduce_module
 from reproduce import (KEY_STUDENTS, STUDENTS, StageRunner, ensure_seed_dir, run_stage as reproduce_stage, seeds_summary,
                        stage_kind)
 from stages import run_stage
@@ -291,6 +293,32 @@ def test_a_stage_whose_invocation_was_killed_keeps_its_cost_from_gnu_times_recor
     assert kept["peak_rss_mb"] == ran["peak_rss_mb"] and 200 <= kept["peak_rss_mb"] < 400
     runner.skip("never_ran", "done already")
     assert runner.stages[1] == {"stage": "never_ran", "skipped": True}  # nothing invented
+
+
+@pytest.mark.parametrize("compare", [False, True])
+def test_the_other_seeds_evaluations_drive_episodes_only_and_the_first_seeds_keeps_every_analysis(tmp_path, compare):
+    """make reproduce's plan at the cpu preset: seeds 2 and 3 evaluate their pooled rows closed loop only (the
+    embedding analyses, which nothing reads there, left out), seed 1 every analysis at the preset's sizes, after both."""
+    opts = reproduce_module.parse_args(["--preset", "cpu", "--run-dir", str(tmp_path)] + (["--compare"] if compare else []))
+    runner = StageRunner(tmp_path, ["--preset", "cpu"], jobs=1)
+    reproduce_module.plan_reproduction(runner, opts, tmp_path)
+    evaluations = {s.label: s for s in runner.plan if s.argv[0] == "evaluate.py"}
+    assert list(evaluations) == ["evaluate_seed2", "evaluate_seed3", "evaluate_seed1"]
+    analyses = ("similarity_trajectories", "probe_tuples", "attention_samples", "alignment_groups")
+    defaults = evaluate.parse_args(evaluate.Args, evaluate.PRESETS, ["--preset", "cpu"])
+    assert all(getattr(defaults, field) > 0 for field in analyses)
+    # The closed loop is the same protocol on every seed: only the analyses, the rows and the videos differ.
+    per_stage = {*analyses, "run_dir", "seed", "policies", "pool_seed_dirs", "paired_videos", "video_groups",
+                 "videos_failures"}
+    protocol = {f.name for f in evaluate.dataclasses.fields(evaluate.Args)} - per_stage
+    pooled_rows = {*KEY_STUDENTS, *(reproduce_module.PUBLISHED_STUDENTS if compare else {})}
+    for label, stage in evaluations.items():
+        args = evaluate.parse_args(evaluate.Args, evaluate.PRESETS, stage.argv[1:])
+        first = label == "evaluate_seed1"
+        assert [getattr(args, f) for f in analyses] == [getattr(defaults, f) if first else 0 for f in analyses], label
+        assert {f: getattr(args, f) for f in protocol} == {f: getattr(defaults, f) for f in protocol}, label
+        assert first or set(args.policies) == pooled_rows
+    assert runner.dependencies()["evaluate_seed1"] >= {"evaluate_seed2", "evaluate_seed3"}
 
 
 def test_seed_directories_share_the_data_and_the_summary_is_mean_and_std(tmp_path):
