@@ -14,6 +14,15 @@ from common. Elsewhere (aarch64) the kernels are another family and nothing is s
 import os
 import platform
 
+import sys
+
 PINNED_CPU_KERNELS = {"ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
-if platform.machine().lower() in ("x86_64", "amd64"):
+# OMNIVIEW_CPU_KERNELS=native leaves the choice to the libraries (and to any of the two variables a user set): faster
+# on an AVX-512 machine, and its weights are then that machine's (benchmarks/bench_cpu_kernels.py compares the two).
+CPU_KERNELS = os.environ.get("OMNIVIEW_CPU_KERNELS", "avx2")
+if CPU_KERNELS not in ("avx2", "native"):
+    print(f"OMNIVIEW_CPU_KERNELS={CPU_KERNELS!r}: 'avx2' (the default: the same weights on every x86-64 CPU) or "
+          "'native' (the CPU's newest kernels, its own weights)", file=sys.stderr)
+    raise SystemExit(2)
+if CPU_KERNELS == "avx2" and platform.machine().lower() in ("x86_64", "amd64"):
     os.environ.update(PINNED_CPU_KERNELS)

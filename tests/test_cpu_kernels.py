@@ -58,3 +58,15 @@ def test_a_stage_trains_as_with_avx2_kernels_set_before_python_started():
     flags = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
     if " avx2" in flags:
         assert stage["aten"] == reference["aten"] == "AVX2", (stage, reference)
+
+
+def test_native_kernels_leave_the_choice_to_the_libraries_and_a_bad_value_is_one_line():
+    plain = {k: v for k, v in os.environ.items() if k not in PINNED_CPU_KERNELS}
+    probe = "import os, common; print(os.environ.get('ONEDNN_MAX_CPU_ISA'), os.environ.get('ATEN_CPU_CAPABILITY'))"
+    native = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                            env={**plain, "OMNIVIEW_CPU_KERNELS": "native"})
+    assert native.returncode == 0 and native.stdout.split() == ["None", "None"], native
+    bad = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                         env={**plain, "OMNIVIEW_CPU_KERNELS": "avx512"})
+    assert bad.returncode == 2 and bad.stdout == "", bad
+    assert bad.stderr.count("\n") == 1 and "'avx512'" in bad.stderr and "'native'" in bad.stderr, bad.stderr
