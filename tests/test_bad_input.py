@@ -246,6 +246,7 @@ CASES = [
     ("bench-action-error-rounds-0", "benchmarks/bench_action_error.py", ["--rounds", "0"], None, "--rounds: 0"),
     ("bench-validation-steps-0", "benchmarks/bench_validation.py", ["--steps", "0"], None, "--steps: 0"),
     ("bench-arithmetic-rounds-0", "benchmarks/bench_arithmetic.py", ["--rounds", "0"], None, "--rounds: 0"),
+    ("bench-cpu-kernels-rounds-0", "benchmarks/bench_cpu_kernels.py", ["--rounds", "0"], None, "--rounds: 0"),
     ("profile-summary-missing", "benchmarks/profile_summary.py", ["RUN/no_profile.txt"], None,
      "no_profile.txt: No such file or directory"),
     ("profile-summary-not-raw", "benchmarks/profile_summary.py", ["RUN/data/train/meta.json"], None,
