@@ -35,7 +35,7 @@ import torch
 import common
 from bench_channels_last import networks, prepared, step
 torch.set_num_threads(2)
-steps, out = {steps}, {{"aten": None}}
+steps, out = {steps}, {{}}
 for name, (make, batch) in networks(64, 32).items():
     model, optimizer, inputs = prepared(make, batch, channels_last=True)
     for _ in range(2):

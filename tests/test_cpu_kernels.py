@@ -41,6 +41,11 @@ print(json.dumps({"weights": digest.hexdigest(), "aten": torch.backends.cpu.get_
 """
 
 
+def plain_environment() -> dict:
+    """This process's environment without the kernel variables or a user's OMNIVIEW_CPU_KERNELS."""
+    return {k: v for k, v in os.environ.items() if k not in PINNED_CPU_KERNELS and k != "OMNIVIEW_CPU_KERNELS"}
+
+
 def trained(env: dict) -> dict:
     done = subprocess.run([sys.executable, "-c", THREE_TEACHER_STEPS], cwd=ROOT, env=env, capture_output=True,
                           text=True, timeout=300)
@@ -50,8 +55,8 @@ def trained(env: dict) -> dict:
 
 @pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64"), reason="the pin is for x86-64 CPUs")
 def test_a_stage_trains_as_with_avx2_kernels_set_before_python_started():
-    plain = {k: v for k, v in os.environ.items() if k not in PINNED_CPU_KERNELS}
-    held_from_the_start = {**plain, "ONEDNN_MAX_CPU_ISA": "AVX2", "ATEN_CPU_CAPABILITY": "avx2"}
+    plain = plain_environment()
+    held_from_the_start = {**plain, **PINNED_CPU_KERNELS}
     stage, reference = trained(plain), trained(held_from_the_start)
     assert stage["weights"] == reference["weights"], (stage, reference)
     assert stage["onednn"] == "AVX2"
@@ -61,7 +66,7 @@ def test_a_stage_trains_as_with_avx2_kernels_set_before_python_started():
 
 
 def test_native_kernels_leave_the_choice_to_the_libraries_and_a_bad_value_is_one_line():
-    plain = {k: v for k, v in os.environ.items() if k not in PINNED_CPU_KERNELS}
+    plain = plain_environment()
     probe = "import os, common; print(os.environ.get('ONEDNN_MAX_CPU_ISA'), os.environ.get('ATEN_CPU_CAPABILITY'))"
     native = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=60,
                             env={**plain, "OMNIVIEW_CPU_KERNELS": "native"})

@@ -2,6 +2,7 @@
 finished stages, seed directories, the effect pooled over them, and the DistributedDataParallel
 path: two gloo processes under torchrun write the same kind of checkpoint as one process."""
 import csv
+import dataclasses
 import json
 import re
 import subprocess
@@ -310,7 +311,7 @@ def test_the_other_seeds_evaluations_drive_episodes_only_and_the_first_seeds_kee
     # The closed loop is the same protocol on every seed: only the analyses, the rows and the videos differ.
     per_stage = {*analyses, "run_dir", "seed", "policies", "pool_seed_dirs", "paired_videos", "video_groups",
                  "videos_failures"}
-    protocol = {f.name for f in evaluate.dataclasses.fields(evaluate.Args)} - per_stage
+    protocol = {f.name for f in dataclasses.fields(evaluate.Args)} - per_stage
     pooled_rows = {*KEY_STUDENTS, *(reproduce_module.PUBLISHED_STUDENTS if compare else {})}
     for label, stage in evaluations.items():
         args = evaluate.parse_args(evaluate.Args, evaluate.PRESETS, stage.argv[1:])
